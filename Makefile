@@ -1,0 +1,50 @@
+# Two commands for a newcomer: `make labels` (set up, simulate the default drive if missing,
+# run the four stages, write and verify shards) and `make test`. Every target sets up first;
+# setup is idempotent (re-runs only when pyproject.toml changes).
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+PIP    := $(VENV)/bin/pip
+CONFIG ?= stages.yaml
+SIM    ?= data/raw/sim-default
+SIM_SECONDS ?= 40
+SIM_SEED    ?= 0
+
+.PHONY: setup labels simulate test bench train evaluate status clean
+
+setup: $(VENV)/.installed
+
+# torch first, pinned: 2.13.0 is the CPU build on this disk; an open range would pull CUDA.
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -q torch==2.13.0
+	$(PIP) install -q -e '.[dev]'
+	touch $@
+
+# The simulator writes into a temporary folder and renames it into place when complete,
+# so the presence of radar.timestamps means a whole drive.
+$(SIM)/radar.timestamps: | setup
+	$(PY) -m pipeline simulate --out $(SIM) --preset default --seconds $(SIM_SECONDS) --seed $(SIM_SEED)
+
+simulate: setup $(SIM)/radar.timestamps
+
+labels: setup $(SIM)/radar.timestamps
+	$(PY) -m pipeline run --config $(CONFIG)
+
+status: setup
+	$(PY) -m pipeline status --config $(CONFIG)
+
+test: setup
+	$(PY) -m pytest
+
+bench: setup
+	$(PY) tests/bench/run.py
+
+train: labels
+	$(PY) -m model.train --config $(CONFIG)
+
+evaluate: setup
+	$(PY) -m model.evaluate --config $(CONFIG)
+
+clean:
+	rm -rf data/work data/shards data/runs

@@ -1,0 +1,1 @@
+"""RSS-Net: the FCNN, the shard loader, the losses, a slim trainer and the evaluation."""

@@ -1,0 +1,97 @@
+# stages.yaml: the whole pipeline, from raw drives to shards to a trained network.
+# Validated on load: an unknown key, a wrong type or an impossible value is an error that
+# names the key and the line, before any work starts. Relative paths are relative to this file.
+
+dataset:
+  name: sim-default                  # shards go to <paths.shards>/<name>/
+  sequences:                         # sequence directories in the RobotCar layout
+    - data/raw/sim-default
+  calibration: null                  # dir holding extrinsics/ and models/; null = each sequence's parent
+  poses: ins                         # pose source for the pose chain: ins | vo | radar_odometry
+
+paths:
+  work: data/work                    # per-stage outputs and manifests
+  shards: data/shards                # datasets of shards
+  runs: data/runs                    # training runs
+
+seed: 0                              # every random choice is seeded from (seed, stage, item key)
+
+stages:                              # run in this order; each item writes one file under work/
+  segment:                           # camera image -> Cityscapes trainId map
+    backend: oracle                  # torchscript | onnx | precomputed | oracle (synthetic drives)
+    cameras: [stereo/centre, mono_left, mono_right, mono_rear]
+    lidars: [velodyne_left, velodyne_right]
+    checkpoint: null                 # torchscript / onnx file (never downloaded)
+    precomputed_dir: null            # <dir>/<camera>/<ts>.png label maps made elsewhere
+    device: cpu                      # cpu | cuda
+    batch_size: 4
+    input_size: null                 # [H, W] the model wants; null = the image's size
+    half: false                      # fp16 inference (CUDA only)
+    oracle_bloat_px: 2               # oracle noise: grow thin objects into their surroundings
+    oracle_edge_noise: 0.3           # oracle noise: fraction of boundary pixels that flip
+    oracle_swap_prob: 0.02           # oracle noise: chance a whole object takes a confusable class
+  fuse:                              # LiDAR scan -> labelled points
+    zbuffer: true                    # a point behind the nearest surface in its pixel takes no label
+    zbuffer_tolerance_m: 0.5
+    zbuffer_splat_px: 2              # points cover this many pixels around their projection
+    multi_view: random               # random (the paper: equal probability) | vote
+  accumulate:                        # radar scan -> polar label grid
+    window_before_s: 8.0             # LiDAR scans this long before the radar scan...
+    window_after_s: 8.0              # ...and after it
+    window_m: null                   # or: scans whose vehicle position lies within this path distance
+    lidar_stride: 2                  # use every n-th LiDAR scan in the window
+    moving_window_s: 0.5             # moving classes only from scans this close in time (null = whole window)
+    height_band_m: [-1.0, 2.5]       # keep points from this far below to this far above the radar plane
+    motion_compensation: true        # move points into the radar frame at their azimuth's own time
+    resolve: random                  # several labels in one cell: random (the paper) | vote
+    unlabelled: empty                # cells with no labelled point: empty | ignore
+    class_map:                       # Cityscapes trainId name -> radar class (the paper's grouping)
+      road: Empty
+      sidewalk: Empty
+      terrain: Empty
+      sky: Empty
+      building: Construction
+      wall: Construction
+      fence: Construction
+      pole: Pole-like
+      traffic light: Pole-like
+      traffic sign: Pole-like
+      person: Pedestrian
+      car: Vehicle
+      truck: Vehicle
+      bus: Vehicle
+      train: Vehicle
+      rider: Bike-like
+      bicycle: Bike-like
+      motorcycle: Bike-like
+      vegetation: Vegetation
+  stack:                             # three scans -> one Cartesian sample
+    scans: 3                         # channel 0 = newest
+    motion_compensation: true        # per-azimuth poses into the newest scan's frame
+    preset: null                     # paper = 1000 x 1000 px over the full 163 m horizon
+    resolution_m: 0.5                # CPU-friendly default: 320 px x 0.5 m = 160 m across
+    width_px: 320
+    split_region_m: 200.0            # the map is cut into squares of this size...
+    split_fractions: {train: 0.7, val: 0.15, test: 0.15}   # ...each assigned to a split by seeded draw
+    split_padding_m: 10.0            # samples this close to a region of another split are dropped
+
+shards:
+  samples_per_shard: 16
+  compression: gzip                  # gzip | lzf (every h5py has both)
+  compression_level: 4
+
+remote:
+  url: null                          # shared location: a directory or any fsspec URL
+  reuse: true                        # run pulls a dataset with the same fingerprint instead of recomputing
+
+train:
+  run_name: default
+  width: 0.25                        # width multiplier: 1.0 = the paper's ~8M parameters
+  epochs: 8
+  batch_size: 4
+  lr: 0.002
+  weight_decay: 0.0001
+  num_workers: 1
+  device: auto                       # auto | cpu | cuda
+  seed: 0
+  foreshortened_radius_m: 40.0       # evaluation on a foreshortened horizon too
