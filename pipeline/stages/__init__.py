@@ -1,1 +1,12 @@
-"""stages"""
+"""The four stages of the label pipeline, one module each (the stage_api contract):
+
+- ``segment``    camera image  -> Cityscapes trainId map (.png); backends in ``segmenters``
+- ``fuse``       LiDAR scan    -> labelled points (.npz): pose chain, projection, z-buffer
+- ``accumulate`` radar scan    -> polar label grid (.npz): window of fused scans, per-azimuth poses
+- ``stack``      3 radar scans -> one Cartesian training sample (.npz) with its split
+
+Pure array algorithms live beside them (``projection``, ``binning``, ``oracle``, ``splits``)
+so they can be tested on synthetic arrays; ``evaluate_labels`` scores the weak labels against
+the simulator's truth and runs the ablations; ``local_runner`` runs stages in order in one
+process (tests, ablations) without the engine.
+"""

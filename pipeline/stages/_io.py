@@ -1,0 +1,61 @@
+"""Small I/O helpers shared by the stages: label PNGs and npz files written to the engine's
+temporary output path, read back with errors that name the file."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.errors import FormatError
+
+_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # label maps compress well even at level 1
+
+
+def write_label_png(path: str | os.PathLike, label: np.ndarray) -> None:
+    """Write a 2-D uint8 map as PNG at ``path`` (any file name: encoded in memory first)."""
+    label = np.ascontiguousarray(label, dtype=np.uint8)
+    if label.ndim != 2:
+        raise ValueError(f"label map must be 2-D, got shape {label.shape}")
+    ok, buf = cv2.imencode(".png", label, _PNG_FAST)
+    if not ok:
+        raise FormatError(path, "PNG encoding failed")
+    with open(path, "wb") as f:
+        f.write(buf.tobytes())
+
+
+def read_label_png(path: str | os.PathLike) -> np.ndarray:
+    """Read a single-channel 8-bit PNG label map; FormatError naming the file otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "label image not found")
+    data = np.fromfile(path, dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise FormatError(path, "not a readable PNG (corrupt or truncated)")
+    if img.ndim != 2 or img.dtype != np.uint8:
+        raise FormatError(path, f"expected a single-channel uint8 label map, got shape "
+                                f"{img.shape} dtype {img.dtype}")
+    return img
+
+
+def write_npz(path: str | os.PathLike, **arrays) -> None:
+    """np.savez at exactly ``path`` (np.savez would append .npz to a temporary name)."""
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def read_npz(path: str | os.PathLike, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Load the named arrays of an npz (no pickles); FormatError naming the file otherwise."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise FormatError(path, f"missing arrays {missing} (has {z.files})")
+            return {k: z[k] for k in keys}
+    except FormatError:
+        raise
+    except (OSError, ValueError, EOFError) as err:
+        raise FormatError(path, f"unreadable npz: {err}") from err

@@ -1,0 +1,78 @@
+"""Accumulate's array algorithms: points to polar cells, and one label per cell.
+
+Resolving a cell by "one of its points with equal probability" (the paper) is the same
+distribution as drawing a class with probability proportional to how many of the cell's
+points carry it; we draw from the per-cell class counts (one bincount), which never sorts
+or loops over points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.classes import EMPTY, IGNORE, RADAR_CLASSES
+
+N_CLASSES = len(RADAR_CLASSES)
+TWO_PI = 2.0 * np.pi
+
+
+def uniform_azimuths(azimuths: np.ndarray) -> tuple[float, float] | None:
+    """(first azimuth, step) when the azimuths are evenly spaced (every real and simulated
+    scan: encoder step 14 of 5600), else None."""
+    az = np.asarray(azimuths, dtype=np.float64)
+    step = (az[-1] - az[0]) / (az.size - 1)
+    if step > 0 and np.allclose(np.diff(az), step, atol=1e-9, rtol=0):
+        return float(az[0]), float(step)
+    return None
+
+
+def azimuth_index(x: np.ndarray, y: np.ndarray, azimuths: np.ndarray) -> np.ndarray:
+    """Nearest azimuth row (int64) of points (x, y) in the radar frame (0 = forward, clockwise
+    towards +y), wrapping at 2π. Fast path for evenly spaced azimuths."""
+    A = azimuths.size
+    ang = np.arctan2(y, x)
+    uni = uniform_azimuths(azimuths)
+    if uni is not None:
+        az0, step = uni
+        return np.mod(np.rint((ang - az0) / step).astype(np.int64), A)
+    from pipeline.geometry.polar import points_to_polar
+    pts = np.stack([x, y, np.zeros_like(x)], axis=1).astype(np.float64)
+    a, r = points_to_polar(pts, azimuths, n_bins=np.iinfo(np.int32).max)
+    return a
+
+
+def range_bin(x: np.ndarray, y: np.ndarray, range_resolution_m: float) -> np.ndarray:
+    """floor(range / resolution) as int64."""
+    return np.floor(np.hypot(x, y) / range_resolution_m).astype(np.int64)
+
+
+def resolve_cells(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: str,
+                  rng: np.random.Generator, unlabelled: str) -> tuple[np.ndarray, np.ndarray]:
+    """One radar class per cell from the points in it.
+
+    cell (N,) int64 flat cell index in [0, n_cells); cls (N,) radar class 0..6.
+    rule ``random``: class drawn with probability ∝ its point count in the cell (= one point
+    picked with equal probability); ``vote``: the most frequent class (ties: the lower class
+    id). Cells without points: EMPTY (``unlabelled="empty"``) or IGNORE. Returns
+    (label uint8 (n_cells,), count uint16 (n_cells,) saturating).
+    """
+    counts = np.bincount(cls.astype(np.int64) * n_cells + cell,
+                         minlength=N_CLASSES * n_cells).reshape(N_CLASSES, n_cells)
+    total = counts.sum(axis=0)
+    if unlabelled == "empty":
+        label = np.full(n_cells, EMPTY, dtype=np.uint8)
+    elif unlabelled == "ignore":
+        label = np.full(n_cells, IGNORE, dtype=np.uint8)
+    else:
+        raise ValueError(f"unlabelled must be 'empty' or 'ignore', got {unlabelled!r}")
+    occ = np.nonzero(total)[0]
+    c = counts[:, occ]                      # (7, M)
+    if rule == "random":
+        r = rng.random(occ.size) * total[occ]
+        label[occ] = (np.cumsum(c, axis=0) <= r[None, :]).sum(axis=0).astype(np.uint8)
+    elif rule == "vote":
+        label[occ] = np.argmax(c, axis=0).astype(np.uint8)
+    else:
+        raise ValueError(f"resolve must be 'random' or 'vote', got {rule!r}")
+    count = np.minimum(total, np.iinfo(np.uint16).max).astype(np.uint16)
+    return label, count

@@ -1,0 +1,69 @@
+"""Fuse's array algorithms: pixel lookup, z-buffer occlusion test, multi-view label choice.
+
+Pixel convention: ``CameraModel.project`` keeps 0.5 <= u <= W (the SDK's 1-based bound), so
+the 0-based pixel a point falls in is ``floor(u - 0.5)``, clipped into the image.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+NO_LABEL = 255
+
+
+def pixel_indices(uv: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(row, col) int64 of each projected point ``uv`` (N, 2) in an image of ``shape`` (H, W)."""
+    H, W = shape
+    col = np.clip(np.floor(uv[:, 0] - 0.5).astype(np.int64), 0, W - 1)
+    row = np.clip(np.floor(uv[:, 1] - 0.5).astype(np.int64), 0, H - 1)
+    return row, col
+
+
+def zbuffer_visible(row: np.ndarray, col: np.ndarray, depth: np.ndarray, shape: tuple[int, int],
+                    splat_px: int, tolerance_m: float) -> np.ndarray:
+    """Which points are the nearest surface of their pixel neighbourhood.
+
+    Each point's depth is splatted over a (2*splat_px + 1)^2 square (a min filter over the
+    per-pixel nearest depth, cv2.erode); a point more than ``tolerance_m`` behind the nearest
+    depth at its own pixel is occluded. Vectorised: one np.minimum.at and one erode.
+    """
+    H, W = shape
+    zbuf = np.full(H * W, np.inf, dtype=np.float32)
+    flat = row * W + col
+    np.minimum.at(zbuf, flat, depth.astype(np.float32))
+    zbuf = zbuf.reshape(H, W)
+    if splat_px > 0:
+        k = 2 * int(splat_px) + 1
+        zbuf = cv2.erode(zbuf, np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    return depth <= zbuf.reshape(-1)[flat] + tolerance_m
+
+
+def choose_labels(candidates: np.ndarray, rule: str, rng: np.random.Generator
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """One label per point from its cameras' labels.
+
+    ``candidates`` (N, C) uint8: the label camera c gives point n (255 = none). ``random``
+    picks one of the labelling cameras with equal probability (the paper); ``vote`` takes the
+    label most cameras agree on (ties: the lowest camera index). Returns (label uint8 (N,),
+    camera int8 (N,), -1 where no camera labels the point).
+    """
+    N, C = candidates.shape
+    has = candidates != NO_LABEL
+    n_has = has.sum(axis=1)
+    if rule == "random":
+        # the k-th labelling camera, k uniform in [0, n_has)
+        k = np.floor(rng.random(N) * n_has).astype(np.int64)
+        rank = np.cumsum(has, axis=1) - 1
+        pick = has & (rank == k[:, None])
+        cam = np.where(n_has > 0, np.argmax(pick, axis=1), -1)
+    elif rule == "vote":
+        agree = (candidates[:, :, None] == candidates[:, None, :]) & has[:, :, None] & has[:, None, :]
+        score = np.where(has, agree.sum(axis=2), -1)
+        cam = np.where(n_has > 0, np.argmax(score, axis=1), -1)
+    else:
+        raise ValueError(f"multi_view must be 'random' or 'vote', got {rule!r}")
+    label = np.full(N, NO_LABEL, dtype=np.uint8)
+    ok = cam >= 0
+    label[ok] = candidates[np.nonzero(ok)[0], cam[ok]]
+    return label, cam.astype(np.int8)

@@ -1,0 +1,144 @@
+"""Unit tests of the stages' pure array algorithms on synthetic arrays (no simulator needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.classes import EMPTY, IGNORE, TRAIN_ID
+from pipeline.stages import binning, oracle, projection, splits
+
+
+def test_zbuffer_hides_points_behind_a_nearer_surface():
+    rng = np.random.default_rng(1)
+    H, W = 40, 60
+    n = 500
+    row = rng.integers(0, H, n)
+    col = rng.integers(0, W, n)
+    depth = rng.uniform(5, 5.4, n)        # a "wall" at 5-5.4 m (within tolerance) ...
+    # ... and points 3 m behind it, one pixel off their occluder (splat covers them)
+    hidden_row = np.clip(row + 1, 0, H - 1)
+    all_row = np.concatenate([row, hidden_row])
+    all_col = np.concatenate([col, col])
+    all_depth = np.concatenate([depth, depth + 3.0])
+    vis = projection.zbuffer_visible(all_row, all_col, all_depth, (H, W), splat_px=1, tolerance_m=0.5)
+    assert vis[:n].all()                   # the wall's points are their own nearest surface...
+    assert not vis[n:].any()               # ...the ones behind it are occluded
+    # without splatting, only points sharing a pixel with a wall point are hidden
+    vis0 = projection.zbuffer_visible(all_row, all_col, all_depth, (H, W), splat_px=0, tolerance_m=0.5)
+    shares = np.isin(hidden_row * W + col, row * W + col)
+    assert np.array_equal(~vis0[n:], shares)
+
+
+def test_pixel_indices_stay_inside_the_image():
+    uv = np.array([[0.5, 0.5], [60.0, 40.0], [30.2, 10.9]])
+    r, c = projection.pixel_indices(uv, (40, 60))
+    assert r.tolist() == [0, 39, 10] and c.tolist() == [0, 59, 29]
+
+
+def test_choose_labels_random_is_uniform_among_labelling_cameras_and_seeded():
+    N = 40000
+    cand = np.full((N, 4), 255, np.uint8)
+    cand[:, 0] = 1
+    cand[:, 2] = 7
+    cand[:, 3] = 9
+    cand[:100] = 255                        # no camera sees these
+    lab, cam = projection.choose_labels(cand, "random", np.random.default_rng(0))
+    assert (cam[:100] == -1).all() and (lab[:100] == 255).all()
+    frac = np.bincount(cam[100:], minlength=4) / (N - 100)
+    assert frac[1] == 0 and np.allclose(frac[[0, 2, 3]], 1 / 3, atol=0.01)
+    assert np.array_equal(lab[100:], cand[np.arange(100, N), cam[100:]])
+    lab2, cam2 = projection.choose_labels(cand, "random", np.random.default_rng(0))
+    assert np.array_equal(cam, cam2)
+
+
+def test_choose_labels_vote_takes_the_majority():
+    cand = np.array([[3, 5, 5, 255], [255, 255, 255, 255], [2, 255, 2, 4], [8, 9, 255, 255]], np.uint8)
+    lab, cam = projection.choose_labels(cand, "vote", np.random.default_rng(0))
+    assert lab.tolist() == [5, 255, 2, 8]
+    assert cam.tolist() == [1, -1, 0, 0]
+
+
+def test_resolve_cells_random_matches_point_proportions_and_vote_majority():
+    rng = np.random.default_rng(3)
+    n_cells = 2000
+    # every cell holds 3 points of class 1 and 1 of class 4
+    cell = np.repeat(np.arange(n_cells), 4)
+    cls = np.tile([1, 1, 1, 4], n_cells)
+    perm = rng.permutation(cell.size)
+    lab, cnt = binning.resolve_cells(cell[perm], cls[perm], n_cells + 10, "random",
+                                     np.random.default_rng(5), "empty")
+    assert (cnt[:n_cells] == 4).all() and (cnt[n_cells:] == 0).all()
+    assert set(np.unique(lab[:n_cells])) <= {1, 4}
+    assert abs((lab[:n_cells] == 1).mean() - 0.75) < 0.03
+    assert (lab[n_cells:] == EMPTY).all()
+    lab_v, _ = binning.resolve_cells(cell, cls, n_cells + 10, "vote", rng, "ignore")
+    assert (lab_v[:n_cells] == 1).all() and (lab_v[n_cells:] == IGNORE).all()
+
+
+def test_azimuth_index_fast_path_agrees_with_geometry_points_to_polar():
+    from pipeline.geometry.polar import points_to_polar
+    az = (np.arange(400) * 14 + 13) / 5600 * 2 * np.pi
+    p = np.random.default_rng(0).uniform(-150, 150, (20000, 3))
+    a_ref, r_ref = points_to_polar(p, az)
+    a = binning.azimuth_index(p[:, 0], p[:, 1], az)
+    ok = a_ref >= 0
+    assert np.mean(a[ok] == a_ref[ok]) > 0.9999
+    r = binning.range_bin(p[:, 0], p[:, 1], 0.0432)
+    assert np.array_equal(r[ok], r_ref[ok])
+
+
+def _scene(seed=0):
+    rng = np.random.default_rng(seed)
+    lab = np.full((120, 160), TRAIN_ID["road"], np.uint8)
+    lab[:40] = TRAIN_ID["building"]
+    lab[:, 100:] = TRAIN_ID["vegetation"]
+    for x in rng.integers(5, 95, 6):
+        lab[20:100, x:x + 2] = TRAIN_ID["pole"]
+    lab[60:90, 20:40] = TRAIN_ID["car"]
+    lab[70:95, 60:66] = TRAIN_ID["person"]
+    return lab
+
+
+def test_oracle_corruption_is_seeded_and_moderate():
+    lab = _scene()
+    kw = dict(bloat_px=2, edge_fraction=0.3, swap_prob=0.02)
+    a = oracle.corrupt(lab, rng=np.random.default_rng(7), **kw)
+    b = oracle.corrupt(lab, rng=np.random.default_rng(7), **kw)
+    c = oracle.corrupt(lab, rng=np.random.default_rng(8), **kw)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+    wrong = (a != lab).mean()
+    assert 0.005 < wrong < 0.2
+
+
+def test_oracle_bloat_grows_poles_and_swaps_whole_objects():
+    lab = _scene()
+    pole = TRAIN_ID["pole"]
+    grown = oracle.bloat_thin(lab, 2)
+    assert (grown == pole).sum() > (lab == pole).sum()
+    assert ((lab == pole) <= (grown == pole)).all()
+    swapped = oracle.swap_objects(lab, 1.0, np.random.default_rng(0))
+    car = lab == TRAIN_ID["car"]
+    assert (swapped[car] == TRAIN_ID["truck"]).all()        # the whole car became a truck
+    assert oracle.edge_noise(lab, 0.0, np.random.default_rng(0)) is lab
+
+
+def test_split_by_location_fractions_padding_and_determinism():
+    fr = {"train": 0.7, "val": 0.15, "test": 0.15}
+    draws = [splits.square_split(0, i, j, fr) for i in range(40) for j in range(40)]
+    share = {k: draws.count(k) / len(draws) for k in fr}
+    assert abs(share["train"] - 0.7) < 0.05 and abs(share["val"] - 0.15) < 0.04
+    rng = np.random.default_rng(0)
+    for x, y in rng.uniform(-5000, 5000, (300, 2)):
+        s = splits.assign_split(0, x, y, 200.0, fr, 10.0)
+        own = splits.square_split(0, int(np.floor(x / 200)), int(np.floor(y / 200)), fr)
+        assert s in (own, "none")
+        fx, fy = x / 200 - np.floor(x / 200), y / 200 - np.floor(y / 200)
+        interior = min(fx, 1 - fx, fy, 1 - fy) * 200 > 10.0
+        if interior:
+            assert s == own
+        assert splits.assign_split(0, x, y, 200.0, fr, 10.0) == s
+    # a sample exactly beside the border of two squares of different splits is dropped
+    i = next(i for i in range(1000) if splits.square_split(0, i, 0, fr) != splits.square_split(0, i + 1, 0, fr))
+    assert splits.assign_split(0, (i + 1) * 200.0 - 1.0, 100.0, 200.0, fr, 10.0) == "none"
