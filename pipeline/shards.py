@@ -1,0 +1,776 @@
+"""HDF5 shards and the dataset manifest: the product teammates share.
+
+A dataset is a folder of ``<split>-<i:05d>-of-<n:05d>.h5`` shards plus ``manifest.json``
+(format: pipeline/README.md, "Shards"). ``write_dataset`` streams stack-stage samples into
+shards (one sample in memory at a time) inside a temporary sibling folder and renames it into
+place, so a reader sees either the old dataset or the whole new one. Shard bytes are
+deterministic: the same samples give byte-identical files (no HDF5 timestamps, fixed write
+order), so checksums are stable across machines and reruns.
+
+Everything read back (``open_dataset``, ``read_shard``, ``verify_dataset``) treats the files as
+untrusted: names are checked against the shard pattern, schema versions and shapes are checked,
+and problems are ``FormatError``s naming the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import re
+import shutil
+import sys
+import uuid
+import zipfile
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping, Sequence
+
+import h5py
+import numpy as np
+
+from pipeline.classes import IGNORE, RADAR_CLASSES
+from pipeline.errors import FormatError
+
+SCHEMA_VERSION = 1
+SPLITS: tuple[str, ...] = ("train", "val", "test")
+LEFT_OUT_SPLIT = "none"
+MANIFEST = "manifest.json"
+N_CLASSES = len(RADAR_CLASSES)
+COMPRESSIONS = ("gzip", "lzf")
+SHARD_RE = re.compile(r"^(train|val|test)-(\d{5})-of-(\d{5})\.h5$")
+# A dataset name or fingerprint becomes a folder name (locally and on the shared location).
+SAFE_COMPONENT_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9._+-]{0,199}$")
+SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
+_HASH_BLOCK = 1 << 20
+_STR_DTYPE = h5py.string_dtype("utf-8")
+
+
+def shard_name(split: str, index: int, count: int) -> str:
+    """File name of shard ``index`` (from 0) of ``count`` in ``split``."""
+    return f"{split}-{index:05d}-of-{count:05d}.h5"
+
+
+def is_safe_component(name: object) -> bool:
+    """True for a plain folder name: no separators, no ``..``, not hidden, not empty."""
+    return isinstance(name, str) and bool(SAFE_COMPONENT_RE.match(name)) and name not in (".", "..")
+
+
+def sha256_of(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(_HASH_BLOCK), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# --------------------------------------------------------------------------------------------
+# Samples (the stack stage's .npz files)
+
+@dataclass(frozen=True)
+class _SampleMeta:
+    """What ordering and validation need of a sample, read without loading its images."""
+
+    path: Path
+    split: str
+    sequence: str
+    timestamp: int
+    resolution_m: float
+    radar_shape: tuple[int, ...]
+
+
+_SAMPLE_SPEC: dict[str, tuple[str, int | None]] = {
+    # key: (dtype kind or exact dtype, ndim)
+    "radar": ("uint8", 3),
+    "label": ("uint8", 2),
+    "pose": ("float64", 2),
+    "timestamp": ("int64", 0),
+    "resolution_m": ("float64", 0),
+    "sequence": ("U", 0),
+    "split": ("U", 0),
+}
+
+
+def _npy_header(zf: zipfile.ZipFile, key: str, path: Path) -> tuple[tuple[int, ...], np.dtype]:
+    """Shape and dtype of one member of an .npz without reading its data."""
+    try:
+        with zf.open(key + ".npy") as f:
+            version = np.lib.format.read_magic(f)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+            else:
+                shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+    except KeyError:
+        raise FormatError(path, f"sample has no {key!r} array") from None
+    except (ValueError, OSError, zipfile.BadZipFile) as err:
+        raise FormatError(path, f"sample array {key!r} is unreadable: {err}") from None
+    return tuple(shape), np.dtype(dtype)
+
+
+def _check_dtype(path: Path, key: str, shape: tuple[int, ...], dtype: np.dtype) -> None:
+    want, ndim = _SAMPLE_SPEC[key]
+    ok = dtype.kind == "U" if want == "U" else dtype == np.dtype(want)
+    if not ok:
+        raise FormatError(path, f"sample array {key!r} has dtype {dtype}, expected {want if want != 'U' else 'str'}")
+    if ndim is not None and len(shape) != ndim:
+        raise FormatError(path, f"sample array {key!r} has shape {shape}, expected {ndim} dimensions")
+
+
+def _read_sample_meta(path: Path) -> _SampleMeta:
+    """Validate a sample's arrays by their headers and read its small fields."""
+    try:
+        zf = zipfile.ZipFile(path)
+    except FileNotFoundError:
+        raise FormatError(path, "sample file does not exist") from None
+    except (zipfile.BadZipFile, OSError) as err:
+        raise FormatError(path, f"not a readable .npz sample: {err}") from None
+    with zf:
+        headers = {key: _npy_header(zf, key, path) for key in _SAMPLE_SPEC}
+    for key, (shape, dtype) in headers.items():
+        _check_dtype(path, key, shape, dtype)
+    radar_shape = headers["radar"][0]
+    if radar_shape[0] != 3 or min(radar_shape) < 1:
+        raise FormatError(path, f"sample radar has shape {radar_shape}, expected (3, H, W)")
+    if headers["label"][0] != radar_shape[1:]:
+        raise FormatError(path, f"sample label has shape {headers['label'][0]}, expected {radar_shape[1:]} (radar's H, W)")
+    if headers["pose"][0] != (4, 4):
+        raise FormatError(path, f"sample pose has shape {headers['pose'][0]}, expected (4, 4)")
+    with _load_npz(path) as npz:
+        split = str(npz["split"])
+        sequence = str(npz["sequence"])
+        timestamp = int(npz["timestamp"])
+        resolution_m = float(npz["resolution_m"])
+    if split not in SPLITS and split != LEFT_OUT_SPLIT:
+        raise FormatError(path, f"sample split {split!r} is not one of {SPLITS + (LEFT_OUT_SPLIT,)}")
+    if not (math.isfinite(resolution_m) and resolution_m > 0):
+        raise FormatError(path, f"sample resolution_m {resolution_m!r} is not a positive number")
+    return _SampleMeta(path, split, sequence, timestamp, resolution_m, radar_shape)
+
+
+def _load_npz(path: Path):
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, zipfile.BadZipFile) as err:
+        raise FormatError(path, f"not a readable .npz sample: {err}") from None
+
+
+def _load_images(meta: _SampleMeta) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """radar, label, pose of one sample, re-checked against what the first pass saw."""
+    try:
+        with _load_npz(meta.path) as npz:
+            radar, label, pose = npz["radar"], npz["label"], npz["pose"]
+    except (ValueError, OSError, zipfile.BadZipFile) as err:
+        raise FormatError(meta.path, f"sample arrays are unreadable: {err}") from None
+    if radar.shape != meta.radar_shape or radar.dtype != np.uint8 or label.shape != meta.radar_shape[1:] \
+            or label.dtype != np.uint8 or pose.shape != (4, 4) or pose.dtype != np.float64:
+        raise FormatError(meta.path, "sample changed while the dataset was being written")
+    return radar, label, pose
+
+
+def _class_counts(label: np.ndarray, path: Path | str) -> np.ndarray:
+    """Pixels of each class 0..6 (int64 (7,)); any value other than 0..6 or 255 is an error."""
+    counts = np.bincount(label.ravel(), minlength=256)
+    bad = np.flatnonzero(counts[N_CLASSES:IGNORE])
+    if bad.size:
+        raise FormatError(path, f"label holds values {(bad + N_CLASSES).tolist()[:8]} (allowed: 0..{N_CLASSES - 1}, {IGNORE})")
+    return counts[:N_CLASSES].astype(np.int64)
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+
+def _jsonable(obj: Any, where: str = "config") -> Any:
+    """A plain-JSON copy of a resolved config (Paths -> str, tuples -> lists, numpy -> Python)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        obj = dataclasses.asdict(obj)
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v, f"{where}.{k}") for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v, f"{where}[{i}]") for i, v in enumerate(obj)]
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise ValueError(f"{where} = {obj!r} cannot be stored in manifest.json")
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise ValueError(f"{where} of type {type(obj).__name__} cannot be stored in manifest.json")
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def install_directory(tmp: Path, dest: Path) -> None:
+    """Move the finished folder ``tmp`` to ``dest`` by rename; an existing ``dest`` is renamed
+    away first and deleted after, so ``dest`` is never a mix of old and new files."""
+    tmp, dest = Path(tmp), Path(dest)
+    old = None
+    if dest.exists() or dest.is_symlink():
+        old = dest.with_name(f".{dest.name}.old-{uuid.uuid4().hex[:8]}")
+        os.rename(dest, old)
+    try:
+        os.rename(tmp, dest)
+    except BaseException:
+        if old is not None:
+            os.rename(old, dest)
+        raise
+    _fsync_dir(dest.parent)
+    if old is not None:
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            old.unlink(missing_ok=True)
+
+
+def _write_shard(path: Path, metas: Sequence[_SampleMeta], *, split: str, fingerprint: str,
+                 resolution_m: float, compression: str, compression_level: int,
+                 progress_bar) -> np.ndarray:
+    """Write one shard, one sample at a time; returns its class pixel counts."""
+    k = len(metas)
+    c, h, w = metas[0].radar_shape
+    comp = {"compression": compression}
+    if compression == "gzip":
+        comp["compression_opts"] = compression_level
+    counts = np.zeros(N_CLASSES, dtype=np.int64)
+    with h5py.File(path, "w") as f:
+        # Attributes first, in a fixed order (part of the deterministic bytes).
+        f.attrs["schema_version"] = np.int64(SCHEMA_VERSION)
+        f.attrs["fingerprint"] = fingerprint
+        f.attrs["class_names"] = list(RADAR_CLASSES)
+        f.attrs["resolution_m"] = np.float64(resolution_m)
+        f.attrs["width_px"] = np.int64(w)
+        f.attrs["split"] = split
+        radar = f.create_dataset("radar", shape=(k, c, h, w), dtype=np.uint8, chunks=(1, c, h, w),
+                                 track_times=False, **comp)
+        label = f.create_dataset("label", shape=(k, h, w), dtype=np.uint8, chunks=(1, h, w),
+                                 track_times=False, **comp)
+        timestamps = np.array([m.timestamp for m in metas], dtype=np.int64)
+        sequences = [m.sequence for m in metas]
+        poses = np.empty((k, 4, 4), dtype=np.float64)
+        for i, meta in enumerate(metas):
+            r, lab, pose = _load_images(meta)
+            counts += _class_counts(lab, meta.path)
+            radar[i] = r
+            label[i] = lab
+            poses[i] = pose
+            progress_bar.update(1)
+        # Small per-sample fields: whole arrays, contiguous (the loader reads them at once).
+        f.create_dataset("timestamp", data=timestamps, track_times=False)
+        f.create_dataset("pose", data=poses, track_times=False)
+        f.create_dataset("sequence", data=sequences, dtype=_STR_DTYPE, track_times=False)
+    with open(path, "rb+") as fh:
+        os.fsync(fh.fileno())
+    return counts
+
+
+def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.PathLike, *,
+                  name: str, fingerprint: str, config: Mapping[str, Any] | Any,
+                  samples_per_shard: int, compression: str = "gzip", compression_level: int = 4,
+                  progress: bool = True) -> dict:
+    """Write the samples (stack-stage .npz files) as a dataset of shards at ``out_dir``.
+
+    Samples of split ``none`` are left out; the rest are ordered by (split, sequence,
+    timestamp) and cut into ``samples_per_shard``-sized shards. Everything is written into a
+    temporary sibling folder and renamed into place at the end. Returns the manifest dict.
+    Raises ``FormatError`` naming the sample for a bad or inconsistent sample.
+    """
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    if not is_safe_component(name):
+        raise ValueError(f"dataset name {name!r} must be a plain folder name (letters, digits, . _ + -)")
+    if not is_safe_component(fingerprint):
+        raise ValueError(f"fingerprint {fingerprint!r} must be a plain folder name (letters, digits, . _ + -)")
+    if isinstance(samples_per_shard, bool) or not isinstance(samples_per_shard, (int, np.integer)) \
+            or samples_per_shard < 1:
+        raise ValueError(f"samples_per_shard must be a positive integer, not {samples_per_shard!r}")
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"compression {compression!r} is not one of {COMPRESSIONS}")
+    if compression == "gzip" and not (0 <= int(compression_level) <= 9):
+        raise ValueError(f"gzip compression_level must be 0..9, not {compression_level!r}")
+    config_json = _jsonable(config)
+
+    paths = [Path(p) for p in sample_paths]
+    if not paths:
+        raise ValueError(f"no samples to write into {out_dir}")
+    metas = [_read_sample_meta(p) for p in tqdm(paths, desc="shards: index samples", unit="sample",
+                                                 disable=not progress, leave=False)]
+    first = metas[0]
+    for m in metas[1:]:
+        if m.radar_shape != first.radar_shape:
+            raise FormatError(m.path, f"sample radar shape {m.radar_shape} differs from {first.radar_shape} of {first.path}")
+        if m.resolution_m != first.resolution_m:
+            raise FormatError(m.path, f"sample resolution_m {m.resolution_m} differs from {first.resolution_m} of {first.path}")
+    kept = sorted((m for m in metas if m.split != LEFT_OUT_SPLIT),
+                  key=lambda m: (SPLITS.index(m.split), m.sequence, m.timestamp))
+    seen: dict[tuple[str, int], _SampleMeta] = {}
+    for m in kept:
+        other = seen.setdefault((m.sequence, m.timestamp), m)
+        if other is not m:
+            raise FormatError(m.path, f"duplicate sample: {other.path} has the same sequence and timestamp (splits {other.split}, {m.split})")
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
+    tmp.mkdir()
+    try:
+        entries = []
+        splits = {s: 0 for s in SPLITS}
+        with tqdm(total=len(kept), desc=f"shards: {name}", unit="sample", disable=not progress) as bar:
+            for split in SPLITS:
+                group = [m for m in kept if m.split == split]
+                splits[split] = len(group)
+                n = math.ceil(len(group) / samples_per_shard)
+                for i in range(n):
+                    part = group[i * samples_per_shard:(i + 1) * samples_per_shard]
+                    file = shard_name(split, i, n)
+                    counts = _write_shard(tmp / file, part, split=split, fingerprint=fingerprint,
+                                          resolution_m=first.resolution_m, compression=compression,
+                                          compression_level=int(compression_level), progress_bar=bar)
+                    entries.append({"file": file, "split": split, "samples": len(part),
+                                    "sha256": sha256_of(tmp / file), "bytes": (tmp / file).stat().st_size,
+                                    "class_pixels": [int(x) for x in counts]})
+        manifest = {
+            "schema_version": SCHEMA_VERSION,
+            "name": name,
+            "fingerprint": fingerprint,
+            "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "config": config_json,
+            "class_names": list(RADAR_CLASSES),
+            "resolution_m": first.resolution_m,
+            "width_px": int(first.radar_shape[2]),
+            "splits": splits,
+            "shards": entries,
+        }
+        with open(tmp / MANIFEST, "w", encoding="utf-8") as fh:
+            json.dump(manifest, fh, indent=2, allow_nan=False)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        _fsync_dir(tmp)
+        install_directory(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return manifest
+
+
+# --------------------------------------------------------------------------------------------
+# The manifest, read back (untrusted input)
+
+@dataclass(frozen=True)
+class ShardEntry:
+    """One shard as the manifest lists it; ``path`` is absolute (inside the dataset folder)."""
+
+    file: str
+    split: str
+    samples: int
+    sha256: str
+    bytes: int
+    class_pixels: tuple[int, ...]
+    path: Path
+
+    def to_dict(self) -> dict:
+        return {"file": self.file, "split": self.split, "samples": self.samples, "sha256": self.sha256,
+                "bytes": self.bytes, "class_pixels": list(self.class_pixels)}
+
+
+@dataclass(frozen=True)
+class DatasetManifest:
+    """A validated manifest.json. ``root`` is the dataset folder the shard paths lie in."""
+
+    root: Path
+    schema_version: int
+    name: str
+    fingerprint: str
+    created: str
+    config: dict
+    class_names: tuple[str, ...]
+    resolution_m: float
+    width_px: int
+    splits: dict[str, int]
+    entries: tuple[ShardEntry, ...] = field(repr=False)
+
+    def shards(self, split: str | None = None) -> list[ShardEntry]:
+        """The shards of ``split`` (all when None), in manifest order."""
+        if split is not None and split not in SPLITS:
+            raise ValueError(f"split {split!r} is not one of {SPLITS}")
+        return [e for e in self.entries if split is None or e.split == split]
+
+    def class_pixels(self, split: str = "train") -> np.ndarray:
+        """Pixels of each of the 7 classes over the split's labels (int64 (7,)); 255 not counted."""
+        total = np.zeros(N_CLASSES, dtype=np.int64)
+        for e in self.shards(split):
+            total += np.asarray(e.class_pixels, dtype=np.int64)
+        return total
+
+    @property
+    def n_samples(self) -> int:
+        return sum(self.splits.values())
+
+    @property
+    def total_bytes(self) -> int:
+        return sum(e.bytes for e in self.entries)
+
+
+def _need(cond: bool, source: str, reason: str) -> None:
+    if not cond:
+        raise FormatError(source, reason)
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def manifest_from_dict(data: object, root: str | os.PathLike, *, source: str | os.PathLike) -> DatasetManifest:
+    """Validate a parsed manifest.json (from anywhere: it is untrusted) and type it.
+
+    ``source`` names the file in error messages; ``root`` is where the shards are (or will be).
+    """
+    src = str(source)
+    _need(isinstance(data, dict), src, "manifest is not a JSON object")
+    assert isinstance(data, dict)
+    version = data.get("schema_version")
+    _need(version == SCHEMA_VERSION and _is_int(version), src,
+          f"schema_version {version!r} is not supported (this reader knows {SCHEMA_VERSION})")
+    missing = [k for k in ("name", "fingerprint", "created", "config", "class_names", "resolution_m",
+                           "width_px", "splits", "shards") if k not in data]
+    _need(not missing, src, f"manifest lacks {missing}")
+    _need(is_safe_component(data["name"]), src, f"name {data['name']!r} is not a plain folder name")
+    _need(is_safe_component(data["fingerprint"]), src, f"fingerprint {data['fingerprint']!r} is not a plain folder name")
+    _need(isinstance(data["created"], str), src, "created is not a string")
+    _need(isinstance(data["config"], dict), src, "config is not an object")
+    _need(data["class_names"] == list(RADAR_CLASSES), src,
+          f"class_names {data['class_names']!r} differ from this code's {list(RADAR_CLASSES)}")
+    res = data["resolution_m"]
+    _need(isinstance(res, (int, float)) and not isinstance(res, bool) and math.isfinite(res) and res > 0,
+          src, f"resolution_m {res!r} is not a positive number")
+    _need(_is_int(data["width_px"]) and data["width_px"] > 0, src, f"width_px {data['width_px']!r} is not a positive integer")
+    splits = data["splits"]
+    _need(isinstance(splits, dict) and set(splits) <= set(SPLITS)
+          and all(_is_int(v) and v >= 0 for v in splits.values()), src,
+          f"splits {splits!r} must map {SPLITS} to sample counts")
+    _need(isinstance(data["shards"], list), src, "shards is not a list")
+
+    root = Path(root)
+    entries: list[ShardEntry] = []
+    names: set[str] = set()
+    per_split: dict[str, list[tuple[int, int]]] = {s: [] for s in SPLITS}
+    samples: dict[str, int] = {s: 0 for s in SPLITS}
+    for i, e in enumerate(data["shards"]):
+        where = f"shards[{i}]"
+        _need(isinstance(e, dict), src, f"{where} is not an object")
+        file = e.get("file")
+        # The pattern admits no separators, no "..", no absolute paths: only plain shard names.
+        match = SHARD_RE.match(file) if isinstance(file, str) else None
+        _need(match is not None, src, f"{where}.file {file!r} is not a plain shard name (<split>-00000-of-00001.h5)")
+        _need(file not in names, src, f"{where}.file {file!r} is listed twice")
+        names.add(file)
+        split = e.get("split")
+        _need(split == match.group(1), src, f"{where}.split {split!r} does not match the file name {file!r}")
+        n_samples, sha, size, pixels = e.get("samples"), e.get("sha256"), e.get("bytes"), e.get("class_pixels")
+        _need(_is_int(n_samples) and n_samples >= 1, src, f"{where}.samples {n_samples!r} is not a positive integer")
+        _need(isinstance(sha, str) and bool(SHA256_RE.match(sha)), src, f"{where}.sha256 {sha!r} is not a sha256 hex digest")
+        _need(_is_int(size) and size >= 0, src, f"{where}.bytes {size!r} is not a byte count")
+        _need(isinstance(pixels, list) and len(pixels) == N_CLASSES and all(_is_int(p) and p >= 0 for p in pixels),
+              src, f"{where}.class_pixels must be {N_CLASSES} non-negative integers")
+        per_split[split].append((int(match.group(2)), int(match.group(3))))
+        samples[split] += n_samples
+        entries.append(ShardEntry(file, split, n_samples, sha, size, tuple(pixels), root / file))
+    for split in SPLITS:
+        numbers = per_split[split]
+        if numbers:
+            n = len(numbers)
+            _need(sorted(numbers) == [(j, n) for j in range(n)], src,
+                  f"{split} shards are not numbered 0..{n - 1} of {n}")
+        _need(samples[split] == splits.get(split, 0), src,
+              f"splits.{split} = {splits.get(split, 0)} but its shards hold {samples[split]} samples")
+    return DatasetManifest(root=root, schema_version=version, name=data["name"], fingerprint=data["fingerprint"],
+                           created=data["created"], config=data["config"], class_names=tuple(data["class_names"]),
+                           resolution_m=float(res), width_px=data["width_px"],
+                           splits={s: int(splits.get(s, 0)) for s in SPLITS}, entries=tuple(entries))
+
+
+def parse_manifest_bytes(raw: bytes, root: str | os.PathLike, *, source: str | os.PathLike) -> DatasetManifest:
+    """Parse and validate manifest.json bytes."""
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise FormatError(source, f"manifest is not valid JSON: {err}") from None
+    return manifest_from_dict(data, root, source=source)
+
+
+def open_dataset(path: str | os.PathLike) -> DatasetManifest:
+    """Read and validate ``<path>/manifest.json``; shard paths are absolute and must stay
+    inside the folder (a link resolving elsewhere is refused)."""
+    root = Path(path).absolute()
+    mpath = root / MANIFEST
+    try:
+        raw = mpath.read_bytes()
+    except FileNotFoundError:
+        raise FormatError(mpath, "no manifest.json: not a dataset (or not completely written)") from None
+    except OSError as err:
+        raise FormatError(mpath, f"cannot read manifest: {err}") from None
+    manifest = parse_manifest_bytes(raw, root, source=mpath)
+    real_root = root.resolve()
+    for e in manifest.entries:
+        if os.path.lexists(e.path):
+            real = e.path.resolve()
+            if not real.is_relative_to(real_root):
+                raise FormatError(e.path, f"is a link resolving outside the dataset folder (to {real})")
+    return manifest
+
+
+# --------------------------------------------------------------------------------------------
+# Reading shards
+
+_SHARD_DATASETS = ("radar", "label", "timestamp", "pose", "sequence")
+
+
+def _check_attrs_version(f: h5py.File, path: Path | str) -> None:
+    version = f.attrs.get("schema_version")
+    version = version.item() if isinstance(version, np.generic) else version
+    if not _is_int(version) or version != SCHEMA_VERSION:
+        raise FormatError(path, f"shard schema_version {version!r} is not supported (this reader knows {SCHEMA_VERSION})")
+    missing = [k for k in _SHARD_DATASETS if k not in f]
+    if missing:
+        raise FormatError(path, f"shard lacks datasets {missing}")
+
+
+def _open_h5(path: Path | str) -> h5py.File:
+    try:
+        return h5py.File(path, "r")
+    except FileNotFoundError:
+        raise FormatError(path, "shard does not exist") from None
+    except OSError as err:
+        raise FormatError(path, f"not a readable HDF5 shard: {err}") from None
+
+
+def read_shard(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """All arrays of one shard: radar (K,3,H,W), label (K,H,W), timestamp (K,), pose (K,4,4),
+    sequence (K,) str."""
+    with _open_h5(path) as f:
+        _check_attrs_version(f, path)
+        try:
+            out = {k: f[k][()] for k in ("radar", "label", "timestamp", "pose")}
+            out["sequence"] = np.array(f["sequence"].asstr()[()], dtype=str)
+        except (OSError, TypeError, ValueError) as err:
+            raise FormatError(path, f"shard data is unreadable: {err}") from None
+    return out
+
+
+def read_shard_attrs(path: str | os.PathLike) -> dict[str, Any]:
+    """The shard's file attributes as plain Python values."""
+    with _open_h5(path) as f:
+        return _attrs_dict(f)
+
+
+def _attrs_dict(f: h5py.File) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in f.attrs.items():
+        if isinstance(v, np.ndarray):
+            v = [x.decode() if isinstance(x, bytes) else str(x) if v.dtype.kind in "OSU" else x.item() for x in v]
+        elif isinstance(v, np.generic):
+            v = v.item()
+        elif isinstance(v, bytes):
+            v = v.decode()
+        out[k] = v
+    return out
+
+
+class ShardReader:
+    """Lazy per-sample access to one shard: ``len(r)``, ``r[i]`` -> dict of one sample.
+
+    The HDF5 file opens on first use (so a reader can be built in one process and used in a
+    DataLoader worker: pickling drops the open handle). Use as a context manager or ``close()``.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self._f: h5py.File | None = None
+        self._small: dict[str, np.ndarray] | None = None
+
+    def _file(self) -> h5py.File:
+        if self._f is None:
+            f = _open_h5(self.path)
+            try:
+                _check_attrs_version(f, self.path)
+                self._small = {"timestamp": f["timestamp"][()], "pose": f["pose"][()],
+                               "sequence": np.array(f["sequence"].asstr()[()], dtype=str)}
+            except BaseException:
+                f.close()
+                raise
+            self._f = f
+        return self._f
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        return _attrs_dict(self._file())
+
+    def __len__(self) -> int:
+        return int(self._file()["radar"].shape[0])
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        f = self._file()
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"{self.path}: sample {i} out of range (shard holds {n})")
+        i %= n
+        assert self._small is not None
+        return {"radar": f["radar"][i], "label": f["label"][i], "timestamp": self._small["timestamp"][i],
+                "pose": self._small["pose"][i], "sequence": str(self._small["sequence"][i])}
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+            self._small = None
+
+    def __enter__(self) -> "ShardReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __getstate__(self) -> dict:
+        return {"path": self.path}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["path"])
+
+
+# --------------------------------------------------------------------------------------------
+# Verification
+
+def _check_shard_contents(entry: ShardEntry, manifest: DatasetManifest) -> tuple[list[str], list[tuple[str, int]]]:
+    """Problems inside one shard (attrs, shapes, dtypes, counts, class pixels) and its sample keys."""
+    path = entry.path
+    problems: list[str] = []
+
+    def bad(reason: str) -> None:
+        problems.append(f"{path}: {reason}")
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        return [f"{path}: not a readable HDF5 file ({err})"], []
+    keys: list[tuple[str, int]] = []
+    with f:
+        try:
+            attrs = _attrs_dict(f)
+            if attrs.get("schema_version") != SCHEMA_VERSION:
+                bad(f"schema_version attribute {attrs.get('schema_version')!r}, expected {SCHEMA_VERSION}")
+            for key, want in (("fingerprint", manifest.fingerprint), ("split", entry.split),
+                              ("class_names", list(manifest.class_names)), ("width_px", manifest.width_px)):
+                if attrs.get(key) != want:
+                    bad(f"attribute {key} = {attrs.get(key)!r}, manifest says {want!r}")
+            res = attrs.get("resolution_m")
+            if not isinstance(res, float) or res != manifest.resolution_m:
+                bad(f"attribute resolution_m = {res!r}, manifest says {manifest.resolution_m!r}")
+            missing = [k for k in _SHARD_DATASETS if k not in f or not isinstance(f[k], h5py.Dataset)]
+            if missing:
+                bad(f"missing datasets {missing}")
+                return problems, keys
+            k = entry.samples
+            radar, label = f["radar"], f["label"]
+            if radar.dtype != np.uint8 or radar.ndim != 4 or radar.shape[0] != k or radar.shape[1] != 3 \
+                    or radar.shape[3] != manifest.width_px:
+                bad(f"radar is {radar.dtype} {radar.shape}, expected uint8 ({k}, 3, H, {manifest.width_px})")
+            if label.dtype != np.uint8 or label.shape != (k,) + tuple(radar.shape[2:]):
+                bad(f"label is {label.dtype} {label.shape}, expected uint8 ({k}, {radar.shape[2]}, {radar.shape[3]})")
+            for name, dtype, shape in (("timestamp", np.int64, (k,)), ("pose", np.float64, (k, 4, 4))):
+                if f[name].dtype != dtype or f[name].shape != shape:
+                    bad(f"{name} is {f[name].dtype} {f[name].shape}, expected {np.dtype(dtype)} {shape}")
+            seq = f["sequence"]
+            if h5py.check_string_dtype(seq.dtype) is None or seq.shape != (k,):
+                bad(f"sequence is {seq.dtype} {seq.shape}, expected str ({k},)")
+            if problems:
+                return problems, keys
+            counts = np.zeros(N_CLASSES, dtype=np.int64)
+            step = 8
+            for start in range(0, k, step):
+                counts += _class_counts(label[start:start + step], path)
+            if counts.tolist() != list(entry.class_pixels):
+                bad(f"class_pixels recount {counts.tolist()} differs from the manifest's {list(entry.class_pixels)}")
+            keys = list(zip(seq.asstr()[()].tolist(), f["timestamp"][()].tolist()))
+            if keys != sorted(keys):
+                bad("samples are not ordered by (sequence, timestamp)")
+        except FormatError as err:
+            problems.append(str(err))
+        except (OSError, KeyError, TypeError, ValueError) as err:
+            bad(f"unreadable data ({err})")
+    return problems, keys
+
+
+def verify_dataset(path: str | os.PathLike) -> list[str]:
+    """Every problem of the dataset at ``path`` (empty list = good): manifest validity, each
+    shard's size, sha256, schema version, attrs, shapes, dtypes, sample counts and class pixel
+    counts, sample order, and .h5 files the manifest does not list."""
+    try:
+        manifest = open_dataset(path)
+    except FormatError as err:
+        return [str(err)]
+    problems: list[str] = []
+    listed = {e.file for e in manifest.entries}
+    for p in sorted(manifest.root.iterdir()):
+        if p.suffix == ".h5" and p.name not in listed:
+            problems.append(f"{p}: .h5 file not listed in manifest.json")
+    for split in SPLITS:
+        last: tuple[str, int] | None = None
+        for entry in manifest.shards(split):
+            p = entry.path
+            if not p.is_file():
+                problems.append(f"{p}: missing (or not a regular file)")
+                continue
+            size = p.stat().st_size
+            if size != entry.bytes:
+                problems.append(f"{p}: {size} bytes, manifest says {entry.bytes} (truncated or replaced)")
+            digest = sha256_of(p)
+            if digest != entry.sha256:
+                problems.append(f"{p}: sha256 {digest[:12]}... differs from the manifest's {entry.sha256[:12]}... (edited or corrupt)")
+            found, keys = _check_shard_contents(entry, manifest)
+            problems += found
+            if keys:
+                if last is not None and keys[0] < last:
+                    problems.append(f"{p}: samples out of order with the previous {split} shard")
+                last = keys[-1]
+    return problems
+
+
+def verify_main(argv: list[str]) -> int:
+    """``python -m pipeline verify <dataset dir>``: prints OK or the problems (exit 1)."""
+    parser = argparse.ArgumentParser(prog="python -m pipeline verify",
+                                     description="Re-check a dataset's checksums, schema, shapes and counts.")
+    parser.add_argument("dataset", type=Path, help="dataset folder (holding manifest.json)")
+    args = parser.parse_args(argv)
+    problems = verify_dataset(args.dataset)
+    if problems:
+        for p in problems:
+            print(p)
+        print(f"{args.dataset}: {len(problems)} problem(s)", file=sys.stderr)
+        return 1
+    m = open_dataset(args.dataset)
+    counts = ", ".join(f"{s} {m.splits[s]}" for s in SPLITS)
+    print(f"OK {args.dataset}: {len(m.entries)} shards, {counts} samples, fingerprint {m.fingerprint}")
+    return 0
