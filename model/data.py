@@ -1,0 +1,211 @@
+"""Streaming the shards (pipeline/README.md "Shards") into training batches.
+
+``ShardDataset`` is an ``IterableDataset`` over one split of a shard dataset. It reads the
+file format and ``manifest.json`` directly with h5py (no pipeline import needed):
+
+- the split's shards are shuffled (seeded by ``(seed, epoch)``) and dealt round-robin to the
+  consumers = ranks (``torch.distributed`` when initialised) x DataLoader workers, so each
+  sample appears exactly once per epoch across them; fewer shards than consumers is a
+  ``ValueError`` (a consumer without a shard would otherwise starve a rank);
+- h5py files are opened inside the worker's ``__iter__`` (never before the fork);
+- reads are contiguous: ``block_samples`` samples at a time (default: the whole shard), then a
+  seeded permutation within the block (so with shards no bigger than a block this is a full
+  in-shard permutation; larger shards are shuffled block by block);
+- training flips: horizontal and vertical, 50% each, the same for radar and label, drawn from
+  ``(seed, epoch, shard file, sample index)`` so an epoch is reproducible on any worker count.
+
+Yields ``(radar float32 (3, H, W) in [0, 1], label int64 (H, W), 255 = ignore)``. Call
+``set_epoch(e)`` before each epoch (with non-persistent workers, the default, each epoch's
+workers see the new epoch).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from pipeline.errors import FormatError
+from pipeline.seeding import rng_for
+
+MANIFEST = "manifest.json"
+
+
+@dataclass(frozen=True)
+class ShardEntry:
+    """One shard as the manifest lists it."""
+
+    file: str
+    split: str
+    samples: int
+    class_pixels: tuple[int, ...]
+
+
+def read_manifest(dataset_dir: str | Path) -> dict:
+    """The dataset's ``manifest.json`` as a dict (FormatError when missing or malformed)."""
+    path = Path(dataset_dir) / MANIFEST
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise FormatError(path, "no manifest.json: not a shard dataset (run `make labels`)") from None
+    except (OSError, ValueError) as e:
+        raise FormatError(path, f"cannot read manifest ({e})") from None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("shards"), list):
+        raise FormatError(path, "manifest has no 'shards' list")
+    return manifest
+
+
+def split_shards(manifest: dict, split: str, where: str | Path = MANIFEST) -> list[ShardEntry]:
+    """The shards of ``split``, in file-name order."""
+    out = []
+    for i, s in enumerate(manifest["shards"]):
+        try:
+            entry = ShardEntry(str(s["file"]), str(s["split"]), int(s["samples"]),
+                               tuple(int(c) for c in s.get("class_pixels", ())))
+        except (KeyError, TypeError, ValueError) as e:
+            raise FormatError(where, f"shards[{i}] is malformed ({e!r})") from None
+        if entry.split == split:
+            out.append(entry)
+    return sorted(out, key=lambda e: e.file)
+
+
+def rank_and_world() -> tuple[int, int]:
+    """(rank, world size) of torch.distributed, or (0, 1) when it is not initialised."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def flip_pair(radar: np.ndarray, label: np.ndarray, hflip: bool, vflip: bool
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Flip radar (C, H, W) and label (H, W) together: h = left-right, v = up-down."""
+    if hflip:
+        radar, label = radar[..., ::-1], label[..., ::-1]
+    if vflip:
+        radar, label = radar[..., ::-1, :], label[..., ::-1, :]
+    return radar, label
+
+
+class ShardDataset(IterableDataset):
+    """One split of a shard dataset as a stream of ``(radar, label)`` tensors.
+
+    dataset_dir:   ``<paths.shards>/<dataset.name>`` (holds manifest.json and the .h5 files).
+    split:         train | val | test.
+    shuffle:       shuffle shard order and samples within blocks (by ``(seed, epoch)``).
+    flips:         random horizontal/vertical flips (training only).
+    block_samples: samples read at once per shard (None = the whole shard).
+    """
+
+    def __init__(self, dataset_dir: str | Path, split: str, *, seed: int = 0, shuffle: bool = True,
+                 flips: bool = True, block_samples: int | None = None):
+        super().__init__()
+        self.dir = Path(dataset_dir)
+        self.split = split
+        self.seed = int(seed)
+        self.shuffle = shuffle
+        self.flips = flips
+        self.block_samples = block_samples
+        self.epoch = 0
+        self.manifest = read_manifest(self.dir)
+        self.shards = split_shards(self.manifest, split, self.dir / MANIFEST)
+        self.num_samples = sum(s.samples for s in self.shards)
+
+    def __len__(self) -> int:
+        """Samples in the split (all ranks together)."""
+        return self.num_samples
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def check_consumers(self, num_workers: int, world_size: int | None = None) -> None:
+        """ValueError when there are fewer shards than workers x ranks (call before iterating)."""
+        world = rank_and_world()[1] if world_size is None else world_size
+        consumers = max(1, num_workers) * world
+        if self.shards and len(self.shards) < consumers:
+            raise ValueError(
+                f"{self.dir}: split {self.split!r} has {len(self.shards)} shard(s) but "
+                f"{max(1, num_workers)} DataLoader worker(s) x {world} rank(s) = {consumers} readers; "
+                f"each reader needs at least one shard: lower num_workers or write smaller shards "
+                f"(shards.samples_per_shard)")
+
+    def epoch_order(self) -> list[ShardEntry]:
+        """The shards in this epoch's order (the same on every rank and worker)."""
+        if not self.shuffle:
+            return list(self.shards)
+        perm = rng_for(self.seed, "shard-order", self.split, str(self.epoch)).permutation(len(self.shards))
+        return [self.shards[i] for i in perm]
+
+    def my_shards(self) -> list[ShardEntry]:
+        """The shards this rank's worker reads: every ``consumers``-th of the epoch's order."""
+        rank, world = rank_and_world()
+        info = get_worker_info()
+        wid, nworkers = (info.id, info.num_workers) if info is not None else (0, 1)
+        self.check_consumers(nworkers, world)
+        consumer, consumers = rank * nworkers + wid, world * nworkers
+        return self.epoch_order()[consumer::consumers]
+
+    def __iter__(self) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        for shard in self.my_shards():
+            for radar, label in self.iter_shard(shard):
+                yield torch.from_numpy(radar.astype(np.float32) / np.float32(255.0)), \
+                      torch.from_numpy(label.astype(np.int64))
+
+    def iter_shard(self, shard: ShardEntry) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """uint8 (radar (3, H, W), label (H, W)) of one shard, permuted and flipped."""
+        path = self.dir / shard.file
+        keys = (str(self.epoch), shard.file)
+        try:
+            f = h5py.File(path, "r")
+        except (OSError, ValueError) as e:
+            raise FormatError(path, f"cannot open shard ({e})") from None
+        with f:
+            radar_ds, label_ds = check_shard(f, path, shard.samples)
+            n = shard.samples
+            flips = (rng_for(self.seed, "flips", *keys).random((n, 2)) < 0.5) if self.flips \
+                else np.zeros((n, 2), bool)
+            block = n if not self.block_samples else max(1, int(self.block_samples))
+            starts = np.arange(0, n, block)
+            if self.shuffle:
+                starts = starts[rng_for(self.seed, "block-order", *keys).permutation(len(starts))]
+            for start in starts:
+                stop = min(n, int(start) + block)
+                radar = radar_ds[start:stop]          # one contiguous read per block
+                label = label_ds[start:stop]
+                order = np.arange(stop - start)
+                if self.shuffle:
+                    order = rng_for(self.seed, "in-shard", *keys, str(start)).permutation(len(order))
+                for j in order:
+                    i = int(start) + int(j)
+                    r, lab = flip_pair(radar[j], label[j], bool(flips[i, 0]), bool(flips[i, 1]))
+                    yield np.ascontiguousarray(r), np.ascontiguousarray(lab)
+
+
+def check_shard(f: h5py.File, path: Path, samples: int) -> tuple[h5py.Dataset, h5py.Dataset]:
+    """The radar and label datasets of an open shard, after checking shapes and dtypes."""
+    for name in ("radar", "label"):
+        if name not in f:
+            raise FormatError(path, f"no {name!r} dataset in shard")
+    radar, label = f["radar"], f["label"]
+    if radar.dtype != np.uint8 or radar.ndim != 4 or radar.shape[1] != 3:
+        raise FormatError(path, f"'radar' must be uint8 (K, 3, H, W), got {radar.dtype} {radar.shape}")
+    if label.dtype != np.uint8 or label.shape != (radar.shape[0],) + radar.shape[2:]:
+        raise FormatError(path, f"'label' must be uint8 (K, H, W) matching radar {radar.shape}, "
+                                f"got {label.dtype} {label.shape}")
+    if radar.shape[0] != samples:
+        raise FormatError(path, f"holds {radar.shape[0]} samples, manifest says {samples}")
+    return radar, label
+
+
+def make_loader(dataset: ShardDataset, batch_size: int, num_workers: int, *,
+                pin_memory: bool = False) -> torch.utils.data.DataLoader:
+    """A DataLoader over ``dataset`` (checks shards >= workers x ranks first). Workers are not
+    persistent, so each epoch's workers start from the dataset's current ``set_epoch``."""
+    dataset.check_consumers(num_workers)
+    return torch.utils.data.DataLoader(dataset, batch_size=batch_size, num_workers=num_workers,
+                                       persistent_workers=False, pin_memory=pin_memory)

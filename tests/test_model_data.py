@@ -1,0 +1,101 @@
+"""ShardDataset: every sample once per epoch over workers, flips that keep input and label
+together, reproducible order, and clear errors."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from model.data import ShardDataset, make_loader
+from pipeline.errors import FormatError
+from test_model_support import label_mod7, make_dataset
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    # 3 train shards of 4 + one of 2 (a short last shard), 2 val shards.
+    return make_dataset(tmp_path_factory.mktemp("shards"), {"train": 14, "val": 5}, size=32, per_shard=4)
+
+
+def epoch_samples(ds: ShardDataset, workers: int, batch_size: int = 3):
+    """(ids, orientations, radar, labels) of one epoch through a DataLoader."""
+    ids, orient, radars, labels = [], [], [], []
+    for x, y in make_loader(ds, batch_size, workers):
+        assert x.dtype == torch.float32 and x.shape[1:] == (3, 32, 32)
+        assert y.dtype == torch.int64 and y.shape == (x.shape[0], 32, 32)
+        r = torch.round(x * 255).to(torch.uint8).numpy()
+        for radar, lab in zip(r, y.numpy()):
+            ids.append(int(radar[2, 0, 0]))
+            # channel 1 = (2*row + col) % 256 before flips: which corner holds 0 tells the flip.
+            orient.append((bool(radar[1, 0, 31] == 0 or radar[1, 31, 31] == 0),   # h-flipped
+                           bool(radar[1, 31, 0] == 0 or radar[1, 31, 31] == 0)))  # v-flipped
+            radars.append(radar)
+            labels.append(lab)
+    return ids, orient, radars, labels
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_each_sample_once_per_epoch_and_flipped_label_matches(tiny, workers):
+    ds = ShardDataset(tiny, "train", seed=3)
+    assert len(ds) == 14
+    for epoch in (0, 1):
+        ds.set_epoch(epoch)
+        ids, orient, radars, labels = epoch_samples(ds, workers)
+        assert sorted(ids) == list(range(14)), f"epoch {epoch}: {Counter(ids)}"
+        for radar, lab in zip(radars, labels):
+            assert np.array_equal(lab, label_mod7(radar[0]).astype(np.int64))
+        assert any((lab == 255).any() for lab in labels)   # ignore pixels survive the flips
+        assert len(set(orient)) > 1, "flips never happen (or always)"
+
+
+def test_order_and_flips_reproducible_across_worker_counts(tiny):
+    ds = ShardDataset(tiny, "train", seed=5)
+    ds.set_epoch(2)
+    a = epoch_samples(ds, 0)
+    b = epoch_samples(ds, 2)
+    # Same per-sample flips whatever the worker count (order differs: workers interleave).
+    flips_a = dict(zip(a[0], a[1]))
+    flips_b = dict(zip(b[0], b[1]))
+    assert flips_a == flips_b
+    again = epoch_samples(ds, 0)
+    assert again[0] == a[0] and all(np.array_equal(p, q) for p, q in zip(again[2], a[2]))
+    ds.set_epoch(3)
+    other = epoch_samples(ds, 0)
+    assert other[0] != a[0] or dict(zip(other[0], other[1])) != flips_a
+
+
+def test_unshuffled_unflipped_reads_shards_in_file_order(tiny):
+    ds = ShardDataset(tiny, "val", shuffle=False, flips=False)
+    ids, orient, _, _ = epoch_samples(ds, 0)
+    assert ids == list(range(14, 19))
+    assert set(orient) == {(False, False)}
+
+
+@pytest.mark.filterwarnings("ignore:This DataLoader will create")
+def test_fewer_shards_than_workers_is_a_clear_error(tiny):
+    ds = ShardDataset(tiny, "val")            # 2 shards
+    with pytest.raises(ValueError, match="2 shard.*3 DataLoader worker"):
+        make_loader(ds, 2, 3)
+    # Iterating anyway (a DataLoader built without the check) fails instead of hanging.
+    loader = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=3)
+    with pytest.raises(Exception, match="each reader needs at least one shard"):
+        list(loader)
+
+
+def test_empty_split_yields_nothing(tiny):
+    ds = ShardDataset(tiny, "test")
+    assert len(ds) == 0 and list(make_loader(ds, 2, 2)) == []
+
+
+def test_bad_shard_is_a_format_error(tmp_path):
+    root = make_dataset(tmp_path, {"train": 4}, size=32, per_shard=4)
+    with h5py.File(root / "train-00000-of-00001.h5", "a") as f:
+        del f["label"]
+    with pytest.raises(FormatError, match="train-00000-of-00001.h5.*'label'"):
+        list(ShardDataset(root, "train"))
+    with pytest.raises(FormatError, match="manifest.json"):
+        ShardDataset(tmp_path / "nowhere", "train")
