@@ -1,0 +1,88 @@
+"""Per-process caches of what every item of a sequence re-reads (the Sequence index, its pose
+chain, camera models), and the nearest-in-time matching the segment and fuse plans share."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from pipeline.geometry.se3 import se3_inverse
+
+
+def calibration_dir(calibration: Mapping[str, Any], seq_root: str | Path) -> str:
+    """The calibration dir of a sequence (its parent unless the context names one)."""
+    root = Path(seq_root)
+    cal = calibration.get(root.name) if calibration else None
+    return str(cal) if cal is not None else str(root.parent)
+
+
+@lru_cache(maxsize=16)
+def open_sequence(root: str, calibration: str):
+    from pipeline.robotcar import Sequence
+    return Sequence(Path(root), Path(calibration))
+
+
+@lru_cache(maxsize=16)
+def pose_chain(root: str, calibration: str, source: str):
+    """T_world_vehicle chain of a sequence (read once per process)."""
+    return open_sequence(root, calibration).pose_chain(source)
+
+
+@lru_cache(maxsize=64)
+def extrinsics(root: str, calibration: str, sensor: str) -> np.ndarray:
+    T = np.asarray(open_sequence(root, calibration).extrinsics(sensor), dtype=np.float64)
+    T.setflags(write=False)
+    return T
+
+
+@lru_cache(maxsize=64)
+def camera_model(root: str, calibration: str, camera: str, width: int, height: int):
+    """The camera's model at the size of the image actually used (reduced simulator images
+    come with full-size models: scale them)."""
+    model = open_sequence(root, calibration).camera_model(camera)
+    if (model.width, model.height) != (width, height):
+        fx, fy = width / model.width, height / model.height
+        if abs(fx - fy) > 1e-3:
+            raise ValueError(f"{camera}: image {width}x{height} is not a uniform scaling of the "
+                             f"model's {model.width}x{model.height}")
+        model = model.scaled(fx)
+    return model
+
+
+def sensor_poses(chain, T_vehicle_sensor: np.ndarray, ts: np.ndarray) -> np.ndarray:
+    """T_world_sensor at times ``ts`` (any shape) -> ts.shape + (4, 4)."""
+    return chain.at(np.asarray(ts, dtype=np.int64)) @ T_vehicle_sensor
+
+
+def world_to_sensor(chain, T_vehicle_sensor: np.ndarray, ts: np.ndarray) -> np.ndarray:
+    """T_sensor_world at times ``ts``."""
+    return se3_inverse(sensor_poses(chain, T_vehicle_sensor, ts))
+
+
+def nearest_times(candidates: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """For each time in ``t`` the nearest of the sorted ``candidates`` (ties: the earlier)."""
+    c = np.asarray(candidates, dtype=np.int64)
+    t = np.asarray(t, dtype=np.int64)
+    if c.size == 0:
+        raise ValueError("no candidate timestamps")
+    j = np.clip(np.searchsorted(c, t), 1, max(c.size - 1, 1))
+    if c.size == 1:
+        return np.repeat(c, t.size)
+    left = c[j - 1]
+    right = c[j]
+    return np.where(np.abs(t - left) <= np.abs(right - t), left, right)
+
+
+def sequences_of(ctx) -> list[Path]:
+    return [Path(s) for s in ctx.sequences]
+
+
+def pose_source(config: Mapping[str, Any]) -> str:
+    return str((config.get("dataset") or {}).get("poses", "ins"))
+
+
+def stage_cfg(config: Mapping[str, Any], name: str) -> Mapping[str, Any]:
+    return ((config.get("stages") or {}).get(name)) or {}

@@ -1,0 +1,123 @@
+"""Stage 2, fuse: one LiDAR scan -> its points with a Cityscapes trainId each.
+
+For each camera, the segment output of the image nearest in time; points go from the LiDAR
+frame at the scan time into that camera at the image's time through the pose chain,
+``T_cam(t_img)_lidar(t_scan) = inv(T_world_vehicle(t_img) @ T_vehicle_cam) @
+T_world_vehicle(t_scan) @ T_vehicle_lidar``, are projected, z-buffered (``projection.py``) and
+read their pixel's label. A point seen by several cameras takes one label (random: the paper;
+or vote), seeded by (seed, "fuse", key). Point times: the scan's timestamp for every point
+(the ``.bin`` files carry no per-point time).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import FormatError
+from pipeline.geometry.se3 import se3_inverse, transform_points
+from pipeline.seeding import rng_for
+from pipeline.stage_api import Item, PlanContext, RunContext
+
+from . import _seq, segment
+from ._io import read_label_png, write_npz
+from .projection import NO_LABEL, choose_labels, pixel_indices, zbuffer_visible
+
+NAME = "fuse"
+OUTPUT_EXT = ".npz"
+UPSTREAM: tuple[str, ...] = ("segment",)
+
+
+@dataclass(frozen=True)
+class Params:
+    zbuffer: bool = True
+    zbuffer_tolerance_m: float = 0.5
+    zbuffer_splat_px: int = 2
+    multi_view: str = "random"
+
+
+def item_key(seq_name: str, lidar: str, ts: int) -> str:
+    return f"{seq_name}/{lidar}/{int(ts)}"
+
+
+def plan(ctx: PlanContext, params: Params) -> list[Item]:
+    if params.multi_view not in ("random", "vote"):
+        from pipeline.errors import ConfigError
+        raise ConfigError(f"stages.fuse.multi_view: {params.multi_view!r} is not random | vote")
+    seg = segment.Params(**{k: v for k, v in _seq.stage_cfg(ctx.config, "segment").items()
+                            if k in segment.Params.__dataclass_fields__})
+    planned = {it.key for it in ctx.upstream.get("segment", [])}
+    items: list[Item] = []
+    for root in _seq.sequences_of(ctx):
+        cal = _seq.calibration_dir(ctx.calibration, root)
+        seq = _seq.open_sequence(str(root), cal)
+        cameras = [c for c in seg.cameras if c in seq.sensors and len(seq.timestamps(c))]
+        for lidar in seg.lidars:
+            if lidar not in seq.sensors:
+                continue
+            lts = seq.timestamps(lidar)
+            img_ts = {c: _seq.nearest_times(seq.timestamps(c), lts) for c in cameras}
+            for i, ts in enumerate(lts):
+                cams = [c for c in cameras if segment.item_key(root.name, c, img_ts[c][i]) in planned]
+                items.append(Item(
+                    key=item_key(root.name, lidar, int(ts)),
+                    inputs=(str(seq.path(lidar, int(ts))),),
+                    deps=tuple(("segment", segment.item_key(root.name, c, img_ts[c][i])) for c in cams),
+                    meta={"sequence": str(root), "calibration": cal, "lidar": lidar,
+                          "timestamp": int(ts), "cameras": list(cams),
+                          "image_timestamps": [int(img_ts[c][i]) for c in cams],
+                          "all_cameras": list(seg.cameras), "pose_source": _seq.pose_source(ctx.config)}))
+    return items
+
+
+def label_points(points_world: np.ndarray, label_map: np.ndarray, model, T_cam_world: np.ndarray,
+                 params: Params) -> np.ndarray:
+    """The label (uint8, 255 = none) one camera gives each world point."""
+    H, W = label_map.shape
+    p_cam = transform_points(T_cam_world, points_world)
+    uv, depth, valid = model.project(p_cam)
+    out = np.full(points_world.shape[0], NO_LABEL, dtype=np.uint8)
+    idx = np.nonzero(valid)[0]
+    if idx.size == 0:
+        return out
+    row, col = pixel_indices(uv[idx], (H, W))
+    if params.zbuffer:
+        keep = zbuffer_visible(row, col, depth[idx], (H, W), int(params.zbuffer_splat_px),
+                               float(params.zbuffer_tolerance_m))
+        idx, row, col = idx[keep], row[keep], col[keep]
+    out[idx] = label_map[row, col]
+    return out
+
+
+def run(item: Item, params: Params, ctx: RunContext) -> dict:
+    from pipeline.robotcar import load_velodyne_bin
+
+    m = item.meta
+    src = Path(item.inputs[0])
+    if not src.is_file():
+        raise FormatError(src, "LiDAR scan file missing")
+    points, _ = load_velodyne_bin(src)
+    t_scan = int(m["timestamp"])
+    chain = _seq.pose_chain(m["sequence"], m["calibration"], m["pose_source"])
+    T_vl = _seq.extrinsics(m["sequence"], m["calibration"], m["lidar"])
+    T_world_lidar = chain.at(np.array([t_scan]))[0] @ T_vl
+    points_world = transform_points(T_world_lidar, points)
+
+    cands = np.full((points.shape[0], len(m["cameras"])), NO_LABEL, dtype=np.uint8)
+    for c, (camera, t_img) in enumerate(zip(m["cameras"], m["image_timestamps"])):
+        label_map = read_label_png(ctx.upstream_output("segment", item.deps[c][1]))
+        H, W = label_map.shape
+        model = _seq.camera_model(m["sequence"], m["calibration"], camera, W, H)
+        T_vc = _seq.extrinsics(m["sequence"], m["calibration"], camera)
+        T_cam_world = se3_inverse(chain.at(np.array([int(t_img)]))[0] @ T_vc)
+        cands[:, c] = label_points(points_world, label_map, model, T_cam_world, params)
+    label, cam_local = choose_labels(cands, params.multi_view, rng_for(ctx.seed, NAME, item.key))
+    # camera index into the segment stage's camera list (stable across scans)
+    all_cams = list(m["all_cameras"])
+    remap = np.array([all_cams.index(c) for c in m["cameras"]] + [-1], dtype=np.int8)
+    camera = remap[cam_local.astype(np.int64)]   # -1 indexes the appended -1
+    write_npz(ctx.output_path, points=points.astype(np.float32), points_world=points_world,
+              label=label, camera=camera, timestamp=np.int64(t_scan))
+    return {"points": int(points.shape[0]), "labelled": int((label != NO_LABEL).sum())}

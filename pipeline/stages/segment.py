@@ -1,0 +1,136 @@
+"""Stage 1, segment: one camera image that some LiDAR scan needs -> Cityscapes trainId map.
+
+Items: per sequence and camera (``params.cameras``), the image nearest in time to each scan of
+``params.lidars``, deduplicated. Output: uint8 PNG, the size of the undistorted image.
+Backends: torchscript | onnx (a Cityscapes network, ``checkpoint``), precomputed (label PNGs
+at ``<precomputed_dir>/<camera dir>/<ts>.png``), oracle (synthetic drives: the simulator's
+``<seq>/sim/<camera dir>/<ts>.png`` with seeded noise, see ``oracle.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import ConfigError, FormatError
+from pipeline.seeding import rng_for
+from pipeline.stage_api import Item, PlanContext, RunContext
+
+from . import _seq, oracle
+from ._io import read_label_png, write_label_png
+
+NAME = "segment"
+OUTPUT_EXT = ".png"
+UPSTREAM: tuple[str, ...] = ()
+BACKENDS = ("torchscript", "onnx", "precomputed", "oracle")
+
+
+@dataclass(frozen=True)
+class Params:
+    backend: str = "oracle"
+    cameras: tuple[str, ...] = ("stereo/centre", "mono_left", "mono_right", "mono_rear")
+    lidars: tuple[str, ...] = ("velodyne_left", "velodyne_right")
+    checkpoint: str | None = None
+    precomputed_dir: str | None = None
+    device: str = "cpu"
+    batch_size: int = 4
+    input_size: tuple[int, int] | None = None
+    half: bool = False
+    oracle_bloat_px: int = 2
+    oracle_edge_noise: float = 0.3
+    oracle_swap_prob: float = 0.02
+
+
+def item_key(seq_name: str, camera: str, ts: int) -> str:
+    return f"{seq_name}/{camera}/{int(ts)}"
+
+
+def needed_images(seq, camera: str, lidars, lidar_ts: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    """Sorted unique timestamps of the ``camera`` images nearest to every scan of ``lidars``."""
+    cam_ts = seq.timestamps(camera)
+    if len(cam_ts) == 0:
+        return np.zeros(0, np.int64)
+    want = [_seq.nearest_times(cam_ts, seq.timestamps(l) if lidar_ts is None else lidar_ts[l])
+            for l in lidars]
+    return np.unique(np.concatenate(want)) if want else np.zeros(0, np.int64)
+
+
+def _source_path(seq_root: Path, camera: str, ts: int, params: Params) -> Path:
+    if params.backend == "oracle":
+        return seq_root / "sim" / camera / f"{ts}.png"
+    if params.backend == "precomputed":
+        if not params.precomputed_dir:
+            raise ConfigError("stages.segment.precomputed_dir: the precomputed backend needs a directory")
+        return Path(params.precomputed_dir) / camera / f"{ts}.png"
+    return seq_root / camera / f"{ts}.png"
+
+
+def plan(ctx: PlanContext, params: Params) -> list[Item]:
+    if params.backend not in BACKENDS:
+        raise ConfigError(f"stages.segment.backend: {params.backend!r} is not one of {BACKENDS}")
+    items: list[Item] = []
+    for root in _seq.sequences_of(ctx):
+        cal = _seq.calibration_dir(ctx.calibration, root)
+        seq = _seq.open_sequence(str(root), cal)
+        lidars = [l for l in params.lidars if l in seq.sensors]
+        for camera in params.cameras:
+            if camera not in seq.sensors:
+                continue
+            for ts in needed_images(seq, camera, lidars):
+                src = _source_path(root, camera, int(ts), params)
+                items.append(Item(
+                    key=item_key(root.name, camera, int(ts)),
+                    inputs=(str(src),),
+                    meta={"sequence": str(root), "calibration": cal, "camera": camera,
+                          "timestamp": int(ts)}))
+    return items
+
+
+def _undistorted_label(label: np.ndarray, meta) -> np.ndarray:
+    """Truth label images follow the raw image: undistort them (nearest) when the model has a LUT."""
+    h, w = label.shape
+    model = _seq.camera_model(meta["sequence"], meta["calibration"], meta["camera"], w, h)
+    return model.undistort(label, interpolation="nearest") if model.lut is not None else label
+
+
+def load_rgb(path: Path, meta) -> np.ndarray:
+    """The camera image, demosaiced and undistorted (what the network sees)."""
+    from pipeline.robotcar import CAMERAS, load_image
+
+    rgb = load_image(path, CAMERAS[meta["camera"]][1])
+    h, w = rgb.shape[:2]
+    model = _seq.camera_model(meta["sequence"], meta["calibration"], meta["camera"], w, h)
+    return model.undistort(rgb)
+
+
+def oracle_label(path: Path, params: Params, rng: np.random.Generator) -> np.ndarray:
+    """The simulator's truth with the configured corruption."""
+    truth = read_label_png(path)
+    return oracle.corrupt(truth, bloat_px=int(params.oracle_bloat_px),
+                          edge_fraction=float(params.oracle_edge_noise),
+                          swap_prob=float(params.oracle_swap_prob), rng=rng)
+
+
+def run(item: Item, params: Params, ctx: RunContext) -> dict:
+    src = Path(item.inputs[0])
+    meta = item.meta
+    if params.backend == "oracle":
+        if not src.is_file():
+            raise FormatError(src, "oracle backend: no simulator label image here (the oracle "
+                                   "works on synthetic drives only)")
+        label = _undistorted_label(oracle_label(src, params, rng_for(ctx.seed, NAME, item.key)), meta)
+    elif params.backend == "precomputed":
+        if not src.is_file():
+            raise FormatError(src, f"precomputed label map missing for camera {meta['camera']} "
+                                   f"at {meta['timestamp']}")
+        label = read_label_png(src)
+    else:
+        from .segmenters import segment_images
+        rgb = load_rgb(src, meta)
+        label = segment_images([rgb], params.backend, params.checkpoint, device=params.device,
+                               half=params.half, input_size=params.input_size,
+                               batch_size=params.batch_size)[0]
+    write_label_png(ctx.output_path, label)
+    return {"height": int(label.shape[0]), "width": int(label.shape[1])}

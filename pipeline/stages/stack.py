@@ -1,0 +1,129 @@
+"""Stage 4, stack: a radar scan and its ``scans - 1`` predecessors -> one Cartesian sample.
+
+The scans are motion-compensated into the frame of the newest scan at its timestamp t_ref
+(``T_target_radar(t_a) = inv(T_world_radar(t_ref)) @ T_world_radar(t_a)`` per azimuth, so
+stationary objects line up across channels; ``motion_compensation: false`` uses one pose per
+scan, at its mid time), converted to Cartesian (channel 0 newest), and the newest scan's polar
+label grid is sampled the same way (nearest). The split is assigned by location
+(``splits.py``). Preset ``paper``: 1000 px across the full sensing horizon in both directions,
+resolution = 3768 * 0.0432 * 2 / 1000 = 0.3255 m/px (162.8 m radius).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.classes import IGNORE
+from pipeline.errors import ConfigError, FormatError
+from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M, polar_to_cartesian
+from pipeline.geometry.se3 import se3_inverse
+from pipeline.stage_api import Item, PlanContext, RunContext
+
+from . import _seq
+from ._io import read_npz, write_npz
+from .accumulate import _radar_poses
+from .accumulate import item_key as accumulate_key
+from .splits import assign_split
+
+NAME = "stack"
+OUTPUT_EXT = ".npz"
+UPSTREAM: tuple[str, ...] = ("accumulate",)
+
+PRESETS = {"paper": (N_BINS * RADAR_RESOLUTION_M * 2 / 1000, 1000)}
+
+
+@dataclass(frozen=True)
+class Params:
+    scans: int = 3
+    motion_compensation: bool = True
+    preset: str | None = None
+    resolution_m: float = 0.5
+    width_px: int = 320
+    split_region_m: float = 200.0
+    split_fractions: dict = field(default_factory=lambda: {"train": 0.7, "val": 0.15, "test": 0.15})
+    split_padding_m: float = 10.0
+
+
+def grid(params: Params) -> tuple[float, int]:
+    """(resolution_m, width_px) after the preset."""
+    if params.preset is None:
+        return float(params.resolution_m), int(params.width_px)
+    if params.preset not in PRESETS:
+        raise ConfigError(f"stages.stack.preset: {params.preset!r} is not one of {sorted(PRESETS)} or null")
+    return PRESETS[params.preset]
+
+
+def item_key(seq_name: str, ts: int) -> str:
+    return f"{seq_name}/radar/{int(ts)}"
+
+
+def plan(ctx: PlanContext, params: Params) -> list[Item]:
+    grid(params)
+    if int(params.scans) < 1:
+        raise ConfigError("stages.stack.scans: must be >= 1")
+    acc = {it.key for it in ctx.upstream.get("accumulate", [])}
+    items: list[Item] = []
+    n = int(params.scans)
+    for root in _seq.sequences_of(ctx):
+        cal = _seq.calibration_dir(ctx.calibration, root)
+        seq = _seq.open_sequence(str(root), cal)
+        ts = seq.timestamps("radar")
+        for i in range(n - 1, len(ts)):
+            newest = int(ts[i])
+            key = accumulate_key(root.name, newest)
+            if key not in acc:
+                continue
+            group = [int(t) for t in ts[i - n + 1:i + 1][::-1]]      # newest first
+            items.append(Item(
+                key=item_key(root.name, newest),
+                inputs=tuple(str(seq.path("radar", t)) for t in group),
+                deps=(("accumulate", key),),
+                meta={"sequence": str(root), "calibration": cal, "timestamps": group,
+                      "pose_source": _seq.pose_source(ctx.config)}))
+    return items
+
+
+def run(item: Item, params: Params, ctx: RunContext) -> dict:
+    from pipeline.robotcar import load_radar
+
+    m = item.meta
+    res, width = grid(params)
+    chain = _seq.pose_chain(m["sequence"], m["calibration"], m["pose_source"])
+    T_vr = _seq.extrinsics(m["sequence"], m["calibration"], "radar")
+    scans = [load_radar(p) for p in item.inputs]
+    newest_path = Path(item.inputs[0])
+    t_ref = int(m["timestamps"][0])
+    T_w_ref = _radar_poses(chain, T_vr, np.array([t_ref]), newest_path)[0]
+    T_ref_w = se3_inverse(T_w_ref)
+    radar = np.empty((len(scans), width, width), np.uint8)
+    poses_newest = None
+    for c, (scan, path) in enumerate(zip(scans, item.inputs)):
+        az_ts = scan.timestamps.astype(np.int64)
+        if params.motion_compensation:
+            T = T_ref_w @ _radar_poses(chain, T_vr, az_ts, Path(path))
+        else:
+            t_mid = int(az_ts[0] + (az_ts[-1] - az_ts[0]) // 2)
+            T_one = T_ref_w @ _radar_poses(chain, T_vr, np.array([t_mid]), Path(path))[0]
+            T = np.broadcast_to(T_one, (az_ts.size, 4, 4))
+        if c == 0:
+            poses_newest = T
+        cart = polar_to_cartesian(scan.power, scan.azimuths, res, width, azimuth_poses=T,
+                                  interpolation="linear")
+        radar[c] = np.clip(np.rint(cart), 0, 255).astype(np.uint8)
+    acc_path = ctx.upstream_output(*item.deps[0])
+    polar_label = read_npz(acc_path, ("label",))["label"]
+    if polar_label.shape != scans[0].power.shape:
+        raise FormatError(acc_path, f"label grid {polar_label.shape} does not match the radar "
+                                    f"scan {scans[0].power.shape}")
+    label = polar_to_cartesian(polar_label, scans[0].azimuths, res, width,
+                               azimuth_poses=poses_newest, interpolation="nearest", fill=IGNORE)
+    x, y = float(T_w_ref[0, 3]), float(T_w_ref[1, 3])
+    split = assign_split(ctx.seed, x, y, float(params.split_region_m),
+                         dict(params.split_fractions), float(params.split_padding_m))
+    write_npz(ctx.output_path, radar=radar, label=label.astype(np.uint8),
+              timestamp=np.int64(t_ref), pose=T_w_ref, sequence=np.array(Path(m["sequence"]).name),
+              split=np.array(split), resolution_m=np.float64(res))
+    return {"split": split}
