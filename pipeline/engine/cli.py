@@ -1,0 +1,75 @@
+"""``python -m pipeline run | status | dag``: argument parsing only; the work is in runner,
+plan and report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from pipeline.config import load_config
+from pipeline.errors import PipelineError
+
+
+def _csv(value: str) -> list[str]:
+    return [v.strip() for v in value.split(",") if v.strip()]
+
+
+def run_main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="python -m pipeline run",
+                                 description="Run the stages of stages.yaml (one Dask graph) and write shards.")
+    ap.add_argument("--config", default="stages.yaml")
+    ap.add_argument("--stages", type=_csv, default=None, help="comma-separated stages to run (default: all)")
+    ap.add_argument("--force", action="append", default=[], metavar="STAGE",
+                    help="rerun every item of STAGE (and so everything downstream); repeatable")
+    ap.add_argument("--dry-run", action="store_true", help="say per stage what would run and why")
+    ap.add_argument("--scheduler", default="local", help="local | synchronous | tcp://host:port")
+    ap.add_argument("--workers", type=int, default=None, help="local cluster worker processes (default: cores)")
+    ap.add_argument("--no-remote", action="store_true", help="do not pull a matching dataset from remote.url")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = ap.parse_args(argv)
+    from pipeline.engine.runner import run_pipeline
+
+    cfg = load_config(args.config)
+    return run_pipeline(cfg, stages=args.stages, force=tuple(s for f in args.force for s in _csv(f)),
+                        dry_run=args.dry_run, scheduler=args.scheduler, workers=args.workers,
+                        remote=not args.no_remote, progress=not args.no_progress and sys.stderr.isatty())
+
+
+def status_main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="python -m pipeline status",
+                                 description="Per stage: items done, stale, failed, skipped, missing (and why).")
+    ap.add_argument("--config", default="stages.yaml")
+    ap.add_argument("--json", action="store_true", help="machine-readable output")
+    args = ap.parse_args(argv)
+    from pipeline.engine.plan import build_plan
+    from pipeline.engine.report import status_dict, status_lines
+
+    st = status_dict(build_plan(load_config(args.config)))
+    if args.json:
+        print(json.dumps(st, indent=2))
+    else:
+        print("\n".join(status_lines(st)))
+    return 0
+
+
+def dag_main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="python -m pipeline dag", description="Print the stage graph (mermaid).")
+    ap.add_argument("--config", default="stages.yaml")
+    ap.add_argument("--no-counts", action="store_true", help="do not plan (no item counts)")
+    args = ap.parse_args(argv)
+    from pipeline.engine.report import mermaid
+
+    cfg = load_config(args.config, check_paths=False)
+    stages = cfg.stage_names
+    upstream = {s: tuple(cfg.stage_module(s).UPSTREAM) for s in stages}
+    counts = None
+    if not args.no_counts and all(p.is_dir() for p in cfg.sequences):
+        from pipeline.engine.plan import build_plan
+        try:
+            plan = build_plan(cfg)
+            counts = {s: len(plan.items[s]) for s in stages}
+        except PipelineError as err:
+            print(f"(no item counts: {err})", file=sys.stderr)
+    print(mermaid(stages, upstream, counts))
+    return 0

@@ -1,0 +1,216 @@
+"""Planning: every stage's items, their output paths, fingerprints and state against the
+stage manifests. Imports neither dask nor torch (``status`` and ``dag`` use it)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from pipeline.config import Config, to_plain
+from pipeline.engine.fingerprint import (FileHashCache, canonical_json, code_hash, dataset_fingerprint,
+                                         fingerprint_of, item_parts, why_changed)
+from pipeline.engine.manifest import StageManifest
+from pipeline.errors import PipelineError
+from pipeline.stage_api import Item, PlanContext
+
+SCHEMA_VERSION_DEFAULT = 1
+FILEHASHES = ".filehashes.json"
+
+
+@dataclass
+class PlannedItem:
+    """One item with everything the engine decided about it."""
+
+    stage: str
+    item: Item
+    output: Path            # final output path (absolute)
+    rel_output: str         # relative to <work>
+    parts: dict[str, Any]
+    fingerprint: str
+    state: str = "new"      # done | new | stale | failed | skipped | missing
+    reason: str = "new"
+    record: dict[str, Any] | None = None
+
+    @property
+    def key(self) -> str:
+        return self.item.key
+
+
+@dataclass
+class Plan:
+    config: Config
+    stages: list[str]
+    modules: dict[str, str]
+    exts: dict[str, str]
+    upstream: dict[str, tuple[str, ...]]
+    code: dict[str, str]
+    items: dict[str, list[PlannedItem]] = field(default_factory=dict)
+    index: dict[tuple[str, str], PlannedItem] = field(default_factory=dict)
+
+    @property
+    def work(self) -> Path:
+        return self.config.work_dir
+
+    @property
+    def last_stage(self) -> str:
+        return self.stages[-1]
+
+    def counts(self, stage: str) -> Counter:
+        return Counter(pi.state for pi in self.items[stage])
+
+    def dataset_fingerprint(self) -> str:
+        s = self.config.shards
+        return dataset_fingerprint(((pi.key, pi.fingerprint) for pi in self.items[self.last_stage]),
+                                   schema_version=schema_version(), samples_per_shard=s.samples_per_shard,
+                                   compression=s.compression, compression_level=s.compression_level)
+
+
+def schema_version() -> int:
+    """The shard schema version (pipeline.shards.SCHEMA_VERSION when that module is there)."""
+    try:
+        from pipeline import shards
+    except Exception:
+        return SCHEMA_VERSION_DEFAULT
+    return int(getattr(shards, "SCHEMA_VERSION", SCHEMA_VERSION_DEFAULT))
+
+
+def output_path(work: Path, stage: str, key: str, ext: str) -> tuple[Path, str]:
+    """``<work>/<sequence>/<stage>/<sub/path><ext>`` (absolute, and relative to work)."""
+    seq, sep, sub = key.partition("/")
+    parts = PurePosixPath(key).parts
+    if not sep or not sub or key.startswith("/") or ".." in parts or "" in key.split("/"):
+        raise PipelineError(f"stage {stage}: bad item key {key!r} (expected '<sequence>/<sub/path>')")
+    rel = f"{seq}/{stage}/{sub}{ext}"
+    return Path(work) / rel, rel
+
+
+def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
+    """Plan all stages in order and classify each item against its stage manifest."""
+    modules = {s: config.stage_module_name(s) for s in config.stage_names}
+    plan = Plan(config=config, stages=list(config.stage_names), modules=modules, exts={}, upstream={}, code={})
+    planned: dict[str, list[Item]] = {}
+    for stage in plan.stages:
+        mod = config.stage_module(stage)
+        plan.exts[stage] = str(mod.OUTPUT_EXT)
+        plan.upstream[stage] = tuple(mod.UPSTREAM)
+        plan.code[stage] = code_hash(modules[stage])
+        ctx = PlanContext(sequences=config.sequences, calibration=config.calibration(), config=config.raw,
+                          seed=config.seed, upstream={u: planned[u] for u in plan.upstream[stage]})
+        try:
+            items = list(mod.plan(ctx, config.stage_params(stage)))
+        except PipelineError:
+            raise
+        except Exception as err:
+            raise PipelineError(f"stage {stage}: plan failed: {type(err).__name__}: {err}") from err
+        _check_items(stage, items, plan.upstream[stage], planned)
+        planned[stage] = items
+
+    cache = FileHashCache(config.work_dir / FILEHASHES)
+    digests = cache.digests((p for items in planned.values() for it in items for p in it.inputs),
+                            progress=hash_progress)
+    cache.save()
+
+    for stage in plan.stages:
+        params_json = canonical_json(to_plain(config.stage_params(stage)))
+        records = StageManifest(config.work_dir, stage).load()
+        out = []
+        for it in planned[stage]:
+            try:
+                meta = to_plain(dict(it.meta))
+                canonical_json(meta)
+            except PipelineError:
+                raise PipelineError(f"stage {stage}: item {it.key}: meta is not JSON-able: {dict(it.meta)!r}") from None
+            parts = item_parts(stage=stage, key=it.key, params_json=params_json, code=plan.code[stage],
+                               input_digests=[digests[p] for p in it.inputs],
+                               upstream=[(s, k, plan.index[(s, k)].fingerprint) for s, k in it.deps],
+                               meta=meta, seed=config.seed)
+            final, rel = output_path(config.work_dir, stage, it.key, plan.exts[stage])
+            pi = PlannedItem(stage=stage, item=it, output=final, rel_output=rel, parts=parts,
+                             fingerprint=fingerprint_of(parts), record=records.get(it.key))
+            pi.state, pi.reason = classify(pi)
+            plan.index[(stage, it.key)] = pi
+            out.append(pi)
+        plan.items[stage] = out
+    return plan
+
+
+def _check_items(stage: str, items: list, upstream: tuple[str, ...], planned: dict[str, list[Item]]) -> None:
+    keys: set[str] = set()
+    known = {u: {it.key for it in planned[u]} for u in upstream}
+    for it in items:
+        if not isinstance(it, Item):
+            raise PipelineError(f"stage {stage}: plan returned {type(it).__name__}, expected pipeline.stage_api.Item")
+        if it.key in keys:
+            raise PipelineError(f"stage {stage}: plan returned the key {it.key!r} twice")
+        keys.add(it.key)
+        for dep in it.deps:
+            if not (isinstance(dep, tuple) and len(dep) == 2):
+                raise PipelineError(f"stage {stage}: item {it.key}: dep {dep!r} is not (stage, key)")
+            s, k = dep
+            if s not in known:
+                raise PipelineError(f"stage {stage}: item {it.key} depends on stage {s!r}, "
+                                    f"not in its UPSTREAM {upstream}")
+            if k not in known[s]:
+                raise PipelineError(f"stage {stage}: item {it.key} depends on {s}/{k}, which {s} did not plan")
+        for p in it.inputs:
+            if not Path(p).is_absolute():
+                raise PipelineError(f"stage {stage}: item {it.key}: input {p!r} is not an absolute path")
+
+
+def classify(pi: PlannedItem) -> tuple[str, str]:
+    """(state, reason) of one item from its manifest record and its output on disk."""
+    rec = pi.record
+    if rec is None:
+        return "new", "new"
+    if rec["status"] == "failed":
+        return "failed", f"failed before: {rec.get('error', '')}"
+    if rec["status"] == "skipped":
+        return "skipped", f"skipped before: {rec.get('error', 'upstream failed')}"
+    if rec.get("fingerprint") != pi.fingerprint:
+        return "stale", "stale: " + why_changed(rec.get("parts"), pi.parts)
+    try:
+        size = pi.output.stat().st_size
+    except FileNotFoundError:
+        return "missing", "output missing"
+    if size != rec.get("bytes"):
+        return "missing", "output size changed"
+    return "done", "done"
+
+
+def select_runs(plan: Plan, *, stages: list[str] | None = None, force: tuple[str, ...] = ()) -> tuple[
+        list[PlannedItem], list[PlannedItem]]:
+    """(items to run in stage order, items blocked because an unselected upstream is not done).
+
+    An item runs when it is not done, its stage is forced, or an item it depends on runs
+    (so --force and re-runs propagate downstream). ``stages`` limits which stages run.
+    """
+    selected = set(plan.stages if not stages else stages)
+    runs: set[tuple[str, str]] = set()
+    blocked: set[tuple[str, str]] = set()
+    out: list[PlannedItem] = []
+    blocked_items: list[PlannedItem] = []
+    for stage in plan.stages:
+        for pi in plan.items[stage]:
+            reason = None
+            if any(d in blocked for d in pi.item.deps):
+                reason = "blocked"
+            elif stage in force:
+                reason = "forced"
+            elif pi.state != "done":
+                reason = pi.reason
+            elif any(d in runs for d in pi.item.deps):
+                reason = "upstream reruns"
+            if reason is None:
+                continue
+            key = (stage, pi.key)
+            if stage not in selected or reason == "blocked":
+                blocked.add(key)
+                if stage in selected:
+                    blocked_items.append(dataclasses.replace(pi, reason="upstream not done (stage not selected)"))
+                continue
+            runs.add(key)
+            out.append(dataclasses.replace(pi, reason=reason))
+    return out, blocked_items

@@ -1,0 +1,66 @@
+"""``status`` (per stage: done / stale / failed / skipped / missing, and why) and ``dag``
+(the stage graph as mermaid). Neither imports dask nor torch."""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any
+
+from pipeline.engine.plan import Plan
+
+STATE_ORDER = ("done", "stale", "failed", "skipped", "missing")
+SHOW_REASONS = 3
+
+
+def status_dict(plan: Plan) -> dict[str, Any]:
+    """JSON-able status: {"stages": {stage: {"total", "done", ..., "failures": [...], "stale_reasons": {...}}}}."""
+    out: dict[str, Any] = {"config": str(plan.config.path), "work": str(plan.work), "stages": {}}
+    for stage in plan.stages:
+        items = plan.items[stage]
+        c = Counter("missing" if pi.state == "new" else pi.state for pi in items)
+        out["stages"][stage] = {
+            "total": len(items),
+            **{s: c.get(s, 0) for s in STATE_ORDER},
+            "stale_reasons": dict(Counter(pi.reason.removeprefix("stale: ") for pi in items if pi.state == "stale")),
+            "failures": [{"key": pi.key, "error": (pi.record or {}).get("error", "")}
+                         for pi in items if pi.state == "failed"],
+        }
+    out["dataset_fingerprint"] = plan.dataset_fingerprint()
+    return out
+
+
+def status_lines(st: dict[str, Any]) -> list[str]:
+    width = max([len(s) for s in st["stages"]] + [5])
+    lines = [f"{'stage':<{width}}  {'total':>6}  " + "  ".join(f"{s:>7}" for s in STATE_ORDER)]
+    for stage, d in st["stages"].items():
+        lines.append(f"{stage:<{width}}  {d['total']:>6}  " + "  ".join(f"{d[s]:>7}" for s in STATE_ORDER))
+    for stage, d in st["stages"].items():
+        for why, n in d["stale_reasons"].items():
+            lines.append(f"  {stage}: {n} stale ({why})")
+        for f in d["failures"][:SHOW_REASONS]:
+            lines.append(f"  {stage} failed {f['key']}: {f['error']}")
+        if len(d["failures"]) > SHOW_REASONS:
+            lines.append(f"  {stage}: ... and {len(d['failures']) - SHOW_REASONS} more failed")
+    lines.append(f"dataset fingerprint: {st['dataset_fingerprint']}")
+    return lines
+
+
+def mermaid(stages: list[str], upstream: dict[str, tuple[str, ...]],
+            counts: dict[str, int] | None = None) -> str:
+    """``flowchart LR`` with one node per stage (item counts when planned) and UPSTREAM edges,
+    ending in the shards node."""
+    lines = ["flowchart LR"]
+    for s in stages:
+        label = f"{s}<br/>{counts[s]} items" if counts and s in counts else s
+        lines.append(f'    {_node(s)}["{label}"]')
+    lines.append('    shards[("shards")]')
+    for s in stages:
+        for u in upstream[s]:
+            lines.append(f"    {_node(u)} --> {_node(s)}")
+    if stages:
+        lines.append(f"    {_node(stages[-1])} --> shards")
+    return "\n".join(lines)
+
+
+def _node(stage: str) -> str:
+    return "st_" + "".join(ch if ch.isalnum() else "_" for ch in stage)

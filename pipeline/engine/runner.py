@@ -1,0 +1,261 @@
+"""``run``: plan, skip what is up to date, build ONE Dask graph over the items of all stages
+(so stages overlap), record every result in the stage manifests, then write and verify the
+dataset of shards from the last stage's outputs."""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import importlib
+import json
+from collections import Counter
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Callable
+
+from pipeline.config import Config
+from pipeline.engine.manifest import StageManifest, utc_now
+from pipeline.engine.plan import Plan, PlannedItem, build_plan, select_runs
+from pipeline.engine.tasks import ItemTask, StageSpec, clean_stale_tmp, run_item
+from pipeline.errors import PipelineError
+
+MAX_FAILURES_SHOWN = 5
+
+
+def task_key(stage: str, key: str) -> str:
+    return f"{stage}|{key}"
+
+
+def spec_key(stage: str) -> str:
+    return f"stage-spec|{stage}"
+
+
+@contextlib.contextmanager
+def work_lock(work: Path):
+    """One run at a time per work dir (a second would delete the first's temporary files)."""
+    work.mkdir(parents=True, exist_ok=True)
+    fh = open(work / ".lock", "w")
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise PipelineError(f"{work}: another run is using this work directory (.lock is held)") from None
+        yield
+    finally:
+        fh.close()
+
+
+def build_graph(plan: Plan, runs: list[PlannedItem], *, pin_threads: bool = True) -> tuple[dict, list[str]]:
+    """The Dask graph: one node per stage spec (shared data) and one task per item to run;
+    a task's arguments are the results of the upstream items that also run."""
+    cfg = plan.config
+    graph: dict[str, Any] = {}
+    calibration = {k: str(v) for k, v in cfg.calibration().items()}
+    for stage in {pi.stage for pi in runs}:
+        graph[spec_key(stage)] = StageSpec(stage=stage, module=plan.modules[stage], params=cfg.stage_params(stage),
+                                           work=str(cfg.work_dir), exts=dict(plan.exts), seed=cfg.seed,
+                                           config=cfg.raw, calibration=calibration, pin_threads=pin_threads)
+    keys = []
+    for pi in runs:
+        tk = task_key(pi.stage, pi.key)
+        deps = [task_key(s, k) for s, k in pi.item.deps if task_key(s, k) in graph]
+        graph[tk] = (run_item, spec_key(pi.stage), ItemTask(pi.item, pi.rel_output), deps)
+        keys.append(tk)
+    return graph, keys
+
+
+class _Recorder:
+    """Client side: turns task results into manifest records and progress."""
+
+    def __init__(self, plan: Plan, runs: list[PlannedItem], progress: bool):
+        self.plan = plan
+        self.by_task = {task_key(pi.stage, pi.key): pi for pi in runs}
+        self.manifests = {s: StageManifest(plan.work, s) for s in plan.stages}
+        self.results: dict[tuple[str, str], dict] = {}
+        self.bars: dict[str, Any] = {}
+        if progress:
+            from tqdm import tqdm
+            todo = Counter(pi.stage for pi in runs)
+            for i, s in enumerate(s for s in plan.stages if todo[s]):
+                self.bars[s] = tqdm(total=todo[s], desc=f"{s:<12}", unit="item", position=i, leave=True,
+                                    dynamic_ncols=True)
+        self.failed_in_graph: set[str] = set()
+
+    def __call__(self, tk: str, result: Any) -> None:
+        pi = self.by_task[tk]
+        if isinstance(result, BaseException):  # the task itself died (worker lost, cancelled)
+            up = [task_key(s, k) for s, k in pi.item.deps if task_key(s, k) in self.failed_in_graph]
+            result = {"stage": pi.stage, "key": pi.key, "status": "skipped" if up else "failed",
+                      "error": (f"upstream failed: {up[0].replace('|', '/', 1)}" if up
+                                else f"task lost: {type(result).__name__}: {result}"), "duration_s": 0.0}
+        if result["status"] != "done":
+            self.failed_in_graph.add(tk)
+        rec = {"key": pi.key, "stage": pi.stage, "status": result["status"], "fingerprint": pi.fingerprint,
+               "parts": pi.parts}
+        if result["status"] == "done":
+            rec |= {"output": pi.rel_output, "blake2b": result["blake2b"], "bytes": result["bytes"]}
+        else:
+            rec |= {"error": result.get("error", ""), "traceback": result.get("traceback", "")}
+        rec |= {"duration_s": result.get("duration_s", 0.0), "info": result.get("info", {}), "time": utc_now()}
+        self.manifests[pi.stage].append(rec)
+        self.results[(pi.stage, pi.key)] = rec
+        bar = self.bars.get(pi.stage)
+        if bar is not None:
+            bar.update()
+            n_bad = sum(1 for (s, _), r in self.results.items() if s == pi.stage and r["status"] != "done")
+            if n_bad:
+                bar.set_postfix_str(f"{n_bad} failed", refresh=False)
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+        for m in self.manifests.values():
+            m.compact()
+
+
+def _shards_module(name: str | ModuleType) -> ModuleType:
+    if isinstance(name, ModuleType):
+        return name
+    try:
+        return importlib.import_module(name)
+    except ImportError as err:
+        raise PipelineError(f"cannot write the dataset: {name} is not available ({err})") from None
+
+
+def _existing_fingerprint(dataset_dir: Path) -> str | None:
+    try:
+        return json.loads((dataset_dir / "manifest.json").read_text()).get("fingerprint")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def describe_runs(plan: Plan, runs: list[PlannedItem], blocked: list[PlannedItem]) -> list[str]:
+    """Per stage: how many items would run, and why."""
+    lines = []
+    for stage in plan.stages:
+        mine = [pi for pi in runs if pi.stage == stage]
+        total = len(plan.items[stage])
+        why = Counter(_reason_head(pi.reason) for pi in mine)
+        detail = ", ".join(f"{n} {r}" for r, n in why.most_common())
+        lines.append(f"{stage}: {len(mine)} of {total} items would run" + (f" ({detail})" if detail else ""))
+        nb = sum(1 for pi in blocked if pi.stage == stage)
+        if nb:
+            lines.append(f"{stage}: {nb} items blocked: upstream not done and its stage not selected")
+    return lines
+
+
+def _reason_head(reason: str) -> str:
+    return reason.split(":", 1)[0] if reason.startswith(("failed before", "skipped before")) else reason
+
+
+def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tuple[str, ...] = (),
+                 dry_run: bool = False, scheduler: str = "local", workers: int | None = None,
+                 remote: bool = True, progress: bool = True, shards: str | ModuleType = "pipeline.shards",
+                 out: Callable[[str], None] = print) -> int:
+    """Run the pipeline of ``config``; returns the exit code (0 = dataset written and verified)."""
+    for s in list(stages or []) + list(force):
+        if s not in config.stage_names:
+            raise PipelineError(f"unknown stage {s!r} (stages in {config.path.name}: {', '.join(config.stage_names)})")
+    if dry_run:
+        return _dry_run(config, stages=stages, force=force, remote=remote, out=out)
+    with work_lock(config.work_dir):
+        n_tmp = clean_stale_tmp(config.work_dir)
+        if n_tmp:
+            out(f"removed {n_tmp} temporary files left by an interrupted run")
+        plan = build_plan(config, hash_progress=progress)
+        fp = plan.dataset_fingerprint()
+        whole = not stages or plan.last_stage in stages
+        dataset_dir = config.dataset_dir
+        if whole and not force:
+            if _existing_fingerprint(dataset_dir) == fp:
+                out(f"dataset {fp} is up to date at {dataset_dir}; nothing to do")
+                return 0
+            if remote and config.remote.url and config.remote.reuse:
+                from pipeline.sharing import pull_if_available
+                if pull_if_available(config.remote.url, fp, dataset_dir):
+                    out(f"pulled dataset {fp} from {config.remote.url} instead of recomputing")
+                    return 0
+        runs, blocked = select_runs(plan, stages=stages, force=force)
+        for line in describe_runs(plan, runs, blocked):
+            out(line)
+        results: dict[tuple[str, str], dict] = {}
+        if runs:
+            from pipeline.engine.scheduler import open_executor
+            graph, keys = build_graph(plan, runs, pin_threads=scheduler != "synchronous")
+            with open_executor(scheduler, workers, out) as ex:
+                rec = _Recorder(plan, runs, progress)
+                try:
+                    ex.execute(graph, keys, rec)
+                finally:
+                    rec.close()
+            results = rec.results
+        failures = [r for r in results.values() if r["status"] != "done"]
+        if failures or blocked:
+            _print_failures(plan, failures, blocked, out)
+            return 1
+        if not whole:
+            out(f"stages {', '.join(stages)} done; the dataset is written when {plan.last_stage} runs")
+            return 0
+        return _write_dataset(plan, fp, _shards_module(shards), progress, out)
+
+
+def _dry_run(config: Config, *, stages, force, remote, out) -> int:
+    plan = build_plan(config)
+    fp = plan.dataset_fingerprint()
+    whole = not stages or plan.last_stage in stages
+    if whole and not force:
+        if _existing_fingerprint(config.dataset_dir) == fp:
+            out(f"dataset {fp} is up to date at {config.dataset_dir}; nothing would run")
+            return 0
+        if remote and config.remote.url and config.remote.reuse:
+            out(f"would first try to pull dataset {fp} from {config.remote.url}")
+    runs, blocked = select_runs(plan, stages=stages, force=force)
+    for line in describe_runs(plan, runs, blocked):
+        out(line)
+    if whole:
+        out(f"then write dataset {fp} to {config.dataset_dir}")
+    return 0
+
+
+def _print_failures(plan: Plan, failures: list[dict], blocked: list[PlannedItem], out) -> None:
+    by_stage = Counter((r["stage"], r["status"]) for r in failures)
+    out("FAILED: " + ", ".join(f"{s}: {n} {st}" for (s, st), n in sorted(by_stage.items())) if failures else
+        "not finished:")
+    for r in [r for r in failures if r["status"] == "failed"][:MAX_FAILURES_SHOWN]:
+        out(f"  {r['stage']} {r['key']}: {r['error']}")
+    n_failed = sum(1 for r in failures if r["status"] == "failed")
+    if n_failed > MAX_FAILURES_SHOWN:
+        out(f"  ... and {n_failed - MAX_FAILURES_SHOWN} more (python -m pipeline status)")
+    if blocked:
+        out(f"  {len(blocked)} items blocked: their upstream is not done and its stage was not selected")
+    out("tracebacks are in the stage manifests (<work>/<stage>.manifest.jsonl); "
+        "the next run retries only the failed and skipped items")
+
+
+def _write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out) -> int:
+    cfg = plan.config
+    last = sorted(plan.items[plan.last_stage], key=lambda pi: pi.key)
+    out_dir = cfg.dataset_dir
+    s = cfg.shards
+    manifest = shards.write_dataset([pi.output for pi in last], out_dir, name=cfg.dataset.name, fingerprint=fp,
+                                    config=cfg.raw, samples_per_shard=s.samples_per_shard,
+                                    compression=s.compression, compression_level=s.compression_level,
+                                    progress=progress)
+    problems = shards.verify_dataset(out_dir)
+    if problems:
+        out(f"dataset at {out_dir} FAILED verification:")
+        for p in problems[:10]:
+            out(f"  {p}")
+        return 1
+    splits = manifest.get("splits", {})
+    out(f"dataset {fp} written to {out_dir}: " + ", ".join(f"{k} {v}" for k, v in splits.items()) + " samples, "
+        f"{len(manifest.get('shards', []))} shards, verified")
+    names = manifest.get("class_names") or []
+    totals = [0] * len(names)
+    for sh in manifest.get("shards", []):
+        for i, n in enumerate(sh.get("class_pixels", [])[:len(totals)]):
+            totals[i] += int(n)
+    whole = sum(totals) or 1
+    if names:
+        out("pixels per class: " + ", ".join(f"{n} {c} ({100 * c / whole:.1f}%)" for n, c in zip(names, totals)))
+    return 0

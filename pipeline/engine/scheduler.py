@@ -1,0 +1,122 @@
+"""Where the graph runs: in-process (``synchronous``), a fresh ``distributed.LocalCluster``
+(``local``: one single-threaded worker process per core) or an existing cluster
+(``tcp://host:port``). ``dask.distributed`` is imported only for the latter two."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from typing import Any, Callable, Iterator
+
+from pipeline.engine.tasks import THREAD_ENV, pin_threads
+from pipeline.errors import PipelineError
+
+OnResult = Callable[[str, Any], None]
+
+
+class SyncExecutor:
+    """Runs the graph in this process with dask's synchronous scheduler (debugging, tests)."""
+
+    name = "synchronous"
+    n_workers = 1
+
+    def execute(self, graph: dict, keys: list[str], on_result: OnResult) -> None:
+        from dask.callbacks import Callback
+        from dask.local import get_sync
+
+        wanted = set(keys)
+
+        class _Record(Callback):
+            def _posttask(self, key, result, dsk, state, worker_id):
+                if key in wanted:
+                    on_result(key, result)
+
+        with _Record():
+            get_sync(graph, keys)
+
+
+class DistributedExecutor:
+    """Submits the whole graph at once to a distributed client and reports results as they come."""
+
+    def __init__(self, client: Any, name: str):
+        self.client = client
+        self.name = name
+        self.n_workers = len(client.scheduler_info().get("workers", {})) or 1
+
+    def execute(self, graph: dict, keys: list[str], on_result: OnResult) -> None:
+        from distributed import as_completed
+
+        futures = self.client.get(graph, keys, sync=False)
+        for batch in as_completed(futures, with_results=False).batches():
+            done = [f for f in batch if f.status == "finished"]
+            results = self.client.gather(done) if done else []
+            for f, res in zip(done, results):
+                on_result(f.key, res)
+            for f in batch:
+                if f.status != "finished":
+                    on_result(f.key, f.exception())
+        del futures
+
+
+def _make_plugin() -> Any:
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class PinThreads(WorkerPlugin):
+        """Every worker process: one BLAS/OpenCV/torch thread (the process is the unit of parallelism)."""
+
+        name = "rss-pin-threads"
+
+        def setup(self, worker: Any) -> None:
+            pin_threads()
+
+    return PinThreads()
+
+
+def dashboard_line(client: Any) -> str:
+    services = client.scheduler_info().get("services", {})
+    if "dashboard" in services:
+        return f"dask dashboard: {client.dashboard_link}"
+    return f"dask dashboard: not served (install bokeh>=3.1 for {client.dashboard_link})"
+
+
+@contextlib.contextmanager
+def open_executor(scheduler: str = "local", workers: int | None = None,
+                  out: Callable[[str], None] = print) -> Iterator[Any]:
+    """A context manager giving an executor for ``scheduler`` (local | synchronous | tcp://...)."""
+    if scheduler == "synchronous":
+        yield SyncExecutor()
+        return
+    if scheduler != "local" and not scheduler.startswith(("tcp://", "tls://", "inproc://")):
+        raise PipelineError(f"--scheduler: expected local | synchronous | tcp://host:port, got {scheduler!r}")
+    from distributed import Client, LocalCluster
+
+    cluster = None
+    if scheduler == "local":
+        n = int(workers or os.cpu_count() or 1)
+        if n < 1:
+            raise PipelineError(f"--workers: expected at least 1, got {n}")
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                               silence_logs=logging.WARNING, env=dict(THREAD_ENV))
+        client = Client(cluster)
+    else:
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError) as err:
+            raise PipelineError(f"--scheduler {scheduler}: cannot connect: {err}") from None
+        try:
+            client.get_versions(check=True)
+        except ValueError as err:
+            client.close()
+            raise PipelineError(f"--scheduler {scheduler}: package versions differ between this client and "
+                                f"the cluster (install the same versions everywhere): {err}") from None
+    try:
+        client.register_plugin(_make_plugin())
+        out(dashboard_line(client))
+        yield DistributedExecutor(client, scheduler if cluster is None else f"local ({len(cluster.workers)} workers)")
+    finally:
+        with contextlib.suppress(Exception):
+            client.close()
+        if cluster is not None:
+            with contextlib.suppress(Exception):
+                cluster.close()

@@ -1,0 +1,160 @@
+"""What runs on a worker: one item of one stage, written atomically. Tasks take paths and
+keys and return small dicts (never arrays); they never raise for a failing item."""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import os
+import sys
+import time
+import traceback
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+from pipeline.errors import PipelineError
+from pipeline.stage_api import Item, RunContext
+
+TMP_PREFIX = ".tmp-"
+THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+_pinned = False
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """What every task of one stage shares (one graph node, sent to each worker once)."""
+
+    stage: str
+    module: str
+    params: Any                      # the stage's Params instance
+    work: str
+    exts: Mapping[str, str]          # stage -> OUTPUT_EXT, for upstream_output
+    seed: int
+    config: Mapping[str, Any]
+    calibration: Mapping[str, str]
+    pin_threads: bool = True
+
+
+@dataclass(frozen=True)
+class ItemTask:
+    """One item (an opaque object, so the graph never mistakes its strings for keys)."""
+
+    item: Item
+    rel_output: str
+
+
+def pin_threads() -> None:
+    """One thread per worker process: BLAS pools via env, OpenCV, and torch if already imported."""
+    global _pinned
+    for k, v in THREAD_ENV.items():
+        os.environ.setdefault(k, v)
+    if "torch" in sys.modules:
+        try:
+            sys.modules["torch"].set_num_threads(1)
+        except Exception:
+            pass
+    if _pinned:
+        return
+    try:
+        import cv2
+        cv2.setNumThreads(0)
+    except Exception:
+        pass
+    _pinned = True
+
+
+def blake2b_file(path: Path) -> str:
+    h = hashlib.blake2b(digest_size=32)
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def tmp_output_path(final: Path) -> Path:
+    """``<dir>/.tmp-<uuid>-<name><ext>``: same directory (so os.replace is atomic), same ext."""
+    return final.with_name(f"{TMP_PREFIX}{uuid.uuid4().hex}-{final.name}")
+
+
+def one_line(err: BaseException, item: Item) -> str:
+    """The exception message on one line, naming an input file if the message does not."""
+    msg = " ".join(str(err).split()) or type(err).__name__
+    if not isinstance(err, PipelineError):
+        msg = f"{type(err).__name__}: {msg}"
+    if item.inputs and not any(p in msg or os.path.basename(p) in msg for p in item.inputs):
+        more = f" (+{len(item.inputs) - 1} more)" if len(item.inputs) > 1 else ""
+        msg += f" [input: {item.inputs[0]}{more}]"
+    return msg[:1000]
+
+
+def _json_default(value: Any) -> Any:
+    """numpy scalars / arrays of a few values -> python values; anything else is an error."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"run returned a value that is not JSON-able: {value!r:.80}")
+
+
+def run_item(spec: StageSpec, task: ItemTask, upstream: list[dict]) -> dict:
+    """Run one item; return {stage, key, status, ...}. ``upstream`` = results of the items it
+    depends on that ran in this graph (cached ones are not in the graph)."""
+    item = task.item
+    base = {"stage": spec.stage, "key": item.key}
+    bad = [u for u in upstream if u.get("status") != "done"]
+    if bad:
+        u = bad[0]
+        return base | {"status": "skipped", "error": f"upstream failed: {u['stage']}/{u['key']}",
+                       "duration_s": 0.0}
+    if spec.pin_threads:
+        pin_threads()
+    work = Path(spec.work)
+    final = work / task.rel_output
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_output_path(final)
+
+    def upstream_output(stage: str, key: str) -> Path:
+        seq, _, sub = key.partition("/")
+        return work / seq / stage / f"{sub}{spec.exts[stage]}"
+
+    ctx = RunContext(output_path=tmp, seed=spec.seed, config=spec.config, upstream_output=upstream_output,
+                     calibration={k: Path(v) for k, v in spec.calibration.items()})
+    t0 = time.perf_counter()
+    try:
+        module = importlib.import_module(spec.module)
+        info = module.run(item, spec.params, ctx)
+        info = {} if info is None else info
+        if not isinstance(info, dict):
+            raise TypeError(f"{spec.module}.run returned {type(info).__name__}, expected a dict")
+        info = json.loads(json.dumps(info, default=_json_default))
+        if not tmp.is_file():
+            raise RuntimeError(f"{spec.module}.run wrote no output at ctx.output_path ({tmp.name})")
+        digest = blake2b_file(tmp)
+        size = tmp.stat().st_size
+        os.replace(tmp, final)
+    except Exception as err:
+        try:
+            tmp.unlink()
+        except FileNotFoundError:
+            pass
+        return base | {"status": "failed", "error": one_line(err, item), "traceback": traceback.format_exc(),
+                       "duration_s": round(time.perf_counter() - t0, 6)}
+    return base | {"status": "done", "blake2b": digest, "bytes": size, "info": info,
+                   "duration_s": round(time.perf_counter() - t0, 6)}
+
+
+def clean_stale_tmp(work: Path) -> int:
+    """Remove ``.tmp-*`` files under ``work`` left by a killed run; returns how many."""
+    n = 0
+    if not Path(work).is_dir():
+        return 0
+    for dirpath, _, files in os.walk(work):
+        for name in files:
+            if name.startswith(TMP_PREFIX):
+                try:
+                    os.unlink(os.path.join(dirpath, name))
+                    n += 1
+                except FileNotFoundError:
+                    pass
+    return n

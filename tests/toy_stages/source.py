@@ -1,0 +1,58 @@
+"""Toy stage 1: one item per ``<seq>/toy/<ts>.txt`` file (a number); output = a small array."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import FormatError
+from pipeline.seeding import rng_for
+from pipeline.stage_api import Item, PlanContext, RunContext
+
+NAME = "source"
+OUTPUT_EXT = ".npy"
+UPSTREAM: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Params:
+    scale: float = 1.0
+    size: int = 16                 # values per output array
+    sleep_s: float = 0.0           # pretend to work (lets a test kill a run mid-way)
+    burn_iters: int = 0            # CPU-bound work per item (benchmark)
+
+
+def validate(params: Params) -> None:
+    if params.size < 1:
+        raise ValueError(f"size: must be at least 1, got {params.size}")
+    if params.sleep_s < 0:
+        raise ValueError(f"sleep_s: must not be negative, got {params.sleep_s}")
+
+
+def plan(ctx: PlanContext, params: Params) -> list[Item]:
+    items = []
+    for seq in ctx.sequences:
+        for f in sorted((seq / "toy").glob("*.txt"), key=lambda p: int(p.stem)):
+            items.append(Item(key=f"{seq.name}/toy/{f.stem}", inputs=(str(f),), meta={"t": int(f.stem)}))
+    return items
+
+
+def run(item: Item, params: Params, ctx: RunContext) -> dict:
+    path = Path(item.inputs[0])
+    text = path.read_text().strip()
+    try:
+        value = float(text)
+    except ValueError:
+        raise FormatError(path, f"expected a number, got {text[:20]!r}") from None
+    if params.sleep_s:
+        time.sleep(params.sleep_s)
+    acc = 0.0
+    for i in range(params.burn_iters):  # deliberately a Python loop: CPU-bound toy work
+        acc += (i % 7) * 1e-9
+    arr = rng_for(ctx.seed, NAME, item.key).standard_normal(params.size) * params.scale + value + acc * 0
+    with open(ctx.output_path, "wb") as f:
+        np.save(f, arr)
+    return {"value": value}
