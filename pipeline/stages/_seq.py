@@ -3,6 +3,7 @@ chain, camera models), and the nearest-in-time matching the segment and fuse pla
 
 from __future__ import annotations
 
+import dataclasses
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Mapping
@@ -45,10 +46,13 @@ def camera_model(root: str, calibration: str, camera: str, width: int, height: i
     model = open_sequence(root, calibration).camera_model(camera)
     if (model.width, model.height) != (width, height):
         fx, fy = width / model.width, height / model.height
-        if abs(fx - fy) > 1e-3:
+        if abs(fx - fy) <= 1e-3:
+            model = model.scaled(fx)
+        elif model.lut is None:      # not a scaling of the native size: the model is this image's
+            model = dataclasses.replace(model, width=int(width), height=int(height))
+        else:
             raise ValueError(f"{camera}: image {width}x{height} is not a uniform scaling of the "
-                             f"model's {model.width}x{model.height}")
-        model = model.scaled(fx)
+                             f"model's {model.width}x{model.height} (with a distortion table)")
     return model
 
 

@@ -19,6 +19,7 @@ import os
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -47,9 +48,9 @@ class Params:
     moving_window_s: float | None = 0.5
     height_band_m: tuple[float, float] = (-1.0, 2.5)
     motion_compensation: bool = True
-    resolve: str = "random"
-    unlabelled: str = "empty"
-    class_map: dict = field(default_factory=lambda: None)
+    resolve: Literal["random", "vote"] = "random"
+    unlabelled: Literal["empty", "ignore"] = "empty"
+    class_map: dict[str, str] | None = None   # None = the paper grouping (classes.DEFAULT_GROUPING)
     single_scan: bool = False      # ablation: only the LiDAR scan nearest in time (per LiDAR)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -35,7 +36,7 @@ class Params:
     zbuffer: bool = True
     zbuffer_tolerance_m: float = 0.5
     zbuffer_splat_px: int = 2
-    multi_view: str = "random"
+    multi_view: Literal["random", "vote"] = "random"
 
 
 def item_key(seq_name: str, lidar: str, ts: int) -> str:

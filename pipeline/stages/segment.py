@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -29,11 +30,11 @@ BACKENDS = ("torchscript", "onnx", "precomputed", "oracle")
 
 @dataclass(frozen=True)
 class Params:
-    backend: str = "oracle"
+    backend: Literal["torchscript", "onnx", "precomputed", "oracle"] = "oracle"
     cameras: tuple[str, ...] = ("stereo/centre", "mono_left", "mono_right", "mono_rear")
     lidars: tuple[str, ...] = ("velodyne_left", "velodyne_right")
-    checkpoint: str | None = None
-    precomputed_dir: str | None = None
+    checkpoint: Path | None = None
+    precomputed_dir: Path | None = None
     device: str = "cpu"
     batch_size: int = 4
     input_size: tuple[int, int] | None = None

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -39,11 +40,11 @@ PRESETS = {"paper": (N_BINS * RADAR_RESOLUTION_M * 2 / 1000, 1000)}
 class Params:
     scans: int = 3
     motion_compensation: bool = True
-    preset: str | None = None
+    preset: Literal["paper"] | None = None
     resolution_m: float = 0.5
     width_px: int = 320
     split_region_m: float = 200.0
-    split_fractions: dict = field(default_factory=lambda: {"train": 0.7, "val": 0.15, "test": 0.15})
+    split_fractions: dict[str, float] = field(default_factory=lambda: {"train": 0.7, "val": 0.15, "test": 0.15})
     split_padding_m: float = 10.0
 
 

@@ -1,0 +1,270 @@
+"""``python -m pipeline evaluate-labels``: score the weak radar labels against the simulator's
+truth, and (``--ablations``) show what each design choice is worth.
+
+What counts (per polar cell, 400 x 3768 per radar scan):
+- prediction = the accumulate output ``label``; truth = ``<seq>/sim/radar/<ts>.png``.
+- scored cells: prediction != 255 (ignore) and truth != 255. With ``unlabelled: empty`` every
+  cell is scored (cells no point fell in are predicted Empty, as the network is trained).
+- per class: precision TP/(TP+FP), recall TP/(TP+FN), IoU TP/(TP+FP+FN) over scored cells;
+  mIoU = mean IoU over the classes present in the truth or the prediction.
+- labelled cells: cells with ``count > 0`` (at least one labelled LiDAR point).
+- coverage = labelled true non-Empty cells / true non-Empty cells.
+- accuracy = prediction == truth over labelled cells (how right a label is when there is one).
+- both by range band: 0-20, 20-40, 40-80, 80+ m (bin centre range).
+
+Ablations (each switches one design choice off, same drive, same seed; segment and fuse
+outputs are shared where their params agree): no z-buffer; no per-azimuth motion
+compensation; no accumulation (only the nearest LiDAR scan of each LiDAR); moving classes
+accumulated from the whole window.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+from pipeline.classes import EMPTY, IGNORE, RADAR_CLASSES
+from pipeline.errors import FormatError, PipelineError
+from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
+
+from ._io import read_label_png, read_npz
+
+BANDS_M: tuple[tuple[float, float], ...] = ((0, 20), (20, 40), (40, 80), (80, np.inf))
+BAND_NAMES = ("0-20m", "20-40m", "40-80m", "80m+")
+K = len(RADAR_CLASSES)
+
+ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
+    "full method": {},
+    "no z-buffer": {"fuse": {"zbuffer": False}},
+    "no per-azimuth motion comp.": {"accumulate": {"motion_compensation": False}},
+    "no accumulation (nearest scan)": {"accumulate": {"single_scan": True}},
+    "moving classes, whole window": {"accumulate": {"moving_window_s": None}},
+}
+
+
+def _band_of_bins() -> np.ndarray:
+    centre = (np.arange(N_BINS) + 0.5) * RADAR_RESOLUTION_M
+    band = np.zeros(N_BINS, np.int64)
+    for i, (lo, hi) in enumerate(BANDS_M):
+        band[(centre >= lo) & (centre < hi)] = i
+    return band
+
+
+class LabelScore:
+    """Accumulates confusion matrices (per range band) and coverage counts over scans."""
+
+    def __init__(self):
+        self.conf = np.zeros((len(BANDS_M), K, K), np.int64)       # [band, truth, pred]
+        self.labelled_conf = np.zeros((len(BANDS_M), K, K), np.int64)
+        self.true_objects = np.zeros(len(BANDS_M), np.int64)
+        self.covered_objects = np.zeros(len(BANDS_M), np.int64)
+        self.scans = 0
+        self._band = np.broadcast_to(_band_of_bins(), (N_AZIMUTHS, N_BINS))
+
+    def add(self, pred: np.ndarray, count: np.ndarray, truth: np.ndarray) -> None:
+        band = self._band if pred.shape == (N_AZIMUTHS, N_BINS) else \
+            np.broadcast_to(_band_of_bins()[:pred.shape[1]], pred.shape)
+        scored = (pred != IGNORE) & (truth != IGNORE) & (truth < K) & (pred < K)
+        idx = (band * K + truth.astype(np.int64)) * K + pred.astype(np.int64)
+        self.conf += np.bincount(idx[scored], minlength=len(BANDS_M) * K * K).reshape(self.conf.shape)
+        lab = scored & (count > 0)
+        self.labelled_conf += np.bincount(idx[lab], minlength=len(BANDS_M) * K * K).reshape(self.conf.shape)
+        obj = (truth != EMPTY) & (truth != IGNORE)
+        self.true_objects += np.bincount(band[obj], minlength=len(BANDS_M))
+        self.covered_objects += np.bincount(band[obj & (count > 0)], minlength=len(BANDS_M))
+        self.scans += 1
+
+    def summary(self) -> dict[str, Any]:
+        c = self.conf.sum(axis=0)
+        tp = np.diag(c).astype(float)
+        fp = c.sum(axis=0) - tp
+        fn = c.sum(axis=1) - tp
+        div = lambda a, b: np.where(b > 0, a / np.maximum(b, 1), np.nan)  # noqa: E731
+        prec, rec, iou = div(tp, tp + fp), div(tp, tp + fn), div(tp, tp + fp + fn)
+        present = (c.sum(axis=0) + c.sum(axis=1)) > 0
+        lab = self.labelled_conf
+        acc_band = div(np.trace(lab, axis1=1, axis2=2).astype(float), lab.sum(axis=(1, 2)))
+        cov_band = div(self.covered_objects.astype(float), self.true_objects)
+        nan = lambda v: None if (v is None or not np.isfinite(v)) else round(float(v), 4)  # noqa: E731
+        return {
+            "scans": self.scans,
+            "classes": {RADAR_CLASSES[k]: {"precision": nan(prec[k]), "recall": nan(rec[k]),
+                                            "iou": nan(iou[k]), "true_cells": int(c[k].sum()),
+                                            "pred_cells": int(c[:, k].sum())} for k in range(K)},
+            "miou": nan(np.nanmean(iou[present])) if present.any() else None,
+            "miou_no_empty": nan(np.nanmean(iou[1:][present[1:]])) if present[1:].any() else None,
+            "coverage": nan(self.covered_objects.sum() / max(self.true_objects.sum(), 1)),
+            "accuracy_labelled": nan(np.trace(lab.sum(0)) / max(lab.sum(), 1)),
+            "bands": {BAND_NAMES[b]: {"coverage": nan(cov_band[b]), "accuracy_labelled": nan(acc_band[b]),
+                                      "labelled_cells": int(lab[b].sum()),
+                                      "true_object_cells": int(self.true_objects[b])}
+                      for b in range(len(BANDS_M))},
+        }
+
+
+def score_outputs(pairs: Iterable[tuple[Path, Path]]) -> dict[str, Any]:
+    """Score (accumulate output .npz, truth .png) pairs."""
+    s = LabelScore()
+    for pred_path, truth_path in pairs:
+        z = read_npz(pred_path, ("label", "count"))
+        truth = read_label_png(truth_path)
+        if truth.shape != z["label"].shape:
+            raise FormatError(truth_path, f"truth {truth.shape} does not match prediction "
+                                          f"{z['label'].shape} in {pred_path}")
+        s.add(z["label"], z["count"], truth)
+    if s.scans == 0:
+        raise PipelineError("no accumulated label grid with a simulator truth found "
+                            "(run the stages first: python -m pipeline run)")
+    return s.summary()
+
+
+def format_table(summary: Mapping[str, Any]) -> str:
+    rows = [f"{'class':<14}{'precision':>10}{'recall':>10}{'IoU':>10}{'true cells':>12}"]
+    f = lambda v: "   -" if v is None else f"{v:.3f}"  # noqa: E731
+    for name, m in summary["classes"].items():
+        rows.append(f"{name:<14}{f(m['precision']):>10}{f(m['recall']):>10}{f(m['iou']):>10}"
+                    f"{m['true_cells']:>12}")
+    rows.append(f"mIoU {f(summary['miou'])}   mIoU without Empty {f(summary['miou_no_empty'])}   "
+                f"coverage {f(summary['coverage'])}   accuracy (labelled cells) "
+                f"{f(summary['accuracy_labelled'])}   scans {summary['scans']}")
+    rows.append(f"{'range band':<14}{'coverage':>10}{'accuracy':>10}{'labelled':>12}")
+    for b, m in summary["bands"].items():
+        rows.append(f"{b:<14}{f(m['coverage']):>10}{f(m['accuracy_labelled']):>10}{m['labelled_cells']:>12}")
+    return "\n".join(rows)
+
+
+def format_ablations(results: Mapping[str, Mapping[str, Any]]) -> str:
+    names = list(RADAR_CLASSES[1:])
+    head = f"{'variant':<32}{'mIoU':>7}{'mIoU-E':>8}" + "".join(f"{n[:6]:>8}" for n in names) + \
+        f"{'cover':>7}{'acc':>7}{'acc80+':>7}"
+    rows = [head, "-" * len(head)]
+    f = lambda v: "  -" if v is None else f"{v:.3f}"  # noqa: E731
+    for variant, s in results.items():
+        rows.append(f"{variant:<32}{f(s['miou']):>7}{f(s['miou_no_empty']):>8}"
+                    + "".join(f"{f(s['classes'][n]['iou']):>8}" for n in names)
+                    + f"{f(s['coverage']):>7}{f(s['accuracy_labelled']):>7}"
+                    + f"{f(s['bands']['80m+']['accuracy_labelled']):>7}")
+    rows.append("IoU per class (mIoU-E: without Empty); cover = coverage of true object cells; "
+                "acc = accuracy over labelled cells")
+    return "\n".join(rows)
+
+
+def plot_summary(summary: Mapping[str, Any], path: Path, ablations: Mapping[str, Any] | None = None) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = 3 if ablations else 2
+    fig, axes = plt.subplots(1, n, figsize=(6 * n, 4.2))
+    names = list(summary["classes"])
+    x = np.arange(len(names))
+    for i, metric in enumerate(("precision", "recall", "iou")):
+        vals = [summary["classes"][c][metric] or 0 for c in names]
+        axes[0].bar(x + (i - 1) * 0.27, vals, 0.27, label=metric)
+    axes[0].set_xticks(x, names, rotation=30, ha="right")
+    axes[0].set_ylim(0, 1)
+    axes[0].set_title("weak labels vs simulator truth")
+    axes[0].legend()
+    bands = list(summary["bands"])
+    xb = np.arange(len(bands))
+    axes[1].bar(xb - 0.2, [summary["bands"][b]["coverage"] or 0 for b in bands], 0.4, label="coverage")
+    axes[1].bar(xb + 0.2, [summary["bands"][b]["accuracy_labelled"] or 0 for b in bands], 0.4,
+                label="accuracy (labelled)")
+    axes[1].set_xticks(xb, bands)
+    axes[1].set_ylim(0, 1)
+    axes[1].set_title("by range band")
+    axes[1].legend()
+    if ablations:
+        v = list(ablations)
+        axes[2].barh(np.arange(len(v)), [ablations[k]["miou_no_empty"] or 0 for k in v])
+        axes[2].set_yticks(np.arange(len(v)), v)
+        axes[2].invert_yaxis()
+        axes[2].set_title("ablations: mIoU without Empty")
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def pairs_in(work: Path, sequences: list[Path]) -> list[tuple[Path, Path]]:
+    """(prediction, truth) for every accumulated scan of ``sequences`` in the engine's work dir
+    (``<work>/<seq>/accumulate/radar/<ts>.npz``)."""
+    out = []
+    for seq in sequences:
+        for p in sorted((work / seq.name / "accumulate" / "radar").glob("*.npz")):
+            t = seq / "sim" / "radar" / f"{p.stem}.png"
+            if t.is_file():
+                out.append((p, t))
+    return out
+
+
+def run_ablations(config, out: Path, *, every: int = 1, variants: Mapping[str, Any] = ABLATIONS,
+                  progress: bool = True) -> dict[str, dict[str, Any]]:
+    """Run segment..accumulate for each variant into ``out/ablation-work`` (shared upstreams) and
+    score each; ``every`` keeps every k-th radar scan (and only the LiDAR scans they need)."""
+    from .local_runner import run_pipeline
+
+    raw = config.raw
+    seqs = list(config.sequences)
+    cal = config.calibration()
+
+    def thin(stage, items):
+        return items[::every] if (stage == "accumulate" and every > 1) else items
+
+    results = {}
+    for name, over in variants.items():
+        runs = run_pipeline(seqs, out / "ablation-work", raw, seed=config.seed, calibration=cal,
+                            stages=("segment", "fuse", "accumulate"), overrides=over,
+                            progress=progress, item_filter=thin)
+        acc = runs["accumulate"]
+        errs = sum(len(r.errors) for r in runs.values())
+        if errs:
+            print(f"{name}: {errs} items failed (first: {next(e for r in runs.values() for e in r.errors.values())})",
+                  file=sys.stderr)
+        pairs = []
+        for it in acc.items:
+            if it.key in acc.errors:
+                continue
+            seq = Path(it.meta["sequence"])
+            t = seq / "sim" / "radar" / f"{it.meta['timestamp']}.png"
+            if t.is_file():
+                pairs.append((acc.output(it.key, ".npz"), t))
+        results[name] = score_outputs(pairs)
+        print(f"{name}: mIoU {results[name]['miou']}", file=sys.stderr)
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m pipeline evaluate-labels", description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default="stages.yaml")
+    ap.add_argument("--out", default=None, help="where label_eval.json/.png go (default <runs>/label-eval)")
+    ap.add_argument("--ablations", action="store_true",
+                    help="also run the stages with each design choice switched off and compare")
+    ap.add_argument("--every", type=int, default=1, help="ablations: score every k-th radar scan")
+    args = ap.parse_args(argv)
+
+    from pipeline.config import load_config
+    config = load_config(args.config)
+    out = Path(args.out) if args.out else Path(config.paths.runs) / "label-eval"
+    out.mkdir(parents=True, exist_ok=True)
+    seqs = list(config.sequences)
+    summary = score_outputs(pairs_in(Path(config.work_dir), [Path(s) for s in seqs]))
+    print(format_table(summary))
+    doc: dict[str, Any] = {"labels": summary}
+    abl = None
+    if args.ablations:
+        abl = run_ablations(config, out, every=max(1, args.every))
+        print()
+        print(format_ablations(abl))
+        doc["ablations"] = abl
+    (out / "label_eval.json").write_text(json.dumps(doc, indent=2))
+    plot_summary(summary, out / "label_eval.png", abl)
+    print(f"\nwrote {out / 'label_eval.json'} and {out / 'label_eval.png'}")
+    return 0
+
