@@ -1,0 +1,226 @@
+"""Cameras: Bayer PNG images (read with demosaicing, write by mosaicking), camera models
+(``models/<name>.txt`` + optional ``<name>_distortion_lut.bin``) and projection.
+
+Bayer patterns name the top-left 2x2 block row by row (``gbrg`` = G B / R G). OpenCV names its
+Bayer codes by the *second* row's second and third pixels, so ``rggb`` is COLOR_BayerBG2RGB and
+``gbrg`` is COLOR_BayerGR2RGB (a classic trap; the tests check colours survive a round trip).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.errors import FormatError
+
+from ._io import read_bytes, read_png, write_png
+
+# camera directory -> (model name, Bayer pattern, extrinsics file stem)
+CAMERAS: dict[str, tuple[str, str, str]] = {
+    "stereo/centre": ("stereo_narrow_left", "gbrg", "stereo"),
+    "mono_left": ("mono_left", "rggb", "mono_left"),
+    "mono_right": ("mono_right", "rggb", "mono_right"),
+    "mono_rear": ("mono_rear", "rggb", "mono_rear"),
+}
+# Native image sizes (width, height) by model-name prefix.
+NATIVE_SIZE = {"stereo": (1280, 960), "mono": (1024, 1024)}
+
+_DEMOSAIC = {
+    "rggb": cv2.COLOR_BayerBG2RGB,
+    "gbrg": cv2.COLOR_BayerGR2RGB,
+    "grbg": cv2.COLOR_BayerGB2RGB,
+    "bggr": cv2.COLOR_BayerRG2RGB,
+}
+_CHANNEL = {"r": 0, "g": 1, "b": 2}
+
+
+def _check_pattern(pattern: str) -> str:
+    p = str(pattern).lower()
+    if p not in _DEMOSAIC:
+        raise ValueError(f"unknown Bayer pattern {pattern!r} (one of {sorted(_DEMOSAIC)})")
+    return p
+
+
+def mosaic(rgb: np.ndarray, pattern: str) -> np.ndarray:
+    """RGB (H, W, 3) -> single-channel Bayer image in ``pattern`` (what the camera records)."""
+    p = _check_pattern(pattern)
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"mosaic wants an (H, W, 3) RGB image, got {rgb.shape}")
+    out = np.empty(rgb.shape[:2], dtype=rgb.dtype)
+    for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+        out[dy::2, dx::2] = rgb[dy::2, dx::2, _CHANNEL[p[k]]]
+    return out
+
+
+def demosaic(bayer: np.ndarray, pattern: str) -> np.ndarray:
+    """Single-channel Bayer image -> RGB (H, W, 3) with OpenCV's bilinear demosaicing."""
+    return cv2.cvtColor(bayer, _DEMOSAIC[_check_pattern(pattern)])
+
+
+def load_image(path: str | os.PathLike, pattern: str | None) -> np.ndarray:
+    """Read a camera PNG. Bayer (single-channel) images are demosaiced with ``pattern``;
+    returns (H, W, 3) uint8 RGB. ``pattern=None`` accepts an already-colour PNG (returned as
+    RGB) or returns a greyscale one as stored."""
+    img = read_png(path, "camera image")
+    if img.dtype != np.uint8:
+        raise FormatError(path, f"camera image must be 8-bit, got {img.dtype}")
+    if img.ndim == 2:
+        if pattern is None:
+            return img
+        if img.shape[0] < 2 or img.shape[1] < 2:
+            raise FormatError(path, f"Bayer image too small: {img.shape}")
+        return demosaic(img, pattern)
+    if img.ndim == 3 and img.shape[2] == 3 and pattern is None:
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    raise FormatError(path, f"expected a single-channel Bayer PNG ({pattern}), got shape {img.shape}")
+
+
+def save_bayer_image(path: str | os.PathLike, rgb: np.ndarray, pattern: str) -> Path:
+    """Mosaic an RGB image into ``pattern`` and write it as the dataset's raw PNG (atomically)."""
+    return write_png(path, mosaic(np.asarray(rgb, dtype=np.uint8), pattern))
+
+
+# ---------------------------------------------------------------------------- models
+def _native_size(name: str) -> tuple[int, int]:
+    for prefix, size in NATIVE_SIZE.items():
+        if name.startswith(prefix):
+            return size
+    raise KeyError(name)
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Pinhole intrinsics + G_camera_image (image frame: x right, y down, z along the optical
+    axis -> camera frame: x forward, y right, z down) + optional undistortion look-up table
+    ``lut`` (H*W, 2) float64: for each undistorted pixel (row-major) the distorted (x, y)."""
+
+    name: str
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    G_camera_image: np.ndarray
+    width: int
+    height: int
+    lut: np.ndarray | None = None
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
+
+    def project(self, points_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Project points (N, 3) in the camera frame as the SDK does.
+
+        Returns uv (N, 2) float64 pixel coordinates (-1 where the point is not in front),
+        depth (N,) along the optical axis, and valid (N,) = in front and 0.5 <= u <= W,
+        0.5 <= v <= H. No occlusion test.
+        """
+        p = np.asarray(points_camera, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"project wants points (N, 3), got {p.shape}")
+        G = np.asarray(self.G_camera_image, dtype=np.float64)
+        Ginv = np.linalg.inv(G)
+        xyz = p @ Ginv[:3, :3].T + Ginv[:3, 3]       # image frame
+        z = xyz[:, 2]
+        front = z > 0
+        zs = np.where(front, z, 1.0)
+        u = self.fx * xyz[:, 0] / zs + self.cx
+        v = self.fy * xyz[:, 1] / zs + self.cy
+        uv = np.stack([np.where(front, u, -1.0), np.where(front, v, -1.0)], axis=1)
+        valid = front & (u >= 0.5) & (u <= self.width) & (v >= 0.5) & (v <= self.height)
+        return uv, z, valid
+
+    def undistort(self, image: np.ndarray, interpolation: str = "linear") -> np.ndarray:
+        """Undistort with the look-up table (bilinear; ``"nearest"`` for label images).
+        Without a table the image is already pinhole and is returned unchanged."""
+        if self.lut is None:
+            return image
+        h, w = image.shape[:2]
+        if (w, h) != (self.width, self.height):
+            raise ValueError(f"{self.name}: image is {w}x{h} but the model is "
+                             f"{self.width}x{self.height}")
+        mx = self.lut[:, 0].reshape(h, w).astype(np.float32)
+        my = self.lut[:, 1].reshape(h, w).astype(np.float32)
+        flag = cv2.INTER_NEAREST if interpolation == "nearest" else cv2.INTER_LINEAR
+        return cv2.remap(image, mx, my, flag, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    def scaled(self, factor: float) -> "CameraModel":
+        """The model of the same camera at ``factor`` times the resolution (intrinsics and
+        size scaled; a look-up table is resampled and rescaled)."""
+        f = float(factor)
+        if f <= 0:
+            raise ValueError(f"scale factor must be > 0, got {factor}")
+        w, h = int(round(self.width * f)), int(round(self.height * f))
+        lut = None
+        if self.lut is not None:
+            mx = self.lut[:, 0].reshape(self.height, self.width)
+            my = self.lut[:, 1].reshape(self.height, self.width)
+            mx = cv2.resize(mx, (w, h), interpolation=cv2.INTER_LINEAR) * f
+            my = cv2.resize(my, (w, h), interpolation=cv2.INTER_LINEAR) * f
+            lut = np.stack([mx.ravel(), my.ravel()], axis=1)
+        return replace(self, fx=self.fx * f, fy=self.fy * f, cx=self.cx * f, cy=self.cy * f,
+                       width=w, height=h, lut=lut)
+
+
+def load_camera_model(models_dir: str | os.PathLike, name: str, width: int | None = None,
+                      height: int | None = None) -> CameraModel:
+    """Read ``models/<name>.txt`` (and ``<name>_distortion_lut.bin`` when present).
+
+    ``name`` is a model name (``stereo_narrow_left``, ``mono_left``...) or a camera directory
+    from CAMERAS (``stereo/centre``). width/height default to the camera's native size.
+    """
+    models_dir = Path(models_dir)
+    if name in CAMERAS:
+        name = CAMERAS[name][0]
+    path = models_dir / f"{name}.txt"
+    try:
+        native = _native_size(name)
+    except KeyError:
+        raise FormatError(path, f"unknown camera model {name!r} (known: stereo_*, mono_*; "
+                                f"camera directories {sorted(CAMERAS)})") from None
+    text = read_bytes(path, "camera model").decode("utf-8", errors="replace")
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    if len(lines) < 5:
+        raise FormatError(path, f"camera model needs 5 lines (fx fy cx cy, then 4 rows of "
+                                f"G_camera_image), found {len(lines)}")
+    try:
+        intr = [float(x) for x in lines[0].split()]
+        G = np.array([[float(x) for x in ln.split()] for ln in lines[1:5]], dtype=np.float64)
+    except ValueError as e:
+        raise FormatError(path, f"camera model has a non-numeric value: {e}") from None
+    if len(intr) != 4:
+        raise FormatError(path, f"line 1 must be 'fx fy cx cy', got {len(intr)} values")
+    if G.shape != (4, 4):
+        raise FormatError(path, f"lines 2-5 must be a 4x4 matrix, got shape {G.shape}")
+    w = int(width) if width is not None else native[0]
+    h = int(height) if height is not None else native[1]
+    lut = None
+    lut_path = models_dir / f"{name}_distortion_lut.bin"
+    if lut_path.exists():
+        data = read_bytes(lut_path, "distortion look-up table")
+        if len(data) != 2 * w * h * 8:
+            raise FormatError(lut_path, f"distortion LUT has {len(data)} bytes; a {w}x{h} image "
+                                        f"needs {2 * w * h * 8} (2 x H*W float64)")
+        lut = np.frombuffer(data, dtype="<f8").reshape(2, w * h).T.copy()
+    return CameraModel(name=name, fx=intr[0], fy=intr[1], cx=intr[2], cy=intr[3],
+                       G_camera_image=G, width=w, height=h, lut=lut)
+
+
+def save_camera_model(models_dir: str | os.PathLike, model: CameraModel) -> Path:
+    """Write ``<name>.txt`` (and the LUT when the model has one) in the dataset's format."""
+    from ._io import atomic_write_bytes, atomic_write_text
+
+    models_dir = Path(models_dir)
+    # repr: the shortest text that reads back to the same float (exact round trips)
+    lines = [" ".join(repr(float(v)) for v in (model.fx, model.fy, model.cx, model.cy))]
+    lines += [" ".join(repr(float(v)) for v in row) for row in np.asarray(model.G_camera_image)]
+    out = atomic_write_text(models_dir / f"{model.name}.txt", "\n".join(lines) + "\n")
+    if model.lut is not None:
+        lut = np.asarray(model.lut, dtype="<f8")
+        atomic_write_bytes(models_dir / f"{model.name}_distortion_lut.bin", lut.T.tobytes())
+    return out
