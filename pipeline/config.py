@@ -81,7 +81,9 @@ class _Located:
                 key = str(key)
                 if key in out:
                     raise self.error(path + (key,), "duplicate key", line=key_node.start_mark.line + 1)
-                self.lines[path + (key,)] = value_node.start_mark.line + 1
+                # a block collection starts on the line after its key: point at the key
+                on = key_node if isinstance(value_node, (yaml.MappingNode, yaml.SequenceNode)) else value_node
+                self.lines[path + (key,)] = on.start_mark.line + 1
                 self.lines[("__key__",) + path + (key,)] = key_node.start_mark.line + 1
                 out[key] = self.build(value_node, path + (key,))
             return out
