@@ -77,7 +77,7 @@ def test_torchscript_backend_matches_the_model_run_by_hand(tiny_seq, tmp_path):
     out = tmp_path / "o.png"
     res = segment.run(items[0], params, _ctx(tiny_seq, out))
     got = read_label_png(out)
-    assert got.shape == (H, W) and res == {"height": H, "width": W}
+    assert got.shape == (H, W) and (res["height"], res["width"]) == (H, W)
     # the same by hand: ImageNet normalisation, resize to input_size, logits resized back, argmax
     rgb = load_image(tiny_seq / "mono_left" / "1000000.png", "rggb")
     x = torch.from_numpy(segmenters.preprocess(rgb, (32, 40)))[None]

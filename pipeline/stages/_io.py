@@ -59,3 +59,9 @@ def read_npz(path: str | os.PathLike, keys: tuple[str, ...]) -> dict[str, np.nda
         raise
     except (OSError, ValueError, EOFError) as err:
         raise FormatError(path, f"unreadable npz: {err}") from err
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far (MB), reported in each item's info."""
+    import resource
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)

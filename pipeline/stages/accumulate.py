@@ -31,7 +31,7 @@ from pipeline.seeding import rng_for
 from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq
-from ._io import read_npz, write_npz
+from ._io import peak_rss_mb, read_npz, write_npz
 from .binning import azimuth_index, range_bin, resolve_cells
 
 NAME = "accumulate"
@@ -253,4 +253,4 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
                                      rng_for(ctx.seed, NAME, item.key), params.resolve,
                                      params.unlabelled)
     write_npz(ctx.output_path, label=label, count=count)
-    return {"scans": len(parts), "labelled_cells": int((count > 0).sum())}
+    return {"scans": len(parts), "labelled_cells": int((count > 0).sum()), "peak_rss_mb": peak_rss_mb()}

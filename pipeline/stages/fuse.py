@@ -23,7 +23,7 @@ from pipeline.seeding import rng_for
 from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq, segment
-from ._io import read_label_png, write_npz
+from ._io import peak_rss_mb, read_label_png, write_npz
 from .projection import NO_LABEL, choose_labels, pixel_indices, zbuffer_visible
 
 NAME = "fuse"
@@ -121,4 +121,4 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     camera = remap[cam_local.astype(np.int64)]   # -1 indexes the appended -1
     write_npz(ctx.output_path, points=points.astype(np.float32), points_world=points_world,
               label=label, camera=camera, timestamp=np.int64(t_scan))
-    return {"points": int(points.shape[0]), "labelled": int((label != NO_LABEL).sum())}
+    return {"points": int(points.shape[0]), "labelled": int((label != NO_LABEL).sum()), "peak_rss_mb": peak_rss_mb()}

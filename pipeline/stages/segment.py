@@ -20,7 +20,7 @@ from pipeline.seeding import rng_for
 from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq, oracle
-from ._io import read_label_png, write_label_png
+from ._io import peak_rss_mb, read_label_png, write_label_png
 
 NAME = "segment"
 OUTPUT_EXT = ".png"
@@ -134,4 +134,4 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
                                half=params.half, input_size=params.input_size,
                                batch_size=params.batch_size)[0]
     write_label_png(ctx.output_path, label)
-    return {"height": int(label.shape[0]), "width": int(label.shape[1])}
+    return {"height": int(label.shape[0]), "width": int(label.shape[1]), "peak_rss_mb": peak_rss_mb()}

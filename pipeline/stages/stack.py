@@ -24,7 +24,7 @@ from pipeline.geometry.se3 import se3_inverse
 from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq
-from ._io import read_npz, write_npz
+from ._io import peak_rss_mb, read_npz, write_npz
 from .accumulate import _radar_poses
 from .accumulate import item_key as accumulate_key
 from .splits import assign_split
@@ -127,4 +127,4 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     write_npz(ctx.output_path, radar=radar, label=label.astype(np.uint8),
               timestamp=np.int64(t_ref), pose=T_w_ref, sequence=np.array(Path(m["sequence"]).name),
               split=np.array(split), resolution_m=np.float64(res))
-    return {"split": split}
+    return {"split": split, "peak_rss_mb": peak_rss_mb()}

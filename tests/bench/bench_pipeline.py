@@ -1,0 +1,100 @@
+"""End-to-end pipeline throughput on the default synthetic drive (oracle segmenter, all four
+stages, shards written) with the engine's local cluster: radar scans per second, peak memory
+per worker, and the per-stage time breakdown (summed item time from the stage manifests).
+
+Runs only when the default drive exists at data/raw/sim-default (``make simulate``) or with
+RSS_BENCH_FULL=1 (which simulates it first). Target: >= 4 radar scans/s and < 2 GB per worker
+on a 2-core machine. Variants (single LiDAR, larger stride) are measured beside the default
+so the options are numbers, not guesses; RSS_BENCH_VARIANTS=0 skips them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(REPO))
+
+from common import Row  # noqa: E402
+
+DRIVE = REPO / "data" / "raw" / "sim-default"
+STAGES = ("segment", "fuse", "accumulate", "stack")
+
+
+def _ensure_drive() -> bool:
+    if (DRIVE / "radar.timestamps").exists():
+        return True
+    if os.environ.get("RSS_BENCH_FULL") != "1":
+        print("bench_pipeline: skipped (no data/raw/sim-default; make simulate or RSS_BENCH_FULL=1)",
+              file=sys.stderr)
+        return False
+    from pipeline.sim import simulate
+    simulate(DRIVE, preset="default", seconds=40, seed=0, progress=True)
+    return True
+
+
+def _run_once(tmp: Path, name: str, overrides: dict) -> dict:
+    from pipeline.config import load_config
+    from pipeline.engine.manifest import StageManifest
+    from pipeline.engine.runner import run_pipeline
+
+    raw = yaml.safe_load((REPO / "stages.yaml").read_text())
+    raw["dataset"]["sequences"] = [str(DRIVE)]
+    raw["dataset"]["name"] = f"bench-{name}"
+    raw["paths"] = {"work": str(tmp / name / "work"), "shards": str(tmp / name / "shards"),
+                    "runs": str(tmp / name / "runs")}
+    raw["remote"]["url"] = None
+    for stage, kv in overrides.items():
+        raw["stages"][stage].update(kv)
+    cfg_path = tmp / f"{name}.yaml"
+    cfg_path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    cfg = load_config(cfg_path)
+    t0 = time.perf_counter()
+    rc = run_pipeline(cfg, progress=False, out=lambda s: None)
+    wall = time.perf_counter() - t0
+    per_stage, peak = {}, 0.0
+    n_radar = 0
+    for s in STAGES:
+        recs = StageManifest(cfg.work_dir, s).load()
+        per_stage[s] = sum(r.get("duration_s", 0.0) for r in recs.values())
+        peak = max([peak] + [float(r.get("info", {}).get("peak_rss_mb", 0.0)) for r in recs.values()])
+        if s == "accumulate":
+            n_radar = len(recs)
+    return {"rc": rc, "wall_s": wall, "per_stage_s": per_stage, "peak_rss_mb": peak, "radar_scans": n_radar}
+
+
+def run() -> list[Row]:
+    if not _ensure_drive():
+        return []
+    variants = {"default (2 LiDARs, stride 2)": {}}
+    if os.environ.get("RSS_BENCH_VARIANTS", "1") != "0":
+        variants["1 LiDAR (velodyne_left)"] = {"segment": {"lidars": ["velodyne_left"]}}
+        variants["2 LiDARs, stride 4"] = {"accumulate": {"lidar_stride": 4}}
+    rows: list[Row] = []
+    with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as d:
+        for i, (name, over) in enumerate(variants.items()):
+            r = _run_once(Path(d), f"v{i}", over)
+            print(f"{name}: {json.dumps(r)}", file=sys.stderr)
+            rate = r["radar_scans"] / r["wall_s"]
+            rows.append(Row("pipeline", f"{name}: end to end", rate, "radar scans/s", target=">= 4"))
+            rows.append(Row("pipeline", f"{name}: peak RSS per worker", r["peak_rss_mb"], "MB", target="< 2048"))
+            for s, t in r["per_stage_s"].items():
+                rows.append(Row("pipeline", f"{name}: {s} (summed item time)", 1000 * t / max(r["radar_scans"], 1),
+                                "ms/radar scan"))
+            if r["rc"] != 0:
+                rows.append(Row("pipeline", f"{name}: exit code", r["rc"], "rc", target="0"))
+    return rows
+
+
+if __name__ == "__main__":
+    for row in run():
+        print(row)
