@@ -290,3 +290,20 @@ def test_manifest_count_mismatch_is_refused(samples, tmp_path):
     _edit_manifest(out, lambda d: d["splits"].update(train=d["splits"]["train"] + 1))
     with pytest.raises(FormatError, match="splits.train"):
         open_dataset(out)
+
+
+def test_shard_bytes_identical_across_processes(samples, tmp_path):
+    """No timestamps or process state leak into the files: a fresh interpreter writes the same bytes."""
+    import subprocess
+    import sys
+
+    a = write(samples, tmp_path / "a")
+    listing = tmp_path / "paths.json"
+    listing.write_text(json.dumps([str(s["path"]) for s in samples]))
+    code = ("import json, sys; from pathlib import Path; from pipeline.shards import write_dataset; "
+            "write_dataset(json.loads(Path(sys.argv[1]).read_text()), sys.argv[2], name='ds', fingerprint='fp0123', "
+            "config={'seed': 0, 'path': '/x'}, samples_per_shard=3, progress=False)")
+    subprocess.run([sys.executable, "-c", code, str(listing), str(tmp_path / "b")], check=True,
+                   cwd=Path(__file__).resolve().parents[1])
+    b = json.loads((tmp_path / "b" / MANIFEST).read_text())
+    assert [(e["file"], e["sha256"]) for e in a["shards"]] == [(e["file"], e["sha256"]) for e in b["shards"]]
