@@ -56,8 +56,15 @@ def shard_name(split: str, index: int, count: int) -> str:
 
 
 def is_safe_component(name: object) -> bool:
-    """True for a plain folder name: no separators, no ``..``, not hidden, not empty."""
+    """True for a fingerprint-like folder name: letters, digits, ``. _ + -``; not hidden, not ``..``."""
     return isinstance(name, str) and bool(SAFE_COMPONENT_RE.match(name)) and name not in (".", "..")
+
+
+def is_safe_name(name: object) -> bool:
+    """True for a dataset name usable as one local folder: no separators or control characters,
+    not hidden (``.``-prefixed names are temporary folders), at most 200 characters."""
+    return (isinstance(name, str) and 0 < len(name) <= 200 and not name.startswith(".")
+            and not any(c in name for c in "/\\") and name.isprintable())
 
 
 def sha256_of(path: str | os.PathLike) -> str:
@@ -295,8 +302,8 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
-    if not is_safe_component(name):
-        raise ValueError(f"dataset name {name!r} must be a plain folder name (letters, digits, . _ + -)")
+    if not is_safe_name(name):
+        raise ValueError(f"dataset name {name!r} must be a plain folder name (no / or \\, not starting with .)")
     if not is_safe_component(fingerprint):
         raise ValueError(f"fingerprint {fingerprint!r} must be a plain folder name (letters, digits, . _ + -)")
     if isinstance(samples_per_shard, bool) or not isinstance(samples_per_shard, (int, np.integer)) \
@@ -453,7 +460,7 @@ def manifest_from_dict(data: object, root: str | os.PathLike, *, source: str | o
     missing = [k for k in ("name", "fingerprint", "created", "config", "class_names", "resolution_m",
                            "width_px", "splits", "shards") if k not in data]
     _need(not missing, src, f"manifest lacks {missing}")
-    _need(is_safe_component(data["name"]), src, f"name {data['name']!r} is not a plain folder name")
+    _need(is_safe_name(data["name"]), src, f"name {data['name']!r} is not a plain folder name")
     _need(is_safe_component(data["fingerprint"]), src, f"fingerprint {data['fingerprint']!r} is not a plain folder name")
     _need(isinstance(data["created"], str), src, "created is not a string")
     _need(isinstance(data["config"], dict), src, "config is not an object")

@@ -283,3 +283,19 @@ def test_memory_location_is_reachable_through_fsspec():
     # The memory filesystem the tests use behaves like a remote one (no local paths).
     fs, root = sharing.open_location("memory://rss-probe")
     assert not isinstance(fs, fsspec.implementations.local.LocalFileSystem) and root == "/rss-probe"
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d.update(name="../../evil"), "not a plain folder name"),
+    (lambda d: d.update(name=".hidden"), "not a plain folder name"),
+    (lambda d: d.update(fingerprint="someoneelse"), "differs from its folder"),
+])
+def test_remote_manifest_name_and_fingerprint_are_checked(dataset, tmp_path, edit, message):
+    url = str(tmp_path / "shared")
+    push(dataset, url, progress=False)
+    path = _edit_remote_manifest(url, dataset, edit)
+    with pytest.raises(FormatError, match=message) as err:
+        pull(url, fingerprint=open_dataset(dataset).fingerprint, shards_dir=tmp_path / "mine" / "shards",
+             progress=False)
+    assert err.value.path == str(path)
+    assert not (tmp_path / "mine").exists() and not (tmp_path / "evil").exists()
