@@ -142,3 +142,66 @@ def test_split_by_location_fractions_padding_and_determinism():
     # a sample exactly beside the border of two squares of different splits is dropped
     i = next(i for i in range(1000) if splits.square_split(0, i, 0, fr) != splits.square_split(0, i + 1, 0, fr))
     assert splits.assign_split(0, (i + 1) * 200.0 - 1.0, 100.0, 200.0, fr, 10.0) == "none"
+
+
+def _az():
+    return (np.arange(400) * 14 + 13) / 5600 * 2 * np.pi
+
+
+def test_accumulate_points_bins_known_cells_and_applies_azimuth_poses():
+    from pipeline.stages.accumulate import accumulate_points
+    az = _az()
+    rng = np.random.default_rng(0)
+    a_true = rng.integers(0, 400, 300)
+    r_true = rng.integers(50, 3700, 300)
+    rad = (r_true + 0.5) * 0.0432
+    pts = np.stack([rad * np.cos(az[a_true]), rad * np.sin(az[a_true]), np.full(300, -0.5)], 1).astype(np.float32)
+    cls = rng.integers(1, 7, 300).astype(np.uint8)
+    label, count = accumulate_points([(pts, cls)], az, None, (-1.0, 2.5), np.random.default_rng(0),
+                                     "vote", "ignore")
+    # cells hit by exactly one point carry its class; everything else is ignore
+    cell = a_true * 3768 + r_true
+    uniq, n = np.unique(cell, return_counts=True)
+    single = np.isin(cell, uniq[n == 1])
+    assert np.array_equal(label.ravel()[cell[single]], cls[single])
+    assert count.sum() == 300 and (label.ravel()[np.setdiff1d(np.arange(label.size), cell)] == 255).all()
+    # a point 3 m below the radar plane is outside the band [-1, 2.5] m
+    low = pts.copy()
+    low[:, 2] = 3.0
+    _, c2 = accumulate_points([(low, cls)], az, None, (-1.0, 2.5), np.random.default_rng(0), "vote", "ignore")
+    assert c2.sum() == 0
+    # per-azimuth correction: every azimuth's pose shifts x by +2 m -> points land 2 m further
+    C = np.tile(np.eye(4), (400, 1, 1))
+    C[:, 0, 3] = 2.0
+    ahead = np.array([[10.0, 0.01, 0.0]], np.float32)
+    _, c3 = accumulate_points([(ahead, np.array([2], np.uint8))], az, C, (-1.0, 2.5),
+                              np.random.default_rng(0), "vote", "ignore")
+    a3, r3 = np.nonzero(c3)
+    assert r3[0] == int(12.0 / 0.0432)
+
+
+def test_fuse_label_points_reads_the_pixel_and_hides_the_occluded():
+    from pipeline.robotcar import CameraModel
+    from pipeline.stages.fuse import Params, firing_fraction, label_points
+    G = np.array([[0, 0, 1, 0], [1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1]], float)
+    model = CameraModel("mono_left", 50.0, 50.0, 50.0, 40.0, G, 100, 80)
+    label_map = np.zeros((80, 100), np.uint8)
+    label_map[:, 50:] = 13                           # right half "car"
+    rng = np.random.default_rng(0)
+    # a wall 10 m ahead (camera frame: x forward), and points 20 m ahead behind it
+    yz = rng.uniform(-3, 3, (2000, 2))
+    wall = np.column_stack([np.full(2000, 10.0), yz])
+    far = np.column_stack([np.full(2000, 20.0), yz * 2])
+    pts = np.vstack([wall, far])
+    lab = label_points(pts, label_map, model, np.eye(4), Params(zbuffer=True))
+    # u = fx*y/x + cx = 5y + 50; pixel column floor(u - 0.5) >= 50  <=>  y >= 0.1
+    assert np.array_equal(lab[:2000] == 13, wall[:, 1] >= 0.1)
+    assert (lab[2000:] == 255).mean() > 0.95                            # hidden behind the wall
+    lab_nz = label_points(pts, label_map, model, np.eye(4), Params(zbuffer=False))
+    assert (lab_nz[2000:] != 255).mean() > 0.95                         # the SDK labels them anyway
+    # behind the camera: never labelled
+    assert (label_points(-pts, label_map, model, np.eye(4), Params()) == 255).all()
+    # firing order: azimuth swept since the first point, as a fraction of a revolution
+    az = np.linspace(0.3, 0.3 + 2 * np.pi * 0.999, 50)
+    p = np.stack([np.sin(az), -np.cos(az), np.zeros(50)], 1)
+    assert np.allclose(firing_fraction(p), (az - 0.3) / (2 * np.pi))

@@ -5,8 +5,14 @@ frame at the scan time into that camera at the image's time through the pose cha
 ``T_cam(t_img)_lidar(t_scan) = inv(T_world_vehicle(t_img) @ T_vehicle_cam) @
 T_world_vehicle(t_scan) @ T_vehicle_lidar``, are projected, z-buffered (``projection.py``) and
 read their pixel's label. A point seen by several cameras takes one label (random: the paper;
-or vote), seeded by (seed, "fuse", key). Point times: the scan's timestamp for every point
-(the ``.bin`` files carry no per-point time).
+or vote), seeded by (seed, "fuse", key).
+
+Point times (``point_times``): the ``.bin`` files carry no per-point time, but the HDL-32E
+fires in azimuth order over one revolution and the files keep that order, so ``firing`` gives
+each point the time of its azimuth: t = t_scan + (frac - 1/2) * period, frac = the azimuth
+swept since the first point / 2π, period = the median spacing of the scan timestamps, the
+file time being the middle firing (the simulator's documented convention). ``scan`` uses the
+file's timestamp for every point (the SDK's behaviour). ``points_world`` uses these times.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from typing import Literal
 
 import numpy as np
 
-from pipeline.errors import FormatError
+from pipeline.errors import FormatError, PoseCoverageError
 from pipeline.geometry.se3 import se3_inverse, transform_points
 from pipeline.seeding import rng_for
 from pipeline.stage_api import Item, PlanContext, RunContext
@@ -37,6 +43,7 @@ class Params:
     zbuffer_tolerance_m: float = 0.5
     zbuffer_splat_px: int = 2
     multi_view: Literal["random", "vote"] = "random"
+    point_times: Literal["firing", "scan"] = "firing"
 
 
 def item_key(seq_name: str, lidar: str, ts: int) -> str:
@@ -69,8 +76,29 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
                     meta={"sequence": str(root), "calibration": cal, "lidar": lidar,
                           "timestamp": int(ts), "cameras": list(cams),
                           "image_timestamps": [int(img_ts[c][i]) for c in cams],
-                          "all_cameras": list(seg.cameras), "pose_source": _seq.pose_source(ctx.config)}))
+                          "all_cameras": list(seg.cameras), "pose_source": _seq.pose_source(ctx.config),
+                          "period_us": int(np.median(np.diff(lts))) if lts.size > 1 else 0}))
     return items
+
+
+def firing_fraction(points_sensor: np.ndarray) -> np.ndarray:
+    """Fraction of the revolution (0..1) at which each point was fired: its azimuth
+    (x = sin(az)·r, y = -cos(az)·r in the Velodyne frame) swept since the first point's."""
+    az = np.arctan2(points_sensor[:, 0].astype(np.float64), -points_sensor[:, 1].astype(np.float64))
+    return np.mod(az - az[0], 2 * np.pi) / (2 * np.pi) if az.size else az
+
+
+def point_world_poses(chain, T_vl: np.ndarray, points: np.ndarray, t_scan: int, period_us: int,
+                      mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """(T_world_lidar per point (N,4,4) or (4,4), point times int64 (N,))."""
+    if mode == "scan" or period_us <= 0 or points.shape[0] == 0:
+        return chain.at(np.array([t_scan]))[0] @ T_vl, np.full(points.shape[0], t_scan, np.int64)
+    # quantise to 1/2048 of a revolution: ~24 µs, far below a firing's effect; few pose queries
+    q = np.rint(firing_fraction(points) * 2048).astype(np.int64)
+    uq, inv = np.unique(q, return_inverse=True)
+    t_u = t_scan + np.rint((uq / 2048.0 - 0.5) * period_us).astype(np.int64)
+    T_u = chain.at(t_u) @ T_vl
+    return T_u[inv], t_u[inv]
 
 
 def label_points(points_world: np.ndarray, label_map: np.ndarray, model, T_cam_world: np.ndarray,
@@ -103,7 +131,11 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     t_scan = int(m["timestamp"])
     chain = _seq.pose_chain(m["sequence"], m["calibration"], m["pose_source"])
     T_vl = _seq.extrinsics(m["sequence"], m["calibration"], m["lidar"])
-    T_world_lidar = chain.at(np.array([t_scan]))[0] @ T_vl
+    try:
+        T_world_lidar, _ = point_world_poses(chain, T_vl, points, t_scan, int(m.get("period_us", 0)),
+                                             params.point_times)
+    except PoseCoverageError as err:
+        raise PoseCoverageError(f"{src}: no pose coverage for this LiDAR scan ({err})") from None
     points_world = transform_points(T_world_lidar, points)
 
     cands = np.full((points.shape[0], len(m["cameras"])), NO_LABEL, dtype=np.uint8)
