@@ -66,7 +66,13 @@ class StageManifest:
         """Append one record and flush it to the OS (a crash loses at most this line)."""
         if self._fh is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = open(self.path, "a", encoding="utf-8")
+            self._fh = open(self.path, "a+", encoding="utf-8")
+            if self._fh.tell() > 0:  # a torn last line from a killed run: start on a fresh line
+                self._fh.seek(self._fh.tell() - 1)
+                last = self._fh.read(1)
+                self._fh.seek(0, os.SEEK_END)
+                if last != "\n":
+                    self._fh.write("\n")
         self._fh.write(json.dumps(record, separators=(",", ":"), default=str) + "\n")
         self._fh.flush()
 

@@ -8,6 +8,7 @@ import contextlib
 import fcntl
 import importlib
 import json
+import time
 from collections import Counter
 from pathlib import Path
 from types import ModuleType
@@ -151,8 +152,11 @@ def _reason_head(reason: str) -> str:
 def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tuple[str, ...] = (),
                  dry_run: bool = False, scheduler: str = "local", workers: int | None = None,
                  remote: bool = True, progress: bool = True, shards: str | ModuleType = "pipeline.shards",
-                 out: Callable[[str], None] = print) -> int:
-    """Run the pipeline of ``config``; returns the exit code (0 = dataset written and verified)."""
+                 out: Callable[[str], None] = print, timings: dict[str, float] | None = None) -> int:
+    """Run the pipeline of ``config``; returns the exit code (0 = dataset written and verified).
+    ``timings`` (optional) receives seconds spent in plan / startup / graph / dataset."""
+    timings = {} if timings is None else timings
+    clock = time.perf_counter
     for s in list(stages or []) + list(force):
         if s not in config.stage_names:
             raise PipelineError(f"unknown stage {s!r} (stages in {config.path.name}: {', '.join(config.stage_names)})")
@@ -162,8 +166,10 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         n_tmp = clean_stale_tmp(config.work_dir)
         if n_tmp:
             out(f"removed {n_tmp} temporary files left by an interrupted run")
+        t0 = clock()
         plan = build_plan(config, hash_progress=progress)
         fp = plan.dataset_fingerprint()
+        timings["plan"] = clock() - t0
         whole = not stages or plan.last_stage in stages
         dataset_dir = config.dataset_dir
         if whole and not force:
@@ -182,12 +188,18 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         if runs:
             from pipeline.engine.scheduler import open_executor
             graph, keys = build_graph(plan, runs, pin_threads=scheduler != "synchronous")
+            t0 = clock()
             with open_executor(scheduler, workers, out) as ex:
+                timings["startup"] = clock() - t0
                 rec = _Recorder(plan, runs, progress)
+                t0 = clock()
                 try:
                     ex.execute(graph, keys, rec)
                 finally:
                     rec.close()
+                    timings["graph"] = clock() - t0
+                    timings["n_workers"] = ex.n_workers
+                    timings["task_s"] = sum(r.get("duration_s", 0.0) for r in rec.results.values())
             results = rec.results
         failures = [r for r in results.values() if r["status"] != "done"]
         if failures or blocked:
@@ -196,7 +208,10 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         if not whole:
             out(f"stages {', '.join(stages)} done; the dataset is written when {plan.last_stage} runs")
             return 0
-        return _write_dataset(plan, fp, _shards_module(shards), progress, out)
+        t0 = clock()
+        rc = _write_dataset(plan, fp, _shards_module(shards), progress, out)
+        timings["dataset"] = clock() - t0
+        return rc
 
 
 def _dry_run(config: Config, *, stages, force, remote, out) -> int:

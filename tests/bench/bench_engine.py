@@ -1,0 +1,95 @@
+"""Engine benchmarks on toy stages (tests/toy_stages):
+
+- overhead per item: 2000 trivial items through the graph on a LocalCluster;
+  (graph wall - ideal) / items, ideal = sum of the items' own run() time / workers.
+  Cluster start-up (a fixed cost per run) is reported on its own row.
+- speed-up from 1 to 2 workers on a CPU-bound toy stage (graph wall time, medians).
+
+`python tests/bench/run.py engine`; BENCH_ENGINE_ITEMS / BENCH_ENGINE_WORKERS override sizes.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+import yaml
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+sys.path.insert(0, str(REPO))
+
+from common import Row  # noqa: E402
+
+from pipeline.config import load_config  # noqa: E402
+from pipeline.engine.runner import run_pipeline  # noqa: E402
+from tests.toy_stages.project import make_project  # noqa: E402
+
+N_TRIVIAL = int(os.environ.get("BENCH_ENGINE_ITEMS", 2000))
+N_CPU_ITEMS = 24
+BURN_ITERS = 400_000          # ~20-40 ms of pure Python per item
+REPEAT = 3
+
+
+def _project(root: Path, n: int, **source) -> Path:
+    cfg = make_project(root, n_items=n, sequences=("bench",), stages={"source": source})
+    return cfg
+
+
+def _run(cfg: Path, *, workers: int | None, scheduler: str = "local", force: bool = False) -> dict:
+    timings: dict = {}
+    rc = run_pipeline(load_config(cfg), stages=["source"], force=("source",) if force else (),
+                      scheduler=scheduler, workers=workers, progress=False, out=lambda s: None, timings=timings)
+    assert rc == 0
+    return timings
+
+
+def overhead_rows(workers: int) -> list[Row]:
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = _project(Path(tmp), N_TRIVIAL, size=1)
+        per_item, startup, plan = [], [], []
+        for i in range(REPEAT):
+            t = _run(cfg, workers=workers, force=i > 0)
+            ideal = t["task_s"] / t["n_workers"]
+            per_item.append((t["graph"] - ideal) / N_TRIVIAL * 1e3)
+            startup.append(t["startup"])
+            plan.append(t["plan"] / N_TRIVIAL * 1e3)
+        sync = []
+        for _ in range(REPEAT):
+            t = _run(cfg, workers=None, scheduler="synchronous", force=True)
+            sync.append((t["graph"] - t["task_s"]) / N_TRIVIAL * 1e3)
+        ideal_ms = t["task_s"] / N_TRIVIAL * 1e3
+    rows.append(Row("engine", f"overhead/item, LocalCluster {workers} workers, {N_TRIVIAL} trivial items",
+                    statistics.median(per_item), "ms/item", "run() itself", ideal_ms, "<= 5 ms/item"))
+    rows.append(Row("engine", f"overhead/item, synchronous, {N_TRIVIAL} trivial items",
+                    statistics.median(sync), "ms/item", "run() itself", ideal_ms))
+    rows.append(Row("engine", f"planning (plan + fingerprints + manifest read), {N_TRIVIAL} items",
+                    statistics.median(plan), "ms/item"))
+    rows.append(Row("engine", f"LocalCluster start-up, {workers} workers", statistics.median(startup), "s"))
+    return rows
+
+
+def speedup_rows() -> list[Row]:
+    walls: dict[int, list[float]] = {1: [], 2: []}
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = _project(Path(tmp), N_CPU_ITEMS, burn_iters=BURN_ITERS)
+        for i in range(REPEAT):
+            for w in (1, 2):
+                walls[w].append(_run(cfg, workers=w, force=True)["graph"])
+    w1, w2 = statistics.median(walls[1]), statistics.median(walls[2])
+    return [Row("engine", f"CPU-bound toy stage, {N_CPU_ITEMS} items, 2 workers", w2, "s", "1 worker", w1),
+            Row("engine", "speed-up 1 -> 2 workers", w1 / w2, "x", target=">= 1.7x")]
+
+
+def run() -> list[Row]:
+    workers = int(os.environ.get("BENCH_ENGINE_WORKERS", 2))
+    return overhead_rows(workers) + speedup_rows()
+
+
+if __name__ == "__main__":
+    for r in run():
+        print(r)

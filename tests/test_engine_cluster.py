@@ -1,0 +1,127 @@
+"""The engine on a real distributed.LocalCluster, and killed mid-run: the same config gives the
+same outputs and shards whatever the worker count, and a run killed with SIGKILL at a random
+moment resumes to shards equal to an uninterrupted run's."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.config import load_config
+from pipeline.engine.manifest import StageManifest
+from pipeline.engine.runner import run_pipeline
+from tests.toy_stages import fake_shards
+from tests.toy_stages.project import make_project
+
+REPO = Path(__file__).resolve().parents[1]
+STAGES = ("source", "window", "sample")
+
+
+def checksums(root: Path) -> dict[tuple[str, str], str]:
+    out = {}
+    for s in STAGES:
+        for k, r in StageManifest(root / "work", s).load().items():
+            assert r["status"] == "done", r
+            out[(s, k)] = r["blake2b"]
+    return out
+
+
+def assert_same_shards(a: Path, b: Path) -> None:
+    da, db = fake_shards.read_all(a), fake_shards.read_all(b)
+    assert sorted(da) == sorted(db) and da
+    for name in da:
+        assert sorted(da[name]) == sorted(db[name])
+        for field in da[name]:
+            np.testing.assert_array_equal(da[name][field], db[name][field], err_msg=f"{name}:{field}")
+    ma = json.loads((a / "manifest.json").read_text())
+    mb = json.loads((b / "manifest.json").read_text())
+    assert ma["fingerprint"] == mb["fingerprint"] and ma["shards"] == mb["shards"]
+
+
+def test_same_outputs_with_synchronous_one_and_two_workers(tmp_path):
+    results = {}
+    for name, kw in {"sync": dict(scheduler="synchronous"), "w1": dict(scheduler="local", workers=1),
+                     "w2": dict(scheduler="local", workers=2)}.items():
+        root = tmp_path / name
+        make_project(root, n_items=8, stages={"source": {"burn_iters": 20000}})
+        lines: list[str] = []
+        rc = run_pipeline(load_config(root / "stages.yaml"), progress=False, shards=fake_shards,
+                          out=lines.append, **kw)
+        assert rc == 0, lines
+        if name != "sync":
+            assert any(line.startswith("dask dashboard:") for line in lines)
+        results[name] = root
+    ref = checksums(results["sync"])
+    assert len(ref) == 3 * 16
+    for name in ("w1", "w2"):
+        assert checksums(results[name]) == ref
+        assert_same_shards(results["sync"] / "shards/toy", results[name] / "shards/toy")
+
+
+def test_failure_on_the_cluster_is_recorded_and_dependents_skipped(tmp_path):
+    make_project(tmp_path, n_items=5, sequences=("drive-a",))
+    bad = tmp_path / "raw/drive-a/toy/1040.txt"
+    bad.write_text("not a number")
+    lines: list[str] = []
+    rc = run_pipeline(load_config(tmp_path / "stages.yaml"), scheduler="local", workers=2, progress=False,
+                      shards=fake_shards, out=lines.append)
+    assert rc == 1
+    src = StageManifest(tmp_path / "work", "source").load()
+    assert src["drive-a/toy/1040"]["status"] == "failed" and str(bad) in src["drive-a/toy/1040"]["error"]
+    win = StageManifest(tmp_path / "work", "window").load()
+    assert sorted(k for k, r in win.items() if r["status"] == "skipped") == ["drive-a/toy/1030", "drive-a/toy/1040"]
+    assert sum(r["status"] == "done" for r in win.values()) == 3
+
+
+KILL_RUNNER = """
+import sys
+from pipeline.config import load_config
+from pipeline.engine.runner import run_pipeline
+from tests.toy_stages import fake_shards
+sys.exit(run_pipeline(load_config(sys.argv[1]), scheduler="synchronous", progress=False, shards=fake_shards))
+"""
+
+
+def _run_subprocess(cfg: Path, kill_after: float | None) -> int | None:
+    proc = subprocess.Popen([sys.executable, "-c", KILL_RUNNER, str(cfg)], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    if kill_after is None:
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err.decode()
+        return proc.returncode
+    time.sleep(kill_after)
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    return proc.returncode
+
+
+def test_sigkill_at_a_random_moment_then_resume_equals_uninterrupted(tmp_path):
+    rng = random.Random(int.from_bytes(os.urandom(4), "little"))
+    stages = {"source": {"sleep_s": 0.03}, "window": {}, "sample": {}}
+    ref = tmp_path / "ref"
+    make_project(ref, n_items=15, stages=stages)
+    t0 = time.perf_counter()
+    _run_subprocess(ref / "stages.yaml", None)
+    wall = time.perf_counter() - t0
+
+    root = tmp_path / "killed"
+    make_project(root, n_items=15, stages=stages)
+    # random moments within an uninterrupted run's wall time (the first kills are early)
+    delays = [rng.uniform(0.2, 0.9) * wall for _ in range(3)]
+    codes = [_run_subprocess(root / "stages.yaml", d) for d in delays]
+    assert -signal.SIGKILL in codes, f"no run was killed (delays {delays}, wall {wall:.2f}s)"
+    # torn manifest lines and stray temporaries may be left; the resumed run must cope
+    _run_subprocess(root / "stages.yaml", None)
+    assert not list((root / "work").rglob(".tmp-*"))
+    assert checksums(root) == checksums(ref), f"delays {delays}, exit codes {codes}"
+    assert_same_shards(ref / "shards/toy", root / "shards/toy")
