@@ -34,21 +34,27 @@ def _swap_table() -> dict[int, list[int]]:
 
 
 _SWAPS = _swap_table()
+_THIN_CODE = np.zeros(256, np.uint8)
+_THIN_CODE[list(THIN_CLASSES)] = np.arange(1, len(THIN_CLASSES) + 1)
+_THIN_FROM_CODE = np.zeros(len(THIN_CLASSES) + 1, np.uint8)
+_THIN_FROM_CODE[1:] = THIN_CLASSES
+_SWAP_GRID = 4          # objects are found on a 1/4-resolution grid (16x cheaper; tiny ones never swap)
 
 
 def bloat_thin(label: np.ndarray, px: int) -> np.ndarray:
-    """Grow each thin class by ``px`` pixels into the surrounding (non-thin) pixels."""
+    """Grow each thin class by ``px`` pixels into the surrounding (non-thin) pixels (one
+    grey-level dilation of the thin classes' codes: where two thin classes compete, the one
+    listed later in THIN_CLASSES wins)."""
     if px <= 0:
         return label
-    out = label.copy()
+    code = _THIN_CODE[label]                      # 0 = not thin, i + 1 = THIN_CLASSES[i]
+    if not code.any():
+        return label
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
-    thin_mask = np.isin(label, THIN_CLASSES)
-    for c in THIN_CLASSES:
-        m = label == c
-        if not m.any():
-            continue
-        grown = cv2.dilate(m.view(np.uint8), kernel).astype(bool)
-        out[grown & ~thin_mask] = c
+    grown = cv2.dilate(code, kernel)
+    out = label.copy()
+    sel = (code == 0) & (grown > 0)
+    out[sel] = _THIN_FROM_CODE[grown[sel]]
     return out
 
 
@@ -75,23 +81,34 @@ def edge_noise(label: np.ndarray, fraction: float, rng: np.random.Generator) -> 
 
 
 def swap_objects(label: np.ndarray, prob: float, rng: np.random.Generator) -> np.ndarray:
-    """Each connected object of a swappable class takes a partner class with chance ``prob``."""
+    """Each connected object of a swappable class takes a partner class with chance ``prob``.
+
+    Objects are the 8-connected components of each class on a 1/4-resolution grid; a swapped
+    component's full-resolution pixels of that class change (its upsampled footprint, grown by
+    the grid step so the object's edges go with it)."""
     if prob <= 0:
         return label
+    g = _SWAP_GRID
+    small = label[g // 2::g, g // 2::g]
+    H, W = label.shape
     out = label.copy()
+    present = np.unique(small)
     for c in sorted(_SWAPS):
-        m = label == c
-        if not m.any():
+        if c not in present:
             continue
-        n, comp = cv2.connectedComponents(m.view(np.uint8), connectivity=8)
+        n, comp = cv2.connectedComponents((small == c).view(np.uint8), connectivity=8)
         if n <= 1:
             continue
         swap = rng.random(n) < prob
         partner = np.asarray(_SWAPS[c])[rng.integers(0, len(_SWAPS[c]), n)]
         swap[0] = False  # component 0 is the background
-        if swap.any():
-            sel = swap[comp] & m
-            out[sel] = partner[comp[sel]].astype(np.uint8)
+        if not swap.any():
+            continue
+        code_small = np.where(swap[comp], partner[comp] + 1, 0).astype(np.uint8)  # 0 = keep
+        code = cv2.resize(code_small, (W, H), interpolation=cv2.INTER_NEAREST)
+        code = cv2.dilate(code, np.ones((g + 1, g + 1), np.uint8))   # reach the object's edges
+        sel = (code > 0) & (label == c)
+        out[sel] = code[sel] - 1
     return out
 
 
