@@ -31,9 +31,9 @@ def test_zbuffer_hides_points_behind_a_nearer_surface():
 
 
 def test_pixel_indices_stay_inside_the_image():
-    uv = np.array([[0.5, 0.5], [60.0, 40.0], [30.2, 10.9]])
+    uv = np.array([[0.5, 0.5], [60.0, 40.0], [30.2, 10.9], [0.49, 3.5]])
     r, c = projection.pixel_indices(uv, (40, 60))
-    assert r.tolist() == [0, 39, 10] and c.tolist() == [0, 59, 29]
+    assert r.tolist() == [1, 39, 11, 4] and c.tolist() == [1, 59, 30, 0]
 
 
 def test_choose_labels_random_is_uniform_among_labelling_cameras_and_seeded():
@@ -194,8 +194,8 @@ def test_fuse_label_points_reads_the_pixel_and_hides_the_occluded():
     far = np.column_stack([np.full(2000, 20.0), yz * 2])
     pts = np.vstack([wall, far])
     lab = label_points(pts, label_map, model, np.eye(4), Params(zbuffer=True))
-    # u = fx*y/x + cx = 5y + 50; pixel column floor(u - 0.5) >= 50  <=>  y >= 0.1
-    assert np.array_equal(lab[:2000] == 13, wall[:, 1] >= 0.1)
+    # u = fx*y/x + cx = 5y + 50; pixel column floor(u + 0.5) >= 50  <=>  y >= -0.1
+    assert np.array_equal(lab[:2000] == 13, wall[:, 1] >= -0.1)
     assert (lab[2000:] == 255).mean() > 0.95                            # hidden behind the wall
     lab_nz = label_points(pts, label_map, model, np.eye(4), Params(zbuffer=False))
     assert (lab_nz[2000:] != 255).mean() > 0.95                         # the SDK labels them anyway

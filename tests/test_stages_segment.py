@@ -25,7 +25,7 @@ def tiny_seq(tmp_path: Path) -> Path:
     seq = tmp_path / "tiny"
     (seq / "mono_left").mkdir(parents=True)
     (seq / "velodyne_left").mkdir()
-    model = CameraModel("mono_left", 400.0, 400.0, 512.0, 512.0, G, 1024, 1024)
+    model = CameraModel("mono_left", 25.0, 25.0, 32.0, 32.0, G, W, H)
     save_camera_model(tmp_path / "models", model)
     rng = np.random.default_rng(0)
     cams = np.array([1_000_000, 1_090_000, 1_180_000], np.int64)

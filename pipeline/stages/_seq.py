@@ -3,7 +3,6 @@ chain, camera models), and the nearest-in-time matching the segment and fuse pla
 
 from __future__ import annotations
 
-import dataclasses
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Mapping
@@ -41,19 +40,10 @@ def extrinsics(root: str, calibration: str, sensor: str) -> np.ndarray:
 
 @lru_cache(maxsize=64)
 def camera_model(root: str, calibration: str, camera: str, width: int, height: int):
-    """The camera's model at the size of the image actually used (reduced simulator images
-    come with full-size models: scale them)."""
-    model = open_sequence(root, calibration).camera_model(camera)
-    if (model.width, model.height) != (width, height):
-        fx, fy = width / model.width, height / model.height
-        if abs(fx - fy) <= 1e-3:
-            model = model.scaled(fx)
-        elif model.lut is None:      # not a scaling of the native size: the model is this image's
-            model = dataclasses.replace(model, width=int(width), height=int(height))
-        else:
-            raise ValueError(f"{camera}: image {width}x{height} is not a uniform scaling of the "
-                             f"model's {model.width}x{model.height} (with a distortion table)")
-    return model
+    """The camera's model for an image of (width, height): the ``models/`` beside a drive
+    describe its images as stored (the simulator writes models for its reduced-size images),
+    so the intrinsics are taken as they are and only the size comes from the image."""
+    return open_sequence(root, calibration).camera_model(camera, width=int(width), height=int(height))
 
 
 def sensor_poses(chain, T_vehicle_sensor: np.ndarray, ts: np.ndarray) -> np.ndarray:

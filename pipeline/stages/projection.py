@@ -1,7 +1,8 @@
 """Fuse's array algorithms: pixel lookup, z-buffer occlusion test, multi-view label choice.
 
-Pixel convention: ``CameraModel.project`` keeps 0.5 <= u <= W (the SDK's 1-based bound), so
-the 0-based pixel a point falls in is ``floor(u - 0.5)``, clipped into the image.
+Pixel convention (the SDK's Python plots, and the simulator's renderer): pixel column j is
+centred at u = j, so a point falls in column ``floor(u + 0.5)`` (row likewise), clipped into
+the image (``project`` accepts u up to W).
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ NO_LABEL = 255
 def pixel_indices(uv: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """(row, col) int64 of each projected point ``uv`` (N, 2) in an image of ``shape`` (H, W)."""
     H, W = shape
-    col = np.clip(np.floor(uv[:, 0] - 0.5).astype(np.int64), 0, W - 1)
-    row = np.clip(np.floor(uv[:, 1] - 0.5).astype(np.int64), 0, H - 1)
+    col = np.clip(np.floor(uv[:, 0] + 0.5).astype(np.int64), 0, W - 1)
+    row = np.clip(np.floor(uv[:, 1] + 0.5).astype(np.int64), 0, H - 1)
     return row, col
 
 
