@@ -63,49 +63,64 @@ def _angle(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.where(a < 0, a + TWO_PI, a)
 
 
+class _StaticGrid:
+    """Everything about a Cartesian grid that does not depend on the scan's data or motion:
+    pixel coordinates, the remap grids and the nearest cells (cached: the hot path)."""
+
+    def __init__(self, resolution_m: float, width_px: int, az0: float, step: float,
+                 range_resolution_m: float, n_azimuths: int):
+        self.X, self.Y = cartesian_grid(resolution_m, width_px)
+        self.range = np.sqrt(self.X * self.X + self.Y * self.Y)
+        self.v = (_angle(self.X, self.Y) - az0) / step          # fractional azimuth row
+        # remap grids: u clamped at 0 as the SDK does (the centre pixel's half bin); v + 1
+        # because the polar grid gets its last row copied in front (the seam)
+        self.u32 = np.maximum((self.range - range_resolution_m / 2) / range_resolution_m,
+                              0.0).astype(np.float32)
+        self.v32 = (self.v + 1.0).astype(np.float32)
+        self.azimuth_index = np.mod(np.rint(self.v).astype(np.intp), n_azimuths)
+        self.range_bin = np.floor(self.range / range_resolution_m).astype(np.intp)
+        for a in vars(self).values():
+            a.setflags(write=False)
+
+
 @lru_cache(maxsize=16)
-def _static_maps(resolution_m: float, width_px: int, az0: float, step: float,
-                 range_resolution_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cached (u, v) float32 remap grids (v already shifted by the wrapped row) and the pixel
-    range in metres, for the no-motion case (the hot path)."""
-    X, Y = cartesian_grid(resolution_m, width_px)
-    rng = np.sqrt(X * X + Y * Y)
-    u = ((rng - range_resolution_m / 2) / range_resolution_m).astype(np.float32)
-    v = ((_angle(X, Y) - az0) / step + 1.0).astype(np.float32)
-    for a in (u, v, rng):
-        a.setflags(write=False)
-    return u, v, rng
+def _static_grid(resolution_m: float, width_px: int, az0: float, step: float,
+                 range_resolution_m: float, n_azimuths: int) -> _StaticGrid:
+    return _StaticGrid(resolution_m, width_px, az0, step, range_resolution_m, n_azimuths)
 
 
-def _inverse_planar(azimuth_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """inv(T_target_radar(t_a)) reduced to the plane: rotation (A, 2, 2), translation (A, 2)."""
+def _inverse_planar(azimuth_poses: np.ndarray) -> np.ndarray:
+    """inv(T_target_radar(t_a)) reduced to the plane: (A, 6) rows of the rotation entries
+    r00, r01, r10, r11 and the translation tx, ty."""
     P = np.asarray(azimuth_poses, dtype=np.float64)
-    R = P[:, :2, :2]
-    Rt = np.swapaxes(R, 1, 2)
+    Rt = np.swapaxes(P[:, :2, :2], 1, 2)
     t = -np.einsum("aij,aj->ai", Rt, P[:, :2, 3])
-    return Rt, t
+    return np.stack([Rt[:, 0, 0], Rt[:, 0, 1], Rt[:, 1, 0], Rt[:, 1, 1], t[:, 0], t[:, 1]], axis=1)
 
 
-def _compensated_polar(X: np.ndarray, Y: np.ndarray, azimuths: np.ndarray, step: float,
-                       azimuth_poses: np.ndarray, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Fixed-point search of each target pixel's polar source: (range m, fractional row v)."""
+def _compensated_polar(X: np.ndarray, Y: np.ndarray, v_static: np.ndarray, azimuths: np.ndarray,
+                       step: float, azimuth_poses: np.ndarray,
+                       nearest: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed-point search of each target pixel's polar source: (range m, fractional row v).
+    ``v_static`` is the pixels' own fractional azimuth row (the first guess)."""
     A = azimuths.size
-    Rt, tr = _inverse_planar(azimuth_poses)
+    P6 = np.ascontiguousarray(_inverse_planar(azimuth_poses).T)   # (6, A): rows gather fast
+    D6 = np.diff(P6, axis=1)
     px, py = X.ravel(), Y.ravel()
-    qx, qy = px, py
-    for _ in range(_FIXED_POINT_ITERATIONS):
-        v = (_angle(qx, qy) - azimuths[0]) / step   # fractional azimuth index of the guess
+    v = np.asarray(v_static, dtype=np.float64).ravel()
+    for it in range(_FIXED_POINT_ITERATIONS):
+        if it:
+            v = (_angle(qx, qy) - azimuths[0]) / step   # fractional azimuth row of the guess
         if nearest:
-            i0 = np.mod(np.rint(v).astype(np.int64), A)
-            R, t = Rt[i0], tr[i0]
-        else:  # pose interpolated between neighbouring azimuths (not across the seam)
+            g = np.take(P6, np.mod(np.rint(v).astype(np.intp), A), axis=1)
+        else:  # pose interpolated between neighbouring azimuths (held at the ends, not wrapped)
             vc = np.clip(v, 0.0, A - 1.0)
-            i0 = np.minimum(np.floor(vc).astype(np.int64), A - 2)
-            f = (vc - i0)[:, None]
-            R = Rt[i0] + f[:, :, None] * (Rt[i0 + 1] - Rt[i0])
-            t = tr[i0] + f * (tr[i0 + 1] - tr[i0])
-        qx = R[:, 0, 0] * px + R[:, 0, 1] * py + t[:, 0]
-        qy = R[:, 1, 0] * px + R[:, 1, 1] * py + t[:, 1]
+            i0 = np.minimum(vc.astype(np.intp), A - 2)
+            vc -= i0                                   # fraction towards the next azimuth
+            g = np.take(P6, i0, axis=1)
+            g += vc * np.take(D6, i0, axis=1)
+        qx = g[0] * px + g[1] * py + g[4]
+        qy = g[2] * px + g[3] * py + g[5]
     v = (_angle(qx, qy) - azimuths[0]) / step
     rng = np.sqrt(qx * qx + qy * qy)
     return rng.reshape(X.shape), v.reshape(X.shape)
@@ -135,35 +150,31 @@ def polar_to_cartesian(polar: np.ndarray, azimuths: np.ndarray, resolution_m: fl
         if azimuth_poses.shape != (A, 4, 4):
             raise ValueError(f"azimuth_poses must be ({A}, 4, 4), got {azimuth_poses.shape}")
 
-    if interpolation == "linear":
-        if azimuth_poses is None:
-            u, v, _ = _static_maps(float(resolution_m), int(width_px), float(azimuths[0]), step,
-                                   float(range_resolution_m))
+    grid = _static_grid(float(resolution_m), int(width_px), float(azimuths[0]), step,
+                        float(range_resolution_m), A)
+    nearest = interpolation == "nearest"
+    if azimuth_poses is None:
+        u, v, a, b = grid.u32, grid.v32, grid.azimuth_index, grid.range_bin
+    else:
+        rng, vf = _compensated_polar(grid.X, grid.Y, grid.v, azimuths, step, azimuth_poses,
+                                     nearest=nearest)
+        if nearest:
+            a = np.mod(np.rint(vf).astype(np.intp), A)
+            b = np.floor(rng / range_resolution_m).astype(np.intp)
         else:
-            X, Y = cartesian_grid(resolution_m, width_px)
-            rng, vf = _compensated_polar(X, Y, azimuths, step, azimuth_poses, nearest=False)
-            u = ((rng - range_resolution_m / 2) / range_resolution_m).astype(np.float32)
+            u = np.maximum((rng - range_resolution_m / 2) / range_resolution_m, 0.0).astype(np.float32)
             v = (vf + 1.0).astype(np.float32)
+
+    if not nearest:
         src = polar.astype(np.float32, copy=False)
         padded = np.concatenate([src[-1:], src, src[:1]], axis=0)
         # cv2.remap needs columns < 32767 px: true for every radar (3768 bins).
-        u_clamped = np.maximum(u, 0.0)  # the SDK clamps the centre pixel's half bin
-        out = cv2.remap(padded, u_clamped, v, cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=float(fill))
-        return out
+        return cv2.remap(padded, u, v, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=float(fill))
 
-    # nearest: the cell the (compensated) pixel centre falls in
-    if azimuth_poses is None:
-        _, vs, rng = _static_maps(float(resolution_m), int(width_px), float(azimuths[0]), step,
-                                  float(range_resolution_m))
-        v = vs - 1.0
-    else:
-        X, Y = cartesian_grid(resolution_m, width_px)
-        rng, v = _compensated_polar(X, Y, azimuths, step, azimuth_poses, nearest=True)
-    a = np.mod(np.rint(v).astype(np.int64), A)
-    b = np.floor(rng / range_resolution_m).astype(np.int64)
+    # nearest: the one cell the (compensated) pixel centre falls in, no blending
     inside = b < B
-    out = np.full(rng.shape, fill, dtype=polar.dtype)
+    out = np.full(b.shape, fill, dtype=polar.dtype)
     out[inside] = polar[a[inside], b[inside]]
     return out
 

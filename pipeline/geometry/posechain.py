@@ -13,8 +13,10 @@ import numpy as np
 
 from pipeline.errors import PoseCoverageError
 
-from .quaternion import quat_slerp, quat_to_rot, rot_to_quat
+from .quaternion import rot_to_quat
 from .se3 import se3_inverse
+
+_CHUNK = 1 << 15   # queries interpolated per pass
 
 
 class PoseChain:
@@ -46,8 +48,37 @@ class PoseChain:
         self.poses = poses
         self.tolerance_us = int(tolerance_us)
         self.name = name
-        self._quats = rot_to_quat(poses[:, :3, :3])
-        self._trans = poses[:, :3, 3].copy()
+        self._prepare()
+
+    def _prepare(self) -> None:
+        """Per-segment constants, so a query is gathers + a few multiply-adds: quaternions
+        made sign-continuous (each on the same hemisphere as the previous: shortest arc), the
+        angle between neighbours, and its 1/sin (0 for near-zero angles, which interpolate
+        linearly instead)."""
+        q = rot_to_quat(self.poses[:, :3, :3])
+        if q.shape[0] > 1:
+            flips = np.sum(q[1:] * q[:-1], axis=1) < 0
+            sign = np.cumprod(np.where(flips, -1.0, 1.0))
+            q[1:] *= sign[:, None]
+        self._quats = q
+        self._trans = self.poses[:, :3, 3].copy()
+        d = q[1:] - q[:-1]
+        omega = 2.0 * np.arctan2(np.linalg.norm(d, axis=1), np.linalg.norm(q[1:] + q[:-1], axis=1))
+        small = omega < 1e-12
+        # one row per segment, gathered once per query (one random memory access, not ten):
+        # 1/dt, omega, 1/sin(omega), linear flag, q0 (4), q1 (4), t0 (3), t1 - t0 (3)
+        n = max(q.shape[0] - 1, 0)
+        seg = np.empty((n, 18), dtype=np.float64)
+        seg[:, 0] = 1.0 / np.diff(self.timestamps).astype(np.float64)
+        seg[:, 1] = np.where(small, 0.0, omega)
+        with np.errstate(divide="ignore"):
+            seg[:, 2] = np.where(small, 0.0, 1.0 / np.sin(np.where(small, 1.0, omega)))
+        seg[:, 3] = small
+        seg[:, 4:8] = q[:-1]
+        seg[:, 8:12] = q[1:]
+        seg[:, 12:15] = self._trans[:-1]
+        seg[:, 15:18] = np.diff(self._trans, axis=0)
+        self._seg = seg
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -105,20 +136,31 @@ class PoseChain:
         shape = t.shape
         t = t.ravel()
         self._check(t)
-        out = np.zeros((t.size, 4, 4), dtype=np.float64)
+        out = np.empty((t.size, 4, 4), dtype=np.float64)
+        out[:, 3, :3] = 0.0
         out[:, 3, 3] = 1.0
         if self.timestamps.size == 1:
             out[:] = self.poses[0]
             return out.reshape(shape + (4, 4))
+        # chunks keep the temporaries cache-sized (memory traffic, not arithmetic, is the cost)
+        for lo in range(0, t.size, _CHUNK):
+            self._interpolate(t[lo:lo + _CHUNK], out[lo:lo + _CHUNK])
+        return out.reshape(shape + (4, 4))
+
+    def _interpolate(self, t: np.ndarray, out: np.ndarray) -> None:
         i = np.searchsorted(self.timestamps, t, side="right") - 1
         np.clip(i, 0, self.timestamps.size - 2, out=i)
-        t0 = self.timestamps[i]
-        frac = (t - t0).astype(np.float64) / (self.timestamps[i + 1] - t0).astype(np.float64)
-        q = quat_slerp(self._quats[i], self._quats[i + 1], frac)
-        out[:, :3, :3] = quat_to_rot(q)
-        tr0 = self._trans[i]
-        out[:, :3, 3] = tr0 + frac[:, None] * (self._trans[i + 1] - tr0)
-        return out.reshape(shape + (4, 4))
+        f = (t - self.timestamps[i]).astype(np.float64)
+        g = self._seg[i]                                   # (n, 18)
+        f *= g[:, 0]
+        # SLERP: q = sin((1-f)w)/sin(w) q0 + sin(f w)/sin(w) q1 (linear where w ~ 0)
+        w, inv_sin, lin = g[:, 1], g[:, 2], g[:, 3]
+        c1 = np.sin(f * w) * inv_sin + f * lin
+        c0 = np.sin((1.0 - f) * w) * inv_sin + (1.0 - f) * lin
+        q = c0[:, None] * g[:, 4:8] + c1[:, None] * g[:, 8:12]
+        q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+        _fill_rotation(out, q)
+        out[:, :3, 3] = g[:, 12:15] + f[:, None] * g[:, 15:18]
 
     def relative(self, t_a, t_b) -> np.ndarray:
         """T_a_b = inv(T_world(t_a)) @ T_world(t_b): maps points in the frame at t_b into the
@@ -129,3 +171,20 @@ class PoseChain:
     def __repr__(self) -> str:
         return (f"PoseChain({self.name!r}, {len(self)} poses, {self.start}..{self.end} µs, "
                 f"tolerance {self.tolerance_us} µs)")
+
+
+def _fill_rotation(out: np.ndarray, q: np.ndarray) -> None:
+    """Write the rotation matrices of unit quaternions q (N, 4) into out[:, :3, :3]."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    out[:, 0, 0] = 1 - 2 * (yy + zz)
+    out[:, 0, 1] = 2 * (xy - wz)
+    out[:, 0, 2] = 2 * (xz + wy)
+    out[:, 1, 0] = 2 * (xy + wz)
+    out[:, 1, 1] = 1 - 2 * (xx + zz)
+    out[:, 1, 2] = 2 * (yz - wx)
+    out[:, 2, 0] = 2 * (xz - wy)
+    out[:, 2, 1] = 2 * (yz + wx)
+    out[:, 2, 2] = 1 - 2 * (xx + yy)
