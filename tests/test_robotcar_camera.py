@@ -113,7 +113,47 @@ def test_model_round_trip_and_scaled(tmp_path):
     s = m.scaled(0.25)
     assert (s.width, s.height) == (320, 240) and s.fx == pytest.approx(m.fx / 4)
     p = np.array([[10.0, 2.0, -1.0]])
-    np.testing.assert_allclose(s.project(p)[0], m.project(p)[0] * 0.25)
+    # OpenCV resizing keeps the grid edges aligned: u' = (u + 0.5) f - 0.5
+    np.testing.assert_allclose(s.project(p)[0], (m.project(p)[0] + 0.5) * 0.25 - 0.5)
+
+
+def test_scaled_model_predicts_where_cv2_resize_puts_a_feature():
+    """Independent check of the scaling convention: a bright 4x4 block rendered at full size
+    and area-resized by 1/4 lands where the scaled model projects the same point."""
+    m = CameraModel("mono_left", 400.0, 400.0, 501.5, 509.5, G, 1024, 1024)
+    img = np.zeros((1024, 1024), np.float32)
+    p = np.array([[10.0, 1.3, -0.7]])
+    u, v = m.project(p)[0][0]
+    c, r = int(round(u)), int(round(v))
+    img[r - 2:r + 2, c - 2:c + 2] = 1.0          # centred at (c - 0.5, r - 0.5) in pixel coordinates
+    small = cv2.resize(img, (256, 256), interpolation=cv2.INTER_AREA)
+    rows, cols = np.nonzero(small)
+    w = small[rows, cols]
+    centre = np.array([(cols * w).sum() / w.sum(), (rows * w).sum() / w.sum()])
+    s = m.scaled(0.25)
+    expect = (np.array([c - 0.5, r - 0.5]) + 0.5) * 0.25 - 0.5
+    np.testing.assert_allclose(centre, expect, atol=1e-6)
+    su, sv = s.project(p)[0][0]
+    np.testing.assert_allclose([su, sv], (np.array([u, v]) + 0.5) * 0.25 - 0.5)
+
+
+def test_scaled_lut_undistorts_like_the_full_size_one():
+    w, h = 128, 96
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    # a smooth radial-ish distortion about the centre
+    dx, dy = xx - w / 2, yy - h / 2
+    k = 1 + 2e-5 * (dx ** 2 + dy ** 2)
+    lut = np.stack([(w / 2 + dx * k).ravel(), (h / 2 + dy * k).ravel()], 1)
+    m = CameraModel("mono_left", 60.0, 60.0, w / 2, h / 2, G, w, h, lut=lut)
+    s = m.scaled(0.5)
+    assert s.lut.shape == (64 * 48, 2)
+    rng = np.random.default_rng(3)
+    base = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 4)
+    full_then_small = cv2.resize(m.undistort(base), (64, 48), interpolation=cv2.INTER_AREA)
+    small_then_und = s.undistort(cv2.resize(base, (64, 48), interpolation=cv2.INTER_AREA))
+    inner = (slice(6, -6), slice(6, -6))
+    # (naive value scaling, lut * f, is off by ~0.056 of the range here)
+    assert np.abs(full_then_small[inner] - small_then_und[inner]).max() < 0.03 * np.ptp(base)
 
 
 def test_bad_images(tmp_path):

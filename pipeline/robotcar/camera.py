@@ -150,8 +150,10 @@ class CameraModel:
         return cv2.remap(image, mx, my, flag, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
     def scaled(self, factor: float) -> "CameraModel":
-        """The model of the same camera at ``factor`` times the resolution (intrinsics and
-        size scaled; a look-up table is resampled and rescaled)."""
+        """The model of the same camera at ``factor`` times the resolution, for images resized
+        with OpenCV (pixel centres at integer coordinates, the grid's edges kept aligned):
+        u' = (u + 0.5) * factor - 0.5, so fx' = fx * factor, cx' = (cx + 0.5) * factor - 0.5.
+        A look-up table is resampled at the new pixel centres and its values mapped likewise."""
         f = float(factor)
         if f <= 0:
             raise ValueError(f"scale factor must be > 0, got {factor}")
@@ -160,11 +162,11 @@ class CameraModel:
         if self.lut is not None:
             mx = self.lut[:, 0].reshape(self.height, self.width)
             my = self.lut[:, 1].reshape(self.height, self.width)
-            mx = cv2.resize(mx, (w, h), interpolation=cv2.INTER_LINEAR) * f
-            my = cv2.resize(my, (w, h), interpolation=cv2.INTER_LINEAR) * f
+            mx = (cv2.resize(mx, (w, h), interpolation=cv2.INTER_LINEAR) + 0.5) * f - 0.5
+            my = (cv2.resize(my, (w, h), interpolation=cv2.INTER_LINEAR) + 0.5) * f - 0.5
             lut = np.stack([mx.ravel(), my.ravel()], axis=1)
-        return replace(self, fx=self.fx * f, fy=self.fy * f, cx=self.cx * f, cy=self.cy * f,
-                       width=w, height=h, lut=lut)
+        return replace(self, fx=self.fx * f, fy=self.fy * f, cx=(self.cx + 0.5) * f - 0.5,
+                       cy=(self.cy + 0.5) * f - 0.5, width=w, height=h, lut=lut)
 
 
 def load_camera_model(models_dir: str | os.PathLike, name: str, width: int | None = None,
