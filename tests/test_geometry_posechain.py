@@ -109,3 +109,16 @@ def test_million_queries_vectorised():
     assert out.shape == (1_000_000, 4, 4) and np.all(np.isfinite(out))
     R = out[::997, :3, :3]
     np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+
+
+def test_interpolation_takes_the_shortest_arc_across_pi():
+    ts = np.array([0, 1_000, 2_000, 3_000], dtype=np.int64)
+    yaw = np.array([3.0, -3.0, 3.0, 2.9])                 # +-171.9 deg: 20.5 deg apart through pi
+    v = np.zeros((4, 6))
+    v[:, 5] = yaw
+    poses = se3_from_xyzrpy(v)
+    chain = PoseChain(ts, poses)
+    out = chain.at(np.array([500, 1_500, 2_500], dtype=np.int64))
+    got = np.arctan2(out[:, 1, 0], out[:, 0, 0])
+    np.testing.assert_allclose(np.abs(got[:2]), np.pi, atol=1e-12)   # through pi, not through 0
+    np.testing.assert_allclose(got[2], 2.95, atol=1e-12)
