@@ -160,12 +160,23 @@ class _ScanCache:
 _CACHE = _ScanCache(int(os.environ.get("RSS_ACCUMULATE_CACHE_MB", "768")) * 2 ** 20)
 
 
-def _load_scan(path: Path, T_radar_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+# Points are pre-filtered per LiDAR scan with the height band widened by this margin, in the
+# radar frame at the scan's own time (the radar plane tilts little between nearby scans); the
+# exact band is applied per radar scan.
+CACHE_BAND_MARGIN_M = 0.75
+
+
+def _load_scan(path: Path, T_radar_world: np.ndarray, band: tuple[float, float]
+               ) -> tuple[np.ndarray, np.ndarray]:
     z = read_npz(path, ("points_world", "label"))
     keep = z["label"] != 255
     pw = z["points_world"][keep]
     p = (pw @ T_radar_world[:3, :3].T + T_radar_world[:3, 3]).astype(np.float32)
-    return p, z["label"][keep].astype(np.uint8)
+    h = -p[:, 2]
+    rmax = N_BINS * RADAR_RESOLUTION_M + 5.0
+    ok = ((h >= band[0] - CACHE_BAND_MARGIN_M) & (h <= band[1] + CACHE_BAND_MARGIN_M)
+          & (np.abs(p[:, 0]) < rmax) & (np.abs(p[:, 1]) < rmax))
+    return np.ascontiguousarray(p[ok]), z["label"][keep][ok].astype(np.uint8)
 
 
 def _radar_poses(chain, T_vr: np.ndarray, ts: np.ndarray, where: Path) -> np.ndarray:
@@ -196,18 +207,23 @@ def accumulate_points(parts: list[tuple[np.ndarray, np.ndarray]], azimuths: np.n
     rmax = N_BINS * RADAR_RESOLUTION_M + margin
     keep = (h >= lo - margin) & (h <= hi + margin) & (np.abs(p[:, 0]) < rmax) & (np.abs(p[:, 1]) < rmax)
     p, cls = p[keep], cls[keep]
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    x, y, z = (np.ascontiguousarray(p[:, i]) for i in range(3))
     if az_correction is not None and p.shape[0]:
         a = azimuth_index(x, y, azimuths)
         C = az_correction.astype(np.float32)
-        x, y, z = (C[a, 0, 0] * x + C[a, 0, 1] * y + C[a, 0, 2] * z + C[a, 0, 3],
-                   C[a, 1, 0] * x + C[a, 1, 1] * y + C[a, 1, 2] * z + C[a, 1, 3],
-                   C[a, 2, 0] * x + C[a, 2, 1] * y + C[a, 2, 2] * z + C[a, 2, 3])
+        col = {(i, j): np.ascontiguousarray(C[:, i, j]) for i in range(3) for j in range(4)}
+
+        def row(i):
+            out = np.take(col[i, 0], a) * x
+            out += np.take(col[i, 1], a) * y
+            out += np.take(col[i, 2], a) * z
+            out += np.take(col[i, 3], a)
+            return out
+        x, y, z = row(0), row(1), row(2)
     a = azimuth_index(x, y, azimuths)
     r = range_bin(x, y, RADAR_RESOLUTION_M)
-    h = -z
-    ok = (h >= lo) & (h <= hi) & (r < N_BINS)
-    cell = a[ok] * N_BINS + r[ok]
+    ok = (z <= -lo) & (z >= -hi) & (r < N_BINS)       # height = -z within the band
+    cell = a[ok] * np.int32(N_BINS) + r[ok]
     label, count = resolve_cells(cell, cls[ok], A * N_BINS, resolve, rng, unlabelled)
     return label.reshape(A, N_BINS), count.reshape(A, N_BINS)
 
@@ -240,8 +256,9 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     for (stage, key), ts, T_w_rs in zip(item.deps, scan_ts, T_w_rscans):
         path = ctx.upstream_output(stage, key)
         T_rs_w = se3_inverse(T_w_rs)
-        p_s, tid = _CACHE.get((str(path), os.path.getmtime(path)),
-                              lambda: _load_scan(path, T_rs_w))
+        band = tuple(float(b) for b in params.height_band_m)
+        p_s, tid = _CACHE.get((str(path), os.path.getmtime(path), band),
+                              lambda: _load_scan(path, T_rs_w, band))
         cls = lut[tid]
         keep = cls != 255
         if mw is not None and abs(int(ts) - t_radar) > mw:

@@ -30,11 +30,16 @@ def azimuth_index(x: np.ndarray, y: np.ndarray, azimuths: np.ndarray) -> np.ndar
     """Nearest azimuth row (int64) of points (x, y) in the radar frame (0 = forward, clockwise
     towards +y), wrapping at 2π. Fast path for evenly spaced azimuths."""
     A = azimuths.size
-    ang = np.arctan2(y, x)
     uni = uniform_azimuths(azimuths)
     if uni is not None:
         az0, step = uni
-        return np.mod(np.rint((ang - az0) / step).astype(np.int64), A)
+        ang = np.arctan2(y, x)                       # float32 in, float32 out: half the traffic
+        ang -= np.asarray(az0, ang.dtype)
+        ang *= np.asarray(1.0 / step, ang.dtype)
+        idx = np.rint(ang, out=ang).astype(np.int32)
+        idx[idx < 0] += A                            # arctan2 spans (-π, π]: one wrap at most
+        idx[idx >= A] -= A
+        return idx
     from pipeline.geometry.polar import points_to_polar
     pts = np.stack([x, y, np.zeros_like(x)], axis=1).astype(np.float64)
     a, r = points_to_polar(pts, azimuths, n_bins=np.iinfo(np.int32).max)
@@ -42,31 +47,36 @@ def azimuth_index(x: np.ndarray, y: np.ndarray, azimuths: np.ndarray) -> np.ndar
 
 
 def range_bin(x: np.ndarray, y: np.ndarray, range_resolution_m: float) -> np.ndarray:
-    """floor(range / resolution) as int64."""
-    return np.floor(np.hypot(x, y) / range_resolution_m).astype(np.int64)
+    """floor(range / resolution) as int32 (computed in the inputs' precision)."""
+    r = np.hypot(x, y)
+    r *= np.asarray(1.0 / range_resolution_m, r.dtype)
+    return np.floor(r, out=r).astype(np.int32)
 
 
 def resolve_cells(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: str,
                   rng: np.random.Generator, unlabelled: str) -> tuple[np.ndarray, np.ndarray]:
     """One radar class per cell from the points in it.
 
-    cell (N,) int64 flat cell index in [0, n_cells); cls (N,) radar class 0..6.
+    cell (N,) int flat cell index in [0, n_cells); cls (N,) radar class 0..6.
     rule ``random``: class drawn with probability ∝ its point count in the cell (= one point
     picked with equal probability); ``vote``: the most frequent class (ties: the lower class
     id). Cells without points: EMPTY (``unlabelled="empty"``) or IGNORE. Returns
     (label uint8 (n_cells,), count uint16 (n_cells,) saturating).
     """
-    counts = np.bincount(cls.astype(np.int64) * n_cells + cell,
-                         minlength=N_CLASSES * n_cells).reshape(N_CLASSES, n_cells)
-    total = counts.sum(axis=0)
+    if n_cells * 8 < 2 ** 31:                # one int32 key per point: cell * 8 + class
+        key = cell.astype(np.int32) * np.int32(8) + cls.astype(np.int32)
+    else:
+        key = cell.astype(np.int64) * 8 + cls.astype(np.int64)
+    per = np.bincount(key, minlength=8 * n_cells).reshape(n_cells, 8)
+    total = np.bincount(cell, minlength=n_cells)
     if unlabelled == "empty":
         label = np.full(n_cells, EMPTY, dtype=np.uint8)
     elif unlabelled == "ignore":
         label = np.full(n_cells, IGNORE, dtype=np.uint8)
     else:
         raise ValueError(f"unlabelled must be 'empty' or 'ignore', got {unlabelled!r}")
-    occ = np.nonzero(total)[0]
-    c = counts[:, occ]                      # (7, M)
+    occ = np.flatnonzero(total)
+    c = per[occ, :N_CLASSES].T              # (7, M)
     if rule == "random":
         r = rng.random(occ.size) * total[occ]
         label[occ] = (np.cumsum(c, axis=0) <= r[None, :]).sum(axis=0).astype(np.uint8)
