@@ -30,9 +30,13 @@ def label_bands(radar0: np.ndarray) -> np.ndarray:
     return np.where(radar0 < 100, 0, (radar0.astype(np.int64) - 100) // 26 + 1).clip(0, 6).astype(np.uint8)
 
 
-def make_radar(rng: np.random.Generator, sample_id: int, size: int, blobby: bool) -> np.ndarray:
+def make_radar(rng: np.random.Generator, sample_id: int, size: int, blobby: bool, block_px: int = 1
+               ) -> np.ndarray:
     radar = np.empty((3, size, size), np.uint8)
-    if blobby:  # mostly dark with bright squares: closer to a radar scan, compressible
+    if block_px > 1:  # piecewise-constant blocks: labels a stride-4 network can resolve
+        cells = rng.integers(0, 256, (-(-size // block_px),) * 2)
+        radar[0] = np.kron(cells, np.ones((block_px, block_px), np.int64))[:size, :size]
+    elif blobby:  # mostly dark with bright squares: closer to a radar scan, compressible
         base = rng.integers(0, 60, (size, size))
         for _ in range(max(1, size // 16)):
             y, x = rng.integers(0, size - 8, 2)
@@ -49,7 +53,8 @@ def make_radar(rng: np.random.Generator, sample_id: int, size: int, blobby: bool
 
 def make_dataset(root: Path, splits: dict[str, int], *, size: int = 32, per_shard: int = 4, seed: int = 0,
                  label_fn: Callable[[np.ndarray], np.ndarray] = label_mod7, resolution_m: float = 0.5,
-                 compression: str = "gzip", blobby: bool = False, name: str = "tiny") -> Path:
+                 compression: str = "gzip", blobby: bool = False, block_px: int = 1,
+                 name: str = "tiny") -> Path:
     """Write ``root/name`` with ``<split>-<i>-of-<n>.h5`` shards and manifest.json; returns it."""
     out = Path(root) / name
     out.mkdir(parents=True, exist_ok=True)
@@ -62,7 +67,7 @@ def make_dataset(root: Path, splits: dict[str, int], *, size: int = 32, per_shar
         n_shards = -(-n // per_shard)
         for i in range(n_shards):
             k = min(per_shard, n - i * per_shard)
-            radar = np.stack([make_radar(rng, sample_id + j, size, blobby) for j in range(k)])
+            radar = np.stack([make_radar(rng, sample_id + j, size, blobby, block_px) for j in range(k)])
             label = np.stack([label_fn(r[0]) for r in radar])
             sample_id += k
             fname = f"{split}-{i:05d}-of-{n_shards:05d}.h5"

@@ -1,0 +1,257 @@
+"""Train RSS-Net on the shards: ``python -m model.train --config stages.yaml [--key value ...]``.
+
+A trainer to read in one sitting (after nanoGPT's train.py): AdamW with a short warm-up and a
+cosine decay, autocast on CUDA (bf16 where supported, else fp16 with a GradScaler), a tqdm bar
+with loss and samples/s, validation on the val split each epoch, and after every epoch an
+atomic checkpoint ``<paths.runs>/<run_name>/last.pt`` (+ ``best.pt`` by val mIoU) and
+``metrics.json``. A rerun resumes from ``last.pt`` (same data order: it is a function of
+(seed, epoch)); ``--fresh`` starts over. Any field of TrainConfig can be overridden, e.g.
+``--epochs 2 --width 0.5``. Checkpoints hold only tensors and plain Python values, so they load
+with ``torch.load(path, weights_only=True)``. On CPU the same seed gives the same weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from model.config import TrainConfig, config_dict, load_train_config
+from model.data import ShardDataset, make_loader
+from model.losses import class_weights, train_class_pixels, weighted_cross_entropy
+from model.metrics import confusion_matrix, iou_per_class, json_float, mean_iou
+from model.rssnet import N_CLASSES, OUTPUT_STRIDE, RSSNet, count_parameters
+from pipeline.classes import RADAR_CLASSES
+from pipeline.errors import PipelineError
+
+LAST, BEST, METRICS = "last.pt", "best.pt", "metrics.json"
+WARMUP_FRACTION, FINAL_LR_FRACTION = 0.05, 0.05
+
+
+# ---------------------------------------------------------------- small helpers
+def pick_device(name: str) -> torch.device:
+    """auto -> cuda when available, else cpu; cuda without a GPU is an error."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise PipelineError("train.device is cuda but torch sees no GPU (use auto or cpu)")
+    return torch.device(name)
+
+
+def autocast_for(device: torch.device, enabled: bool) -> tuple[Any, torch.dtype | None]:
+    """(a context-manager factory, dtype) for mixed precision; off on CPU."""
+    if device.type != "cuda" or not enabled:
+        return contextlib.nullcontext, None
+    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return (lambda: torch.autocast(device_type="cuda", dtype=dtype)), dtype
+
+
+def lr_at(step: int, total: int, base: float) -> float:
+    """Linear warm-up over the first 5% of steps, then cosine decay to 5% of ``base``."""
+    warmup = max(1, int(WARMUP_FRACTION * total))
+    if step < warmup:
+        return base * (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return base * (FINAL_LR_FRACTION + (1 - FINAL_LR_FRACTION) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def atomic_write_bytes(path: Path, write) -> None:
+    """Call ``write(tmp_path)``, then rename into place: never a half-written file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def save_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, lambda p: p.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8"))
+
+
+def save_checkpoint(path: Path, ckpt: dict) -> None:
+    atomic_write_bytes(path, lambda p: torch.save(ckpt, p))
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """A checkpoint written by this trainer (``weights_only=True``: no pickled code)."""
+    return torch.load(path, map_location=map_location, weights_only=True)
+
+
+def input_size(dataset: ShardDataset) -> int:
+    """The dataset's image width (px), checked against the network's output stride."""
+    width = int(dataset.manifest.get("width_px", 0))
+    if width and width % OUTPUT_STRIDE:
+        raise PipelineError(f"{dataset.dir}: samples are {width}x{width} px but RSS-Net needs a size "
+                            f"divisible by {OUTPUT_STRIDE} (set stages.stack.width_px)")
+    return width
+
+
+@torch.no_grad()
+def validate(model: torch.nn.Module, loader, loss_fn, device: torch.device, autocast) -> dict:
+    """Loss and confusion matrix over one pass of ``loader``."""
+    model.eval()
+    conf = np.zeros((N_CLASSES, N_CLASSES), np.int64)
+    loss_sum, n = 0.0, 0
+    for x, y in loader:
+        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+        with autocast():
+            logits = model(x)
+        loss_sum += float(loss_fn(logits.float(), y)) * len(x)
+        n += len(x)
+        conf += confusion_matrix(y, logits.argmax(1))
+    model.train()
+    return {"loss": loss_sum / max(1, n), "confusion": conf}
+
+
+# ---------------------------------------------------------------- the trainer
+def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fresh: bool = False,
+          progress: bool = True) -> dict:
+    """Train (or resume) one run; returns the metrics dict also written to metrics.json."""
+    dataset_dir, run_dir = Path(dataset_dir), Path(run_dir)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = pick_device(cfg.device)
+    autocast, amp_dtype = autocast_for(device, cfg.amp)
+    torch.manual_seed(cfg.seed)
+
+    train_ds = ShardDataset(dataset_dir, "train", seed=cfg.seed, shuffle=True, flips=cfg.flips)
+    val_ds = ShardDataset(dataset_dir, "val", seed=cfg.seed, shuffle=False, flips=False)
+    if len(train_ds) == 0:
+        raise PipelineError(f"{dataset_dir}: the train split has no samples")
+    size = input_size(train_ds)
+    pixels = train_class_pixels(train_ds.manifest, N_CLASSES)
+    weights = class_weights(pixels)
+    loss_fn = weighted_cross_entropy(weights, device)
+
+    model = RSSNet(width=cfg.width).to(device)
+    n_params = count_parameters(model)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
+    steps_per_epoch = math.ceil(len(train_ds) / cfg.batch_size)
+    total_steps = cfg.epochs * steps_per_epoch
+
+    metrics: dict[str, Any] = {
+        "run_name": cfg.run_name, "config": config_dict(cfg),
+        "dataset": {"dir": str(dataset_dir), "fingerprint": train_ds.manifest.get("fingerprint")},
+        "parameters": n_params, "input_size": size, "device": str(device),
+        "amp": str(amp_dtype).replace("torch.", "") if amp_dtype else None,
+        "class_pixels_train": pixels.tolist(), "class_weights": weights.tolist(),
+        "class_names": list(RADAR_CLASSES), "epochs": [], "best": None,
+    }
+    start_epoch, best = 0, -math.inf
+    last_path = run_dir / LAST
+    if last_path.exists() and not fresh:
+        ckpt = load_checkpoint(last_path, device)
+        if ckpt["config"]["width"] != cfg.width:
+            raise PipelineError(f"{last_path}: was trained with width {ckpt['config']['width']}, "
+                                f"config says {cfg.width}; use --fresh to start over")
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        if ckpt.get("scaler"):
+            scaler.load_state_dict(ckpt["scaler"])
+        start_epoch = int(ckpt["epoch"])
+        best = ckpt["best_val_miou"] if ckpt.get("best_val_miou") is not None else -math.inf
+        if (run_dir / METRICS).exists():
+            old = json.loads((run_dir / METRICS).read_text(encoding="utf-8"))
+            metrics["epochs"] = [e for e in old.get("epochs", []) if e["epoch"] < start_epoch]
+            metrics["best"] = old.get("best")
+        print(f"resuming {last_path} after epoch {start_epoch} (--fresh to start over)")
+    print(f"RSS-Net width {cfg.width}: {n_params:,} parameters; {len(train_ds)} train / "
+          f"{len(val_ds)} val samples of {size}x{size} px; device {device}"
+          + (f" ({metrics['amp']} autocast)" if amp_dtype else ""))
+    if start_epoch >= cfg.epochs:
+        print(f"already trained for {start_epoch} epoch(s) (train.epochs = {cfg.epochs}); nothing to do")
+        return metrics
+    if len(val_ds) == 0:
+        print("the val split is empty: skipping validation (best.pt is not written)")
+
+    model.train()
+    for epoch in range(start_epoch, cfg.epochs):
+        train_ds.set_epoch(epoch)
+        loader = make_loader(train_ds, cfg.batch_size, cfg.num_workers, pin_memory=device.type == "cuda")
+        bar = tqdm(loader, total=steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                   disable=not progress, dynamic_ncols=True)
+        loss_sum, seen, t0 = 0.0, 0, time.perf_counter()
+        for i, (x, y) in enumerate(bar):
+            lr = lr_at(epoch * steps_per_epoch + i, total_steps, cfg.lr)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+            with autocast():
+                loss = loss_fn(model(x).float(), y)
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
+            loss_sum += float(loss.detach()) * len(x)
+            seen += len(x)
+            bar.set_postfix(loss=f"{loss_sum / seen:.4f}", samples_s=f"{seen / (time.perf_counter() - t0):.1f}")
+        bar.close()
+        train_time = time.perf_counter() - t0
+        record: dict[str, Any] = {"epoch": epoch, "train_loss": loss_sum / max(1, seen),
+                                  "samples_per_s": seen / train_time, "train_time_s": train_time,
+                                  "lr_end": lr}
+        if len(val_ds):
+            val = validate(model, make_loader(val_ds, cfg.batch_size, min(cfg.num_workers, len(val_ds.shards))),
+                           loss_fn, device, autocast)
+            iou = iou_per_class(val["confusion"])
+            record.update(val_loss=val["loss"], val_miou=json_float(mean_iou(val["confusion"])),
+                          val_miou_non_empty=json_float(mean_iou(val["confusion"], skip_empty=True)),
+                          val_iou={n: json_float(v) for n, v in zip(RADAR_CLASSES, iou)})
+        metrics["epochs"].append(record)
+        val_miou = record.get("val_miou")
+        is_best = val_miou is not None and val_miou > best
+        if is_best:
+            best = val_miou
+            metrics["best"] = {"epoch": epoch, "val_miou": val_miou}
+        ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                "scaler": scaler.state_dict() if scaler.is_enabled() else None,
+                "epoch": epoch + 1, "config": config_dict(cfg),
+                "data_state": {"seed": cfg.seed, "next_epoch": epoch + 1,
+                               "order": "shard order + in-shard permutation + flips by (seed, epoch)"},
+                "best_val_miou": None if best == -math.inf else float(best),
+                "class_weights": weights.tolist(), "class_names": list(RADAR_CLASSES),
+                "dataset_fingerprint": str(train_ds.manifest.get("fingerprint")),
+                "input_size": size}
+        save_checkpoint(last_path, ckpt)
+        if is_best:
+            save_checkpoint(run_dir / BEST, ckpt)
+        save_json(run_dir / METRICS, metrics)
+        msg = f"epoch {epoch + 1}/{cfg.epochs}: loss {record['train_loss']:.4f}, {record['samples_per_s']:.1f} samples/s"
+        if val_miou is not None:
+            msg += f", val mIoU {val_miou:.3f} (non-Empty {record['val_miou_non_empty'] or 0:.3f})"
+        print(msg + (" *best*" if is_best else ""), flush=True)
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m model.train", description=__doc__.split("\n")[0],
+                                     epilog="Any train.* key of stages.yaml overrides as --key value.")
+    parser.add_argument("--config", default="stages.yaml", help="stages.yaml (default: %(default)s)")
+    parser.add_argument("--fresh", action="store_true", help="ignore last.pt and start over")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args, overrides = parser.parse_known_args(argv)
+    try:
+        cfg, dataset_dir, runs_dir = load_train_config(args.config, overrides)
+        train(cfg, dataset_dir, runs_dir / cfg.run_name, fresh=args.fresh, progress=not args.no_progress)
+    except PipelineError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
