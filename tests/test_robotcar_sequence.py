@@ -144,3 +144,21 @@ def test_pose_chain_errors(seq_dir):
     (seq_dir / "gt" / "radar_odometry.csv").unlink()
     with pytest.raises(FormatError, match="radar_odometry.csv.*does not exist"):
         Sequence(seq_dir).pose_chain("radar_odometry")
+
+
+def test_camera_model_takes_the_image_size(seq_dir, robotcar_sample):
+    import shutil
+
+    from pipeline.robotcar import save_bayer_image
+
+    models = seq_dir.parent / "models"
+    shutil.copytree(robotcar_sample / "models", models)   # a copy in tmp, not in the repo
+    s = Sequence(seq_dir)
+    m = s.camera_model("stereo/centre")
+    assert (m.width, m.height) == (1280, 960)             # no images yet: native size
+    t = T0 + 123
+    write_timestamps(seq_dir / "stereo.timestamps", [t])
+    save_bayer_image(seq_dir / "stereo" / "centre" / f"{t}.png", np.zeros((240, 320, 3), np.uint8), "gbrg")
+    m = Sequence(seq_dir).camera_model("stereo/centre")
+    assert (m.width, m.height, m.fx) == (320, 240, 964.828979)
+    assert Sequence(seq_dir).camera_model("stereo/centre", 640, 480).width == 640

@@ -12,6 +12,7 @@ import numpy as np
 from pipeline.errors import FormatError
 
 from .camera import CAMERAS, CameraModel, load_camera_model
+from ._io import png_size
 from .extrinsics import load_extrinsics
 from .poses import ins_pose_chain, read_ins, read_radar_odometry, read_vo, relative_pose_chain
 from .timestamps import read_timestamps
@@ -129,11 +130,27 @@ class Sequence:
 
     def camera_model(self, camera_dir: str, width: int | None = None,
                      height: int | None = None) -> CameraModel:
-        """The camera model of ``camera_dir`` (a CAMERAS key)."""
+        """The camera model of ``camera_dir`` (a CAMERAS key), for images of width x height.
+
+        By default the size is read from the header of the camera's first image (the models
+        beside a drive describe its images as stored, e.g. the simulator's reduced ones), or
+        the camera's native size when there is no image."""
         if camera_dir not in CAMERAS:
             raise FormatError(self.root / camera_dir, f"unknown camera {camera_dir!r} "
                                                       f"(one of {', '.join(CAMERAS)})")
+        if width is None and height is None:
+            size = self._image_size(camera_dir)
+            if size is not None:
+                width, height = size
         return load_camera_model(self.calibration / "models", CAMERAS[camera_dir][0], width, height)
+
+    def _image_size(self, camera_dir: str) -> tuple[int, int] | None:
+        d = self.root / camera_dir
+        if not d.is_dir():
+            return None
+        for ts in self.timestamps(camera_dir, existing=True)[:1]:
+            return png_size(self.path(camera_dir, ts))
+        return None
 
     # ------------------------------------------------------------------ poses
     def pose_chain(self, source: str = "ins", tolerance_us: int = 0):
