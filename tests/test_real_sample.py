@@ -133,3 +133,32 @@ def test_lidar_lines_up_with_radar_only_with_the_right_conventions(seq, radar_ts
     for k, c in corr.items():
         if k != "correct":
             assert corr["correct"] > 3 * c, (k, corr)
+
+
+def sdk_style_cartesian(power, encoder, res, width):
+    """The SDK's published polar -> Cartesian recipe (FORMATS.md), in float32 as the SDK runs
+    it, written out independently as the reference."""
+    az = (encoder / 5600.0 * 2 * np.pi).astype(np.float32)
+    half = (width / 2 - 0.5) * res if width % 2 == 0 else (width // 2) * res
+    c = np.linspace(-half, half, width, dtype=np.float32)
+    Y, X = np.meshgrid(c, -c)
+    rng = np.sqrt(X * X + Y * Y)
+    ang = np.arctan2(Y, X)
+    ang = ang + (ang < 0).astype(np.float32) * np.float32(2 * np.pi)
+    u = (rng - 0.0432 / 2) / 0.0432
+    v = (ang - az[0]) / (az[1] - az[0]) + 1
+    u[u < 0] = 0
+    data = power.astype(np.float32)
+    data = np.concatenate([data[-1:], data, data[:1]], 0)
+    return cv2.remap(data, np.stack([u, v], -1).astype(np.float32), None, cv2.INTER_LINEAR)
+
+
+@pytest.mark.parametrize("res,width", [(0.25, 501), (0.5, 320)])
+def test_cartesian_matches_the_sdk_recipe_on_real_scans(seq, res, width):
+    for ts in seq.timestamps("radar", existing=True):
+        scan = load_radar(seq.path("radar", ts))
+        ours = radar_to_cartesian(scan, None, res, width)
+        ref = sdk_style_cartesian(scan.power, scan.encoder, res, width)
+        diff = np.abs(ours - ref)
+        # float32 vs float64 sample coordinates: differences of ~1e-3 power units at most
+        assert diff.max() < 0.05, (diff.mean(), diff.max())
