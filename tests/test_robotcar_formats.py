@@ -160,6 +160,19 @@ def test_velodyne_raw_to_points_geometry():
                                np.angle(np.exp(1j * az)), atol=1e-4)
 
 
+def test_load_velodyne_reads_either_form(tmp_path):
+    from pipeline.robotcar import load_velodyne
+
+    raw = random_raw(np.random.default_rng(8), 200)
+    png = save_velodyne_raw(tmp_path / "5.png", raw)
+    pts, inten = load_velodyne(png)
+    ref_pts, ref_int, _ = velodyne_raw_to_points(raw)
+    np.testing.assert_array_equal(pts, ref_pts)
+    np.testing.assert_array_equal(inten, ref_int)
+    b = save_velodyne_bin(tmp_path / "5.bin", pts, inten)
+    np.testing.assert_array_equal(load_velodyne(b)[0], pts)
+
+
 def test_velodyne_raw_bad_files(tmp_path):
     bad = tmp_path / "rows.png"
     cv2.imwrite(str(bad), np.zeros((100, 50), np.uint8))

@@ -4,7 +4,7 @@
   ``radar_to_cartesian`` (the SDK's grid; optional per-azimuth motion compensation).
 - velodyne: ``load_velodyne_bin`` / ``save_velodyne_bin`` (planar float32 (4, N)),
   ``VelodyneRaw``, ``load_velodyne_raw`` / ``save_velodyne_raw`` (106-row PNG),
-  ``velodyne_raw_to_points``, ``HDL32E_ELEVATIONS``.
+  ``velodyne_raw_to_points``, ``HDL32E_ELEVATIONS``; ``load_velodyne`` reads either form.
 - cameras: ``CAMERAS`` (directory -> model, Bayer pattern, extrinsics stem), ``CameraModel``,
   ``load_camera_model``, ``load_image`` (demosaic), ``save_bayer_image`` (mosaic).
 - calibration: ``load_extrinsics`` / ``save_extrinsics`` always speak T_vehicle_sensor (the
@@ -27,12 +27,12 @@ from .poses import (INS_COLUMNS, RADAR_ODOMETRY_COLUMNS, VO_COLUMNS, ins_pose_ch
 from .radar import RadarScan, load_radar, radar_to_cartesian, save_radar
 from .sequence import Sequence
 from .timestamps import read_timestamps, write_timestamps
-from .velodyne import (HDL32E_ELEVATIONS, VelodyneRaw, load_velodyne_bin, load_velodyne_raw,
+from .velodyne import (HDL32E_ELEVATIONS, VelodyneRaw, load_velodyne, load_velodyne_bin, load_velodyne_raw,
                        save_velodyne_bin, save_velodyne_raw, velodyne_raw_to_points)
 
 __all__ = [
     "RadarScan", "load_radar", "save_radar", "radar_to_cartesian",
-    "load_velodyne_bin", "save_velodyne_bin", "VelodyneRaw", "load_velodyne_raw",
+    "load_velodyne", "load_velodyne_bin", "save_velodyne_bin", "VelodyneRaw", "load_velodyne_raw",
     "save_velodyne_raw", "velodyne_raw_to_points", "HDL32E_ELEVATIONS",
     "CameraModel", "load_camera_model", "save_camera_model", "load_image", "save_bayer_image",
     "mosaic", "demosaic", "CAMERAS",

@@ -137,3 +137,12 @@ def velodyne_raw_to_points(raw: VelodyneRaw) -> tuple[np.ndarray, np.ndarray, np
     intensity = raw.intensity[valid].astype(np.float32)
     col = np.broadcast_to(np.arange(raw.n_columns), r.shape)[valid]
     return points, intensity, raw.timestamps[col].astype(np.int64)
+
+
+def load_velodyne(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) float32 and intensity (N,) float32 of a scan in either file form: the
+    ``.bin`` as stored, or a raw ``.png`` converted as the SDK does (returns > 1 m)."""
+    if Path(path).suffix.lower() == ".png":
+        points, intensity, _ = velodyne_raw_to_points(load_velodyne_raw(path))
+        return points, intensity
+    return load_velodyne_bin(path)
