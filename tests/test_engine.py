@@ -84,7 +84,7 @@ def test_first_run_writes_everything_and_second_run_nothing(project):
     shutil.rmtree(project / "shards")
     rc, out = run(project / "stages.yaml")
     assert rc == 0
-    assert "source: 0 of 12 items would run" in out and "sample: 0 of 12 items would run" in out
+    assert "source: 0 of 12 items to run" in out and "sample: 0 of 12 items to run" in out
     assert {s: mtimes(project, s) for s in before} == before
     assert (project / "shards/toy/manifest.json").is_file()
 
@@ -105,7 +105,7 @@ def test_param_change_reruns_that_stage_and_downstream_only(project):
     assert mtimes(project, "source") == src_before
     win_after = mtimes(project, "window")
     assert all(win_after[k] != win_before[k] for k in win_before)
-    assert "source: 0 of 12 items would run" in out
+    assert "source: 0 of 12 items to run" in out
 
 
 def test_input_change_reruns_only_affected_items(project):
@@ -118,7 +118,7 @@ def test_input_change_reruns_only_affected_items(project):
     assert stale["sample"] == stale["window"]
     assert plan.index[("source", "drive-a/toy/1030")].reason == "stale: inputs changed"
     rc, out = run(project / "stages.yaml")
-    assert rc == 0 and "window: 3 of 12 items would run (3 stale: upstream changed)" in out
+    assert rc == 0 and "window: 3 of 12 items to run (3 stale: upstream changed)" in out
 
 
 def test_force_reruns_stage_and_downstream(project):
@@ -126,8 +126,8 @@ def test_force_reruns_stage_and_downstream(project):
     src = mtimes(project, "source")
     rc, out = run(project / "stages.yaml", force=("window",))
     assert rc == 0
-    assert "window: 12 of 12 items would run (12 forced)" in out
-    assert "sample: 12 of 12 items would run (12 upstream reruns)" in out
+    assert "window: 12 of 12 items to run (12 forced)" in out
+    assert "sample: 12 of 12 items to run (12 upstream reruns)" in out
     assert mtimes(project, "source") == src
     with pytest.raises(PipelineError, match="unknown stage 'nope'"):
         run(project / "stages.yaml", force=("nope",))
@@ -142,7 +142,7 @@ def test_missing_output_reruns_that_item(project):
     assert [(pi.key, pi.reason) for pi in plan.items["sample"] if pi.state != "done"] == [
         ("drive-b/toy/1020", "output missing")]
     rc, out = run(project / "stages.yaml")
-    assert rc == 0 and "sample: 1 of 12 items would run (1 output missing)" in out
+    assert rc == 0 and "sample: 1 of 12 items to run (1 output missing)" in out
 
 
 def test_code_change_reruns_stage_and_downstream(tmp_path, monkeypatch):
@@ -168,7 +168,7 @@ def test_code_change_reruns_stage_and_downstream(tmp_path, monkeypatch):
     assert {pi.reason for pi in plan.items["sample"]} == {"stale: upstream changed"}
     src_before = mtimes(root, "source")
     rc, out = run(root / "stages.yaml")
-    assert rc == 0 and "window: 12 of 12 items would run (12 stale: code changed)" in out
+    assert rc == 0 and "window: 12 of 12 items to run (12 stale: code changed)" in out
     assert mtimes(root, "source") == src_before
 
 
@@ -205,13 +205,13 @@ def test_failure_is_recorded_run_continues_and_retry_runs_only_failed(project):
     assert str(bad) in st["stages"]["source"]["failures"][0]["error"]
     # still broken: the same failure again, nothing else reruns
     rc, out = run(project / "stages.yaml")
-    assert rc == 1 and "source: 1 of 12 items would run (1 failed before)" in out
+    assert rc == 1 and "source: 1 of 12 items to run (1 failed before)" in out
     # fixed: only the failed and skipped items run
     bad.write_text("1.0\n")
     rc, out = run(project / "stages.yaml")
     assert rc == 0, out
-    assert "source: 1 of 12 items would run (1 failed before)" in out
-    assert "window: 3 of 12 items would run (3 skipped before)" in out
+    assert "source: 1 of 12 items to run (1 failed before)" in out
+    assert "window: 3 of 12 items to run (3 skipped before)" in out
     assert (project / "shards/toy/manifest.json").is_file()
 
 

@@ -125,3 +125,41 @@ def test_sigkill_at_a_random_moment_then_resume_equals_uninterrupted(tmp_path):
     assert not list((root / "work").rglob(".tmp-*"))
     assert checksums(root) == checksums(ref), f"delays {delays}, exit codes {codes}"
     assert_same_shards(ref / "shards/toy", root / "shards/toy")
+
+
+def test_tcp_scheduler_connects_to_an_existing_cluster(tmp_path, monkeypatch):
+    import distributed
+    from distributed import LocalCluster
+
+    from pipeline.errors import PipelineError
+
+    make_project(tmp_path, n_items=4, sequences=("drive-a",))
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
+        lines: list[str] = []
+        rc = run_pipeline(load_config(tmp_path / "stages.yaml"), scheduler=cluster.scheduler_address,
+                          progress=False, shards=fake_shards, out=lines.append)
+        assert rc == 0, lines
+
+        def mismatch(self, check=False, packages=None):
+            raise ValueError("Mismatched versions found: numpy 1.0 vs 2.0")
+
+        monkeypatch.setattr(distributed.Client, "get_versions", mismatch)
+        with pytest.raises(PipelineError, match="package versions differ .* numpy 1.0 vs 2.0"):
+            run_pipeline(load_config(tmp_path / "stages.yaml"), scheduler=cluster.scheduler_address, force=("sample",),
+                         progress=False, shards=fake_shards, out=lines.append)
+    assert len(StageManifest(tmp_path / "work", "sample").load()) == 4
+
+
+def test_cli_run_exit_codes(tmp_path):
+    """python -m pipeline run end to end (real shard writer), then a broken input -> exit 1."""
+    make_project(tmp_path, n_items=4, sequences=("drive-a",))
+    cmd = [sys.executable, "-m", "pipeline", "run", "--config", str(tmp_path / "stages.yaml"),
+           "--scheduler", "synchronous", "--no-remote"]
+    r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "written to" in r.stdout and "pixels per class:" in r.stdout
+    (tmp_path / "raw/drive-a/toy/1000.txt").write_text("x")
+    r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "FAILED" in r.stdout and "1000.txt" in r.stdout
+    r = subprocess.run(cmd + ["--stages", "nope"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "unknown stage 'nope'" in r.stderr

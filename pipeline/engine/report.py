@@ -25,8 +25,20 @@ def status_dict(plan: Plan) -> dict[str, Any]:
             "failures": [{"key": pi.key, "error": (pi.record or {}).get("error", "")}
                          for pi in items if pi.state == "failed"],
         }
-    out["dataset_fingerprint"] = plan.dataset_fingerprint()
+    out["dataset_fingerprint"] = fp = plan.dataset_fingerprint()
+    out["dataset_dir"] = str(plan.config.dataset_dir)
+    out["dataset"] = _dataset_state(plan.config.dataset_dir, fp)
     return out
+
+
+def _dataset_state(path, fp: str) -> str:
+    import json
+
+    try:
+        have = json.loads((path / "manifest.json").read_text()).get("fingerprint")
+    except (OSError, ValueError, AttributeError):
+        return "missing"
+    return "up to date" if have == fp else f"stale (has {have})"
 
 
 def status_lines(st: dict[str, Any]) -> list[str]:
@@ -41,7 +53,7 @@ def status_lines(st: dict[str, Any]) -> list[str]:
             lines.append(f"  {stage} failed {f['key']}: {f['error']}")
         if len(d["failures"]) > SHOW_REASONS:
             lines.append(f"  {stage}: ... and {len(d['failures']) - SHOW_REASONS} more failed")
-    lines.append(f"dataset fingerprint: {st['dataset_fingerprint']}")
+    lines.append(f"dataset {st['dataset_fingerprint']} at {st['dataset_dir']}: {st['dataset']}")
     return lines
 
 

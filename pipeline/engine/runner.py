@@ -130,7 +130,8 @@ def _existing_fingerprint(dataset_dir: Path) -> str | None:
         return None
 
 
-def describe_runs(plan: Plan, runs: list[PlannedItem], blocked: list[PlannedItem]) -> list[str]:
+def describe_runs(plan: Plan, runs: list[PlannedItem], blocked: list[PlannedItem],
+                  verb: str = "to run") -> list[str]:
     """Per stage: how many items would run, and why."""
     lines = []
     for stage in plan.stages:
@@ -138,7 +139,7 @@ def describe_runs(plan: Plan, runs: list[PlannedItem], blocked: list[PlannedItem
         total = len(plan.items[stage])
         why = Counter(_reason_head(pi.reason) for pi in mine)
         detail = ", ".join(f"{n} {r}" for r, n in why.most_common())
-        lines.append(f"{stage}: {len(mine)} of {total} items would run" + (f" ({detail})" if detail else ""))
+        lines.append(f"{stage}: {len(mine)} of {total} items {verb}" + (f" ({detail})" if detail else ""))
         nb = sum(1 for pi in blocked if pi.stage == stage)
         if nb:
             lines.append(f"{stage}: {nb} items blocked: upstream not done and its stage not selected")
@@ -225,7 +226,7 @@ def _dry_run(config: Config, *, stages, force, remote, out) -> int:
         if remote and config.remote.url and config.remote.reuse:
             out(f"would first try to pull dataset {fp} from {config.remote.url}")
     runs, blocked = select_runs(plan, stages=stages, force=force)
-    for line in describe_runs(plan, runs, blocked):
+    for line in describe_runs(plan, runs, blocked, verb="would run"):
         out(line)
     if whole:
         out(f"then write dataset {fp} to {config.dataset_dir}")

@@ -115,8 +115,14 @@ def open_executor(scheduler: str = "local", workers: int | None = None,
         out(dashboard_line(client))
         yield DistributedExecutor(client, scheduler if cluster is None else f"local ({len(cluster.workers)} workers)")
     finally:
-        with contextlib.suppress(Exception):
-            client.close()
-        if cluster is not None:
+        quiet = logging.getLogger("distributed")
+        level = quiet.level
+        quiet.setLevel(logging.CRITICAL)  # shutdown chatter (closed comms) is not news
+        try:
             with contextlib.suppress(Exception):
-                cluster.close()
+                client.close()
+            if cluster is not None:
+                with contextlib.suppress(Exception):
+                    cluster.close()
+        finally:
+            quiet.setLevel(level)

@@ -27,6 +27,7 @@ from common import Row  # noqa: E402
 from pipeline.config import load_config  # noqa: E402
 from pipeline.engine.runner import run_pipeline  # noqa: E402
 from tests.toy_stages.project import make_project  # noqa: E402
+from tests.toy_stages.source import burn  # noqa: E402
 
 N_TRIVIAL = int(os.environ.get("BENCH_ENGINE_ITEMS", 2000))
 N_CPU_ITEMS = 24
@@ -65,6 +66,8 @@ def overhead_rows(workers: int) -> list[Row]:
         ideal_ms = t["task_s"] / N_TRIVIAL * 1e3
     rows.append(Row("engine", f"overhead/item, LocalCluster {workers} workers, {N_TRIVIAL} trivial items",
                     statistics.median(per_item), "ms/item", "run() itself", ideal_ms, "<= 5 ms/item"))
+    rows.append(Row("engine", "bare dask: no-op task through LocalCluster (baseline)", bare_dask_ms(workers),
+                    "ms/task"))
     rows.append(Row("engine", f"overhead/item, synchronous, {N_TRIVIAL} trivial items",
                     statistics.median(sync), "ms/item", "run() itself", ideal_ms))
     rows.append(Row("engine", f"planning (plan + fingerprints + manifest read), {N_TRIVIAL} items",
@@ -73,16 +76,59 @@ def overhead_rows(workers: int) -> list[Row]:
     return rows
 
 
+def _bare_pool_wall(workers: int) -> float:
+    """The same CPU work in a bare multiprocessing pool: what this machine allows right now."""
+    import multiprocessing as mp
+    import time
+
+    with mp.get_context("spawn").Pool(workers) as pool:
+        pool.map(burn, [1000] * workers)  # start-up out of the timing
+        t0 = time.perf_counter()
+        pool.map(burn, [BURN_ITERS] * N_CPU_ITEMS, chunksize=1)
+        return time.perf_counter() - t0
+
+
+def _noop(spec, i, deps):
+    return {"status": "done", "i": i}
+
+
+def bare_dask_ms(workers: int) -> float:
+    """Baseline: a bare dict graph of no-op tasks (same shape: one shared node + one task per
+    item) through the same kind of LocalCluster and as_completed loop."""
+    import time
+
+    from distributed import Client, LocalCluster, as_completed
+
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0") as cl, \
+            Client(cl) as client:
+        out = []
+        for rep in range(REPEAT):
+            graph = {"spec": {"shared": 1}}
+            keys = [f"noop-{rep}-{i}" for i in range(N_TRIVIAL)]
+            graph.update({k: (_noop, "spec", i, []) for i, k in enumerate(keys)})
+            t0 = time.perf_counter()
+            futures = client.get(graph, keys, sync=False)
+            for batch in as_completed(futures).batches():
+                client.gather(batch)
+            out.append((time.perf_counter() - t0) / N_TRIVIAL * 1e3)
+            del futures
+    return statistics.median(out)
+
+
 def speedup_rows() -> list[Row]:
     walls: dict[int, list[float]] = {1: [], 2: []}
+    bare: dict[int, list[float]] = {1: [], 2: []}
     with tempfile.TemporaryDirectory() as tmp:
         cfg = _project(Path(tmp), N_CPU_ITEMS, burn_iters=BURN_ITERS)
         for i in range(REPEAT):
             for w in (1, 2):
                 walls[w].append(_run(cfg, workers=w, force=True)["graph"])
+                bare[w].append(_bare_pool_wall(w))
     w1, w2 = statistics.median(walls[1]), statistics.median(walls[2])
+    b1, b2 = statistics.median(bare[1]), statistics.median(bare[2])
     return [Row("engine", f"CPU-bound toy stage, {N_CPU_ITEMS} items, 2 workers", w2, "s", "1 worker", w1),
-            Row("engine", "speed-up 1 -> 2 workers", w1 / w2, "x", target=">= 1.7x")]
+            Row("engine", "speed-up 1 -> 2 workers (engine)", w1 / w2, "x", "bare multiprocessing pool", b1 / b2,
+                target=">= 1.7x")]
 
 
 def run() -> list[Row]:

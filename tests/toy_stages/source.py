@@ -40,6 +40,14 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
     return items
 
 
+def burn(n: int) -> float:
+    """CPU-bound toy work: deliberately a pure-Python loop (holds the GIL)."""
+    acc = 0.0
+    for i in range(n):
+        acc += (i % 7) * 1e-9
+    return acc
+
+
 def run(item: Item, params: Params, ctx: RunContext) -> dict:
     path = Path(item.inputs[0])
     text = path.read_text().strip()
@@ -49,10 +57,8 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
         raise FormatError(path, f"expected a number, got {text[:20]!r}") from None
     if params.sleep_s:
         time.sleep(params.sleep_s)
-    acc = 0.0
-    for i in range(params.burn_iters):  # deliberately a Python loop: CPU-bound toy work
-        acc += (i % 7) * 1e-9
-    arr = rng_for(ctx.seed, NAME, item.key).standard_normal(params.size) * params.scale + value + acc * 0
+    burn(params.burn_iters)
+    arr = rng_for(ctx.seed, NAME, item.key).standard_normal(params.size) * params.scale + value
     with open(ctx.output_path, "wb") as f:
         np.save(f, arr)
     return {"value": value}
