@@ -3,6 +3,9 @@ the file for every kind of bad input."""
 
 from __future__ import annotations
 
+import zlib
+
+import cv2
 import numpy as np
 import pytest
 
@@ -15,8 +18,6 @@ from pipeline.robotcar import (INS_COLUMNS, RADAR_ODOMETRY_COLUMNS, VO_COLUMNS, 
                                save_velodyne_raw, velodyne_raw_to_points, write_ins,
                                write_radar_odometry, write_timestamps, write_vo, HDL32E_ELEVATIONS)
 from pipeline.robotcar.radar import decode_radar
-
-import cv2
 
 
 def random_scan(rng, valid_bytes=None):
@@ -211,7 +212,7 @@ def test_timestamps_round_trip_and_errors(tmp_path):
 # ---------------------------------------------------------------------------- extrinsics
 @pytest.mark.parametrize("sensor", ["radar", "velodyne_left", "ins", "mono_left", "stereo", "lms_front"])
 def test_extrinsics_round_trip(tmp_path, sensor):
-    rng = np.random.default_rng(hash(sensor) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(sensor.encode()))
     v = rng.uniform(-3, 3, 6)
     v[4] = rng.uniform(-1.5, 1.5)
     T = se3_from_xyzrpy(v)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.geometry import PoseChain, se3_from_xyzrpy, se3_inverse
+from pipeline.geometry import PoseChain, se3_from_xyzrpy
 from pipeline.robotcar import (CAMERAS, Sequence, load_image, load_radar, load_velodyne,
                                load_velodyne_bin, load_velodyne_raw, velodyne_raw_to_points)
 
