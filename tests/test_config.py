@@ -113,6 +113,14 @@ def test_int_is_accepted_for_float_and_nulls_for_optional(tmp_path):
     assert v == 8.0 and type(v) is float
 
 
+def test_path_params_resolve_against_the_config_dir(tmp_path):
+    p = write_default(tmp_path, lambda t: t.replace("checkpoint: null", "checkpoint: nets/seg.pt"))
+    cfg = load_config(p)
+    assert cfg.stage_params("segment").checkpoint == (tmp_path / "nets/seg.pt").resolve()
+    assert cfg.raw["stages"]["segment"]["checkpoint"] == str((tmp_path / "nets/seg.pt").resolve())
+    assert cfg.stage_params("segment").precomputed_dir is None
+
+
 def test_stage_validate_error_points_at_the_field(tmp_path):
     p = make_project(tmp_path, stages={"sample": {"split_fractions": {"train": 0.5, "val": 0.2, "test": 0.2}}})
     line = line_of(p.read_text(), r"split_fractions")

@@ -26,6 +26,7 @@ import hashlib
 import importlib.util
 import json
 import os
+import stat
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -85,6 +86,8 @@ class FileHashCache:
                 st = os.stat(p)
             except FileNotFoundError:
                 raise FormatError(p, "input file not found") from None
+            if not stat.S_ISREG(st.st_mode):
+                raise FormatError(p, "input is not a regular file (list files, not directories, in Item.inputs)")
             entry = self._entries.get(p)
             if entry and entry[0] == st.st_size and entry[1] == st.st_mtime_ns:
                 out[p] = entry[2]

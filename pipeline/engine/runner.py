@@ -110,8 +110,11 @@ class _Recorder:
     def close(self) -> None:
         for bar in self.bars.values():
             bar.close()
-        for m in self.manifests.values():
-            m.compact()
+        touched = {s for s, _ in self.results}
+        for s, m in self.manifests.items():
+            m.close()
+            if s in touched:
+                m.compact()
 
 
 def _shards_module(name: str | ModuleType) -> ModuleType:
@@ -266,6 +269,9 @@ def _write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out)
     splits = manifest.get("splits", {})
     out(f"dataset {fp} written to {out_dir}: " + ", ".join(f"{k} {v}" for k, v in splits.items()) + " samples, "
         f"{len(manifest.get('shards', []))} shards, verified")
+    if not sum(splits.values()):
+        out(f"warning: the dataset has no samples: every {plan.last_stage} output fell in split 'none' "
+            "(a short drive inside the split padding? see stages.stack.split_region_m / split_padding_m)")
     names = manifest.get("class_names") or []
     totals = [0] * len(names)
     for sh in manifest.get("shards", []):
