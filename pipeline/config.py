@@ -253,8 +253,8 @@ class _Checker:
                 kwargs[name] = (self.base_dir / f.default).resolve()
         try:
             return cls(**kwargs)
-        except (ValueError, TypeError) as err:
-            raise self.loc.error(path, str(err)) from None
+        except (ValueError, TypeError) as err:  # a __post_init__ check
+            raise _stage_value_error(self.loc, path, str(err), cls) from None
 
 
 def did_you_mean(key: str, choices) -> str:

@@ -324,3 +324,19 @@ def test_real_shard_writer_accepts_engine_output(project):
     assert manifest["splits"] == {s: splits.count(s) for s in sorted(set(splits))} or \
         sum(manifest["splits"].values()) == len(splits)
     assert any(line.startswith("pixels per class:") for line in out)
+
+
+def test_manifest_ignores_a_torn_line_and_last_record_wins(tmp_path):
+    m = StageManifest(tmp_path, "toy")
+    m.append({"key": "s/a", "status": "failed", "error": "x"})
+    m.append({"key": "s/a", "status": "done", "bytes": 3})
+    m.close()
+    with open(m.path, "a") as f:
+        f.write('{"key": "s/b", "status": "do')  # a run killed mid-line
+    assert set(m.load()) == {"s/a"} and m.load()["s/a"]["status"] == "done"
+    m.append({"key": "s/c", "status": "done"})
+    m.close()
+    assert set(m.load()) == {"s/a", "s/c"}
+    m.compact()
+    lines = m.path.read_text().splitlines()
+    assert [json.loads(x)["key"] for x in lines] == ["s/a", "s/c"]

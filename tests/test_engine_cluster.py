@@ -64,6 +64,8 @@ def test_same_outputs_with_synchronous_one_and_two_workers(tmp_path):
     assert len(ref) == 3 * 16
     for name in ("w1", "w2"):
         assert checksums(results[name]) == ref
+        infos = [r["info"] for r in StageManifest(results[name] / "work", "source").load().values()]
+        assert {i["omp_threads"] for i in infos} == {"1"}  # the worker initialiser pinned BLAS threads
         assert_same_shards(results["sync"] / "shards/toy", results[name] / "shards/toy")
 
 

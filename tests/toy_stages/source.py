@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,4 +62,4 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     arr = rng_for(ctx.seed, NAME, item.key).standard_normal(params.size) * params.scale + value
     with open(ctx.output_path, "wb") as f:
         np.save(f, arr)
-    return {"value": value}
+    return {"value": value, "omp_threads": os.environ.get("OMP_NUM_THREADS")}
