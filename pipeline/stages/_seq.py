@@ -3,6 +3,7 @@ chain, camera models), and the nearest-in-time matching the segment and fuse pla
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Mapping
@@ -19,16 +20,39 @@ def calibration_dir(calibration: Mapping[str, Any], seq_root: str | Path) -> str
     return str(cal) if cal is not None else str(root.parent)
 
 
-@lru_cache(maxsize=16)
+def _signature(root: str) -> tuple:
+    """mtimes of the index files a Sequence reads (timestamps, pose CSVs): a long-lived worker
+    must not keep answering from a drive that changed on disk."""
+    sig = []
+    for d in (root, os.path.join(root, "gps"), os.path.join(root, "vo"), os.path.join(root, "gt")):
+        try:
+            with os.scandir(d) as it:
+                sig += [(e.name, e.stat().st_mtime_ns) for e in it
+                        if e.name.endswith((".timestamps", ".csv"))]
+        except FileNotFoundError:
+            pass
+    return tuple(sorted(sig))
+
+
 def open_sequence(root: str, calibration: str):
+    """The Sequence index of ``root`` (cached per process while its index files are unchanged)."""
+    return _open_sequence(str(root), str(calibration), _signature(str(root)))
+
+
+@lru_cache(maxsize=16)
+def _open_sequence(root: str, calibration: str, signature: tuple):
     from pipeline.robotcar import Sequence
     return Sequence(Path(root), Path(calibration))
 
 
-@lru_cache(maxsize=16)
 def pose_chain(root: str, calibration: str, source: str):
-    """T_world_vehicle chain of a sequence (read once per process)."""
-    return open_sequence(root, calibration).pose_chain(source)
+    """T_world_vehicle chain of a sequence (read once per process while unchanged)."""
+    return _pose_chain(str(root), str(calibration), source, _signature(str(root)))
+
+
+@lru_cache(maxsize=16)
+def _pose_chain(root: str, calibration: str, source: str, signature: tuple):
+    return _open_sequence(root, calibration, signature).pose_chain(source)
 
 
 @lru_cache(maxsize=64)

@@ -204,10 +204,53 @@ def pairs_in(work: Path, sequences: list[Path]) -> list[tuple[Path, Path]]:
     return out
 
 
+def run_ablations_engine(config, out: Path, *, variants: Mapping[str, Any] = ABLATIONS,
+                         workers: int | None = None, progress: bool = True) -> dict[str, dict[str, Any]]:
+    """Each variant through the engine (one Dask graph, its caching) in ONE ablation work dir,
+    ``out/ablation-work``: variants run one after the other, so a variant that only changes
+    accumulate reruns only accumulate; each is scored right after its run."""
+    import copy
+
+    import yaml
+
+    from pipeline.config import load_config
+    from pipeline.engine.runner import run_pipeline as engine_run
+
+    results = {}
+    for name, over in variants.items():
+        raw = copy.deepcopy(config.raw)
+        raw["paths"]["work"] = str(out / "ablation-work")
+        for stage, kv in over.items():
+            raw["stages"][stage].update(kv)
+        cfg_path = out / "ablation.yaml"
+        cfg_path.write_text(yaml.safe_dump(_plain(raw), sort_keys=False))
+        cfg = load_config(cfg_path)
+        rc = engine_run(cfg, stages=["segment", "fuse", "accumulate"], workers=workers,
+                        progress=progress, remote=False, out=lambda s: print(s, file=sys.stderr))
+        if rc != 0:
+            print(f"{name}: some items failed (see python -m pipeline status --config {cfg_path})",
+                  file=sys.stderr)
+        results[name] = score_outputs(pairs_in(cfg.work_dir, [Path(s) for s in cfg.sequences]))
+        print(f"{name}: mIoU {results[name]['miou']}", file=sys.stderr)
+    return results
+
+
+def _plain(v):
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, Path):
+        return str(v)
+    return v
+
+
 def run_ablations(config, out: Path, *, every: int = 1, variants: Mapping[str, Any] = ABLATIONS,
                   progress: bool = True) -> dict[str, dict[str, Any]]:
-    """Run segment..accumulate for each variant into ``out/ablation-work`` (shared upstreams) and
-    score each; ``every`` keeps every k-th radar scan (and only the LiDAR scans they need)."""
+    """Run segment..accumulate for each variant in this process (``local_runner``) into
+    ``out/ablation-work-local`` (each stage's outputs keyed by its params, so variants share
+    their common upstreams) and score each; ``every`` keeps every k-th radar scan (and only
+    the LiDAR scans and images they need)."""
     from .local_runner import run_pipeline
 
     raw = config.raw
@@ -219,7 +262,7 @@ def run_ablations(config, out: Path, *, every: int = 1, variants: Mapping[str, A
 
     results = {}
     for name, over in variants.items():
-        runs = run_pipeline(seqs, out / "ablation-work", raw, seed=config.seed, calibration=cal,
+        runs = run_pipeline(seqs, out / "ablation-work-local", raw, seed=config.seed, calibration=cal,
                             stages=("segment", "fuse", "accumulate"), overrides=over,
                             progress=progress, item_filter=thin)
         acc = runs["accumulate"]
@@ -246,7 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="where label_eval.json/.png go (default <runs>/label-eval)")
     ap.add_argument("--ablations", action="store_true",
                     help="also run the stages with each design choice switched off and compare")
-    ap.add_argument("--every", type=int, default=1, help="ablations: score every k-th radar scan")
+    ap.add_argument("--every", type=int, default=1,
+                    help="ablations in this process (no engine), scoring every k-th radar scan only")
+    ap.add_argument("--workers", type=int, default=None, help="engine worker processes for the ablations")
     args = ap.parse_args(argv)
 
     from pipeline.config import load_config
@@ -259,7 +304,10 @@ def main(argv: list[str] | None = None) -> int:
     doc: dict[str, Any] = {"labels": summary}
     abl = None
     if args.ablations:
-        abl = run_ablations(config, out, every=max(1, args.every))
+        if args.every > 1:
+            abl = run_ablations(config, out, every=args.every)
+        else:
+            abl = run_ablations_engine(config, out, workers=args.workers)
         print()
         print(format_ablations(abl))
         doc["ablations"] = abl
