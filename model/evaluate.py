@@ -81,18 +81,22 @@ def shard_resolution(ds: ShardDataset) -> float:
     return values.pop()
 
 
-def intensity_histograms(ds: ShardDataset, mask: np.ndarray | None, num_workers: int = 0,
-                         progress: bool = False) -> np.ndarray:
+def batch_histogram(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None = None) -> np.ndarray:
     """int64 (7, 256): pixels of each true class per channel-0 intensity (ignore left out)."""
-    hist = np.zeros(N_CLASSES * 256, np.int64)
+    v = torch.round(x[:, 0] * 255).to(torch.int64)
+    keep = y != IGNORE
+    if mask is not None:
+        keep &= mask
+    return torch.bincount(y[keep] * 256 + v[keep], minlength=N_CLASSES * 256).reshape(N_CLASSES, 256).numpy()
+
+
+def intensity_histograms(ds: ShardDataset, num_workers: int = 0, progress: bool = False) -> np.ndarray:
+    """``batch_histogram`` summed over a whole split."""
+    hist = np.zeros((N_CLASSES, 256), np.int64)
     for x, y in tqdm(make_loader(ds, 8, num_workers), desc=f"histograms ({ds.split})",
                      disable=not progress, leave=False):
-        v = torch.round(x[:, 0] * 255).to(torch.int64)
-        keep = y != IGNORE
-        if mask is not None:
-            keep &= torch.from_numpy(mask)
-        hist += torch.bincount(y[keep] * 256 + v[keep], minlength=N_CLASSES * 256).numpy()
-    return hist.reshape(N_CLASSES, 256)
+        hist += batch_histogram(x, y)
+    return hist
 
 
 def threshold_confusions(hist: np.ndarray, cls: int) -> np.ndarray:
@@ -200,6 +204,8 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
     conf_full = np.zeros((N_CLASSES, N_CLASSES), np.int64)
     conf_near = np.zeros_like(conf_full)
     mask = None
+    hist_full = np.zeros((N_CLASSES, 256), np.int64)      # for the threshold baseline
+    hist_near = np.zeros_like(hist_full)
     samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for x, y in tqdm(make_loader(test, cfg.batch_size, workers), desc=f"evaluate ({split})",
                      total=-(-len(test) // cfg.batch_size), disable=not progress):
@@ -210,6 +216,8 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
             pred = model(x.to(device)).argmax(1).cpu()
         conf_full += confusion_matrix(y, pred)
         conf_near += confusion_matrix(y, pred, mask=torch.from_numpy(mask))
+        hist_full += batch_histogram(x, y)
+        hist_near += batch_histogram(x, y, torch.from_numpy(mask))
         for i in range(min(len(x), cfg.eval_figures - len(samples))):
             samples.append((np.round(x[i, 0].numpy() * 255).astype(np.uint8), y[i].numpy(), pred[i].numpy()))
 
@@ -217,11 +225,10 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
     pixels = train_class_pixels(train.manifest, N_CLASSES)
     majority = int(np.argmax(pixels))
     commonest = int(np.argmax(pixels[1:]) + 1)
-    train_hist = intensity_histograms(train, None, min(cfg.num_workers, len(train.shards)), progress)
+    train_hist = intensity_histograms(train, min(cfg.num_workers, len(train.shards)), progress)
     tau = fit_threshold(train_hist, commonest)
     baselines: dict[str, Any] = {}
-    for horizon, m in (("full", None), ("foreshortened", mask)):
-        hist = intensity_histograms(test, m, workers, False)
+    for horizon, hist in (("full", hist_full), ("foreshortened", hist_near)):
         maj = np.zeros((N_CLASSES, N_CLASSES), np.int64)
         maj[:, majority] = hist.sum(1)
         thr = threshold_confusions(hist, commonest)[tau + 1]

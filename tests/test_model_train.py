@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import sys
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -111,6 +112,24 @@ def test_evaluate_writes_report_and_figures(tiny, tmp_path):
         assert (run / f).stat().st_size > 1000
     assert len(saved["figures"]) == 2 + 2
     assert res["full"]["miou"] == saved["full"]["miou"]
+    # Baselines score the same pixels as the model; the threshold baseline equals a direct
+    # per-pixel prediction from the shard files (read here with h5py, no loader).
+    radar, label = [], []
+    for f in sorted(tiny.glob("test-*.h5")):
+        with h5py.File(f) as h:
+            radar.append(h["radar"][:, 0])
+            label.append(h["label"][:])
+    radar, label = np.concatenate(radar), np.concatenate(label)
+    thr = saved["baselines"]["threshold"]
+    cls = saved["class_names"].index(thr["class"])
+    pred = np.where(radar > thr["tau"], cls, 0)
+    near = np.broadcast_to(mask, label.shape)
+    for key, keep in (("full", label != 255), ("foreshortened", (label != 255) & near)):
+        direct = np.zeros((7, 7), np.int64)
+        np.add.at(direct, (label[keep].astype(int), pred[keep]), 1)
+        assert np.array_equal(np.array(thr[key]["confusion_counts"]), direct)
+        model_rows = np.array(saved[key]["confusion_counts"]).sum(1)
+        assert np.array_equal(np.array(saved["baselines"]["majority"][key]["confusion_counts"]).sum(1), model_rows)
 
 
 def test_threshold_baseline_fit_by_hand():
