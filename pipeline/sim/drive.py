@@ -1,0 +1,269 @@
+"""Write a whole synthetic drive: schedules every sensor at its real rate, simulates the frames
+(in worker processes for the default preset; every frame is seeded from (seed, sensor, ts) so
+the result does not depend on the number of workers), writes them through pipeline.robotcar,
+then the pose files, ground truth and calibration, and renames the finished drive into place."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.errors import PipelineError
+from pipeline.robotcar import (CameraModel, RadarScan, VelodyneRaw, save_bayer_image, save_camera_model,
+                               save_extrinsics, save_radar, save_velodyne_bin, save_velodyne_raw,
+                               write_ins, write_radar_odometry, write_timestamps, write_vo)
+from pipeline.seeding import rng_for
+from pipeline.sim import calib, camera, lidar, poses, radar
+from pipeline.sim.route import CAMERA_HEIGHT_M, Route, build_route
+from pipeline.sim.world import World, build_world
+
+T0_US = 1_547_121_600_000_000          # 2019-01-10 12:00:00 UTC: the INS starts here
+SENSOR_DELAY_US = 250_000              # sensors start 0.25 s later (the INS covers them)
+INS_PERIOD_US = 20_000                 # 50 Hz
+TRAJECTORY_PERIOD_US = 10_000          # 100 Hz
+VELODYNE_OFFSETS_US = {"velodyne_left": 10_000, "velodyne_right": 35_000}
+VELODYNE_AZ0 = np.pi                   # first firing of each revolution (the real scans start near -pi)
+CAMERA_OFFSETS_US = {"stereo/centre": 20_000, "mono_left": 5_000, "mono_right": 35_000, "mono_rear": 65_000}
+RADAR_OFFSET_US = 50_000
+ROUTE_LEAD_US = 1_000_000              # the route starts this long before T0_US
+
+
+@dataclass(frozen=True)
+class Preset:
+    seconds: float
+    camera_scale: float
+    workers: int
+
+
+PRESETS = {
+    "default": Preset(seconds=40.0, camera_scale=1.0, workers=2),
+    "small": Preset(seconds=3.5, camera_scale=0.25, workers=1),
+    "tiny": Preset(seconds=1.2, camera_scale=0.125, workers=1),
+}
+
+_CTX: dict = {}
+
+
+def _setup(seed: int, seconds: float, camera_scale: float, out: str, lidar_png: bool) -> None:
+    """Build the (deterministic) route and world in this process."""
+    route, world = build_scene(seed, seconds)
+    _CTX.update(seed=seed, route=route, world=world,
+                scale=camera_scale, out=Path(out), lidar_png=lidar_png)
+
+
+def build_scene(seed: int, seconds: float) -> tuple[Route, World]:
+    """The route (already moving at T0_US: it starts 1 s earlier) and the world around it."""
+    route = build_route(seconds + 3.0, T0_US - ROUTE_LEAD_US)
+    return route, build_world(route, seed, seconds + 3.0)
+
+
+def schedule(seconds: float) -> dict[str, np.ndarray]:
+    """Start times (µs) of every frame: radar row 0, velodyne first firing, camera exposure."""
+    t_start = T0_US + SENSOR_DELAY_US
+    t_end = t_start + int(round(seconds * 1e6))
+    out = {}
+    n = (t_end - (t_start + RADAR_OFFSET_US)) // radar.SCAN_PERIOD_US
+    out["radar"] = t_start + RADAR_OFFSET_US + np.arange(n, dtype=np.int64) * radar.SCAN_PERIOD_US
+    for s, off in VELODYNE_OFFSETS_US.items():
+        n = (t_end - (t_start + off)) // lidar.PERIOD_US
+        out[s] = t_start + off + np.arange(n, dtype=np.int64) * lidar.PERIOD_US
+    for cam, off in CAMERA_OFFSETS_US.items():
+        period = int(round(1e6 / calib.CAMERA_RIG[cam][5]))
+        n = (t_end - (t_start + off)) // period + 1
+        out[cam] = t_start + off + np.arange(n, dtype=np.int64) * period
+    return out
+
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise OSError(f"{path}: could not encode PNG")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(buf.tobytes())
+    tmp.replace(path)
+
+
+def _camera_size(cam: str, scale: float) -> tuple[int, int]:
+    _, _, _, w, h, _ = calib.CAMERA_RIG[cam]
+    return int(round(w * scale)), int(round(h * scale))
+
+
+def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
+    """Simulate and write the frames of one sensor; returns the file timestamps."""
+    sensor, starts = task
+    world: World = _CTX["world"]
+    route: Route = _CTX["route"]
+    out: Path = _CTX["out"]
+    seed = _CTX["seed"]
+    names = []
+    for t in starts:
+        rng = rng_for(seed, "sim", sensor, str(t))
+        if sensor == "radar":
+            ts, enc, power, truth = radar.simulate_scan(world, route, calib.T_vehicle_sensor("radar"), t, rng)
+            save_radar(out / "radar" / f"{t}.png",
+                       RadarScan(timestamps=ts, encoder=enc, valid=np.ones(len(ts), bool), power=power),
+                       compression=1)
+            _write_png(out / "sim" / "radar" / f"{t}.png", truth)
+            names.append(int(ts[0]))
+        elif sensor.startswith("velodyne"):
+            scan = lidar.simulate_scan(world, route, calib.T_vehicle_sensor(sensor), t, VELODYNE_AZ0, rng)
+            name = scan.name_ts
+            pts, inten, lab = lidar.points_from_raw(scan.ranges, scan.azimuth, scan.intensity, scan.label)
+            save_velodyne_bin(out / sensor / f"{name}.bin", pts, inten)
+            if _CTX["lidar_png"]:
+                save_velodyne_raw(out / sensor / f"{name}.png",
+                                  VelodyneRaw(intensity=scan.intensity, ranges=scan.ranges,
+                                              azimuth=scan.azimuth, timestamps=scan.timestamps))
+            p = out / "sim" / sensor / f"{name}.bin"
+            p.with_name(p.name + ".tmp").write_bytes(lab.astype(np.uint8).tobytes())
+            p.with_name(p.name + ".tmp").replace(p)
+            names.append(name)
+        else:
+            model, pattern, stem, *_ = calib.CAMERA_RIG[sensor]
+            w, h = _camera_size(sensor, _CTX["scale"])
+            fx, fy, cx, cy = calib.camera_intrinsics(model, _CTX["scale"])
+            T_wc = route.poses(np.array([t]))[0] @ calib.T_vehicle_sensor(stem)
+            label, rgb = camera.render(world, T_wc, t, camera.Pinhole(fx, fy, cx, cy, w, h), obj_seed=seed)
+            save_bayer_image(out / sensor / f"{t}.png", rgb, pattern)
+            _write_png(out / "sim" / sensor / f"{t}.png", label)
+            names.append(int(t))
+    return sensor, names
+
+
+def _write_calibration(dest: Path, scale: float) -> None:
+    (dest / "extrinsics").mkdir(parents=True, exist_ok=True)
+    for sensor in calib.EXTRINSICS_FILE:
+        save_extrinsics(dest / "extrinsics", sensor, calib.T_vehicle_sensor(sensor))
+    for cam, (model, _, _, _, _, _) in calib.CAMERA_RIG.items():
+        w, h = _camera_size(cam, scale)
+        fx, fy, cx, cy = calib.camera_intrinsics(model, scale)
+        save_camera_model(dest / "models", CameraModel(name=model, fx=fx, fy=fy, cx=cx, cy=cy,
+                                                       G_camera_image=calib.G_CAMERA_IMAGE, width=w, height=h))
+
+
+def _install_calibration(tmp: Path, parent: Path) -> None:
+    """Move calibration files beside the drive; refuse to overwrite different calibration
+    (e.g. a `small` drive's scaled camera models next to a full-size drive)."""
+    files = sorted(p.relative_to(tmp) for p in tmp.rglob("*") if p.is_file())
+    for rel in files:
+        dst = parent / rel
+        if dst.exists() and dst.read_bytes() != (tmp / rel).read_bytes():
+            raise PipelineError(f"{dst}: already holds different calibration (a drive of another "
+                                f"preset beside it?); simulate into a separate directory")
+    for rel in files:
+        (parent / rel).parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp / rel, parent / rel)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | None = None, seed: int = 0,
+             lidar_png: bool = False, progress: bool = True, workers: int | None = None) -> Path:
+    """Write a complete synthetic drive at `out` (RobotCar layout + sim/ ground truth) and its
+    calibration (extrinsics/, models/) in out's parent. Returns the sequence directory."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r} (one of {', '.join(PRESETS)})")
+    p = PRESETS[preset]
+    seconds = float(p.seconds if seconds is None else seconds)
+    if not seconds > 0:
+        raise ValueError(f"seconds must be > 0, got {seconds}")
+    workers = p.workers if workers is None else int(workers)
+    out = Path(out)
+    sched = schedule(seconds)
+    if len(sched["radar"]) < 2:
+        raise ValueError(f"a {seconds} s drive holds fewer than 2 radar scans; ask for at least 0.6 s")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(out.name + ".partial")
+    calib_tmp = out.with_name(f".{out.name}.calibration.partial")
+    for d in (partial, calib_tmp):
+        if d.exists():
+            shutil.rmtree(d)
+    for sub in ["radar", "velodyne_left", "velodyne_right", *calib.CAMERA_RIG, "gps", "vo", "gt"]:
+        (partial / sub).mkdir(parents=True, exist_ok=True)
+        if sub not in ("gps", "vo", "gt"):
+            (partial / "sim" / sub).mkdir(parents=True, exist_ok=True)
+
+    args = (int(seed), seconds, p.camera_scale, str(partial), bool(lidar_png))
+    tasks = []
+    chunk = 12
+    for sensor, starts in sched.items():
+        for i in range(0, len(starts), chunk):
+            tasks.append((sensor, [int(t) for t in starts[i:i + chunk]]))
+    tasks.sort(key=lambda tk: tk[1][0])                 # interleave sensors over time
+    total = sum(len(s) for s in sched.values())
+    names: dict[str, list[int]] = {s: [] for s in sched}
+    from tqdm import tqdm
+    bar = tqdm(total=total, desc=f"simulate {out.name}", unit="frame", disable=not progress)
+    try:
+        if workers > 1:
+            with ProcessPoolExecutor(max_workers=workers, initializer=_setup, initargs=args) as pool:
+                for sensor, got in pool.map(_run, tasks):
+                    names[sensor] += got
+                    bar.update(len(got))
+        else:
+            _setup(*args)
+            for task in tasks:
+                sensor, got = _run(task)
+                names[sensor] += got
+                bar.update(len(got))
+    finally:
+        bar.close()
+    route, world = (_CTX["route"], _CTX["world"]) if workers <= 1 else build_scene(int(seed), seconds)
+
+    for sensor, ts in names.items():
+        stem = "stereo" if sensor == "stereo/centre" else sensor
+        write_timestamps(partial / f"{stem}.timestamps", np.sort(np.array(ts, dtype=np.int64)))
+    t_pose = np.arange(T0_US, T0_US + SENSOR_DELAY_US + int(seconds * 1e6) + 500_000, INS_PERIOD_US, dtype=np.int64)
+    write_ins(partial / "gps" / "ins.csv", poses.ins_columns(route, t_pose, calib.T_vehicle_sensor("ins")))
+    write_vo(partial / "vo" / "vo.csv", poses.vo_columns(route, np.sort(np.array(names["stereo/centre"])), int(seed)))
+    write_radar_odometry(partial / "gt" / "radar_odometry.csv",
+                         poses.radar_odometry_columns(route, np.sort(np.array(names["radar"])),
+                                                      calib.T_vehicle_sensor("radar")))
+    t_traj = np.arange(T0_US, t_pose[-1] + 1, TRAJECTORY_PERIOD_US, dtype=np.int64)
+    poses.write_trajectory(partial / "sim" / "trajectory.csv", route, t_traj)
+    world.to_json(partial / "sim" / "world.json")
+    info = {
+        "preset": preset, "seed": int(seed), "seconds": seconds, "t0_us": T0_US,
+        "camera_scale": p.camera_scale,
+        "camera_sizes": {cam: list(_camera_size(cam, p.camera_scale)) for cam in calib.CAMERA_RIG},
+        "rates_hz": {"radar": 1e6 / radar.SCAN_PERIOD_US, "velodyne": 1e6 / lidar.PERIOD_US,
+                     **{cam: calib.CAMERA_RIG[cam][5] for cam in calib.CAMERA_RIG}, "ins": 50.0},
+        "world_frame": ("NED, the frame of sim/world.json and sim/trajectory.csv; gps/ins.csv "
+                        "northing/easting = utm_origin + world (x, y), down = world z"),
+        "utm_origin": list(poses.UTM_ORIGIN), "utm_zone": poses.UTM_ZONE,
+        "camera_height_m": CAMERA_HEIGHT_M,
+        "radar": {"row_time": f"row i at row-0 time + {radar.AZ_STEP_US} * i us; file name = row 0",
+                  "beam_az_deg": radar.BEAM_AZ_DEG, "beam_el_half_deg": radar.BEAM_EL_HALF_DEG},
+        "radar_truth": ("sim/radar/<ts>.png: class of the object whose footprint contains the cell "
+                        "centre on the beam-centre ray at that azimuth's time and pose (occupancy, any "
+                        "height, not only the first surface), else 0 Empty; overlaps: "
+                        "Pedestrian > Bike-like > Vehicle > Pole-like > Construction > Vegetation"),
+        "velodyne": {"timestamp": "file name = time of the middle firing (column N // 2); raw .png "
+                                  "columns carry each firing's time",
+                     "firings_per_revolution": lidar.FIRINGS, "period_us": lidar.PERIOD_US,
+                     "first_azimuth_rad": VELODYNE_AZ0,
+                     "firing_time": "first firing + round(i * period_us / firings_per_revolution)",
+                     "motion_compensated": False,
+                     "order": "laser-major, like the real .bin files",
+                     "no_return": "sky, beyond 100 m, dropouts, rays hitting the ego car's body"},
+        "cameras": {"model": "pinhole, real intrinsics (scaled by camera_scale), no distortion LUT",
+                    "pixel_centres": "pixel (row i, column j) shows u = j, v = i",
+                    "labels": "sim/<camera>/<ts>.png Cityscapes trainIds, 255 never used"},
+        "vo": {"noise_sigma_xyz_rpy": list(poses.VO_NOISE)},
+        "radar_odometry": "exact relative radar-frame poses between consecutive scans' row-0 times",
+        "lidar_png": bool(lidar_png),
+    }
+    (partial / "sim" / "info.json").write_text(json.dumps(info, indent=1))
+
+    _write_calibration(calib_tmp, p.camera_scale)
+    _install_calibration(calib_tmp, out.parent)
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(partial, out)
+    return out

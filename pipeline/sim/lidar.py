@@ -1,0 +1,178 @@
+"""Velodyne HDL-32E model: a spinning sensor whose 1085 firings per revolution each have their
+own time and pose (no motion compensation, like the real .bin files), 32 lasers at the real
+elevations, first-surface returns from the world's prisms or the ground, ~2 cm range noise,
+range-dependent dropouts and material-dependent intensity (integers 0..101)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.classes import TRAIN_ID
+from pipeline.sim.calib import HDL32E_ELEVATIONS, VELODYNE_Z_OFFSET
+from pipeline.sim.raycast import candidates, cast, clip
+from pipeline.sim.route import Route
+from pipeline.sim.world import World, ground_class
+
+FIRINGS = 1085
+PERIOD_US = 49_800
+MAX_RANGE_M = 100.0
+RANGE_NOISE_M = 0.02
+# The ego car's own body (vehicle frame boxes: x, y, z ranges) hides the lasers that point at
+# it: those firings give no return, as the real files (which drop returns under 1 m) suggest.
+EGO_BODY = (((-3.0, 0.3), (-0.9, 0.9), (-0.12, 1.3)),     # cabin and roof
+            ((0.3, 2.0), (-0.9, 0.9), (0.45, 1.3)))      # bonnet
+# mean intensity (0..101) per trainId
+_INTENSITY = np.full(256, 20.0)
+for _name, _v in {"road": 10, "sidewalk": 22, "building": 34, "wall": 40, "fence": 30, "pole": 45,
+                  "traffic light": 60, "traffic sign": 96, "vegetation": 26, "terrain": 16,
+                  "person": 18, "rider": 22, "car": 52, "truck": 48, "bus": 50, "bicycle": 32}.items():
+    _INTENSITY[TRAIN_ID[_name]] = _v
+
+
+@dataclass
+class LidarScan:
+    """One revolution: per-firing arrays in raw layout plus the per-slot trainId (255 = no return)."""
+
+    timestamps: np.ndarray   # (N,) int64, per firing
+    azimuth: np.ndarray      # (N,) uint16, 1/100 degree
+    ranges: np.ndarray       # (32, N) uint16, 2 mm units, 0 = no return
+    intensity: np.ndarray    # (32, N) uint8
+    label: np.ndarray        # (32, N) uint8 trainId, 255 where no return
+
+    @property
+    def name_ts(self) -> int:
+        """The scan's file name: the time of the middle firing (N // 2)."""
+        return int(self.timestamps[len(self.timestamps) // 2])
+
+
+def points_from_raw(ranges: np.ndarray, azimuth: np.ndarray, intensity: np.ndarray, label: np.ndarray):
+    """Points (M,3) float32 in the sensor frame, intensity (M,) float32, label (M,) for returns
+    > 1 m in laser-major order (all firings of laser 0, then laser 1...): the real .bin order and
+    the SDK's raw-PNG maths, so the .bin equals velodyne_raw_to_points of the raw scan."""
+    r = ranges.astype(np.float64) * 0.002                        # (32, N)
+    az = np.radians(azimuth.astype(np.float64) / 100.0)[None, :]
+    el = HDL32E_ELEVATIONS[:, None]
+    valid = r > 1.0
+    xy = np.cos(el) * r
+    pts = np.stack([np.sin(az) * xy, -np.cos(az) * xy, np.sin(el) * r - VELODYNE_Z_OFFSET], axis=-1)
+    return (pts[valid].astype(np.float32), intensity[valid].astype(np.float32), label[valid])
+
+
+_EGO_CACHE: dict = {}
+
+
+def _ego_body_mask(T_vs: np.ndarray, dirs_s: np.ndarray) -> np.ndarray:
+    """(N, L) True where the laser ray meets the ego car's body (slab test in the vehicle frame)."""
+    o = T_vs[:3, :3] @ np.array([0.0, 0.0, -VELODYNE_Z_OFFSET]) + T_vs[:3, 3]
+    d = dirs_s @ T_vs[:3, :3].T
+    hit = np.zeros(dirs_s.shape[:2], dtype=bool)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for box in EGO_BODY:
+            t_lo = np.full(hit.shape, -np.inf)
+            t_hi = np.full(hit.shape, np.inf)
+            for a, (lo, hi) in enumerate(box):
+                t1, t2 = (lo - o[a]) / d[..., a], (hi - o[a]) / d[..., a]
+                inside = (o[a] >= lo) & (o[a] <= hi)
+                t1 = np.where(d[..., a] == 0, np.where(inside, -np.inf, np.inf), t1)
+                t2 = np.where(d[..., a] == 0, np.where(inside, np.inf, -np.inf), t2)
+                t_lo = np.maximum(t_lo, np.minimum(t1, t2))
+                t_hi = np.minimum(t_hi, np.maximum(t1, t2))
+            hit |= (t_lo <= t_hi) & (t_hi > 0)
+    return hit
+
+
+def simulate_scan(world: World, route: Route, T_vs: np.ndarray, t_start_us: int, az0: float,
+                  rng: np.random.Generator) -> LidarScan:
+    """One revolution starting at t_start_us with the first firing at azimuth az0 (rad)."""
+    N, L = FIRINGS, len(HDL32E_ELEVATIONS)
+    t = t_start_us + np.round(np.arange(N) * (PERIOD_US / N)).astype(np.int64)
+    az_q = np.round(np.degrees((az0 + np.arange(N) * 2 * np.pi / N) % (2 * np.pi)) * 100).astype(np.int64) % 36000
+    az = np.radians(az_q / 100.0)
+    T_ws = route.poses(t) @ T_vs                                  # (N,4,4) sensor pose per firing
+    R = T_ws[:, :3, :3]
+    o = T_ws[:, :3, 3] + R[:, :, 2] * (-VELODYNE_Z_OFFSET)       # laser origin
+    el = HDL32E_ELEVATIONS
+    dirs_s = np.stack([np.cos(el)[None, :] * np.sin(az)[:, None], -np.cos(el)[None, :] * np.cos(az)[:, None],
+                       np.broadcast_to(np.sin(el)[None, :], (N, L))], axis=-1)
+    dirs_w = np.matmul(dirs_s, R.transpose(0, 2, 1))              # (N, L, 3)
+    hor = np.linalg.norm(dirs_w[..., :2], axis=-1)               # (N, L) horizontal part per unit range
+    slope = dirs_w[..., 2] / hor                                 # dz per horizontal metre
+    col = np.einsum("nij,nj->ni", R, np.stack([np.sin(az), -np.cos(az), np.zeros(N)], axis=1))[:, :2]
+    col /= np.linalg.norm(col, axis=1, keepdims=True)
+    key = (T_vs.tobytes(), az_q.tobytes())
+    if key not in _EGO_CACHE:
+        _EGO_CACHE.clear()
+        _EGO_CACHE[key] = _ego_body_mask(T_vs, dirs_s)
+    ego = _EGO_CACHE[key]
+    mid = N // 2
+    cand = candidates(world, o[mid], int(t[mid]), MAX_RANGE_M + 2.0)
+    iv = cast(world, cand, o[:, :2], col, t, groups=2)
+
+    best = np.full((N, L), np.inf)
+    best_obj = np.full((N, L), -1, dtype=np.int64)
+    if len(iv.ray):
+        oz = o[iv.ray, 2][:, None]
+        m = slope[iv.ray]                                        # (Q, L)
+        zt, zb = world.z_top[iv.obj][:, None], world.z_bot[iv.obj][:, None]
+        z_in = oz + m * iv.s_in[:, None]
+        h = np.where((z_in >= zt) & (z_in <= zb), iv.s_in[:, None], np.inf)      # side face
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_top = (zt - oz) / m
+            s_bot = (zb - oz) / m
+        top = (z_in < zt) & (m > 0) & (s_top >= iv.s_in[:, None]) & (s_top <= iv.s_out[:, None])
+        bot = (z_in > zb) & (m < 0) & (s_bot >= iv.s_in[:, None]) & (s_bot <= iv.s_out[:, None])
+        h = np.where(top, s_top, np.where(bot, s_bot, h))
+        order = np.argsort(iv.ray, kind="stable")
+        rs = iv.ray[order]
+        starts = np.r_[0, np.nonzero(np.diff(rs))[0] + 1]
+        best[rs[starts]] = np.minimum.reduceat(h[order], starts, axis=0)
+        qq, ll = np.nonzero(np.isfinite(h) & (h == best[iv.ray]))
+        best_obj[iv.ray[qq], ll] = iv.obj[qq]
+        # exact hit of each winning laser with its own horizontal direction (the column ray
+        # above is the el = 0 laser's; the sensor's tilt turns the others by up to ~1 degree)
+        ii, ll = np.nonzero(best_obj >= 0)
+        if len(ii):
+            k = best_obj[ii, ll]
+            dl = dirs_w[ii, ll, :2] / hor[ii, ll, None]
+            s_in, s_out, ok = clip(world, k, o[ii, :2], dl, t[ii])
+            s_in = np.maximum(s_in, 0.0)
+            m, oz = slope[ii, ll], o[ii, 2]
+            zt, zb = world.z_top[k], world.z_bot[k]
+            z_in = oz + m * s_in
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s_top, s_bot = (zt - oz) / m, (zb - oz) / m
+            h_ex = np.where((z_in >= zt) & (z_in <= zb), s_in,
+                            np.where((z_in < zt) & (m > 0) & (s_top <= s_out), s_top,
+                                     np.where((z_in > zb) & (m < 0) & (s_bot <= s_out), s_bot, np.nan)))
+            good = ok & np.isfinite(h_ex) & (h_ex >= s_in)
+            best[ii[good], ll[good]] = h_ex[good]
+            # grazing an edge that only the column ray met: no object hit (ground or sky)
+            best[ii[~good], ll[~good]] = np.inf
+            best_obj[ii[~good], ll[~good]] = -1
+    with np.errstate(divide="ignore"):
+        h_ground = np.where(slope > 0, -o[:, 2:3] / slope, np.inf)
+    ground = h_ground < best
+    h_hit = np.where(ground, h_ground, best)
+    rng_m = h_hit / hor
+    hit_xy = o[:, None, :2] + col[:, None, :] * h_hit[..., None]
+    label = np.full((N, L), 255, dtype=np.uint8)
+    obj_hit = ~ground & (best_obj >= 0)
+    label[obj_hit] = world.train_id[best_obj[obj_hit]]
+    gmask = ground & np.isfinite(h_hit)
+    label[gmask] = ground_class(hit_xy[gmask][:, 0], hit_xy[gmask][:, 1])
+
+    # noise, dropouts, intensity
+    rng_m = rng_m + rng.normal(0.0, RANGE_NOISE_M, size=rng_m.shape)
+    inc = np.abs(np.where(ground, np.abs(dirs_w[..., 2]), hor))  # crude cosine of incidence
+    inten = _INTENSITY[label] * (0.45 + 0.55 * inc) * rng.uniform(0.8, 1.2, size=label.shape)
+    inten = np.clip(np.round(inten + rng.normal(0, 3, size=label.shape)), 0, 101)
+    p_drop = 0.015 + 0.25 * np.clip(rng_m / MAX_RANGE_M, 0, 1) ** 2 + 0.3 * (inten < 3)
+    p_drop = p_drop + 0.12 * (label == TRAIN_ID["road"])      # dark (wet) asphalt
+    keep = ~ego & np.isfinite(rng_m) & (rng_m < MAX_RANGE_M) & (label != 255) & (rng.random(label.shape) > p_drop)
+    ranges = np.where(keep, np.clip(np.round(rng_m / 0.002), 0, 65535), 0).astype(np.uint16)
+    label = np.where(keep & (ranges > 500), label, 255).astype(np.uint8)
+    inten = np.where(keep, inten, 0).astype(np.uint8)
+    return LidarScan(timestamps=t, azimuth=az_q.astype(np.uint16), ranges=ranges.T.copy(),
+                     intensity=inten.T.copy(), label=label.T.copy())

@@ -1,0 +1,177 @@
+"""Navtech CTS350-X model: 400 azimuths per rotation, each cast from the radar pose at its own
+time (so motion distortion is real), a 1.8° beam sampled by 5 sub-rays, a Gaussian elevation
+beam (objects below or above it fade out), per-class reflectivity and transmission (vegetation
+attenuates per metre, so what is behind a tree still shows faintly), range fall-off, speckle, a
+range-dependent noise floor, bright near-field clutter, quantisation to uint8. Also the true
+polar class grid (definition in `truth_grid`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.classes import (BIKE, CONSTRUCTION, PEDESTRIAN, POLE, TRAIN_ID, VEGETATION, VEHICLE,
+                              trainid_lut)
+from pipeline.sim.raycast import Intervals, candidates, cast
+from pipeline.sim.route import Route
+from pipeline.sim.world import World
+
+N_AZ = 400
+N_BINS = 3768
+RES_M = 0.0432
+AZ_STEP_US = 632                     # 400 x 632 µs = 252.8 ms per rotation (real scans span ~252 ms)
+SCAN_PERIOD_US = N_AZ * AZ_STEP_US
+MAX_RANGE_M = N_BINS * RES_M
+BEAM_AZ_DEG = 1.8
+BEAM_EL_HALF_DEG = 1.8               # half-power half-width in elevation
+SUB_RAYS = np.radians(np.linspace(-0.9, 0.9, 5))
+_SIGMA_AZ = np.radians(BEAM_AZ_DEG / 2.355)
+SUB_WEIGHTS = np.exp(-0.5 * (SUB_RAYS / _SIGMA_AZ) ** 2)
+SUB_WEIGHTS /= SUB_WEIGHTS.sum()
+_SIGMA_EL = np.radians(BEAM_EL_HALF_DEG / 1.177)
+VEG_ATTENUATION_PER_M = 0.3
+
+# reflectivity (linear, relative) and transmission per trainId
+_RHO = np.zeros(256)
+_TAU = np.ones(256)
+for _name, (_r, _t) in {"building": (1.0, 0.0), "wall": (0.8, 0.0), "fence": (0.35, 0.5),
+                        "pole": (0.3, 0.8), "traffic light": (0.35, 0.8), "traffic sign": (0.5, 0.6),
+                        "vegetation": (0.12, 0.5), "person": (0.06, 0.5), "rider": (0.08, 0.6),
+                        "car": (0.9, 0.03), "truck": (1.1, 0.02), "bus": (1.1, 0.02),
+                        "bicycle": (0.12, 0.7)}.items():
+    _RHO[TRAIN_ID[_name]], _TAU[TRAIN_ID[_name]] = _r, _t
+_TO_RADAR = trainid_lut()
+# overlapping footprints: the later class in this order wins a truth cell
+TRUTH_PRIORITY = (VEGETATION, CONSTRUCTION, POLE, VEHICLE, BIKE, PEDESTRIAN)
+
+
+def azimuth_times(t0_us: int) -> np.ndarray:
+    return t0_us + np.arange(N_AZ, dtype=np.int64) * AZ_STEP_US
+
+
+def encoder_values() -> np.ndarray:
+    return (14 * np.arange(N_AZ) + 13).astype(np.uint16)
+
+
+def _beam_rays(route: Route, T_vr: np.ndarray, t: np.ndarray, offsets: np.ndarray):
+    """Per (azimuth, sub-ray): world origin (3,), 2D unit direction, beam-centre slope dz/ds."""
+    T_wr = route.poses(t) @ T_vr                                   # (A,4,4)
+    ang = (encoder_values() / 5600.0 * 2 * np.pi)[:, None] + offsets[None, :]
+    d_r = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=-1)   # (A,S,3)
+    d_w = np.einsum("aij,asj->asi", T_wr[:, :3, :3], d_r)
+    hor = np.linalg.norm(d_w[..., :2], axis=-1)
+    return T_wr[:, :3, 3], d_w[..., :2] / hor[..., None], d_w[..., 2] / hor
+
+
+def _cast_scan(world: World, route: Route, T_vr: np.ndarray, t: np.ndarray, offsets: np.ndarray):
+    o, d2, slope = _beam_rays(route, T_vr, t, offsets)
+    S = len(offsets)
+    o_r = np.repeat(o, S, axis=0)
+    cand = candidates(world, o[N_AZ // 2], int(t[N_AZ // 2]), MAX_RANGE_M + 1.0)
+    iv = cast(world, cand, o_r[:, :2], d2.reshape(-1, 2), np.repeat(t, S), groups=16)
+    return iv, o_r, slope.reshape(-1)
+
+
+def _fill_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, s_out: np.ndarray) -> np.ndarray:
+    """Cells whose centre (k + 0.5) * RES_M lies in [s_in, s_out] of ray `ray` (= azimuth) take `cls`."""
+    flat = np.zeros(N_AZ * N_BINS, dtype=np.uint8)
+    k0 = np.clip(np.ceil(s_in / RES_M - 0.5), 0, N_BINS).astype(np.int64)
+    k1 = np.clip(np.floor(s_out / RES_M - 0.5) + 1, 0, N_BINS).astype(np.int64)
+    prio = np.argsort(np.array(TRUTH_PRIORITY))           # class -> rank (class 0 never occurs)
+    rank = np.zeros(7, dtype=np.int64)
+    rank[np.array(TRUTH_PRIORITY)] = np.arange(len(TRUTH_PRIORITY))
+    del prio
+    keep = (k1 > k0) & (cls > 0)
+    order = np.argsort(rank[cls[keep]], kind="stable")      # low priority first, overwritten later
+    r_, c_, a_, b_ = ray[keep][order], cls[keep][order], k0[keep][order], k1[keep][order]
+    n = b_ - a_
+    idx = np.repeat(r_ * N_BINS + a_ - np.cumsum(n) + n, n) + np.arange(int(n.sum()))
+    flat[idx] = np.repeat(c_, n)
+    return flat.reshape(N_AZ, N_BINS)
+
+
+def simulate_scan(world: World, route: Route, T_vr: np.ndarray, t0_us: int, rng: np.random.Generator):
+    """One rotation whose row 0 is at t0_us: (timestamps, encoder, power uint8 (400, 3768), truth uint8)."""
+    t = azimuth_times(t0_us)
+    S = len(SUB_RAYS)
+    iv, o_r, slope = _cast_scan(world, route, T_vr, t, SUB_RAYS)
+    tid = world.train_id[iv.obj]
+    az = iv.ray // S
+    sub = iv.ray % S
+
+    # truth from the beam-centre sub-ray
+    centre = sub == S // 2
+    truth = _fill_truth(az[centre], _TO_RADAR[tid[centre]], iv.s_in[centre], iv.s_out[centre])
+
+    # elevation gain of each object: angular gap between its vertical extent and the beam centre
+    s = np.maximum(iv.s_in, 0.5)
+    zc = o_r[iv.ray, 2] + slope[iv.ray] * s
+    zt, zb = world.z_top[iv.obj], world.z_bot[iv.obj]
+    gap = np.where(zc < zt, zt - zc, np.where(zc > zb, zc - zb, 0.0)) / s
+    gain = np.exp(-0.5 * (gap / _SIGMA_EL) ** 2) + 0.002
+    gain = np.minimum(gain, 1.0)
+    veg = tid == TRAIN_ID["vegetation"]
+    tau = np.where(veg, np.exp(-VEG_ATTENUATION_PER_M * (iv.s_out - iv.s_in)), _TAU[tid])
+    tau_eff = np.clip(1.0 - gain * (1.0 - tau), 1e-6, 1.0)
+    # incident energy: product of the transmissions of the objects met earlier on the same ray
+    order = np.lexsort((iv.s_in, iv.ray))
+    ray_o = iv.ray[order]
+    logt = np.log(tau_eff[order])
+    cs = np.cumsum(logt)
+    first = np.r_[True, ray_o[1:] != ray_o[:-1]]
+    base = np.maximum.accumulate(np.where(first, np.arange(len(cs)), 0))
+    excl = cs - logt - (cs[base] - logt[base])
+    incident = np.empty_like(excl)
+    incident[order] = np.exp(excl)
+
+    amp = incident * gain * _RHO[tid] * SUB_WEIGHTS[sub]
+    # solid objects return at their first face; vegetation scatters through its depth
+    n_vol = np.where(veg, np.clip(np.ceil((iv.s_out - iv.s_in) / 0.3), 1, 40), 1).astype(np.int64)
+    rep = np.repeat(np.arange(len(amp)), n_vol)
+    step = np.arange(len(rep)) - np.repeat(np.cumsum(n_vol) - n_vol, n_vol)
+    depth = step * 0.3
+    r_rep = iv.s_in[rep] + depth
+    a_rep = amp[rep] * np.where(veg[rep], np.exp(-VEG_ATTENUATION_PER_M * depth) * 0.5, 1.0)
+    k = np.floor(r_rep / RES_M).astype(np.int64)
+    ok = (k >= 0) & (k < N_BINS)
+    falloff = 1.0 / np.maximum(r_rep[ok], 2.0) ** 2
+    signal = np.bincount(az[rep][ok] * N_BINS + k[ok], weights=a_rep[ok] * falloff,
+                         minlength=N_AZ * N_BINS).reshape(N_AZ, N_BINS)
+    return t, encoder_values(), _to_power(signal, slope.reshape(N_AZ, S)[:, S // 2], o_r[::S, 2], rng), truth
+
+
+_PSF = np.exp(-0.5 * (np.arange(-6, 13) / 2.5) ** 2) + 0.15 * np.exp(-np.abs(np.arange(-6, 13)) / 4.0)
+_R = ((np.arange(N_BINS) + 0.5) * RES_M).astype(np.float32)
+_FLOOR = (4.0 + 6.0 * np.exp(-_R / 40.0) - _R / 60.0).astype(np.float32)
+_NEAR = (40.0 * np.exp(-_R / 1.6)).astype(np.float32)
+GAIN_DB = 18.0
+NOISE_SIGMA = 11.0
+
+
+def _to_power(signal: np.ndarray, slope: np.ndarray, oz: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Linear target power -> uint8 like the real scans: range blur, speckle, weak ground
+    clutter, a range-dependent noise floor with per-azimuth ripple, near-field clutter, log
+    compression and quantisation."""
+    import cv2
+    sig = cv2.filter2D(signal.astype(np.float32), -1, _PSF[None, :].astype(np.float32),
+                       borderType=cv2.BORDER_CONSTANT)
+    nb = 1200                                                  # ground clutter matters only near
+    ground_ang = np.arctan2(-oz[:, None], _R[None, :nb]) - np.arctan(slope)[:, None]
+    fade = np.clip((nb - np.arange(nb)) / 400.0, 0.0, 1.0).astype(np.float32)
+    sig[:, :nb] += (8e-5 * np.exp(-0.5 * (ground_ang / _SIGMA_EL) ** 2) * fade / np.maximum(_R[:nb], 2.0) ** 2)
+    # noise correlated over ~4 bins along range (the real range resolution is coarser than
+    # the bins): drawn at 1/4 resolution and interpolated, rescaled to NOISE_SIGMA
+    lo = rng.standard_normal((N_AZ, N_BINS // 4 + 2), dtype=np.float32)
+    noise = cv2.resize(lo, (N_BINS + 8, N_AZ), interpolation=cv2.INTER_LINEAR)[:, 4:4 + N_BINS]
+    noise *= NOISE_SIGMA * 1.25
+    # log-domain speckle: the same noise, scaled, rides on the targets
+    live = sig > 1e-10
+    tgt = np.zeros_like(sig)
+    np.log10(sig * 1e8 + 1.0, out=tgt, where=live)
+    tgt *= GAIN_DB
+    tgt += 0.35 * noise
+    noise += _FLOOR[None, :]
+    noise += rng.normal(0.0, 1.5, size=(N_AZ, 1)).astype(np.float32)
+    val = np.maximum(noise, tgt)
+    val += _NEAR[None, :]
+    np.clip(val, 0, 255, out=val)
+    return np.rint(val).astype(np.uint8)
