@@ -266,7 +266,8 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__.split("\n")[0],
+                                     allow_abbrev=False)
     parser.add_argument("--config", default="stages.yaml")
     parser.add_argument("--checkpoint", default=None, help="default: <runs>/<run_name>/best.pt, else last.pt")
     parser.add_argument("--split", default="test", help="default: %(default)s")

@@ -153,6 +153,8 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
     }
     start_epoch, best = 0, -math.inf
     last_path = run_dir / LAST
+    if fresh and (run_dir / BEST).exists():
+        (run_dir / BEST).unlink()                       # a stale best.pt would outlive the new run
     if last_path.exists() and not fresh:
         ckpt = load_checkpoint(last_path, device)
         if ckpt["config"]["width"] != cfg.width:
@@ -168,6 +170,9 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
             old = json.loads((run_dir / METRICS).read_text(encoding="utf-8"))
             metrics["epochs"] = [e for e in old.get("epochs", []) if e["epoch"] < start_epoch]
             metrics["best"] = old.get("best")
+        if ckpt.get("dataset_fingerprint") != str(train_ds.manifest.get("fingerprint")):
+            print(f"warning: {last_path} was trained on dataset {ckpt.get('dataset_fingerprint')}, "
+                  f"now {train_ds.manifest.get('fingerprint')}")
         print(f"resuming {last_path} after epoch {start_epoch} (--fresh to start over)")
     print(f"RSS-Net width {cfg.width}: {n_params:,} parameters; {len(train_ds)} train / "
           f"{len(val_ds)} val samples of {size}x{size} px; device {device}"
@@ -239,7 +244,8 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m model.train", description=__doc__.split("\n")[0],
-                                     epilog="Any train.* key of stages.yaml overrides as --key value.")
+                                     epilog="Any train.* key of stages.yaml overrides as --key value.",
+                                     allow_abbrev=False)
     parser.add_argument("--config", default="stages.yaml", help="stages.yaml (default: %(default)s)")
     parser.add_argument("--fresh", action="store_true", help="ignore last.pt and start over")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

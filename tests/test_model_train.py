@@ -54,8 +54,10 @@ def test_resume_continues_from_the_saved_epoch(tiny, tmp_path, capsys):
     # A finished run is not trained again; --fresh starts over.
     train_mod.train(cfg(epochs=2), tiny, run, progress=False)
     assert "nothing to do" in capsys.readouterr().out
-    train_mod.train(cfg(epochs=1), tiny, run, fresh=True, progress=False)
+    assert (run / "best.pt").exists()
+    train_mod.train(cfg(epochs=1, seed=1), tiny, run, fresh=True, progress=False)
     assert torch.load(run / "last.pt", weights_only=True)["epoch"] == 1
+    assert torch.load(run / "best.pt", weights_only=True)["config"]["seed"] == 1   # not the old one
     assert len(json.loads((run / "metrics.json").read_text())["epochs"]) == 1
 
 
