@@ -99,3 +99,16 @@ def test_bad_shard_is_a_format_error(tmp_path):
         list(ShardDataset(root, "train"))
     with pytest.raises(FormatError, match="manifest.json"):
         ShardDataset(tmp_path / "nowhere", "train")
+
+
+def test_ranks_split_the_shards_between_them(tiny, monkeypatch):
+    import model.data as data_mod
+
+    per_rank = []
+    for rank in (0, 1):
+        monkeypatch.setattr(data_mod, "rank_and_world", lambda rank=rank: (rank, 2))
+        ds = ShardDataset(tiny, "train", seed=7)
+        ds.set_epoch(4)
+        per_rank.append(epoch_samples(ds, 0)[0])
+    assert not set(per_rank[0]) & set(per_rank[1])
+    assert sorted(per_rank[0] + per_rank[1]) == list(range(14))
