@@ -93,14 +93,32 @@ sys.exit(run_pipeline(load_config(sys.argv[1]), scheduler="synchronous", progres
 """
 
 
-def _run_subprocess(cfg: Path, kill_after: float | None) -> int | None:
+def _manifest_lines(root: Path) -> int:
+    n = 0
+    for s in STAGES:
+        try:
+            n += (root / "work" / f"{s}.manifest.jsonl").read_bytes().count(b"\n")
+        except FileNotFoundError:
+            pass
+    return n
+
+
+def _run_subprocess(cfg: Path, kill_after_records: int | None = None, extra_s: float = 0.0) -> int:
+    """Run the pipeline in a subprocess; with ``kill_after_records``, SIGKILL it ``extra_s``
+    after that many new manifest records appeared (a random moment of its progress, whatever
+    the machine's load)."""
+    root = cfg.parent
+    start = _manifest_lines(root)
     proc = subprocess.Popen([sys.executable, "-c", KILL_RUNNER, str(cfg)], cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    if kill_after is None:
+    if kill_after_records is None:
         _, err = proc.communicate(timeout=120)
         assert proc.returncode == 0, err.decode()
         return proc.returncode
-    time.sleep(kill_after)
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and _manifest_lines(root) - start < kill_after_records and time.monotonic() < deadline:
+        time.sleep(0.002)
+    time.sleep(extra_s)
     if proc.poll() is None:
         os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
@@ -109,24 +127,28 @@ def _run_subprocess(cfg: Path, kill_after: float | None) -> int | None:
 
 def test_sigkill_at_a_random_moment_then_resume_equals_uninterrupted(tmp_path):
     rng = random.Random(int.from_bytes(os.urandom(4), "little"))
-    stages = {"source": {"sleep_s": 0.03}, "window": {}, "sample": {}}
+    stages = {"source": {"sleep_s": 0.01}, "window": {}, "sample": {}}
     ref = tmp_path / "ref"
     make_project(ref, n_items=15, stages=stages)
-    t0 = time.perf_counter()
-    _run_subprocess(ref / "stages.yaml", None)
-    wall = time.perf_counter() - t0
+    _run_subprocess(ref / "stages.yaml")
+    total = 3 * 2 * 15
 
     root = tmp_path / "killed"
     make_project(root, n_items=15, stages=stages)
-    # random moments within an uninterrupted run's wall time (the first kills are early)
-    delays = [rng.uniform(0.2, 0.9) * wall for _ in range(3)]
-    codes = [_run_subprocess(root / "stages.yaml", d) for d in delays]
-    assert -signal.SIGKILL in codes, f"no run was killed (delays {delays}, wall {wall:.2f}s)"
+    kills = []
+    for _ in range(3):  # kill three times, each at a random point of what is left
+        done = sum(r["status"] == "done" for s in STAGES for r in StageManifest(root / "work", s).load().values())
+        if total - done < 4:
+            break
+        after, extra = rng.randint(1, total - done - 2), rng.uniform(0.0, 0.02)
+        kills.append((after, round(extra, 4), _run_subprocess(root / "stages.yaml", after, extra)))
+    assert any(code == -signal.SIGKILL for *_, code in kills), kills
     # torn manifest lines and stray temporaries may be left; the resumed run must cope
-    _run_subprocess(root / "stages.yaml", None)
+    _run_subprocess(root / "stages.yaml")
     assert not list((root / "work").rglob(".tmp-*"))
-    assert checksums(root) == checksums(ref), f"delays {delays}, exit codes {codes}"
+    assert checksums(root) == checksums(ref), kills
     assert_same_shards(ref / "shards/toy", root / "shards/toy")
+
 
 
 def test_tcp_scheduler_connects_to_an_existing_cluster(tmp_path, monkeypatch):

@@ -73,6 +73,11 @@ def _make_plugin() -> Any:
     return PinThreads()
 
 
+def quiet_distributed_logs() -> None:
+    """Run on each worker before shutdown: the scheduler closing first makes heartbeats fail."""
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+
+
 def dashboard_line(client: Any) -> str:
     services = client.scheduler_info().get("services", {})
     if "dashboard" in services:
@@ -115,6 +120,9 @@ def open_executor(scheduler: str = "local", workers: int | None = None,
         out(dashboard_line(client))
         yield DistributedExecutor(client, scheduler if cluster is None else f"local ({len(cluster.workers)} workers)")
     finally:
+        with contextlib.suppress(Exception):
+            if cluster is not None:  # our own workers: their shutdown chatter is not news either
+                client.run(quiet_distributed_logs)
         quiet = logging.getLogger("distributed")
         level = quiet.level
         quiet.setLevel(logging.CRITICAL)  # shutdown chatter (closed comms) is not news

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import statistics
 import sys
@@ -28,6 +29,7 @@ from pipeline.config import load_config  # noqa: E402
 from pipeline.engine.runner import run_pipeline  # noqa: E402
 from tests.toy_stages.project import make_project  # noqa: E402
 from tests.toy_stages.source import burn  # noqa: E402
+from pipeline.engine.tasks import run_item  # noqa: E402
 
 N_TRIVIAL = int(os.environ.get("BENCH_ENGINE_ITEMS", 2000))
 N_CPU_ITEMS = 24
@@ -46,6 +48,33 @@ def _run(cfg: Path, *, workers: int | None, scheduler: str = "local", force: boo
                       scheduler=scheduler, workers=workers, progress=False, out=lambda s: None, timings=timings)
     assert rc == 0
     return timings
+
+
+def engine_code_ms() -> tuple[float, float]:
+    """(engine code per item, run() per item) in this process, no scheduler: the wrapper that
+    writes to a temporary name, checksums and renames, plus the client's manifest record."""
+    import time
+
+    from pipeline.engine.plan import build_plan, select_runs
+    from pipeline.engine.runner import _Recorder, build_graph
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = load_config(_project(Path(tmp), N_TRIVIAL, size=1))
+        plan = build_plan(cfg)
+        runs, _ = select_runs(plan, stages=["source"])
+        graph, keys = build_graph(plan, runs)
+        spec = graph["stage-spec|source"]
+        rec = _Recorder(plan, runs, progress=False)
+        t0 = time.perf_counter()
+        results = []
+        for k in keys:
+            r = run_item(spec, graph[k][2], [])
+            rec(k, r)
+            results.append(r)
+        wall = time.perf_counter() - t0
+        rec.close()
+    run_s = sum(r["duration_s"] for r in results)
+    return (wall - run_s) / N_TRIVIAL * 1e3, run_s / N_TRIVIAL * 1e3
 
 
 def overhead_rows(workers: int) -> list[Row]:
@@ -68,6 +97,9 @@ def overhead_rows(workers: int) -> list[Row]:
                     statistics.median(per_item), "ms/item", "run() itself", ideal_ms, "<= 5 ms/item"))
     rows.append(Row("engine", "bare dask: no-op task through LocalCluster (baseline)", bare_dask_ms(workers),
                     "ms/task"))
+    code, run_ms = engine_code_ms()
+    rows.append(Row("engine", "engine code/item (tmp write, checksum, rename, manifest), no scheduler", code,
+                    "ms/item", "run() itself", run_ms))
     rows.append(Row("engine", f"overhead/item, synchronous, {N_TRIVIAL} trivial items",
                     statistics.median(sync), "ms/item", "run() itself", ideal_ms))
     rows.append(Row("engine", f"planning (plan + fingerprints + manifest read), {N_TRIVIAL} items",
@@ -99,7 +131,8 @@ def bare_dask_ms(workers: int) -> float:
 
     from distributed import Client, LocalCluster, as_completed
 
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0") as cl, \
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
+                      silence_logs=logging.CRITICAL) as cl, \
             Client(cl) as client:
         out = []
         for rep in range(REPEAT):
