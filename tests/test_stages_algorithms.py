@@ -142,6 +142,9 @@ def test_split_by_location_fractions_padding_and_determinism():
     # a sample exactly beside the border of two squares of different splits is dropped
     i = next(i for i in range(1000) if splits.square_split(0, i, 0, fr) != splits.square_split(0, i + 1, 0, fr))
     assert splits.assign_split(0, (i + 1) * 200.0 - 1.0, 100.0, 200.0, fr, 10.0) == "none"
+    # the offset moves the squares
+    assert splits.assign_split(0, (i + 1) * 200.0 - 1.0 + 50, 150.0, 200.0, fr, 10.0, 50.0) == "none"
+    assert splits.assign_split(0, (i + 1) * 200.0 - 1.0, 200.0, 200.0, fr, 10.0, 100.0) != "none"
 
 
 def _az():

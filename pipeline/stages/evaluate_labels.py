@@ -2,15 +2,23 @@
 truth, and (``--ablations``) show what each design choice is worth.
 
 What counts (per polar cell, 400 x 3768 per radar scan):
-- prediction = the accumulate output ``label``; truth = ``<seq>/sim/radar/<ts>.png``.
-- scored cells: prediction != 255 (ignore) and truth != 255. With ``unlabelled: empty`` every
-  cell is scored (cells no point fell in are predicted Empty, as the network is trained).
-- per class: precision TP/(TP+FP), recall TP/(TP+FN), IoU TP/(TP+FP+FN) over scored cells;
-  mIoU = mean IoU over the classes present in the truth or the prediction.
-- labelled cells: cells with ``count > 0`` (at least one labelled LiDAR point).
-- coverage = labelled true non-Empty cells / true non-Empty cells.
-- accuracy = prediction == truth over labelled cells (how right a label is when there is one).
-- both by range band: 0-20, 20-40, 40-80, 80+ m (bin centre range).
+- prediction = the accumulate output ``label``; truth = ``<seq>/sim/radar/<ts>.png``, which is
+  *occupancy*: every cell whose centre lies inside an object's footprint (a building's
+  interior too), so LiDAR-derived labels, which sit on surfaces, can never fill it.
+- strict (per cell): over cells with prediction != 255 and truth != 255 (with
+  ``unlabelled: empty`` every cell: cells no point fell in are predicted Empty, as the network
+  is trained): precision TP/(TP+FP), recall TP/(TP+FN), IoU TP/(TP+FP+FN); mIoU over the
+  classes present. Interiors make strict recall small by construction.
+- tolerant (what a weak label can be judged on): labelled cells are those with ``count > 0``.
+  A label of class k is right where the truth has k within ±1 azimuth and ±3 range bins
+  (0.9°, ±0.13 m: a surface point and the footprint's first cell centre differ by up to one
+  bin, a thin pole can fall between beam-centre rays). Object boundary cells are where a ray
+  enters an object (truth non-Empty, inner neighbour Empty), occluded ones included.
+  precision_tol = right labels k / labels k; recall_tol = boundary cells of k with a label k
+  within tolerance / boundary cells of k; f1_tol; mF1 = mean f1_tol over the object classes.
+- coverage = boundary cells with any label within tolerance / boundary cells.
+- accuracy = labelled cells whose label is right (Empty: strict; objects: tolerant) / labelled.
+- coverage and accuracy also by range band: 0-20, 20-40, 40-80, 80+ m (bin centre range).
 
 Ablations (each switches one design choice off, same drive, same seed; segment and fuse
 outputs are shared where their params agree): no z-buffer; no per-azimuth motion
@@ -55,16 +63,44 @@ def _band_of_bins() -> np.ndarray:
     return band
 
 
+TOL_AZ, TOL_BINS = 1, 3     # tolerance: ±1 azimuth (0.9°), ±3 range bins (±0.13 m)
+
+
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    k = np.ones((2 * TOL_AZ + 1, 2 * TOL_BINS + 1), np.uint8)
+    import cv2
+    return cv2.dilate(mask.view(np.uint8), k).view(bool)
+
+
+def surface_cells(truth: np.ndarray) -> np.ndarray:
+    """Where each ray enters an object: a non-Empty truth cell whose inner neighbour along
+    range is Empty (or the first bin). The sensor-facing boundary of every object."""
+    obj = (truth != EMPTY) & (truth != IGNORE)
+    inner = np.zeros_like(obj)
+    inner[:, 1:] = obj[:, :-1]
+    return obj & ~inner
+
+
 class LabelScore:
-    """Accumulates confusion matrices (per range band) and coverage counts over scans."""
+    """Accumulates, over scans and per range band: the strict cell confusion matrix, and the
+    tolerant counts (a label counts where the truth has that class within ±1 azimuth and ±3
+    bins; object boundaries count as found where a label of their class lies that close)."""
 
     def __init__(self):
-        self.conf = np.zeros((len(BANDS_M), K, K), np.int64)       # [band, truth, pred]
-        self.labelled_conf = np.zeros((len(BANDS_M), K, K), np.int64)
-        self.true_objects = np.zeros(len(BANDS_M), np.int64)
-        self.covered_objects = np.zeros(len(BANDS_M), np.int64)
+        nb = len(BANDS_M)
+        self.conf = np.zeros((nb, K, K), np.int64)       # [band, truth, pred], scored cells
+        self.lab_total = np.zeros(nb, np.int64)          # labelled cells (count > 0)
+        self.lab_correct = np.zeros(nb, np.int64)        # ... with a correct label (tolerant)
+        self.pred_k = np.zeros((nb, K), np.int64)        # labelled cells predicted k (k >= 1)
+        self.pred_hit = np.zeros((nb, K), np.int64)      # ... with truth k within tolerance
+        self.surf_k = np.zeros((nb, K), np.int64)        # object boundary cells of class k
+        self.surf_hit = np.zeros((nb, K), np.int64)      # ... with a label k within tolerance
+        self.surf_cov = np.zeros(nb, np.int64)           # ... with any label within tolerance
         self.scans = 0
         self._band = np.broadcast_to(_band_of_bins(), (N_AZIMUTHS, N_BINS))
+
+    def _by_band(self, mask: np.ndarray, band: np.ndarray) -> np.ndarray:
+        return np.bincount(band[mask], minlength=len(BANDS_M))
 
     def add(self, pred: np.ndarray, count: np.ndarray, truth: np.ndarray) -> None:
         band = self._band if pred.shape == (N_AZIMUTHS, N_BINS) else \
@@ -72,11 +108,22 @@ class LabelScore:
         scored = (pred != IGNORE) & (truth != IGNORE) & (truth < K) & (pred < K)
         idx = (band * K + truth.astype(np.int64)) * K + pred.astype(np.int64)
         self.conf += np.bincount(idx[scored], minlength=len(BANDS_M) * K * K).reshape(self.conf.shape)
-        lab = scored & (count > 0)
-        self.labelled_conf += np.bincount(idx[lab], minlength=len(BANDS_M) * K * K).reshape(self.conf.shape)
-        obj = (truth != EMPTY) & (truth != IGNORE)
-        self.true_objects += np.bincount(band[obj], minlength=len(BANDS_M))
-        self.covered_objects += np.bincount(band[obj & (count > 0)], minlength=len(BANDS_M))
+        labelled = (count > 0) & (pred < K)
+        surf = surface_cells(truth)
+        correct = labelled & (pred == truth)
+        for k in range(1, K):
+            pk = labelled & (pred == k)
+            tk_near = _dilate(truth == k)
+            hit = pk & tk_near
+            correct |= hit
+            self.pred_k[:, k] += self._by_band(pk, band)
+            self.pred_hit[:, k] += self._by_band(hit, band)
+            sk = surf & (truth == k)
+            self.surf_k[:, k] += self._by_band(sk, band)
+            self.surf_hit[:, k] += self._by_band(sk & _dilate(pk), band)
+        self.surf_cov += self._by_band(surf & _dilate(labelled), band)
+        self.lab_total += self._by_band(labelled, band)
+        self.lab_correct += self._by_band(correct, band)
         self.scans += 1
 
     def summary(self) -> dict[str, Any]:
@@ -84,25 +131,35 @@ class LabelScore:
         tp = np.diag(c).astype(float)
         fp = c.sum(axis=0) - tp
         fn = c.sum(axis=1) - tp
-        div = lambda a, b: np.where(b > 0, a / np.maximum(b, 1), np.nan)  # noqa: E731
+        div = lambda a, b: np.where(np.asarray(b) > 0, np.asarray(a, float) / np.maximum(b, 1), np.nan)  # noqa: E731
         prec, rec, iou = div(tp, tp + fp), div(tp, tp + fn), div(tp, tp + fp + fn)
         present = (c.sum(axis=0) + c.sum(axis=1)) > 0
-        lab = self.labelled_conf
-        acc_band = div(np.trace(lab, axis1=1, axis2=2).astype(float), lab.sum(axis=(1, 2)))
-        cov_band = div(self.covered_objects.astype(float), self.true_objects)
+        pt = div(self.pred_hit.sum(0), self.pred_k.sum(0))
+        rt = div(self.surf_hit.sum(0), self.surf_k.sum(0))
+        f1 = div(2 * pt * rt, pt + rt)
         nan = lambda v: None if (v is None or not np.isfinite(v)) else round(float(v), 4)  # noqa: E731
+        objs = [k for k in range(1, K) if self.surf_k[:, k].sum() or self.pred_k[:, k].sum()]
+        f1_objs = [0.0 if not np.isfinite(f1[k]) else f1[k] for k in objs]
+        classes = {}
+        for k in range(K):
+            classes[RADAR_CLASSES[k]] = {
+                "precision": nan(prec[k]), "recall": nan(rec[k]), "iou": nan(iou[k]),
+                "precision_tol": nan(pt[k]) if k else None, "recall_tol": nan(rt[k]) if k else None,
+                "f1_tol": nan(f1[k]) if k else None,
+                "true_cells": int(c[k].sum()), "pred_cells": int(c[:, k].sum()),
+                "true_boundary_cells": int(self.surf_k[:, k].sum())}
+        cov_b = div(self.surf_cov, self.surf_k.sum(1))
+        acc_b = div(self.lab_correct, self.lab_total)
         return {
             "scans": self.scans,
-            "classes": {RADAR_CLASSES[k]: {"precision": nan(prec[k]), "recall": nan(rec[k]),
-                                            "iou": nan(iou[k]), "true_cells": int(c[k].sum()),
-                                            "pred_cells": int(c[:, k].sum())} for k in range(K)},
+            "classes": classes,
             "miou": nan(np.nanmean(iou[present])) if present.any() else None,
-            "miou_no_empty": nan(np.nanmean(iou[1:][present[1:]])) if present[1:].any() else None,
-            "coverage": nan(self.covered_objects.sum() / max(self.true_objects.sum(), 1)),
-            "accuracy_labelled": nan(np.trace(lab.sum(0)) / max(lab.sum(), 1)),
-            "bands": {BAND_NAMES[b]: {"coverage": nan(cov_band[b]), "accuracy_labelled": nan(acc_band[b]),
-                                      "labelled_cells": int(lab[b].sum()),
-                                      "true_object_cells": int(self.true_objects[b])}
+            "mf1_tol": nan(np.mean(f1_objs)) if f1_objs else None,
+            "coverage": nan(self.surf_cov.sum() / max(self.surf_k.sum(), 1)),
+            "accuracy_labelled": nan(self.lab_correct.sum() / max(self.lab_total.sum(), 1)),
+            "bands": {BAND_NAMES[b]: {"coverage": nan(cov_b[b]), "accuracy_labelled": nan(acc_b[b]),
+                                      "labelled_cells": int(self.lab_total[b]),
+                                      "true_boundary_cells": int(self.surf_k[b].sum())}
                       for b in range(len(BANDS_M))},
         }
 
@@ -124,14 +181,17 @@ def score_outputs(pairs: Iterable[tuple[Path, Path]]) -> dict[str, Any]:
 
 
 def format_table(summary: Mapping[str, Any]) -> str:
-    rows = [f"{'class':<14}{'precision':>10}{'recall':>10}{'IoU':>10}{'true cells':>12}"]
+    rows = [f"{'class':<14}{'prec':>8}{'recall':>8}{'IoU':>8}  |{'prec~':>8}{'recall~':>9}{'F1~':>8}"
+            f"{'true cells':>12}{'boundary':>10}"]
     f = lambda v: "   -" if v is None else f"{v:.3f}"  # noqa: E731
     for name, m in summary["classes"].items():
-        rows.append(f"{name:<14}{f(m['precision']):>10}{f(m['recall']):>10}{f(m['iou']):>10}"
-                    f"{m['true_cells']:>12}")
-    rows.append(f"mIoU {f(summary['miou'])}   mIoU without Empty {f(summary['miou_no_empty'])}   "
+        rows.append(f"{name:<14}{f(m['precision']):>8}{f(m['recall']):>8}{f(m['iou']):>8}  |"
+                    f"{f(m['precision_tol']):>8}{f(m['recall_tol']):>9}{f(m['f1_tol']):>8}"
+                    f"{m['true_cells']:>12}{m['true_boundary_cells']:>10}")
+    rows.append(f"strict mIoU {f(summary['miou'])}   tolerant mF1 (objects) {f(summary['mf1_tol'])}   "
                 f"coverage {f(summary['coverage'])}   accuracy (labelled cells) "
                 f"{f(summary['accuracy_labelled'])}   scans {summary['scans']}")
+    rows.append("(~ = within ±1 azimuth, ±3 bins; recall~ over object boundary cells)")
     rows.append(f"{'range band':<14}{'coverage':>10}{'accuracy':>10}{'labelled':>12}")
     for b, m in summary["bands"].items():
         rows.append(f"{b:<14}{f(m['coverage']):>10}{f(m['accuracy_labelled']):>10}{m['labelled_cells']:>12}")
@@ -140,17 +200,19 @@ def format_table(summary: Mapping[str, Any]) -> str:
 
 def format_ablations(results: Mapping[str, Mapping[str, Any]]) -> str:
     names = list(RADAR_CLASSES[1:])
-    head = f"{'variant':<32}{'mIoU':>7}{'mIoU-E':>8}" + "".join(f"{n[:6]:>8}" for n in names) + \
-        f"{'cover':>7}{'acc':>7}{'acc80+':>7}"
+    head = f"{'variant':<32}{'mIoU':>7}{'mF1~':>7}" + "".join(f"{n[:6]:>8}" for n in names) + \
+        f"{'cover':>7}{'acc':>7}{'acc40+':>7}"
     rows = [head, "-" * len(head)]
     f = lambda v: "  -" if v is None else f"{v:.3f}"  # noqa: E731
     for variant, s in results.items():
-        rows.append(f"{variant:<32}{f(s['miou']):>7}{f(s['miou_no_empty']):>8}"
-                    + "".join(f"{f(s['classes'][n]['iou']):>8}" for n in names)
-                    + f"{f(s['coverage']):>7}{f(s['accuracy_labelled']):>7}"
-                    + f"{f(s['bands']['80m+']['accuracy_labelled']):>7}")
-    rows.append("IoU per class (mIoU-E: without Empty); cover = coverage of true object cells; "
-                "acc = accuracy over labelled cells")
+        far = [s["bands"][b] for b in ("40-80m", "80m+")]
+        n_far = sum(b["labelled_cells"] for b in far)
+        acc_far = (sum((b["accuracy_labelled"] or 0) * b["labelled_cells"] for b in far) / n_far) if n_far else None
+        rows.append(f"{variant:<32}{f(s['miou']):>7}{f(s['mf1_tol']):>7}"
+                    + "".join(f"{f(s['classes'][n]['f1_tol']):>8}" for n in names)
+                    + f"{f(s['coverage']):>7}{f(s['accuracy_labelled']):>7}{f(acc_far):>7}")
+    rows.append("mIoU: strict per cell; mF1~ and per class: tolerant F1; cover: object boundary "
+                "cells with a label; acc: right labels / labelled cells (acc40+: beyond 40 m)")
     return "\n".join(rows)
 
 
@@ -163,9 +225,9 @@ def plot_summary(summary: Mapping[str, Any], path: Path, ablations: Mapping[str,
     fig, axes = plt.subplots(1, n, figsize=(6 * n, 4.2))
     names = list(summary["classes"])
     x = np.arange(len(names))
-    for i, metric in enumerate(("precision", "recall", "iou")):
+    for i, metric in enumerate(("precision_tol", "recall_tol", "iou")):
         vals = [summary["classes"][c][metric] or 0 for c in names]
-        axes[0].bar(x + (i - 1) * 0.27, vals, 0.27, label=metric)
+        axes[0].bar(x + (i - 1) * 0.27, vals, 0.27, label=metric.replace("iou", "IoU (strict)"))
     axes[0].set_xticks(x, names, rotation=30, ha="right")
     axes[0].set_ylim(0, 1)
     axes[0].set_title("weak labels vs simulator truth")
@@ -181,10 +243,10 @@ def plot_summary(summary: Mapping[str, Any], path: Path, ablations: Mapping[str,
     axes[1].legend()
     if ablations:
         v = list(ablations)
-        axes[2].barh(np.arange(len(v)), [ablations[k]["miou_no_empty"] or 0 for k in v])
+        axes[2].barh(np.arange(len(v)), [ablations[k]["mf1_tol"] or 0 for k in v])
         axes[2].set_yticks(np.arange(len(v)), v)
         axes[2].invert_yaxis()
-        axes[2].set_title("ablations: mIoU without Empty")
+        axes[2].set_title("ablations: tolerant mF1 (object classes)")
     fig.tight_layout()
     tmp = path.with_name(path.name + ".tmp.png")
     fig.savefig(tmp, dpi=110)

@@ -25,9 +25,11 @@ def square_split(seed: int, ix: int, iy: int, fractions: dict[str, float]) -> st
 
 
 def assign_split(seed: int, x: float, y: float, region_m: float, fractions: dict[str, float],
-                 padding_m: float) -> str:
+                 padding_m: float, offset_m: float = 0.0) -> str:
     """Split of a sample at world (x, y): its square's split, or "none" when a square of
-    another split lies within ``padding_m`` (distance to that square's nearest point)."""
+    another split lies within ``padding_m`` (distance to that square's nearest point).
+    Squares are [offset + i*region, offset + (i+1)*region) on both axes."""
+    x, y = x - offset_m, y - offset_m
     ix, iy = math.floor(x / region_m), math.floor(y / region_m)
     own = square_split(seed, ix, iy, fractions)
     if padding_m <= 0:

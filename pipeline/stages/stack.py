@@ -5,7 +5,9 @@ The scans are motion-compensated into the frame of the newest scan at its timest
 stationary objects line up across channels; ``motion_compensation: false`` uses one pose per
 scan, at its mid time), converted to Cartesian (channel 0 newest), and the newest scan's polar
 label grid is sampled the same way (nearest). The split is assigned by location
-(``splits.py``). Preset ``paper``: 1000 px across the full sensing horizon in both directions,
+(``splits.py``); the squares start at ``split_offset_m`` so that a street grid on round
+coordinates (the simulator's streets every 100 m) does not run along their edges, where every
+sample would fall in the padding. Preset ``paper``: 1000 px across the full sensing horizon in both directions,
 resolution = 3768 * 0.0432 * 2 / 1000 = 0.3255 m/px (162.8 m radius).
 """
 
@@ -46,6 +48,7 @@ class Params:
     split_region_m: float = 200.0
     split_fractions: dict[str, float] = field(default_factory=lambda: {"train": 0.7, "val": 0.15, "test": 0.15})
     split_padding_m: float = 10.0
+    split_offset_m: float = 50.0   # square edges at 50 + k*200 m: off a street grid on round numbers
 
 
 def grid(params: Params) -> tuple[float, int]:
@@ -123,7 +126,8 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
                                azimuth_poses=poses_newest, interpolation="nearest", fill=IGNORE)
     x, y = float(T_w_ref[0, 3]), float(T_w_ref[1, 3])
     split = assign_split(ctx.seed, x, y, float(params.split_region_m),
-                         dict(params.split_fractions), float(params.split_padding_m))
+                         dict(params.split_fractions), float(params.split_padding_m),
+                         float(params.split_offset_m))
     write_npz(ctx.output_path, radar=radar, label=label.astype(np.uint8),
               timestamp=np.int64(t_ref), pose=T_w_ref, sequence=np.array(Path(m["sequence"]).name),
               split=np.array(split), resolution_m=np.float64(res))
