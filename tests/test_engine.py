@@ -340,3 +340,20 @@ def test_manifest_ignores_a_torn_line_and_last_record_wins(tmp_path):
     m.compact()
     lines = m.path.read_text().splitlines()
     assert [json.loads(x)["key"] for x in lines] == ["s/a", "s/c"]
+
+
+def test_batched_tasks_give_the_same_outputs_and_failure_semantics(tmp_path):
+    plain, batched = tmp_path / "plain", tmp_path / "batched"
+    for root in (plain, batched):
+        make_project(root, n_items=N)
+        (root / "raw/drive-b/toy/1030.txt").write_text("oops")
+    rc1, _ = run(plain / "stages.yaml")
+    rc2, _ = run(batched / "stages.yaml", batch=4)
+    assert rc1 == rc2 == 1
+    for stage in ("source", "window", "sample"):
+        def summary(root):
+            return {k: (r["status"], r.get("blake2b"), r.get("error", "").replace(str(root), "<root>"))
+                    for k, r in records(root, stage).items()}
+
+        assert summary(plain) == summary(batched)
+    assert sum(r["status"] == "skipped" for r in records(batched, "window").values()) == 3

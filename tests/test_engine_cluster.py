@@ -50,7 +50,8 @@ def assert_same_shards(a: Path, b: Path) -> None:
 def test_same_outputs_with_synchronous_one_and_two_workers(tmp_path):
     results = {}
     for name, kw in {"sync": dict(scheduler="synchronous"), "w1": dict(scheduler="local", workers=1),
-                     "w2": dict(scheduler="local", workers=2)}.items():
+                     "w2": dict(scheduler="local", workers=2),
+                     "w2-batch3": dict(scheduler="local", workers=2, batch=3)}.items():
         root = tmp_path / name
         make_project(root, n_items=8, stages={"source": {"burn_iters": 20000}})
         lines: list[str] = []
@@ -62,7 +63,7 @@ def test_same_outputs_with_synchronous_one_and_two_workers(tmp_path):
         results[name] = root
     ref = checksums(results["sync"])
     assert len(ref) == 3 * 16
-    for name in ("w1", "w2"):
+    for name in ("w1", "w2", "w2-batch3"):
         assert checksums(results[name]) == ref
         infos = [r["info"] for r in StageManifest(results[name] / "work", "source").load().values()]
         assert {i["omp_threads"] for i in infos} == {"1"}  # the worker initialiser pinned BLAS threads

@@ -25,6 +25,8 @@ def run_main(argv: list[str]) -> int:
     ap.add_argument("--dry-run", action="store_true", help="say per stage what would run and why")
     ap.add_argument("--scheduler", default="local", help="local | synchronous | tcp://host:port")
     ap.add_argument("--workers", type=int, default=None, help="local cluster worker processes (default: cores)")
+    ap.add_argument("--batch", type=int, default=1,
+                    help="items per Dask task (default 1; raise it for many very short items)")
     ap.add_argument("--no-remote", action="store_true", help="do not pull a matching dataset from remote.url")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
@@ -33,7 +35,7 @@ def run_main(argv: list[str]) -> int:
     cfg = load_config(args.config)
     return run_pipeline(cfg, stages=args.stages, force=tuple(s for f in args.force for s in _csv(f)),
                         dry_run=args.dry_run, scheduler=args.scheduler, workers=args.workers,
-                        remote=not args.no_remote, progress=not args.no_progress and sys.stderr.isatty())
+                        remote=not args.no_remote, batch=args.batch, progress=not args.no_progress and sys.stderr.isatty())
 
 
 def status_main(argv: list[str]) -> int:

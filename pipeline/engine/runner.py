@@ -17,7 +17,7 @@ from typing import Any, Callable
 from pipeline.config import Config
 from pipeline.engine.manifest import StageManifest, utc_now
 from pipeline.engine.plan import Plan, PlannedItem, build_plan, select_runs
-from pipeline.engine.tasks import ItemTask, StageSpec, clean_stale_tmp, run_item
+from pipeline.engine.tasks import ItemTask, StageSpec, clean_stale_tmp, run_batch
 from pipeline.errors import PipelineError
 
 MAX_FAILURES_SHOWN = 5
@@ -46,66 +46,84 @@ def work_lock(work: Path):
         fh.close()
 
 
-def build_graph(plan: Plan, runs: list[PlannedItem], *, pin_threads: bool = True) -> tuple[dict, list[str]]:
-    """The Dask graph: one node per stage spec (shared data) and one task per item to run;
-    a task's arguments are the results of the upstream items that also run."""
+def build_graph(plan: Plan, runs: list[PlannedItem], *, pin_threads: bool = True,
+                batch: int = 1) -> tuple[dict, list[str], dict[str, list[PlannedItem]]]:
+    """The Dask graph: one node per stage spec (shared data) and one task per ``batch``
+    consecutive items of a stage (default: one task per item); a task's arguments are the
+    results of the tasks holding the upstream items that also run. Returns (graph, task
+    keys, task key -> its items)."""
     cfg = plan.config
     graph: dict[str, Any] = {}
     calibration = {k: str(v) for k, v in cfg.calibration().items()}
-    for stage in {pi.stage for pi in runs}:
+    for stage in dict.fromkeys(pi.stage for pi in runs):
         graph[spec_key(stage)] = StageSpec(stage=stage, module=plan.modules[stage], params=cfg.stage_params(stage),
                                            work=str(cfg.work_dir), exts=dict(plan.exts), seed=cfg.seed,
                                            config=cfg.raw, calibration=calibration, pin_threads=pin_threads)
+    task_of: dict[tuple[str, str], str] = {}
+    members: dict[str, list[PlannedItem]] = {}
     keys = []
+    by_stage: dict[str, list[PlannedItem]] = {}
     for pi in runs:
-        tk = task_key(pi.stage, pi.key)
-        deps = [task_key(s, k) for s, k in pi.item.deps if task_key(s, k) in graph]
-        graph[tk] = (run_item, spec_key(pi.stage), ItemTask(pi.item, pi.rel_output), deps)
-        keys.append(tk)
-    return graph, keys
+        by_stage.setdefault(pi.stage, []).append(pi)
+    for stage, items in by_stage.items():
+        for i in range(0, len(items), max(1, batch)):
+            chunk = items[i:i + max(1, batch)]
+            tk = task_key(stage, chunk[0].key)
+            deps = list(dict.fromkeys(task_of[d] for pi in chunk for d in pi.item.deps if d in task_of))
+            graph[tk] = (run_batch, spec_key(stage), [ItemTask(pi.item, pi.rel_output) for pi in chunk], deps)
+            for pi in chunk:
+                task_of[(stage, pi.key)] = tk
+            members[tk] = chunk
+            keys.append(tk)
+    return graph, keys, members
 
 
 class _Recorder:
     """Client side: turns task results into manifest records and progress."""
 
-    def __init__(self, plan: Plan, runs: list[PlannedItem], progress: bool):
+    def __init__(self, plan: Plan, members: dict[str, list[PlannedItem]], progress: bool):
         self.plan = plan
-        self.by_task = {task_key(pi.stage, pi.key): pi for pi in runs}
+        self.members = members
         self.manifests = {s: StageManifest(plan.work, s) for s in plan.stages}
         self.results: dict[tuple[str, str], dict] = {}
         self.bars: dict[str, Any] = {}
+        self.n_bad: Counter = Counter()
         if progress:
             from tqdm import tqdm
-            todo = Counter(pi.stage for pi in runs)
+            todo = Counter(pi.stage for items in members.values() for pi in items)
             for i, s in enumerate(s for s in plan.stages if todo[s]):
                 self.bars[s] = tqdm(total=todo[s], desc=f"{s:<12}", unit="item", position=i, leave=True,
                                     dynamic_ncols=True)
-        self.failed_in_graph: set[str] = set()
 
-    def __call__(self, tk: str, result: Any) -> None:
-        pi = self.by_task[tk]
-        if isinstance(result, BaseException):  # the task itself died (worker lost, cancelled)
-            up = [task_key(s, k) for s, k in pi.item.deps if task_key(s, k) in self.failed_in_graph]
-            result = {"stage": pi.stage, "key": pi.key, "status": "skipped" if up else "failed",
-                      "error": (f"upstream failed: {up[0].replace('|', '/', 1)}" if up
-                                else f"task lost: {type(result).__name__}: {result}"), "duration_s": 0.0}
-        if result["status"] != "done":
-            self.failed_in_graph.add(tk)
+    def __call__(self, tk: str, results: Any) -> None:
+        items = self.members[tk]
+        if isinstance(results, BaseException):  # the task itself died (worker lost, cancelled)
+            results = [self._lost(pi, results) for pi in items]
+        for pi, result in zip(items, results):
+            self._record(pi, result)
+
+    def _lost(self, pi: PlannedItem, err: BaseException) -> dict:
+        up = [d for d in pi.item.deps if d in self.results and self.results[d]["status"] != "done"]
+        if up:
+            return {"status": "skipped", "error": f"upstream failed: {up[0][0]}/{up[0][1]}", "duration_s": 0.0}
+        return {"status": "failed", "error": f"task lost: {type(err).__name__}: {err}", "duration_s": 0.0}
+
+    def _record(self, pi: PlannedItem, result: dict) -> None:
         rec = {"key": pi.key, "stage": pi.stage, "status": result["status"], "fingerprint": pi.fingerprint,
                "parts": pi.parts}
         if result["status"] == "done":
             rec |= {"output": pi.rel_output, "blake2b": result["blake2b"], "bytes": result["bytes"]}
         else:
             rec |= {"error": result.get("error", ""), "traceback": result.get("traceback", "")}
+            self.n_bad[pi.stage] += 1
         rec |= {"duration_s": result.get("duration_s", 0.0), "info": result.get("info", {}), "time": utc_now()}
         self.manifests[pi.stage].append(rec)
         self.results[(pi.stage, pi.key)] = rec
         bar = self.bars.get(pi.stage)
         if bar is not None:
             bar.update()
-            n_bad = sum(1 for (s, _), r in self.results.items() if s == pi.stage and r["status"] != "done")
-            if n_bad:
-                bar.set_postfix_str(f"{n_bad} failed", refresh=False)
+            if self.n_bad[pi.stage]:
+                bar.set_postfix_str(f"{self.n_bad[pi.stage]} failed", refresh=False)
 
     def close(self) -> None:
         for bar in self.bars.values():
@@ -155,10 +173,12 @@ def _reason_head(reason: str) -> str:
 
 def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tuple[str, ...] = (),
                  dry_run: bool = False, scheduler: str = "local", workers: int | None = None,
-                 remote: bool = True, progress: bool = True, shards: str | ModuleType = "pipeline.shards",
+                 remote: bool = True, progress: bool = True, batch: int = 1,
+                 shards: str | ModuleType = "pipeline.shards",
                  out: Callable[[str], None] = print, timings: dict[str, float] | None = None) -> int:
     """Run the pipeline of ``config``; returns the exit code (0 = dataset written and verified).
-    ``timings`` (optional) receives seconds spent in plan / startup / graph / dataset."""
+    ``timings`` (optional) receives seconds spent in plan / startup / graph / dataset.
+    ``batch`` = items per Dask task (1: one task per item)."""
     timings = {} if timings is None else timings
     clock = time.perf_counter
     for s in list(stages or []) + list(force):
@@ -191,11 +211,11 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         results: dict[tuple[str, str], dict] = {}
         if runs:
             from pipeline.engine.scheduler import open_executor
-            graph, keys = build_graph(plan, runs, pin_threads=scheduler != "synchronous")
+            graph, keys, members = build_graph(plan, runs, pin_threads=scheduler != "synchronous", batch=batch)
             t0 = clock()
             with open_executor(scheduler, workers, out) as ex:
                 timings["startup"] = clock() - t0
-                rec = _Recorder(plan, runs, progress)
+                rec = _Recorder(plan, members, progress)
                 t0 = clock()
                 try:
                     ex.execute(graph, keys, rec)

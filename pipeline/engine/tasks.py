@@ -144,6 +144,13 @@ def run_item(spec: StageSpec, task: ItemTask, upstream: list[dict]) -> dict:
                    "duration_s": round(time.perf_counter() - t0, 6)}
 
 
+def run_batch(spec: StageSpec, tasks: list[ItemTask], upstream: list[list[dict]]) -> list[dict]:
+    """One graph task: a few items of one stage in a row (``--batch``; usually one). ``upstream``
+    = the result lists of the tasks holding the items they depend on."""
+    results = {(r["stage"], r["key"]): r for batch in upstream for r in batch}
+    return [run_item(spec, t, [results[d] for d in t.item.deps if d in results]) for t in tasks]
+
+
 def clean_stale_tmp(work: Path) -> int:
     """Remove ``.tmp-*`` files under ``work`` left by a killed run; returns how many."""
     n = 0

@@ -29,12 +29,13 @@ from pipeline.config import load_config  # noqa: E402
 from pipeline.engine.runner import run_pipeline  # noqa: E402
 from tests.toy_stages.project import make_project  # noqa: E402
 from tests.toy_stages.source import burn  # noqa: E402
-from pipeline.engine.tasks import run_item  # noqa: E402
+from pipeline.engine.tasks import run_batch  # noqa: E402
 
 N_TRIVIAL = int(os.environ.get("BENCH_ENGINE_ITEMS", 2000))
 N_CPU_ITEMS = 24
 BURN_ITERS = 400_000          # ~20-40 ms of pure Python per item
 REPEAT = 3
+BATCH = 8                     # items per task for the --batch row
 
 
 def _project(root: Path, n: int, **source) -> Path:
@@ -42,10 +43,11 @@ def _project(root: Path, n: int, **source) -> Path:
     return cfg
 
 
-def _run(cfg: Path, *, workers: int | None, scheduler: str = "local", force: bool = False) -> dict:
+def _run(cfg: Path, *, workers: int | None, scheduler: str = "local", force: bool = False, batch: int = 1) -> dict:
     timings: dict = {}
     rc = run_pipeline(load_config(cfg), stages=["source"], force=("source",) if force else (),
-                      scheduler=scheduler, workers=workers, progress=False, out=lambda s: None, timings=timings)
+                      scheduler=scheduler, workers=workers, progress=False, out=lambda s: None, timings=timings,
+                      batch=batch)
     assert rc == 0
     return timings
 
@@ -62,15 +64,15 @@ def engine_code_ms() -> tuple[float, float]:
         cfg = load_config(_project(Path(tmp), N_TRIVIAL, size=1))
         plan = build_plan(cfg)
         runs, _ = select_runs(plan, stages=["source"])
-        graph, keys = build_graph(plan, runs)
+        graph, keys, members = build_graph(plan, runs)
         spec = graph["stage-spec|source"]
-        rec = _Recorder(plan, runs, progress=False)
+        rec = _Recorder(plan, members, progress=False)
         t0 = time.perf_counter()
         results = []
         for k in keys:
-            r = run_item(spec, graph[k][2], [])
+            r = run_batch(spec, graph[k][2], [])
             rec(k, r)
-            results.append(r)
+            results += r
         wall = time.perf_counter() - t0
         rec.close()
     run_s = sum(r["duration_s"] for r in results)
@@ -88,6 +90,10 @@ def overhead_rows(workers: int) -> list[Row]:
             per_item.append((t["graph"] - ideal) / N_TRIVIAL * 1e3)
             startup.append(t["startup"])
             plan.append(t["plan"] / N_TRIVIAL * 1e3)
+        batched = []
+        for _ in range(REPEAT):
+            t = _run(cfg, workers=workers, force=True, batch=BATCH)
+            batched.append((t["graph"] - t["task_s"] / t["n_workers"]) / N_TRIVIAL * 1e3)
         sync = []
         for _ in range(REPEAT):
             t = _run(cfg, workers=None, scheduler="synchronous", force=True)
@@ -95,6 +101,8 @@ def overhead_rows(workers: int) -> list[Row]:
         ideal_ms = t["task_s"] / N_TRIVIAL * 1e3
     rows.append(Row("engine", f"overhead/item, LocalCluster {workers} workers, {N_TRIVIAL} trivial items",
                     statistics.median(per_item), "ms/item", "run() itself", ideal_ms, "<= 5 ms/item"))
+    rows.append(Row("engine", f"overhead/item, LocalCluster {workers} workers, --batch {BATCH}",
+                    statistics.median(batched), "ms/item", "run() itself", ideal_ms, "<= 5 ms/item"))
     rows.append(Row("engine", "bare dask: no-op task through LocalCluster (baseline)", bare_dask_ms(workers),
                     "ms/task"))
     code, run_ms = engine_code_ms()
