@@ -63,20 +63,18 @@ def resolve_cells(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: str,
     id). Cells without points: EMPTY (``unlabelled="empty"``) or IGNORE. Returns
     (label uint8 (n_cells,), count uint16 (n_cells,) saturating).
     """
-    if n_cells * 8 < 2 ** 31:                # one int32 key per point: cell * 8 + class
-        key = cell.astype(np.int32) * np.int32(8) + cls.astype(np.int32)
-    else:
-        key = cell.astype(np.int64) * 8 + cls.astype(np.int64)
-    per = np.bincount(key, minlength=8 * n_cells).reshape(n_cells, 8)
     total = np.bincount(cell, minlength=n_cells)
+    occ = np.flatnonzero(total)
+    compact = np.zeros(n_cells, np.int64)           # cell -> index among occupied cells
+    compact[occ] = np.arange(occ.size)
+    per = np.bincount(compact[cell] * 8 + cls.astype(np.int64), minlength=8 * occ.size).reshape(occ.size, 8)
     if unlabelled == "empty":
         label = np.full(n_cells, EMPTY, dtype=np.uint8)
     elif unlabelled == "ignore":
         label = np.full(n_cells, IGNORE, dtype=np.uint8)
     else:
         raise ValueError(f"unlabelled must be 'empty' or 'ignore', got {unlabelled!r}")
-    occ = np.flatnonzero(total)
-    c = per[occ, :N_CLASSES].T              # (7, M)
+    c = per[:, :N_CLASSES].T                # (7, M)
     if rule == "random":
         r = rng.random(occ.size) * total[occ]
         label[occ] = (np.cumsum(c, axis=0) <= r[None, :]).sum(axis=0).astype(np.uint8)

@@ -46,12 +46,13 @@ BANDS_M: tuple[tuple[float, float], ...] = ((0, 20), (20, 40), (40, 80), (80, np
 BAND_NAMES = ("0-20m", "20-40m", "40-80m", "80m+")
 K = len(RADAR_CLASSES)
 
+# Ordered so that one shared work dir reruns as little as possible: the fuse variant last.
 ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     "full method": {},
-    "no z-buffer": {"fuse": {"zbuffer": False}},
     "no per-azimuth motion comp.": {"accumulate": {"motion_compensation": False}},
     "no accumulation (nearest scan)": {"accumulate": {"single_scan": True}},
     "moving classes, whole window": {"accumulate": {"moving_window_s": None}},
+    "no z-buffer": {"fuse": {"zbuffer": False}},
 }
 
 
@@ -369,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.every > 1:
             abl = run_ablations(config, out, every=args.every)
         else:
-            abl = run_ablations_engine(config, out, workers=args.workers)
+            abl = run_ablations_engine(config, out, workers=args.workers, progress=sys.stderr.isatty())
         print()
         print(format_ablations(abl))
         doc["ablations"] = abl

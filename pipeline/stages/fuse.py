@@ -17,6 +17,8 @@ file's timestamp for every point (the SDK's behaviour). ``points_world`` uses th
 
 from __future__ import annotations
 
+import os
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -120,6 +122,26 @@ def label_points(points_world: np.ndarray, label_map: np.ndarray, model, T_cam_w
     return out
 
 
+_LABEL_CACHE: "OrderedDict[tuple, np.ndarray]" = OrderedDict()
+
+
+def _label_map(path: Path) -> np.ndarray:
+    """Decoded segment outputs, kept for the next LiDAR scans (an image serves 2-4 scans)."""
+    try:
+        key = (str(path), os.path.getmtime(path))
+    except OSError:
+        return read_label_png(path)          # raises the FormatError naming the file
+    if key in _LABEL_CACHE:
+        _LABEL_CACHE.move_to_end(key)
+        return _LABEL_CACHE[key]
+    lab = read_label_png(path)
+    lab.setflags(write=False)
+    _LABEL_CACHE[key] = lab
+    while len(_LABEL_CACHE) > 24:
+        _LABEL_CACHE.popitem(last=False)
+    return lab
+
+
 def run(item: Item, params: Params, ctx: RunContext) -> dict:
     from pipeline.robotcar import load_velodyne_bin
 
@@ -140,7 +162,7 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
 
     cands = np.full((points.shape[0], len(m["cameras"])), NO_LABEL, dtype=np.uint8)
     for c, (camera, t_img) in enumerate(zip(m["cameras"], m["image_timestamps"])):
-        label_map = read_label_png(ctx.upstream_output("segment", item.deps[c][1]))
+        label_map = _label_map(ctx.upstream_output("segment", item.deps[c][1]))
         H, W = label_map.shape
         model = _seq.camera_model(m["sequence"], m["calibration"], camera, W, H)
         T_vc = _seq.extrinsics(m["sequence"], m["calibration"], camera)

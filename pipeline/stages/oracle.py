@@ -47,7 +47,7 @@ def bloat_thin(label: np.ndarray, px: int) -> np.ndarray:
     listed later in THIN_CLASSES wins)."""
     if px <= 0:
         return label
-    code = _THIN_CODE[label]                      # 0 = not thin, i + 1 = THIN_CLASSES[i]
+    code = cv2.LUT(label, _THIN_CODE)             # 0 = not thin, i + 1 = THIN_CLASSES[i]
     if not code.any():
         return label
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
@@ -66,11 +66,11 @@ def edge_noise(label: np.ndarray, fraction: float, rng: np.random.Generator) -> 
     a random 8-neighbour (which may differ or not, as blur would)."""
     if fraction <= 0:
         return label
-    H, W = label.shape
     pad = np.pad(label, 1, mode="edge")
-    centre = pad[1:-1, 1:-1]
-    boundary = ((pad[:-2, 1:-1] != centre) | (pad[2:, 1:-1] != centre)
-                | (pad[1:-1, :-2] != centre) | (pad[1:-1, 2:] != centre))
+    # a 4-neighbour differs  <=>  max != min over the cross (grey dilation vs erosion)
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    boundary = cv2.dilate(label, cross, borderType=cv2.BORDER_REPLICATE) != \
+        cv2.erode(label, cross, borderType=cv2.BORDER_REPLICATE)
     r, c = np.nonzero(boundary)
     flip = rng.random(r.size) < fraction
     r, c = r[flip], c[flip]

@@ -13,6 +13,8 @@ resolution = 3768 * 0.0432 * 2 / 1000 = 0.3255 m/px (162.8 m radius).
 
 from __future__ import annotations
 
+import os
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -90,14 +92,31 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
     return items
 
 
-def run(item: Item, params: Params, ctx: RunContext) -> dict:
+_RADAR_CACHE: "OrderedDict[tuple, object]" = OrderedDict()
+
+
+def _load_radar_cached(path: str):
+    """Consecutive stack items share scans (each scan is in ``scans`` items): keep the last few
+    decoded scans in this process."""
     from pipeline.robotcar import load_radar
 
+    key = (path, os.path.getmtime(path)) if os.path.exists(path) else (path, None)
+    if key in _RADAR_CACHE:
+        _RADAR_CACHE.move_to_end(key)
+        return _RADAR_CACHE[key]
+    scan = load_radar(path)
+    _RADAR_CACHE[key] = scan
+    while len(_RADAR_CACHE) > 6:
+        _RADAR_CACHE.popitem(last=False)
+    return scan
+
+
+def run(item: Item, params: Params, ctx: RunContext) -> dict:
     m = item.meta
     res, width = grid(params)
     chain = _seq.pose_chain(m["sequence"], m["calibration"], m["pose_source"])
     T_vr = _seq.extrinsics(m["sequence"], m["calibration"], "radar")
-    scans = [load_radar(p) for p in item.inputs]
+    scans = [_load_radar_cached(p) for p in item.inputs]
     newest_path = Path(item.inputs[0])
     t_ref = int(m["timestamps"][0])
     T_w_ref = _radar_poses(chain, T_vr, np.array([t_ref]), newest_path)[0]

@@ -2,8 +2,8 @@
 stages, shards written) with the engine's local cluster: radar scans per second, peak memory
 per worker, and the per-stage time breakdown (summed item time from the stage manifests).
 
-Runs only when the default drive exists at data/raw/sim-default (``make simulate``) or with
-RSS_BENCH_FULL=1 (which simulates it first). Target: >= 4 radar scans/s and < 2 GB per worker
+Runs only when the default drive exists at data/raw/sim-default (``make simulate``; or
+RSS_BENCH_DRIVE=<sequence dir>) or with RSS_BENCH_FULL=1 (which simulates it first). Target: >= 4 radar scans/s and < 2 GB per worker
 on a 2-core machine. Variants (single LiDAR, larger stride) are measured beside the default
 so the options are numbers, not guesses; RSS_BENCH_VARIANTS=0 skips them.
 """
@@ -26,7 +26,7 @@ sys.path.insert(0, str(REPO))
 
 from common import Row  # noqa: E402
 
-DRIVE = REPO / "data" / "raw" / "sim-default"
+DRIVE = Path(os.environ.get("RSS_BENCH_DRIVE", REPO / "data" / "raw" / "sim-default"))
 STAGES = ("segment", "fuse", "accumulate", "stack")
 
 
