@@ -156,8 +156,9 @@ def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: in
         cv2.fillPoly(img, [pts], value, lineType=cv2.LINE_8, shift=SHIFT)
 
     # ground: inverse depth of z = 0; road below the horizon, sidewalk / terrain squares, sky above
-    gA, gB, gC = plane_coeffs(T_wc[2, :3], np.array(-o_w[2]))
-    zbuf = (gA * uu[None, :] + gB * vv[:, None] + gC).astype(np.float32)
+    gA, gB, gC = (np.float32(c) for c in plane_coeffs(T_wc[2, :3], np.array(-o_w[2])))
+    zbuf = gA * uu[None, :] + gB * vv[:, None]
+    zbuf += gC
     sky = zbuf <= 1.0 / 2000.0
     zbuf[sky] = 0.0
     label = np.full((H, W), TRAIN_ID["road"], dtype=np.uint8)
@@ -193,7 +194,7 @@ def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: in
         order, lo, hi, p0 = order[srt], lo[srt], hi[srt], p0[srt]
         polys = [polys[j] for j in srt]
         nn = n_c[order]
-        A, B, C = plane_coeffs(nn, np.einsum("ij,ij->i", nn, p0))
+        A, B, C = (c.astype(np.float32) for c in plane_coeffs(nn, np.einsum("ij,ij->i", nn, p0)))
         X0 = np.maximum(np.floor(lo[:, 0]), 0).astype(np.int64)
         X1 = np.minimum(np.ceil(hi[:, 0]) + 1, W).astype(np.int64)
         Y0 = np.maximum(np.floor(lo[:, 1]), 0).astype(np.int64)
@@ -208,7 +209,8 @@ def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: in
             sub = zbuf[y0:y1, x0:x1]
             if cmax[q] <= sub.min():
                 continue                                   # fully behind what is drawn already
-            inv = (A[q] * uu[x0:x1][None, :] + B[q] * vv[y0:y1][:, None] + C[q]).astype(np.float32)
+            inv = A[q] * uu[x0:x1][None, :] + B[q] * vv[y0:y1][:, None]
+            inv += C[q]
             m = np.zeros((y1 - y0, x1 - x0), np.uint8)
             fill(m, polys[q], 1, (x0, y0))
             upd = (m > 0) & (inv > sub)

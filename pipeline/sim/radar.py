@@ -141,10 +141,10 @@ def simulate_scan(world: World, route: Route, T_vr: np.ndarray, t0_us: int, rng:
 
 _PSF = np.exp(-0.5 * (np.arange(-6, 13) / 2.5) ** 2) + 0.15 * np.exp(-np.abs(np.arange(-6, 13)) / 4.0)
 _R = ((np.arange(N_BINS) + 0.5) * RES_M).astype(np.float32)
-_FLOOR = (4.0 + 6.0 * np.exp(-_R / 40.0) - _R / 60.0).astype(np.float32)
+_FLOOR = (6.0 - _R / 50.0).astype(np.float32)
 _NEAR = (40.0 * np.exp(-_R / 1.6)).astype(np.float32)
 GAIN_DB = 18.0
-NOISE_SIGMA = 11.0
+NOISE_SIGMA = 17.0
 
 
 def _to_power(signal: np.ndarray, slope: np.ndarray, oz: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -98,13 +98,11 @@ def cast(world: World, cand: np.ndarray, o: np.ndarray, d: np.ndarray, t: np.nda
 def clip(world: World, k: np.ndarray, o: np.ndarray, d: np.ndarray, t: np.ndarray):
     """Per row: 2D ray (o, unit d) at time t against object k's convex polygon (Cyrus-Beck).
     Returns (s_in, s_out, hit); s_in may be negative when the origin is inside."""
-    V = world.verts[k]                                           # (Q, M, 2) at t0
-    E = np.roll(V, -1, axis=1) - V
-    N = np.stack([E[..., 1], -E[..., 0]], axis=-1)               # outward normals (CCW)
+    N = world.normals[k]                                         # (Q, M, 2) at t0
     # ray origin in the object's frame at t0: o - vel * (t - t0)
     oo = o - world.vel[k] * ((t - world.t0_us) / 1e6)[:, None]
     denom = N[..., 0] * d[:, None, 0] + N[..., 1] * d[:, None, 1]
-    numer = N[..., 0] * (V[..., 0] - oo[:, None, 0]) + N[..., 1] * (V[..., 1] - oo[:, None, 1])
+    numer = world.edge_c[k] - (N[..., 0] * oo[:, None, 0] + N[..., 1] * oo[:, None, 1])
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = numer / denom
     s_in = np.where(denom < 0, ratio, -np.inf).max(axis=1)

@@ -38,6 +38,9 @@ class World:
     def __post_init__(self) -> None:
         self.centre = self.verts.mean(axis=1)                   # (K, 2) at t0
         self.radius = np.linalg.norm(self.verts - self.centre[:, None, :], axis=2).max(axis=1)
+        E = np.roll(self.verts, -1, axis=1) - self.verts
+        self.normals = np.stack([E[..., 1], -E[..., 0]], axis=-1)      # outward (CCW), 0 on padding
+        self.edge_c = (self.normals * self.verts).sum(-1)               # n . v per edge at t0
 
     def centres_at(self, t_us: int) -> np.ndarray:
         return self.centre + self.vel * ((t_us - self.t0_us) / 1e6)

@@ -1,0 +1,76 @@
+"""Simulator speed: the `small` preset end to end (what the tests build), one frame of each
+sensor at full resolution, and with RSS_BENCH_FULL=1 the `default` 40 s drive. Baselines: the
+bare cost of writing the same output (copying the finished drive; saving the frame with the
+pipeline.robotcar writer), measured in the same run."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common import Row, median_time
+
+
+def run() -> list[Row]:
+    from pipeline.robotcar import RadarScan, save_bayer_image, save_radar, save_velodyne_bin
+    from pipeline.seeding import rng_for
+    from pipeline.sim import calib, camera, lidar, radar, simulate
+    from pipeline.sim.drive import T0_US, build_scene
+
+    rows: list[Row] = []
+    tmp = Path(tempfile.mkdtemp(prefix="bench_sim_"))
+    try:
+        n = [0]
+
+        def small() -> None:
+            n[0] += 1
+            simulate(tmp / f"s{n[0]}" / "sim-small", preset="small", seed=0, progress=False)
+
+        t_small = median_time(small, repeat=3, warmup=0)
+        src = tmp / "s1"
+        t_copy = median_time(lambda: shutil.copytree(src, tmp / f"copy{time.perf_counter_ns()}"), repeat=3, warmup=0)
+        rows.append(Row("sim", "small preset, 3.5 s drive, 1 process", t_small, "s/drive",
+                        "copy of the finished drive", t_copy, "<= 15 s"))
+
+        route, world = build_scene(0, 40.0)
+        t = T0_US + 5_000_000
+        T_vr = calib.T_vehicle_sensor("radar")
+        ts, enc, power, _ = radar.simulate_scan(world, route, T_vr, t, rng_for(0, "b"))
+        scan = RadarScan(timestamps=ts, encoder=enc, valid=np.ones(400, bool), power=power)
+        rows.append(Row("sim", "radar scan (400 x 3768) + truth", 1e3 * median_time(
+            lambda: radar.simulate_scan(world, route, T_vr, t, rng_for(0, "b")), repeat=5), "ms/scan",
+            "save_radar of the scan", 1e3 * median_time(lambda: save_radar(tmp / "r.png", scan, compression=1), repeat=5)))
+        T_vl = calib.T_vehicle_sensor("velodyne_left")
+        sc = lidar.simulate_scan(world, route, T_vl, t, np.pi, rng_for(0, "b"))
+        pts, inten, _ = lidar.points_from_raw(sc.ranges, sc.azimuth, sc.intensity, sc.label)
+        rows.append(Row("sim", "velodyne scan (1085 x 32 firings)", 1e3 * median_time(
+            lambda: lidar.simulate_scan(world, route, T_vl, t, np.pi, rng_for(0, "b")), repeat=7), "ms/scan",
+            "save_velodyne_bin of the scan", 1e3 * median_time(lambda: save_velodyne_bin(tmp / "v.bin", pts, inten), repeat=7)))
+        for cam_dir in ("stereo/centre", "mono_left"):
+            model, pattern, stem, w, h, _ = calib.CAMERA_RIG[cam_dir]
+            pin = camera.Pinhole(*calib.camera_intrinsics(model, 1.0), w, h)
+            T_wc = route.poses(np.array([t]))[0] @ calib.T_vehicle_sensor(stem)
+            _, rgb = camera.render(world, T_wc, t, pin)
+            rows.append(Row("sim", f"{cam_dir} frame {w}x{h} (label + colour)", 1e3 * median_time(
+                lambda: camera.render(world, T_wc, t, pin), repeat=5), "ms/frame",
+                "save_bayer_image of the frame", 1e3 * median_time(lambda: save_bayer_image(tmp / "c.png", rgb, pattern), repeat=5)))
+
+        if os.environ.get("RSS_BENCH_FULL") == "1":
+            t0 = time.perf_counter()
+            c0 = os.times()
+            simulate(tmp / "full" / "sim-default", preset="default", seed=0, progress=False)
+            wall = time.perf_counter() - t0
+            c1 = os.times()
+            cpu = (c1.user + c1.children_user + c1.system + c1.children_system) - (c0.user + c0.children_user + c0.system + c0.children_system)
+            size = sum(p.stat().st_size for p in (tmp / "full").rglob("*") if p.is_file()) / 1e6
+            load = os.getloadavg()[0]
+            rows.append(Row("sim", f"default preset, 40 s drive, 2 processes ({size:.0f} MB, load {load:.1f})",
+                            wall, "s/drive", "CPU seconds of the same run", cpu, "<= 180 s"))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return rows
