@@ -27,6 +27,13 @@ for _name, _c in {"road": (82, 82, 88), "sidewalk": (160, 150, 145), "building":
                   "rider": (200, 40, 40), "car": (40, 60, 150), "truck": (200, 200, 205), "bus": (200, 50, 40),
                   "bicycle": (120, 20, 60)}.items():
     _COLOUR[TRAIN_ID[_name]] = _c
+# Colour = class colour x shade, both in one uint8 code per pixel: code = trainId * 13 + level
+# (19 x 13 < 256), so one table look-up gives the label and one the colour.
+LEVELS = 13
+GROUND_LEVEL = 9                                   # factor 1.0
+_CODE_LABEL = np.array([c // LEVELS if c // LEVELS < 19 else 255 for c in range(256)], dtype=np.uint8)
+_CODE_RGB = np.clip(np.array([_COLOUR[min(c // LEVELS, 255)] * (0.4 + 0.8 * (c % LEVELS) / (LEVELS - 1))
+                              for c in range(256)]), 0, 255).astype(np.uint8)[:, None, :]
 _SUN = np.array([0.4, 0.3, -0.87]) / np.linalg.norm([0.4, 0.3, -0.87])
 
 
@@ -98,6 +105,11 @@ def _ground_polys(o_w: np.ndarray, reach: float):
     return polys, cls
 
 
+def _fixed(uv: np.ndarray) -> np.ndarray:
+    """Pixel coordinates -> cv2 fixed point (SHIFT fractional bits), int32, clamped."""
+    return np.clip(np.round(uv * float(1 << SHIFT)), -(1 << 26), 1 << 26).astype(np.int32)
+
+
 def _screen_polys(faces_c: np.ndarray, cam: Pinhole):
     """Camera-frame faces (F, n, 3) -> face indices, min depths, pixel bounding boxes (lo, hi)
     and pixel polygons, for faces in front of the near plane whose box meets the image (faces
@@ -115,7 +127,7 @@ def _screen_polys(faces_c: np.ndarray, cam: Pinhole):
         dmin.append(xmin[inside[k]])
         los.append(lo[k])
         his.append(hi[k])
-        polys += list(uv[k])
+        polys += list(_fixed(uv[k]))
     for i in np.nonzero((xmin < NEAR_M) & (xmax > NEAR_M))[0]:
         pc = _clip_near(faces_c[i])
         if len(pc) >= 3:
@@ -124,13 +136,12 @@ def _screen_polys(faces_c: np.ndarray, cam: Pinhole):
             dmin.append(np.array([NEAR_M]))
             los.append(uv.min(axis=0)[None])
             his.append(uv.max(axis=0)[None])
-            polys.append(uv)
+            polys.append(_fixed(uv))
     if not polys:
         return np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), []
     return np.concatenate(idx), np.concatenate(dmin), np.concatenate(los), np.concatenate(his), polys
 
 
-_PALETTE = np.clip(_COLOUR, 0, 255).astype(np.uint8)
 
 
 def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: int = 0):
@@ -140,7 +151,6 @@ def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: in
     R_cw = T_wc[:3, :3].T
     o_w = T_wc[:3, 3]
     t_cw = -R_cw @ o_w
-    scale = float(1 << SHIFT)
     uu = np.arange(W, dtype=np.float32)
     vv = np.arange(H, dtype=np.float32)
 
@@ -151,8 +161,7 @@ def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: in
         C = (n_c[..., 0] - n_c[..., 1] * cam.cx / cam.fx - n_c[..., 2] * cam.cy / cam.fy) / c
         return A, B, C
 
-    def fill(img: np.ndarray, uv: np.ndarray, value: int, off=(0, 0)) -> None:
-        pts = np.clip(np.round((uv - off) * scale), -(1 << 26), 1 << 26).astype(np.int32)
+    def fill(img: np.ndarray, pts: np.ndarray, value: int) -> None:
         cv2.fillPoly(img, [pts], value, lineType=cv2.LINE_8, shift=SHIFT)
 
     # ground: inverse depth of z = 0; road below the horizon, sidewalk / terrain squares, sky above
@@ -161,20 +170,20 @@ def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: in
     zbuf += gC
     sky = zbuf <= 1.0 / 2000.0
     zbuf[sky] = 0.0
-    label = np.full((H, W), TRAIN_ID["road"], dtype=np.uint8)
+    code = np.full((H, W), TRAIN_ID["road"] * LEVELS + GROUND_LEVEL, dtype=np.uint8)
     gpolys, gcls = _ground_polys(o_w, FAR_M)
     gfaces = np.array(gpolys) @ R_cw.T + t_cw
     gi, _, _, _, guv = _screen_polys(gfaces, cam)
     for i, uv in zip(gi, guv):
-        fill(label, uv, int(gcls[i]))
-    label[sky] = SKY
+        fill(code, uv, int(gcls[i]) * LEVELS + GROUND_LEVEL)
+    code[sky] = SKY * LEVELS + GROUND_LEVEL
 
     # objects: back-face culled faces, near-to-far, z-buffered; label and shade written per face
     (side, caps), n_w, tid, ids = _faces(world, t_us, o_w, FAR_M)
-    shade_img = np.full((H, W), 255, dtype=np.uint8)
     shade = 0.55 + 0.45 * np.clip(n_w @ -_SUN, 0, 1)
     tint = 0.8 + 0.4 * ((ids * 2654435761 + obj_seed) % 1000 / 1000.0)
-    face_shade = np.clip(np.round(255 * shade * tint / 1.2), 0, 255).astype(np.uint8)
+    level = np.clip(np.round((shade * tint - 0.4) / 0.8 * (LEVELS - 1)), 0, LEVELS - 1)
+    face_code = (tid.astype(np.int64) * LEVELS + level).astype(np.uint8)
     n_c = n_w @ R_cw.T
     parts = []
     nside = len(side)
@@ -203,7 +212,7 @@ def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: in
         cmax = np.maximum.reduce([A * X0 + B * Y0, A * (X1 - 1) + B * Y0, A * X0 + B * (Y1 - 1),
                                   A * (X1 - 1) + B * (Y1 - 1)]) + C
         ok = (X1 > X0) & (Y1 > Y0)
-        ftid, fshade = tid[order], face_shade[order]
+        fcode = face_code[order]
         for q in np.nonzero(ok)[0]:
             x0, x1, y0, y1 = X0[q], X1[q], Y0[q], Y1[q]
             sub = zbuf[y0:y1, x0:x1]
@@ -212,12 +221,11 @@ def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: in
             inv = A[q] * uu[x0:x1][None, :] + B[q] * vv[y0:y1][:, None]
             inv += C[q]
             m = np.zeros((y1 - y0, x1 - x0), np.uint8)
-            fill(m, polys[q], 1, (x0, y0))
-            upd = (m > 0) & (inv > sub)
+            fill(m, polys[q] - np.array([x0 << SHIFT, y0 << SHIFT], np.int32), 1)
+            upd = m.view(bool)
+            upd &= inv > sub
             sub[upd] = inv[upd]
-            label[y0:y1, x0:x1][upd] = ftid[q]
-            shade_img[y0:y1, x0:x1][upd] = fshade[q]
-    lut = _PALETTE[:, None, :]
-    rgb = cv2.LUT(cv2.merge([label, label, label]), lut)
-    rgb = cv2.multiply(rgb, cv2.merge([shade_img, shade_img, shade_img]), scale=1.0 / 255.0)
+            code[y0:y1, x0:x1][upd] = fcode[q]
+    label = cv2.LUT(code, _CODE_LABEL)
+    rgb = cv2.LUT(cv2.merge([code, code, code]), _CODE_RGB)
     return label, rgb

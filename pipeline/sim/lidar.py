@@ -99,6 +99,7 @@ def simulate_scan(world: World, route: Route, T_vs: np.ndarray, t_start_us: int,
     dirs_w = np.matmul(dirs_s, R.transpose(0, 2, 1))              # (N, L, 3)
     hor = np.linalg.norm(dirs_w[..., :2], axis=-1)               # (N, L) horizontal part per unit range
     slope = dirs_w[..., 2] / hor                                 # dz per horizontal metre
+    slope32 = slope.astype(np.float32)
     col = np.einsum("nij,nj->ni", R, np.stack([np.sin(az), -np.cos(az), np.zeros(N)], axis=1))[:, :2]
     col /= np.linalg.norm(col, axis=1, keepdims=True)
     key = (T_vs.tobytes(), az_q.tobytes())
@@ -113,17 +114,21 @@ def simulate_scan(world: World, route: Route, T_vs: np.ndarray, t_start_us: int,
     best = np.full((N, L), np.inf)
     best_obj = np.full((N, L), -1, dtype=np.int64)
     if len(iv.ray):
-        oz = o[iv.ray, 2][:, None]
-        m = slope[iv.ray]                                        # (Q, L)
-        zt, zb = world.z_top[iv.obj][:, None], world.z_bot[iv.obj][:, None]
-        z_in = oz + m * iv.s_in[:, None]
-        h = np.where((z_in >= zt) & (z_in <= zb), iv.s_in[:, None], np.inf)      # side face
+        f4 = np.float32                                          # candidate search in float32;
+        oz = o[iv.ray, 2].astype(f4)[:, None]                    # winners are re-clipped exactly
+        m = slope32[iv.ray]                                      # (Q, L)
+        zt, zb = world.z_top[iv.obj].astype(f4)[:, None], world.z_bot[iv.obj].astype(f4)[:, None]
+        s_in, s_out = iv.s_in.astype(f4)[:, None], iv.s_out.astype(f4)[:, None]
+        z_in = m * s_in
+        z_in += oz
+        h = np.where((z_in >= zt) & (z_in <= zb), s_in, f4(np.inf))                # side face
         with np.errstate(divide="ignore", invalid="ignore"):
             s_top = (zt - oz) / m
             s_bot = (zb - oz) / m
-        top = (z_in < zt) & (m > 0) & (s_top >= iv.s_in[:, None]) & (s_top <= iv.s_out[:, None])
-        bot = (z_in > zb) & (m < 0) & (s_bot >= iv.s_in[:, None]) & (s_bot <= iv.s_out[:, None])
-        h = np.where(top, s_top, np.where(bot, s_bot, h))
+        top = (z_in < zt) & (s_top >= s_in) & (s_top <= s_out) & (m > 0)
+        bot = (z_in > zb) & (s_bot >= s_in) & (s_bot <= s_out) & (m < 0)
+        np.copyto(h, s_top, where=top)
+        np.copyto(h, s_bot, where=bot)
         order = np.argsort(iv.ray, kind="stable")
         rs = iv.ray[order]
         starts = np.r_[0, np.nonzero(np.diff(rs))[0] + 1]
