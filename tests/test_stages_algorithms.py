@@ -208,3 +208,24 @@ def test_fuse_label_points_reads_the_pixel_and_hides_the_occluded():
     az = np.linspace(0.3, 0.3 + 2 * np.pi * 0.999, 50)
     p = np.stack([np.sin(az), -np.cos(az), np.zeros(50)], 1)
     assert np.allclose(firing_fraction(p), (az - 0.3) / (2 * np.pi))
+
+
+def test_firing_time_blend_matches_per_point_poses():
+    from pipeline.geometry import PoseChain, se3_from_xyzrpy
+    from pipeline.stages.fuse import point_world_poses, points_to_world
+    from pipeline.geometry.se3 import transform_points
+    ts = np.arange(0, 1_000_001, 20_000, dtype=np.int64)
+    v = np.zeros((ts.size, 6))
+    v[:, 0] = ts / 1e6 * 12.0                       # 12 m/s
+    v[:, 5] = ts / 1e6 * 0.6                        # turning at 0.6 rad/s
+    chain = PoseChain(ts, se3_from_xyzrpy(v))
+    rng = np.random.default_rng(0)
+    az = np.sort(rng.uniform(0, 2 * np.pi * 0.999, 3000))
+    r = rng.uniform(2, 90, 3000)
+    pts = np.stack([np.sin(az) * r, -np.cos(az) * r, rng.uniform(-2, 1, 3000)], 1).astype(np.float32)
+    T_vl = se3_from_xyzrpy(np.array([0.5, 0.3, -1.0, 0, 0, 3.1]))
+    exact = transform_points(point_world_poses(chain, T_vl, pts, 500_000, 49_800, "firing")[0], pts)
+    blend = points_to_world(chain, T_vl, pts, 500_000, 49_800, "firing")
+    assert np.abs(blend - exact).max() < 0.001                  # 1 mm at up to 90 m, 0.6 rad/s
+    scan = points_to_world(chain, T_vl, pts, 500_000, 49_800, "scan")
+    assert np.abs(scan - exact).max() > 0.2                     # the scan time alone is off

@@ -11,7 +11,8 @@ import numpy as np
 
 from pipeline.errors import FormatError
 
-_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # label maps compress well even at level 1
+# label maps are long runs: RLE at level 1 is as fast as any PNG setting, smaller, and decodes faster
+_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
 
 
 def write_label_png(path: str | os.PathLike, label: np.ndarray) -> None:

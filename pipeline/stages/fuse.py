@@ -103,6 +103,27 @@ def point_world_poses(chain, T_vl: np.ndarray, points: np.ndarray, t_scan: int, 
     return T_u[inv], t_u[inv]
 
 
+def points_to_world(chain, T_vl: np.ndarray, points: np.ndarray, t_scan: int, period_us: int,
+                    mode: str) -> np.ndarray:
+    """World coordinates of the scan's points at their own firing times (or the scan time).
+
+    Over one revolution (50 ms) a point's world position is a smooth function of its firing
+    fraction f, so the points are moved with the poses at the revolution's start, middle and
+    end and blended by the quadratic through them (a straight blend would be off by the
+    chord, r·θ²/8: 1 cm at 90 m in a sharp turn; the quadratic is well under a millimetre):
+    three 4x4 transforms instead of one per point.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if mode == "scan" or period_us <= 0 or p.shape[0] == 0:
+        return transform_points(chain.at(np.array([t_scan]))[0] @ T_vl, p)
+    frac = firing_fraction(points)
+    knots = t_scan + np.rint(np.array([-0.5, 0.0, 0.5]) * period_us).astype(np.int64)
+    T0, Tm, T1 = chain.at(knots) @ T_vl
+    f = frac[:, None]
+    return (transform_points(T0, p) * ((1 - f) * (1 - 2 * f)) + transform_points(Tm, p) * (4 * f * (1 - f))
+            + transform_points(T1, p) * (f * (2 * f - 1)))
+
+
 def label_points(points_world: np.ndarray, label_map: np.ndarray, model, T_cam_world: np.ndarray,
                  params: Params) -> np.ndarray:
     """The label (uint8, 255 = none) one camera gives each world point."""
@@ -154,11 +175,10 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     chain = _seq.pose_chain(m["sequence"], m["calibration"], m["pose_source"])
     T_vl = _seq.extrinsics(m["sequence"], m["calibration"], m["lidar"])
     try:
-        T_world_lidar, _ = point_world_poses(chain, T_vl, points, t_scan, int(m.get("period_us", 0)),
-                                             params.point_times)
+        points_world = points_to_world(chain, T_vl, points, t_scan, int(m.get("period_us", 0)),
+                                       params.point_times)
     except PoseCoverageError as err:
         raise PoseCoverageError(f"{src}: no pose coverage for this LiDAR scan ({err})") from None
-    points_world = transform_points(T_world_lidar, points)
 
     cands = np.full((points.shape[0], len(m["cameras"])), NO_LABEL, dtype=np.uint8)
     for c, (camera, t_img) in enumerate(zip(m["cameras"], m["image_timestamps"])):

@@ -48,13 +48,14 @@ def bloat_thin(label: np.ndarray, px: int) -> np.ndarray:
     if px <= 0:
         return label
     code = cv2.LUT(label, _THIN_CODE)             # 0 = not thin, i + 1 = THIN_CLASSES[i]
-    if not code.any():
+    if cv2.countNonZero(code) == 0:
         return label
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
-    grown = cv2.dilate(code, kernel)
+    grown = cv2.dilate(code, kernel).ravel()
+    idx = np.flatnonzero(grown)                   # thin objects are small: work on these only
+    idx = idx[code.ravel()[idx] == 0]
     out = label.copy()
-    sel = (code == 0) & (grown > 0)
-    out[sel] = _THIN_FROM_CODE[grown[sel]]
+    out.ravel()[idx] = _THIN_FROM_CODE[grown[idx]]
     return out
 
 
@@ -66,7 +67,7 @@ def edge_noise(label: np.ndarray, fraction: float, rng: np.random.Generator) -> 
     a random 8-neighbour (which may differ or not, as blur would)."""
     if fraction <= 0:
         return label
-    pad = np.pad(label, 1, mode="edge")
+    H, W = label.shape
     # a 4-neighbour differs  <=>  max != min over the cross (grey dilation vs erosion)
     cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
     boundary = cv2.dilate(label, cross, borderType=cv2.BORDER_REPLICATE) != \
@@ -76,7 +77,7 @@ def edge_noise(label: np.ndarray, fraction: float, rng: np.random.Generator) -> 
     r, c = r[flip], c[flip]
     d = _NEIGHBOURS[rng.integers(0, len(_NEIGHBOURS), r.size)]
     out = label.copy()
-    out[r, c] = pad[r + 1 + d[:, 0], c + 1 + d[:, 1]]
+    out[r, c] = label[np.clip(r + d[:, 0], 0, H - 1), np.clip(c + d[:, 1], 0, W - 1)]
     return out
 
 

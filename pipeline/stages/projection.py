@@ -7,7 +7,6 @@ the image (``project`` accepts u up to W).
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 NO_LABEL = 255
@@ -25,19 +24,25 @@ def zbuffer_visible(row: np.ndarray, col: np.ndarray, depth: np.ndarray, shape: 
                     splat_px: int, tolerance_m: float) -> np.ndarray:
     """Which points are the nearest surface of their pixel neighbourhood.
 
-    Each point's depth is splatted over a (2*splat_px + 1)^2 square (a min filter over the
-    per-pixel nearest depth, cv2.erode); a point more than ``tolerance_m`` behind the nearest
-    depth at its own pixel is occluded. Vectorised: one np.minimum.at and one erode.
+    Each point's depth is splatted over a (2*splat_px + 1)^2 square; a point more than
+    ``tolerance_m`` behind the nearest depth in that square around its own pixel is occluded.
+    Vectorised and sparse: one np.minimum.at into the per-pixel nearest depth, then the
+    neighbourhood minimum gathered at the points' own pixels only ((2s+1)^2 gathers of N),
+    never a filter over the whole image.
     """
     H, W = shape
     zbuf = np.full(H * W, np.inf, dtype=np.float32)
     flat = row * W + col
     np.minimum.at(zbuf, flat, depth.astype(np.float32))
-    zbuf = zbuf.reshape(H, W)
-    if splat_px > 0:
-        k = 2 * int(splat_px) + 1
-        zbuf = cv2.erode(zbuf, np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE)
-    return depth <= zbuf.reshape(-1)[flat] + tolerance_m
+    nearest = zbuf[flat]
+    s = int(splat_px)
+    if s > 0:
+        rows = [np.clip(row + d, 0, H - 1) * W for d in range(-s, s + 1)]
+        cols = [np.clip(col + d, 0, W - 1) for d in range(-s, s + 1)]
+        for r in rows:
+            for c in cols:
+                np.minimum(nearest, zbuf[r + c], out=nearest)
+    return depth <= nearest + tolerance_m
 
 
 def choose_labels(candidates: np.ndarray, rule: str, rng: np.random.Generator
