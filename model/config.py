@@ -24,9 +24,9 @@ class TrainConfig:
 
     run_name: str = "default"                # checkpoints/metrics under <paths.runs>/<run_name>/
     width: float = 0.25                      # channel multiplier; 1.0 = the paper's ~8M parameters
-    epochs: int = 12
+    epochs: int = 16
     batch_size: int = 4
-    lr: float = 0.002                        # AdamW peak learning rate (cosine decay to 5% of it)
+    lr: float = 0.004                        # AdamW peak learning rate (cosine decay to 5% of it)
     weight_decay: float = 0.0001
     num_workers: int = 1                     # DataLoader workers (each reads whole shards)
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -36,7 +36,8 @@ class TrainConfig:
     amp: bool = True                         # autocast on CUDA (bf16 where supported, else fp16 + GradScaler)
     flips: bool = True                       # random horizontal/vertical flips of train samples
     eval_figures: int = 4                    # scan/target/prediction panels written by evaluate
-    threads: int = 0                         # torch CPU threads; 0 = torch's default
+    threads: int = 1                         # torch CPU threads (0 = torch's default, all cores); fixed
+                                             # so CPU runs are reproducible and survive a shared machine
 
     def validate(self) -> None:
         """ValueError ``"<field>: <what is wrong>"`` for an impossible value."""

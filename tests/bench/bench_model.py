@@ -76,12 +76,14 @@ def run() -> list[Row]:
     rows: list[Row] = []
     with tempfile.TemporaryDirectory() as tmp:
         root = make_dataset(Path(tmp), {"train": SAMPLES}, size=size, per_shard=16, blobby=True, name="bench")
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
         model_rate = train_rate(size, cfg.width, cfg.batch_size)
         target = "ratio >> 1 (never the bottleneck)"
         for workers in (0, 1, 2):
             ds = ShardDataset(root, "train", seed=0)
             rows.append(Row("model", f"loader {workers} workers, {size}px", loader_rate(ds, workers, cfg.batch_size),
-                            "samples/s", f"train step w={cfg.width} b={cfg.batch_size}", model_rate, target))
+                            "samples/s", f"train step w={cfg.width} b={cfg.batch_size} t={cfg.threads}", model_rate, target))
 
         # Decode: the bytes a sample carries (radar + label), through h5py/gzip vs np.fromfile.
         sample_bytes = 4 * size * size
