@@ -94,6 +94,20 @@ def nearest_times(candidates: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.where(np.abs(t - left) <= np.abs(right - t), left, right)
 
 
+def lidar_stride(config: Mapping[str, Any]) -> int:
+    """accumulate.lidar_stride: accumulation uses every n-th LiDAR scan, so fuse and segment
+    plan only those scans (and the images they need) instead of computing and discarding."""
+    try:
+        return max(1, int(stage_cfg(config, "accumulate").get("lidar_stride", 1)))
+    except (TypeError, ValueError):
+        return 1
+
+
+def used_lidar_timestamps(seq, lidar: str, config: Mapping[str, Any]) -> np.ndarray:
+    """The scans of ``lidar`` the pipeline uses: every lidar_stride-th of the sequence."""
+    return seq.timestamps(lidar)[::lidar_stride(config)]
+
+
 def sequences_of(ctx) -> list[Path]:
     return [Path(s) for s in ctx.sequences]
 

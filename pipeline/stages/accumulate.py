@@ -85,7 +85,6 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
         by_seq.setdefault(it.sequence, {}).setdefault(it.meta["lidar"], []).append(
             (int(it.meta["timestamp"]), it.key))
     items: list[Item] = []
-    stride = int(params.lidar_stride)
     for root in _seq.sequences_of(ctx):
         cal = _seq.calibration_dir(ctx.calibration, root)
         seq = _seq.open_sequence(str(root), cal)
@@ -95,10 +94,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
             lst.sort()
             t = np.array([x[0] for x in lst], np.int64)
             k = np.array([x[1] for x in lst], dtype=object)
-            if params.single_scan:
-                scans.append((t, k))
-            else:
-                scans.append((t[::stride], k[::stride]))
+            scans.append((t, k))      # fuse already planned every lidar_stride-th scan only
         if params.window_m is not None and not params.single_scan:
             chain = _seq.pose_chain(str(root), cal, _seq.pose_source(ctx.config))
             s_radar = _path_distance(chain, radar_ts)

@@ -1,5 +1,8 @@
 """Stage 2, fuse: one LiDAR scan -> its points with a Cityscapes trainId each.
 
+Items: every ``accumulate.lidar_stride``-th scan of each LiDAR in ``segment.lidars`` (the
+ones accumulation uses).
+
 For each camera, the segment output of the image nearest in time; points go from the LiDAR
 frame at the scan time into that camera at the image's time through the pose chain,
 ``T_cam(t_img)_lidar(t_scan) = inv(T_world_vehicle(t_img) @ T_vehicle_cam) @
@@ -67,7 +70,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
         for lidar in seg.lidars:
             if lidar not in seq.sensors:
                 continue
-            lts = seq.timestamps(lidar)
+            lts = _seq.used_lidar_timestamps(seq, lidar, ctx.config)
             img_ts = {c: _seq.nearest_times(seq.timestamps(c), lts) for c in cameras}
             for i, ts in enumerate(lts):
                 cams = [c for c in cameras if segment.item_key(root.name, c, img_ts[c][i]) in planned]
@@ -79,8 +82,14 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
                           "timestamp": int(ts), "cameras": list(cams),
                           "image_timestamps": [int(img_ts[c][i]) for c in cams],
                           "all_cameras": list(seg.cameras), "pose_source": _seq.pose_source(ctx.config),
-                          "period_us": int(np.median(np.diff(lts))) if lts.size > 1 else 0}))
+                          "period_us": _scan_period_us(seq, lidar)}))
     return items
+
+
+def _scan_period_us(seq, lidar: str) -> int:
+    """One revolution: the median spacing of the LiDAR's scans (all of them, not the used ones)."""
+    t = seq.timestamps(lidar)
+    return int(np.median(np.diff(t))) if t.size > 1 else 0
 
 
 def firing_fraction(points_sensor: np.ndarray) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Stage 1, segment: one camera image that some LiDAR scan needs -> Cityscapes trainId map.
 
 Items: per sequence and camera (``params.cameras``), the image nearest in time to each scan of
-``params.lidars``, deduplicated. Output: uint8 PNG, the size of the undistorted image.
+``params.lidars`` that accumulation uses (every ``accumulate.lidar_stride``-th), deduplicated. Output: uint8 PNG, the size of the undistorted image.
 Backends: torchscript | onnx (a Cityscapes network, ``checkpoint``), precomputed (label PNGs
 at ``<precomputed_dir>/<camera dir>/<ts>.png``), oracle (synthetic drives: the simulator's
 ``<seq>/sim/<camera dir>/<ts>.png`` with seeded noise, see ``oracle.py``).
@@ -48,13 +48,13 @@ def item_key(seq_name: str, camera: str, ts: int) -> str:
     return f"{seq_name}/{camera}/{int(ts)}"
 
 
-def needed_images(seq, camera: str, lidars, lidar_ts: dict[str, np.ndarray] | None = None) -> np.ndarray:
-    """Sorted unique timestamps of the ``camera`` images nearest to every scan of ``lidars``."""
+def needed_images(seq, camera: str, lidars, config) -> np.ndarray:
+    """Sorted unique timestamps of the ``camera`` images nearest to every used scan of ``lidars``
+    (every accumulate.lidar_stride-th scan)."""
     cam_ts = seq.timestamps(camera)
     if len(cam_ts) == 0:
         return np.zeros(0, np.int64)
-    want = [_seq.nearest_times(cam_ts, seq.timestamps(l) if lidar_ts is None else lidar_ts[l])
-            for l in lidars]
+    want = [_seq.nearest_times(cam_ts, _seq.used_lidar_timestamps(seq, l, config)) for l in lidars]
     return np.unique(np.concatenate(want)) if want else np.zeros(0, np.int64)
 
 
@@ -79,7 +79,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
         for camera in params.cameras:
             if camera not in seq.sensors:
                 continue
-            for ts in needed_images(seq, camera, lidars):
+            for ts in needed_images(seq, camera, lidars, ctx.config):
                 src = _source_path(root, camera, int(ts), params)
                 items.append(Item(
                     key=item_key(root.name, camera, int(ts)),

@@ -59,7 +59,10 @@ def _run_once(tmp: Path, name: str, overrides: dict) -> dict:
     cfg_path.write_text(yaml.safe_dump(raw, sort_keys=False))
     cfg = load_config(cfg_path)
     t0 = time.perf_counter()
-    rc = run_pipeline(cfg, progress=False, out=lambda s: None)
+    lines: list[str] = []
+    rc = run_pipeline(cfg, progress=False, out=lines.append)
+    if rc != 0:
+        print("\n".join(lines[-20:]), file=sys.stderr)
     wall = time.perf_counter() - t0
     per_stage, peak = {}, 0.0
     n_radar = 0
