@@ -278,7 +278,9 @@ def test_same_seed_same_bytes_and_raw_png_matches_bin(tmp_path: Path):
 
     assert main(["--out", str(tmp_path / "a" / "d"), "--preset", "tiny", "--seconds", "0.8",
                  "--seed", "3", "--lidar-png", "--quiet"]) == 0
-    b = simulate(tmp_path / "b" / "d", preset="tiny", seconds=0.8, seed=3, lidar_png=True, progress=False)
+    # a second run, in two worker processes: frames are seeded per (seed, sensor, ts)
+    b = simulate(tmp_path / "b" / "d", preset="tiny", seconds=0.8, seed=3, lidar_png=True, progress=False,
+                 workers=2)
     da, db = _digest(tmp_path / "a"), _digest(tmp_path / "b")
     assert da == db and len(da) > 50
     seq = Sequence(b)
