@@ -21,7 +21,7 @@ MAX_RANGE_M = 100.0
 RANGE_NOISE_M = 0.02
 # The ego car's own body (vehicle frame boxes: x, y, z ranges) hides the lasers that point at
 # it: those firings give no return, as the real files (which drop returns under 1 m) suggest.
-EGO_BODY = (((-3.0, 0.3), (-0.9, 0.9), (-0.12, 1.3)),     # cabin and roof
+EGO_BODY = (((-2.8, 0.2), (-0.85, 0.85), (0.05, 1.3)),     # cabin and roof
             ((0.3, 2.0), (-0.9, 0.9), (0.45, 1.3)))      # bonnet
 # mean intensity (0..101) per trainId
 _INTENSITY = np.full(256, 20.0)
@@ -171,10 +171,10 @@ def simulate_scan(world: World, route: Route, T_vs: np.ndarray, t_start_us: int,
     # noise, dropouts, intensity
     rng_m = rng_m + rng.normal(0.0, RANGE_NOISE_M, size=rng_m.shape)
     inc = np.abs(np.where(ground, np.abs(dirs_w[..., 2]), hor))  # crude cosine of incidence
-    inten = _INTENSITY[label] * (0.45 + 0.55 * inc) * rng.uniform(0.8, 1.2, size=label.shape)
+    inten = 0.6 * _INTENSITY[label] * (0.45 + 0.55 * inc) * rng.uniform(0.8, 1.2, size=label.shape)
     inten = np.clip(np.round(inten + rng.normal(0, 3, size=label.shape)), 0, 101)
-    p_drop = 0.015 + 0.25 * np.clip(rng_m / MAX_RANGE_M, 0, 1) ** 2 + 0.3 * (inten < 3)
-    p_drop = p_drop + 0.12 * (label == TRAIN_ID["road"])      # dark (wet) asphalt
+    p_drop = 0.015 + 0.6 * np.clip(rng_m / MAX_RANGE_M, 0, 1) ** 2 + 0.3 * (inten < 2)
+    p_drop = p_drop + 0.05 * (label == TRAIN_ID["road"])      # dark (wet) asphalt
     keep = ~ego & np.isfinite(rng_m) & (rng_m < MAX_RANGE_M) & (label != 255) & (rng.random(label.shape) > p_drop)
     ranges = np.where(keep, np.clip(np.round(rng_m / 0.002), 0, 65535), 0).astype(np.uint16)
     label = np.where(keep & (ranges > 500), label, 255).astype(np.uint8)
