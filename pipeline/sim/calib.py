@@ -1,9 +1,9 @@
 """The real rig's calibration, copied as numbers (FORMATS.md, robotcar-sample/extrinsics and
-models), and the writers that put extrinsics/ and models/ beside a simulated drive."""
+models): extrinsics, camera intrinsics (scaled for reduced images), HDL-32E elevations. drive.py
+writes them beside a simulated drive through pipeline.robotcar's writers."""
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 

@@ -3,7 +3,9 @@ time (so motion distortion is real), a 1.8° beam sampled by 5 sub-rays, a Gauss
 beam (objects below or above it fade out), per-class reflectivity and transmission (vegetation
 attenuates per metre, so what is behind a tree still shows faintly), range fall-off, speckle, a
 range-dependent noise floor, bright near-field clutter, quantisation to uint8. Also the true
-polar class grid (definition in `truth_grid`)."""
+polar class grid: per cell, the radar class of the object whose footprint contains the cell
+centre on the beam-centre ray at that azimuth's own time and pose (occupancy, any height, not
+only the first surface), else Empty; overlapping footprints resolve by TRUTH_PRIORITY."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import numpy as np
 
 from pipeline.classes import (BIKE, CONSTRUCTION, PEDESTRIAN, POLE, TRAIN_ID, VEGETATION, VEHICLE,
                               trainid_lut)
-from pipeline.sim.raycast import Intervals, candidates, cast
+from pipeline.sim.raycast import candidates, cast
 from pipeline.sim.route import Route
 from pipeline.sim.world import World
 
@@ -76,10 +78,8 @@ def _fill_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, s_out: np.nd
     flat = np.zeros(N_AZ * N_BINS, dtype=np.uint8)
     k0 = np.clip(np.ceil(s_in / RES_M - 0.5), 0, N_BINS).astype(np.int64)
     k1 = np.clip(np.floor(s_out / RES_M - 0.5) + 1, 0, N_BINS).astype(np.int64)
-    prio = np.argsort(np.array(TRUTH_PRIORITY))           # class -> rank (class 0 never occurs)
-    rank = np.zeros(7, dtype=np.int64)
+    rank = np.zeros(7, dtype=np.int64)                      # class -> overwrite order
     rank[np.array(TRUTH_PRIORITY)] = np.arange(len(TRUTH_PRIORITY))
-    del prio
     keep = (k1 > k0) & (cls > 0)
     order = np.argsort(rank[cls[keep]], kind="stable")      # low priority first, overwritten later
     r_, c_, a_, b_ = ray[keep][order], cls[keep][order], k0[keep][order], k1[keep][order]
