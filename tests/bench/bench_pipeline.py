@@ -5,7 +5,8 @@ per worker, and the per-stage time breakdown (summed item time from the stage ma
 Runs only when the default drive exists at data/raw/sim-default (``make simulate``; or
 RSS_BENCH_DRIVE=<sequence dir>) or with RSS_BENCH_FULL=1 (which simulates it first). Target: >= 4 radar scans/s and < 2 GB per worker
 on a 2-core machine. Variants (single LiDAR, larger stride) are measured beside the default
-so the options are numbers, not guesses; RSS_BENCH_VARIANTS=0 skips them.
+so the options are numbers, not guesses; RSS_BENCH_VARIANTS=0 skips them (=only: only them).
+RSS_BENCH_KEEP=<dir> keeps each variant's work dir and config there (for evaluate-labels).
 """
 
 from __future__ import annotations
@@ -79,13 +80,18 @@ def run() -> list[Row]:
     if not _ensure_drive():
         return []
     variants = {"default (2 LiDARs, stride 2)": {}}
+    if os.environ.get("RSS_BENCH_VARIANTS", "1") == "only":
+        variants = {}
     if os.environ.get("RSS_BENCH_VARIANTS", "1") != "0":
         variants["1 LiDAR (velodyne_left)"] = {"segment": {"lidars": ["velodyne_left"]}}
         variants["2 LiDARs, stride 4"] = {"accumulate": {"lidar_stride": 4}}
     rows: list[Row] = []
+    keep = os.environ.get("RSS_BENCH_KEEP")          # a directory: keep the work dirs there
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as d:
+        root = Path(keep) if keep else Path(d)
+        root.mkdir(parents=True, exist_ok=True)
         for i, (name, over) in enumerate(variants.items()):
-            r = _run_once(Path(d), f"v{i}", over)
+            r = _run_once(root, "v" + "".join(ch if ch.isalnum() else "-" for ch in name)[:24], over)
             print(f"{name}: {json.dumps(r)}", file=sys.stderr)
             rate = r["radar_scans"] / r["wall_s"]
             rows.append(Row("pipeline", f"{name}: end to end", rate, "radar scans/s", target=">= 4"))
