@@ -337,3 +337,14 @@ def test_bad_arguments():
         simulate("/nonexistent/x", preset="tiny", seconds=-1)
     with pytest.raises(ValueError, match="radar scans"):
         simulate("/nonexistent/x", preset="tiny", seconds=0.3)
+
+
+def test_cli_rejects_impossible_arguments(tmp_path: Path, capsys):
+    from pipeline.sim.cli import main
+
+    for argv in (["--seconds", "0.3"], ["--seconds", "-2"], ["--workers", "0"], ["--preset", "huge"]):
+        with pytest.raises(SystemExit) as e:
+            main(["--out", str(tmp_path / "d"), "--preset", "tiny", *argv])
+        assert e.value.code == 2
+    assert "radar scans" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()

@@ -7,7 +7,7 @@ import time
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pipeline.sim.drive import PRESETS, simulate
+    from pipeline.sim.drive import PRESETS, resolve_args, simulate
 
     ap = argparse.ArgumentParser(prog="python -m pipeline simulate",
                                  description="write a synthetic drive in the Oxford Radar RobotCar layout, "
@@ -20,10 +20,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None, help="processes (default: the preset's)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     a = ap.parse_args(argv)
-    if a.seconds is not None and not a.seconds > 0:
-        ap.error(f"--seconds must be > 0, got {a.seconds}")
-    if a.workers is not None and a.workers < 1:
-        ap.error(f"--workers must be >= 1, got {a.workers}")
+    try:
+        resolve_args(a.preset, a.seconds, a.workers)
+    except ValueError as err:                     # impossible arguments (too short a drive...)
+        ap.error(str(err))
     t0 = time.perf_counter()
     seq = simulate(a.out, preset=a.preset, seconds=a.seconds, seed=a.seed, lidar_png=a.lidar_png,
                    progress=not a.quiet, workers=a.workers)

@@ -163,21 +163,29 @@ def _install_calibration(tmp: Path, parent: Path) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
 
 
-def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | None = None, seed: int = 0,
-             lidar_png: bool = False, progress: bool = True, workers: int | None = None) -> Path:
-    """Write a complete synthetic drive at `out` (RobotCar layout + sim/ ground truth) and its
-    calibration (extrinsics/, models/) in out's parent. Returns the sequence directory."""
+def resolve_args(preset: str, seconds: float | None, workers: int | None) -> tuple[Preset, float, int]:
+    """The preset, drive length and process count a call asks for; ValueError when impossible."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r} (one of {', '.join(PRESETS)})")
     p = PRESETS[preset]
     seconds = float(p.seconds if seconds is None else seconds)
     if not seconds > 0:
         raise ValueError(f"seconds must be > 0, got {seconds}")
+    if len(schedule(seconds)["radar"]) < 2:
+        raise ValueError(f"a {seconds} s drive holds fewer than 2 radar scans; ask for at least 0.6 s")
     workers = p.workers if workers is None else int(workers)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    return p, seconds, workers
+
+
+def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | None = None, seed: int = 0,
+             lidar_png: bool = False, progress: bool = True, workers: int | None = None) -> Path:
+    """Write a complete synthetic drive at `out` (RobotCar layout + sim/ ground truth) and its
+    calibration (extrinsics/, models/) in out's parent. Returns the sequence directory."""
+    p, seconds, workers = resolve_args(preset, seconds, workers)
     out = Path(out)
     sched = schedule(seconds)
-    if len(sched["radar"]) < 2:
-        raise ValueError(f"a {seconds} s drive holds fewer than 2 radar scans; ask for at least 0.6 s")
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(out.name + ".partial")
     calib_tmp = out.with_name(f".{out.name}.calibration.partial")
