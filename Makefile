@@ -10,7 +10,7 @@ SIM    ?= data/raw/sim-default
 SIM_SECONDS ?= 40
 SIM_SEED    ?= 0
 
-.PHONY: setup labels simulate test bench train evaluate status clean
+.PHONY: setup labels simulate test bench train evaluate status dag verify push pull datasets clean
 
 setup: $(VENV)/.installed
 
@@ -33,6 +33,21 @@ labels: setup $(SIM)/radar.timestamps
 
 status: setup
 	$(PY) -m pipeline status --config $(CONFIG)
+
+dag: setup
+	$(PY) -m pipeline dag --config $(CONFIG)
+
+verify: setup
+	$(PY) -m pipeline verify data/shards/$$($(PY) -c "import yaml;print(yaml.safe_load(open('$(CONFIG)'))['dataset']['name'])")
+
+push: setup
+	$(PY) -m pipeline push --config $(CONFIG)
+
+pull: setup
+	$(PY) -m pipeline pull --config $(CONFIG)
+
+datasets: setup
+	$(PY) -m pipeline datasets --config $(CONFIG)
 
 test: setup
 	$(PY) -m pytest

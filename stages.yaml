@@ -86,12 +86,16 @@ remote:
 
 train:
   run_name: default
-  width: 0.25                        # width multiplier: 1.0 = the paper's ~8M parameters
-  epochs: 8
+  width: 0.25                        # width multiplier: 1.0 = the paper's ~8M parameters (8,365,936)
+  epochs: 16
   batch_size: 4
-  lr: 0.002
+  lr: 0.004                          # AdamW peak; 5% warm-up, cosine decay to 5%
   weight_decay: 0.0001
   num_workers: 1
   device: auto                       # auto | cpu | cuda
   seed: 0
   foreshortened_radius_m: 40.0       # evaluation on a foreshortened horizon too
+  amp: true                          # CUDA only: bf16 autocast (fp16 + GradScaler where bf16 is missing)
+  flips: true                        # random horizontal/vertical flips of train samples
+  eval_figures: 4                    # scan/target/prediction panels written by make evaluate
+  threads: 1                         # torch CPU threads (0 = all cores); 1 = reproducible, fast on a shared CPU
