@@ -357,3 +357,16 @@ def test_batched_tasks_give_the_same_outputs_and_failure_semantics(tmp_path):
 
         assert summary(plain) == summary(batched)
     assert sum(r["status"] == "skipped" for r in records(batched, "window").values()) == 3
+
+
+def test_portable_paths_rewrite_roots_and_keep_other_strings():
+    from pipeline.engine.fingerprint import portable_paths
+
+    roots = [("/a/proj", "@config"), ("/a/proj/data/raw/seq1", "@seq/seq1"), ("/a/proj/data/raw", "@calib/seq1")]
+    meta = {"sequence": "/a/proj/data/raw/seq1", "calibration": "/a/proj/data/raw",
+            "files": ["/a/proj/data/raw/seq1/radar/1.png", "/a/projX/y", "radar"], "n": 3}
+    out = portable_paths(meta, roots)
+    assert out == {"sequence": "@seq/seq1", "calibration": "@calib/seq1",
+                   "files": ["@seq/seq1/radar/1.png", "/a/projX/y", "radar"], "n": 3}
+    moved = portable_paths({"sequence": "/b/elsewhere/seq1"}, [("/b/elsewhere/seq1", "@seq/seq1")])
+    assert moved["sequence"] == out["sequence"]

@@ -15,6 +15,11 @@ hash (kept in the stage manifest so ``status``/``--dry-run`` can say *why* an it
 - ``meta``:     ``item.meta`` as canonical JSON
 - ``seed``:     the global seed
 
+Paths in ``params`` and ``meta`` enter in portable form (``portable_paths``): a sequence
+directory becomes ``@seq/<name>``, a calibration directory ``@calib/<name>``, anything under
+the config file's folder a path relative to it. So two teammates with the same drives and
+config at different places on disk get the same fingerprints (and can share datasets).
+
 Not included: other config sections (paths, shards, remote, train) and other stages' params
 (those reach an item only through its upstream fingerprints).
 """
@@ -183,6 +188,28 @@ def code_hash(module_name: str) -> str:
 
 
 # --------------------------------------------------------------------------- fingerprints
+def portable_paths(value: Any, roots: list[tuple[str, str]]) -> Any:
+    """``value`` with every string that is (or lies under) one of ``roots``' absolute paths
+    rewritten to that root's token; ``roots`` = [(absolute path, token)], longest first wins."""
+    ordered = sorted(roots, key=lambda r: len(r[0]), reverse=True)
+
+    def fix(v: Any) -> Any:
+        if isinstance(v, str):
+            for prefix, token in ordered:
+                if v == prefix:
+                    return token
+                if v.startswith(prefix.rstrip(os.sep) + os.sep):
+                    return token + "/" + Path(v[len(prefix.rstrip(os.sep)) + 1:]).as_posix()
+            return v
+        if isinstance(v, dict):
+            return {k: fix(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [fix(x) for x in v]
+        return v
+
+    return fix(value)
+
+
 def item_parts(*, stage: str, key: str, params_json: str, code: str, input_digests: list[str],
                upstream: list[tuple[str, str, str]], meta: Any, seed: int) -> dict[str, Any]:
     """The parts of an item's fingerprint (see the module docstring)."""

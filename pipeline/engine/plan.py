@@ -10,7 +10,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from pipeline.config import Config, to_plain
-from pipeline.engine.fingerprint import (FileHashCache, canonical_json, code_hash, dataset_fingerprint,
+from pipeline.engine.fingerprint import (FileHashCache, canonical_json, code_hash, dataset_fingerprint, portable_paths,
                                          fingerprint_of, item_parts, why_changed)
 from pipeline.engine.manifest import StageManifest
 from pipeline.errors import PipelineError
@@ -113,8 +113,11 @@ def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
                             progress=hash_progress)
     cache.save()
 
+    roots = [(str(Path(config.path).resolve().parent), "@config")]
+    roots += [(str(Path(s).resolve()), f"@seq/{Path(s).name}") for s in config.sequences]
+    roots += [(str(Path(c).resolve()), f"@calib/{n}") for n, c in config.calibration().items()]
     for stage in plan.stages:
-        params_json = canonical_json(to_plain(config.stage_params(stage)))
+        params_json = canonical_json(portable_paths(to_plain(config.stage_params(stage)), roots))
         records = StageManifest(config.work_dir, stage).load()
         out = []
         for it in planned[stage]:
@@ -126,7 +129,7 @@ def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
             parts = item_parts(stage=stage, key=it.key, params_json=params_json, code=plan.code[stage],
                                input_digests=[digests[p] for p in it.inputs],
                                upstream=[(s, k, plan.index[(s, k)].fingerprint) for s, k in it.deps],
-                               meta=meta, seed=config.seed)
+                               meta=portable_paths(meta, roots), seed=config.seed)
             final, rel = output_path(config.work_dir, stage, it.key, plan.exts[stage])
             pi = PlannedItem(stage=stage, item=it, output=final, rel_output=rel, parts=parts,
                              fingerprint=fingerprint_of(parts), record=records.get(it.key))

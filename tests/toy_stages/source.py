@@ -37,7 +37,11 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
     items = []
     for seq in ctx.sequences:
         for f in sorted((seq / "toy").glob("*.txt"), key=lambda p: int(p.stem)):
-            items.append(Item(key=f"{seq.name}/toy/{f.stem}", inputs=(str(f),), meta={"t": int(f.stem)}))
+            items.append(Item(key=f"{seq.name}/toy/{f.stem}", inputs=(str(f),), 
+                              # absolute paths, as real stages carry them: the engine must
+                              # fingerprint them portably (teammates' roots differ)
+                              meta={"t": int(f.stem), "sequence": str(seq),
+                                    "calibration": str(ctx.calibration[seq.name])}))
     return items
 
 
