@@ -35,16 +35,18 @@ stages:                              # run in this order; each item writes one f
     zbuffer_tolerance_m: 0.5
     zbuffer_splat_px: 2              # points cover this many pixels around their projection
     multi_view: random               # random (the paper: equal probability) | vote
+    point_times: firing              # firing: each point at its own firing time (file time = middle firing) | scan
   accumulate:                        # radar scan -> polar label grid
     window_before_s: 8.0             # LiDAR scans this long before the radar scan...
     window_after_s: 8.0              # ...and after it
     window_m: null                   # or: scans whose vehicle position lies within this path distance
-    lidar_stride: 2                  # use every n-th LiDAR scan in the window
+    lidar_stride: 4                  # use every n-th LiDAR scan in the window (4: same label quality as 2, twice the speed)
     moving_window_s: 0.5             # moving classes only from scans this close in time (null = whole window)
     height_band_m: [-1.0, 2.5]       # keep points from this far below to this far above the radar plane
     motion_compensation: true        # move points into the radar frame at their azimuth's own time
     resolve: random                  # several labels in one cell: random (the paper) | vote
     unlabelled: empty                # cells with no labelled point: empty | ignore
+    single_scan: false               # ablation: only the LiDAR scan nearest in time (per LiDAR)
     class_map:                       # Cityscapes trainId name -> radar class (the paper's grouping)
       road: Empty
       sidewalk: Empty
@@ -71,9 +73,10 @@ stages:                              # run in this order; each item writes one f
     preset: null                     # paper = 1000 x 1000 px over the full 163 m horizon
     resolution_m: 0.5                # CPU-friendly default: 320 px x 0.5 m = 160 m across
     width_px: 320
-    split_region_m: 200.0            # the map is cut into squares of this size...
-    split_fractions: {train: 0.7, val: 0.15, test: 0.15}   # ...each assigned to a split by seeded draw
-    split_padding_m: 10.0            # samples this close to a region of another split are dropped
+    split_region_m: 50.0             # the map is cut into squares of this size...
+    split_offset_m: 25.0             # ...starting here (keeps a street grid on round numbers off their edges)
+    split_fractions: {train: 0.7, val: 0.15, test: 0.15}   # squares assigned jointly to meet these
+    split_padding_m: 10.0            # samples this close to a square of another split are dropped
 
 shards:
   samples_per_shard: 16

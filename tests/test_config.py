@@ -90,17 +90,18 @@ def test_missing_sequence_says_how_to_fix(tmp_path):
 
 
 @pytest.mark.parametrize("edit, key, fragment", [
-    (("samples_per_shard: 16", "samples_per_shard: 0"), "shards.samples_per_shard", "at least 1"),
-    (("compression_level: 4", "compression_level: 12"), "shards.compression_level", "0..9"),
-    (("epochs: 8", "epochs: 0"), "train.epochs", "must be >= 1"),
-    (("epochs: 8", "epochs: eight"), "train.epochs", "expected an integer, got 'eight'"),
-    (("half: false", "half: 1"), "stages.segment.half", "expected true or false, got 1"),
-    (("lidar_stride: 2", "lidar_stride: 2.5"), "stages.accumulate.lidar_stride", "expected an integer"),
-    (("height_band_m: [-1.0, 2.5]", "height_band_m: [-1.0]"), "stages.accumulate.height_band_m", "got 1 values"),
+    ((re.escape("samples_per_shard: 16"), "samples_per_shard: 0"), "shards.samples_per_shard", "at least 1"),
+    ((re.escape("compression_level: 4"), "compression_level: 12"), "shards.compression_level", "0..9"),
+    ((r"epochs: \d+", "epochs: 0"), "train.epochs", "must be >= 1"),
+    ((r"epochs: \d+", "epochs: eight"), "train.epochs", "expected an integer, got 'eight'"),
+    ((re.escape("half: false"), "half: 1"), "stages.segment.half", "expected true or false, got 1"),
+    ((r"lidar_stride: \d+", "lidar_stride: 2.5"), "stages.accumulate.lidar_stride", "expected an integer"),
+    ((re.escape("height_band_m: [-1.0, 2.5]"), "height_band_m: [-1.0]"), "stages.accumulate.height_band_m", "got 1 values"),
 ])
 def test_impossible_or_mistyped_values(tmp_path, edit, key, fragment):
-    p = write_default(tmp_path, lambda t: t.replace(*edit))
-    line = line_of(p.read_text(), re.escape(edit[1]))
+    pattern, new = edit   # a regex, so the test does not depend on the default's value
+    p = write_default(tmp_path, lambda t: re.sub(pattern, new, t, count=1))
+    line = line_of(p.read_text(), re.escape(new))
     with pytest.raises(ConfigError) as e:
         load_config(p)
     assert str(e.value).startswith(f"{p}:{line}: {key}: ")

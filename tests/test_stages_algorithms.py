@@ -126,25 +126,44 @@ def test_oracle_bloat_grows_poles_and_swaps_whole_objects():
 
 def test_split_by_location_fractions_padding_and_determinism():
     fr = {"train": 0.7, "val": 0.15, "test": 0.15}
-    draws = [splits.square_split(0, i, j, fr) for i in range(40) for j in range(40)]
-    share = {k: draws.count(k) / len(draws) for k in fr}
-    assert abs(share["train"] - 0.7) < 0.05 and abs(share["val"] - 0.15) < 0.04
     rng = np.random.default_rng(0)
-    for x, y in rng.uniform(-5000, 5000, (300, 2)):
-        s = splits.assign_split(0, x, y, 200.0, fr, 10.0)
-        own = splits.square_split(0, int(np.floor(x / 200)), int(np.floor(y / 200)), fr)
-        assert s in (own, "none")
+    xy = rng.uniform(-2000, 2000, (3000, 2))
+    got = splits.assign_splits(xy, 0, 200.0, fr, 10.0)
+    assert got == splits.assign_splits(xy, 0, 200.0, fr, 10.0)            # deterministic
+    perm = rng.permutation(len(xy))                                          # order-free
+    assert [got[i] for i in perm] == splits.assign_splits(xy[perm], 0, 200.0, fr, 10.0)
+    # every square has one split; interior samples take it, border samples may be "none"
+    own = {}
+    for (x, y), s in zip(xy, got):
+        sq = splits.square_of(x, y, 200.0)
         fx, fy = x / 200 - np.floor(x / 200), y / 200 - np.floor(y / 200)
-        interior = min(fx, 1 - fx, fy, 1 - fy) * 200 > 10.0
-        if interior:
-            assert s == own
-        assert splits.assign_split(0, x, y, 200.0, fr, 10.0) == s
-    # a sample exactly beside the border of two squares of different splits is dropped
-    i = next(i for i in range(1000) if splits.square_split(0, i, 0, fr) != splits.square_split(0, i + 1, 0, fr))
-    assert splits.assign_split(0, (i + 1) * 200.0 - 1.0, 100.0, 200.0, fr, 10.0) == "none"
-    # the offset moves the squares
-    assert splits.assign_split(0, (i + 1) * 200.0 - 1.0 + 50, 150.0, 200.0, fr, 10.0, 50.0) == "none"
-    assert splits.assign_split(0, (i + 1) * 200.0 - 1.0, 200.0, 200.0, fr, 10.0, 100.0) != "none"
+        if min(fx, 1 - fx, fy, 1 - fy) * 200 > 10.0:
+            assert s != "none"
+        if s != "none":
+            assert own.setdefault(sq, s) == s
+    # fractions met to within the largest square's share (samples counted before padding)
+    nopad = splits.assign_splits(xy, 0, 200.0, fr, 0.0)
+    biggest = max(np.unique([splits.square_of(x, y, 200.0) for x, y in xy], axis=0, return_counts=True)[1])
+    for k, f in fr.items():
+        assert abs(nopad.count(k) - f * len(xy)) <= biggest
+    # a sample 1 m from the border with a square of another split is dropped
+    xs = np.array([[x, 100.0] for x in np.arange(0.0, 2000.0, 5.0)])
+    line = splits.assign_splits(xs, 0, 200.0, fr, 10.0)
+    line_np = splits.assign_splits(xs, 0, 200.0, fr, 0.0)
+    for i in range(1, len(xs)):
+        if xs[i, 0] % 200 == 0 and line_np[i] != line_np[i - 1]:
+            assert line[i] == "none" and line[i - 1] == "none"
+
+
+def test_short_drive_fills_every_split():
+    """A few squares (a short drive) still give train, val and test: the assignment is joint,
+    not an independent draw per square (which often leaves a split empty)."""
+    fr = {"train": 0.7, "val": 0.15, "test": 0.15}
+    for seed in range(20):
+        path = np.stack([np.linspace(0, 400, 160), np.full(160, 30.0)], axis=1)   # 400 m, 8 squares
+        got = splits.assign_splits(path, seed, 50.0, fr, 10.0, 25.0)
+        assert {"train", "val", "test"} <= set(got), (seed, sorted(set(got)))
+        assert got.count("train") > got.count("val")
 
 
 def _az():

@@ -1,6 +1,15 @@
-"""Split by location: the map is cut into squares, each square drawn into a split (seeded by
-the square's index), so drives of the same route never put one place in two splits; samples
-near a square of another split are dropped ("none") so neighbouring splits do not overlap."""
+"""Split by location. The map is cut into squares; every square holding samples of the dataset
+goes to one split, so drives of the same route never put one place in two splits, and samples
+within ``padding_m`` of a square of another split are dropped ("none") so that neighbouring
+splits do not overlap (the paper's ~10 m padding).
+
+Squares are assigned jointly over the whole dataset rather than by an independent draw each:
+in a seeded random order, each square goes to the split furthest below its target share of
+samples. An independent draw on a short drive (a handful of squares) often leaves a split empty;
+this assignment fills every split whenever there are at least as many squares as splits, and
+meets the fractions to within one square's samples. Adding a drive to a dataset may reassign
+squares, which changes that dataset's fingerprint.
+"""
 
 from __future__ import annotations
 
@@ -13,36 +22,58 @@ from pipeline.seeding import rng_for
 SPLITS = ("train", "val", "test")
 
 
-def square_split(seed: int, ix: int, iy: int, fractions: dict[str, float]) -> str:
-    """The split of square (ix, iy): one seeded draw with the given fractions."""
-    names = [k for k in fractions if fractions[k] > 0]
-    p = np.array([float(fractions[k]) for k in names])
-    if p.size == 0 or p.sum() <= 0:
+def square_of(x: float, y: float, region_m: float, offset_m: float = 0.0) -> tuple[int, int]:
+    """Index of the square [offset + i*region, offset + (i+1)*region) holding world (x, y)."""
+    return math.floor((x - offset_m) / region_m), math.floor((y - offset_m) / region_m)
+
+
+def balanced_square_splits(counts: dict[tuple[int, int], int], seed: int,
+                           fractions: dict[str, float]) -> dict[tuple[int, int], str]:
+    """Assign each square (with its sample count) to a split: squares in a seeded random order,
+    each to the split with the largest deficit against ``fraction * total samples``."""
+    names = [k for k in SPLITS if fractions.get(k, 0) > 0]
+    if not names:
         raise ValueError(f"split_fractions must have a positive entry, got {fractions}")
-    u = rng_for(seed, "split", str(ix), str(iy)).random()
-    k = int(np.searchsorted(np.cumsum(p / p.sum()), u, side="right"))
-    return names[min(k, len(names) - 1)]
+    p = np.array([float(fractions[k]) for k in names])
+    p = p / p.sum()
+    total = float(sum(counts.values()))
+    order = sorted(counts, key=lambda sq: (rng_for(seed, "split", str(sq[0]), str(sq[1])).random(), sq))
+    have = np.zeros(len(names))
+    out: dict[tuple[int, int], str] = {}
+    for sq in order:
+        k = int(np.argmax(p * total - have))            # ties: the earlier split in SPLITS
+        out[sq] = names[k]
+        have[k] += counts[sq]
+    return out
 
 
-def assign_split(seed: int, x: float, y: float, region_m: float, fractions: dict[str, float],
-                 padding_m: float, offset_m: float = 0.0) -> str:
-    """Split of a sample at world (x, y): its square's split, or "none" when a square of
-    another split lies within ``padding_m`` (distance to that square's nearest point).
-    Squares are [offset + i*region, offset + (i+1)*region) on both axes."""
-    x, y = x - offset_m, y - offset_m
-    ix, iy = math.floor(x / region_m), math.floor(y / region_m)
-    own = square_split(seed, ix, iy, fractions)
-    if padding_m <= 0:
-        return own
-    reach = int(math.ceil(padding_m / region_m))
-    for dx in range(-reach, reach + 1):
-        for dy in range(-reach, reach + 1):
-            if dx == 0 and dy == 0:
-                continue
-            jx, jy = ix + dx, iy + dy
-            # distance from (x, y) to square (jx, jy) = [jx*r, (jx+1)*r) x [jy*r, (jy+1)*r)
-            ddx = max(jx * region_m - x, 0.0, x - (jx + 1) * region_m)
-            ddy = max(jy * region_m - y, 0.0, y - (jy + 1) * region_m)
-            if math.hypot(ddx, ddy) < padding_m and square_split(seed, jx, jy, fractions) != own:
-                return "none"
-    return own
+def assign_splits(xy: np.ndarray, seed: int, region_m: float, fractions: dict[str, float],
+                  padding_m: float, offset_m: float = 0.0) -> list[str]:
+    """The split of every sample at world positions ``xy`` (N, 2): its square's split, or
+    "none" when an assigned square of another split lies within ``padding_m``."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    squares = [square_of(x, y, region_m, offset_m) for x, y in xy]
+    counts: dict[tuple[int, int], int] = {}
+    for sq in squares:
+        counts[sq] = counts.get(sq, 0) + 1
+    split_of = balanced_square_splits(counts, seed, fractions)
+    reach = int(math.ceil(padding_m / region_m)) if padding_m > 0 else 0
+    out = []
+    for (x, y), (ix, iy) in zip(xy, squares):
+        own = split_of[(ix, iy)]
+        lx, ly = x - offset_m, y - offset_m
+        for dx in range(-reach, reach + 1):
+            for dy in range(-reach, reach + 1):
+                other = split_of.get((ix + dx, iy + dy))
+                if other is None or other == own:
+                    continue
+                jx, jy = ix + dx, iy + dy
+                ddx = max(jx * region_m - lx, 0.0, lx - (jx + 1) * region_m)
+                ddy = max(jy * region_m - ly, 0.0, ly - (jy + 1) * region_m)
+                if math.hypot(ddx, ddy) < padding_m:
+                    own = "none"
+                    break
+            if own == "none":
+                break
+        out.append(own)
+    return out

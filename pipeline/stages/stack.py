@@ -4,10 +4,11 @@ The scans are motion-compensated into the frame of the newest scan at its timest
 (``T_target_radar(t_a) = inv(T_world_radar(t_ref)) @ T_world_radar(t_a)`` per azimuth, so
 stationary objects line up across channels; ``motion_compensation: false`` uses one pose per
 scan, at its mid time), converted to Cartesian (channel 0 newest), and the newest scan's polar
-label grid is sampled the same way (nearest). The split is assigned by location
-(``splits.py``); the squares start at ``split_offset_m`` so that a street grid on round
-coordinates (the simulator's streets every 100 m) does not run along their edges, where every
-sample would fall in the padding. Preset ``paper``: 1000 px across the full sensing horizon in both directions,
+label grid is sampled the same way (nearest). The split is assigned by location at plan time,
+jointly over every sequence of the dataset (``splits.py``), and carried in the item's meta; the
+squares start at ``split_offset_m`` so that a street grid on round coordinates (the simulator's
+streets every 100 m) does not run along their edges, where every sample would fall in the
+padding. Preset ``paper``: 1000 px across the full sensing horizon in both directions,
 resolution = 3768 * 0.0432 * 2 / 1000 = 0.3255 m/px (162.8 m radius).
 """
 
@@ -22,7 +23,7 @@ from typing import Literal
 import numpy as np
 
 from pipeline.classes import IGNORE
-from pipeline.errors import ConfigError, FormatError
+from pipeline.errors import ConfigError, FormatError, PipelineError
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M, polar_to_cartesian
 from pipeline.geometry.se3 import se3_inverse
 from pipeline.stage_api import Item, PlanContext, RunContext
@@ -31,7 +32,7 @@ from . import _seq
 from ._io import peak_rss_mb, read_npz, write_npz
 from .accumulate import _radar_poses
 from .accumulate import item_key as accumulate_key
-from .splits import assign_split
+from .splits import assign_splits
 
 NAME = "stack"
 OUTPUT_EXT = ".npz"
@@ -47,10 +48,10 @@ class Params:
     preset: Literal["paper"] | None = None
     resolution_m: float = 0.5
     width_px: int = 320
-    split_region_m: float = 200.0
+    split_region_m: float = 50.0
     split_fractions: dict[str, float] = field(default_factory=lambda: {"train": 0.7, "val": 0.15, "test": 0.15})
     split_padding_m: float = 10.0
-    split_offset_m: float = 50.0   # square edges at 50 + k*200 m: off a street grid on round numbers
+    split_offset_m: float = 25.0   # square edges at 25 + k*50 m: off a street grid on round numbers
 
 
 def grid(params: Params) -> tuple[float, int]:
@@ -72,11 +73,13 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
         raise ConfigError("stages.stack.scans: must be >= 1")
     acc = {it.key for it in ctx.upstream.get("accumulate", [])}
     items: list[Item] = []
+    xy: list[tuple[float, float] | None] = []
     n = int(params.scans)
     for root in _seq.sequences_of(ctx):
         cal = _seq.calibration_dir(ctx.calibration, root)
         seq = _seq.open_sequence(str(root), cal)
         ts = seq.timestamps("radar")
+        where = _newest_positions(root, cal, ctx, ts)
         for i in range(n - 1, len(ts)):
             newest = int(ts[i])
             key = accumulate_key(root.name, newest)
@@ -89,7 +92,30 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
                 deps=(("accumulate", key),),
                 meta={"sequence": str(root), "calibration": cal, "timestamps": group,
                       "pose_source": _seq.pose_source(ctx.config)}))
-    return items
+            xy.append(where.get(newest))
+    located = [i for i, p in enumerate(xy) if p is not None]
+    splits = assign_splits(np.array([xy[i] for i in located]).reshape(-1, 2), ctx.seed,
+                           float(params.split_region_m), dict(params.split_fractions),
+                           float(params.split_padding_m), float(params.split_offset_m))
+    split_of = dict(zip(located, splits))
+    # A scan with no pose coverage gets "none" here and fails with a clear message in run().
+    return [Item(key=it.key, inputs=it.inputs, deps=it.deps, meta={**it.meta, "split": split_of.get(i, "none")})
+            for i, it in enumerate(items)]
+
+
+def _newest_positions(root: Path, cal, ctx: PlanContext, ts: np.ndarray) -> dict[int, tuple[float, float]]:
+    """World (x, y) of the radar at each scan's timestamp, for the scans the pose chain covers."""
+    try:
+        chain = _seq.pose_chain(str(root), cal, _seq.pose_source(ctx.config))
+    except (PipelineError, OSError):   # no usable poses: every item fails in run() with the reason
+        return {}
+    T_vr = _seq.extrinsics(str(root), cal, "radar")
+    ts = np.asarray(ts, dtype=np.int64)
+    ok = ts[chain.covers(ts)]
+    if ok.size == 0:
+        return {}
+    T = chain.at(ok) @ T_vr
+    return {int(t): (float(p[0, 3]), float(p[1, 3])) for t, p in zip(ok, T)}
 
 
 _RADAR_CACHE: "OrderedDict[tuple, object]" = OrderedDict()
@@ -143,10 +169,7 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
                                     f"scan {scans[0].power.shape}")
     label = polar_to_cartesian(polar_label, scans[0].azimuths, res, width,
                                azimuth_poses=poses_newest, interpolation="nearest", fill=IGNORE)
-    x, y = float(T_w_ref[0, 3]), float(T_w_ref[1, 3])
-    split = assign_split(ctx.seed, x, y, float(params.split_region_m),
-                         dict(params.split_fractions), float(params.split_padding_m),
-                         float(params.split_offset_m))
+    split = str(m["split"])
     write_npz(ctx.output_path, radar=radar, label=label.astype(np.uint8),
               timestamp=np.int64(t_ref), pose=T_w_ref, sequence=np.array(Path(m["sequence"]).name),
               split=np.array(split), resolution_m=np.float64(res))
