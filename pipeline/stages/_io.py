@@ -4,12 +4,37 @@ temporary output path, read back with errors that name the file."""
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 from pathlib import Path
+from typing import Any, Callable
 
 import cv2
 import numpy as np
 
 from pipeline.errors import FormatError
+
+class FileCache:
+    """A small per-process LRU of decoded files, keyed by (path, mtime) so that an edited file
+    is read again. Consecutive items share inputs (an image serves several LiDAR scans, a radar
+    scan serves ``scans`` stack items): this reads each once per worker."""
+
+    def __init__(self, size: int, load: Callable[[str], Any]):
+        self.size, self.load = int(size), load
+        self.data: "OrderedDict[tuple, Any]" = OrderedDict()
+
+    def get(self, path: str | os.PathLike) -> Any:
+        try:
+            key = (str(path), os.path.getmtime(path))
+        except OSError:
+            return self.load(str(path))          # the loader raises the error naming the file
+        if key in self.data:
+            self.data.move_to_end(key)
+            return self.data[key]
+        value = self.data[key] = self.load(str(path))
+        while len(self.data) > self.size:
+            self.data.popitem(last=False)
+        return value
+
 
 # label maps are long runs: RLE at level 1 is as fast as any PNG setting, smaller, and decodes faster
 _PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]

@@ -20,8 +20,6 @@ file's timestamp for every point (the SDK's behaviour). ``points_world`` uses th
 
 from __future__ import annotations
 
-import os
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -34,7 +32,7 @@ from pipeline.seeding import rng_for
 from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq, segment
-from ._io import peak_rss_mb, read_label_png, write_npz
+from ._io import FileCache, peak_rss_mb, read_label_png, write_npz
 from .projection import NO_LABEL, choose_labels, pixel_indices, zbuffer_visible
 
 NAME = "fuse"
@@ -152,24 +150,18 @@ def label_points(points_world: np.ndarray, label_map: np.ndarray, model, T_cam_w
     return out
 
 
-_LABEL_CACHE: "OrderedDict[tuple, np.ndarray]" = OrderedDict()
+def _read_frozen_label(path: str) -> np.ndarray:
+    lab = read_label_png(path)
+    lab.setflags(write=False)
+    return lab
+
+
+# Decoded segment outputs, kept for the next LiDAR scans (an image serves 2-4 scans).
+_LABEL_CACHE = FileCache(24, _read_frozen_label)
 
 
 def _label_map(path: Path) -> np.ndarray:
-    """Decoded segment outputs, kept for the next LiDAR scans (an image serves 2-4 scans)."""
-    try:
-        key = (str(path), os.path.getmtime(path))
-    except OSError:
-        return read_label_png(path)          # raises the FormatError naming the file
-    if key in _LABEL_CACHE:
-        _LABEL_CACHE.move_to_end(key)
-        return _LABEL_CACHE[key]
-    lab = read_label_png(path)
-    lab.setflags(write=False)
-    _LABEL_CACHE[key] = lab
-    while len(_LABEL_CACHE) > 24:
-        _LABEL_CACHE.popitem(last=False)
-    return lab
+    return _LABEL_CACHE.get(path)
 
 
 def run(item: Item, params: Params, ctx: RunContext) -> dict:

@@ -14,8 +14,6 @@ resolution = 3768 * 0.0432 * 2 / 1000 = 0.3255 m/px (162.8 m radius).
 
 from __future__ import annotations
 
-import os
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -29,7 +27,7 @@ from pipeline.geometry.se3 import se3_inverse
 from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq
-from ._io import peak_rss_mb, read_npz, write_npz
+from ._io import FileCache, peak_rss_mb, read_npz, write_npz
 from .accumulate import _radar_poses
 from .accumulate import item_key as accumulate_key
 from .splits import assign_splits
@@ -118,23 +116,18 @@ def _newest_positions(root: Path, cal, ctx: PlanContext, ts: np.ndarray) -> dict
     return {int(t): (float(p[0, 3]), float(p[1, 3])) for t, p in zip(ok, T)}
 
 
-_RADAR_CACHE: "OrderedDict[tuple, object]" = OrderedDict()
+def _load_radar(path: str):
+    from pipeline.robotcar import load_radar
+
+    return load_radar(path)
+
+
+# Consecutive stack items share scans (each scan is in ``scans`` items).
+_RADAR_CACHE = FileCache(6, _load_radar)
 
 
 def _load_radar_cached(path: str):
-    """Consecutive stack items share scans (each scan is in ``scans`` items): keep the last few
-    decoded scans in this process."""
-    from pipeline.robotcar import load_radar
-
-    key = (path, os.path.getmtime(path)) if os.path.exists(path) else (path, None)
-    if key in _RADAR_CACHE:
-        _RADAR_CACHE.move_to_end(key)
-        return _RADAR_CACHE[key]
-    scan = load_radar(path)
-    _RADAR_CACHE[key] = scan
-    while len(_RADAR_CACHE) > 6:
-        _RADAR_CACHE.popitem(last=False)
-    return scan
+    return _RADAR_CACHE.get(path)
 
 
 def run(item: Item, params: Params, ctx: RunContext) -> dict:
