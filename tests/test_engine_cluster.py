@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +69,18 @@ def test_same_outputs_with_synchronous_one_and_two_workers(tmp_path):
         infos = [r["info"] for r in StageManifest(results[name] / "work", "source").load().values()]
         assert {i["omp_threads"] for i in infos} == {"1"}  # the worker initialiser pinned BLAS threads
         assert_same_shards(results["sync"] / "shards/toy", results[name] / "shards/toy")
+
+
+def test_independent_items_spread_over_both_workers(tmp_path):
+    """Items without upstream tasks are shared out between the workers: no graph node that
+    every task of a stage depends on pulls them all onto the worker holding it (before the
+    fix, 22 of 24 items ran on one worker)."""
+    make_project(tmp_path, n_items=24, sequences=("a",), stages={"source": {"burn_iters": 400_000}})
+    rc = run_pipeline(load_config(tmp_path / "stages.yaml"), stages=["source"], scheduler="local",
+                      workers=2, progress=False, out=lambda s: None)
+    assert rc == 0
+    pids = Counter(r["info"]["pid"] for r in StageManifest(tmp_path / "work", "source").load().values())
+    assert len(pids) == 2 and min(pids.values()) >= 6, pids
 
 
 def test_failure_on_the_cluster_is_recorded_and_dependents_skipped(tmp_path):

@@ -27,10 +27,6 @@ def task_key(stage: str, key: str) -> str:
     return f"{stage}|{key}"
 
 
-def spec_key(stage: str) -> str:
-    return f"stage-spec|{stage}"
-
-
 @contextlib.contextmanager
 def work_lock(work: Path):
     """One run at a time per work dir (a second would delete the first's temporary files)."""
@@ -48,15 +44,20 @@ def work_lock(work: Path):
 
 def build_graph(plan: Plan, runs: list[PlannedItem], *, pin_threads: bool = True,
                 batch: int = 1) -> tuple[dict, list[str], dict[str, list[PlannedItem]]]:
-    """The Dask graph: one node per stage spec (shared data) and one task per ``batch``
-    consecutive items of a stage (default: one task per item); a task's arguments are the
-    results of the tasks holding the upstream items that also run. Returns (graph, task
-    keys, task key -> its items)."""
+    """The Dask graph: one task per ``batch`` consecutive items of a stage (default: one task
+    per item); a task's arguments are its stage's spec (small, embedded in every task) and the
+    results of the tasks holding the upstream items that also run. Returns (graph, task keys,
+    task key -> its items).
+
+    The spec is embedded rather than a graph node of its own: a node that every task of a
+    stage depends on makes the distributed scheduler place them all on the worker holding it
+    (data locality), and a stage without upstream tasks then runs on one worker only."""
     cfg = plan.config
     graph: dict[str, Any] = {}
+    specs: dict[str, StageSpec] = {}
     calibration = {k: str(v) for k, v in cfg.calibration().items()}
     for stage in dict.fromkeys(pi.stage for pi in runs):
-        graph[spec_key(stage)] = StageSpec(stage=stage, module=plan.modules[stage], params=cfg.stage_params(stage),
+        specs[stage] = StageSpec(stage=stage, module=plan.modules[stage], params=cfg.stage_params(stage),
                                            work=str(cfg.work_dir), exts=dict(plan.exts), seed=cfg.seed,
                                            config=cfg.raw, calibration=calibration, pin_threads=pin_threads)
     task_of: dict[tuple[str, str], str] = {}
@@ -70,7 +71,7 @@ def build_graph(plan: Plan, runs: list[PlannedItem], *, pin_threads: bool = True
             chunk = items[i:i + max(1, batch)]
             tk = task_key(stage, chunk[0].key)
             deps = list(dict.fromkeys(task_of[d] for pi in chunk for d in pi.item.deps if d in task_of))
-            graph[tk] = (run_batch, spec_key(stage), [ItemTask(pi.item, pi.rel_output) for pi in chunk], deps)
+            graph[tk] = (run_batch, specs[stage], [ItemTask(pi.item, pi.rel_output) for pi in chunk], deps)
             for pi in chunk:
                 task_of[(stage, pi.key)] = tk
             members[tk] = chunk

@@ -65,7 +65,7 @@ def engine_code_ms() -> tuple[float, float]:
         plan = build_plan(cfg)
         runs, _ = select_runs(plan, stages=["source"])
         graph, keys, members = build_graph(plan, runs)
-        spec = graph["stage-spec|source"]
+        spec = graph[keys[0]][1]
         rec = _Recorder(plan, members, progress=False)
         t0 = time.perf_counter()
         results = []

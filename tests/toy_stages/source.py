@@ -66,4 +66,4 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     arr = rng_for(ctx.seed, NAME, item.key).standard_normal(params.size) * params.scale + value
     with open(ctx.output_path, "wb") as f:
         np.save(f, arr)
-    return {"value": value, "omp_threads": os.environ.get("OMP_NUM_THREADS")}
+    return {"value": value, "omp_threads": os.environ.get("OMP_NUM_THREADS"), "pid": os.getpid()}
