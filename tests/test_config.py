@@ -198,3 +198,18 @@ def test_importing_config_pulls_in_neither_torch_nor_dask():
             "sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("pattern, new, key, fragment", [
+    (r"split_fractions: \{[^}]*\}", "split_fractions: {train: 0.7, val: 0.2, test: 0.2}",
+     "stages.stack.split_fractions", "sum to 1"),
+    (r"split_fractions: \{[^}]*\}", "split_fractions: {train: 0.9, valid: 0.1}",
+     "stages.stack.split_fractions", "unknown split 'valid'"),
+    (r"split_region_m: [0-9.]+", "split_region_m: 0", "stages.stack.split_region_m", "must be > 0"),
+])
+def test_stage_validate_rejects_impossible_values_at_their_line(tmp_path, pattern, new, key, fragment):
+    p = write_default(tmp_path, lambda t: re.sub(pattern, new, t, count=1))
+    line = line_of(p.read_text(), re.escape(new))
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    assert str(e.value).startswith(f"{p}:{line}: {key}: ") and fragment in str(e.value)

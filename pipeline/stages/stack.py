@@ -52,6 +52,24 @@ class Params:
     split_offset_m: float = 25.0   # square edges at 25 + k*50 m: off a street grid on round numbers
 
 
+def validate(params: Params) -> None:
+    """Impossible values, caught when stages.yaml is loaded (the engine reports the line)."""
+    if int(params.scans) < 1:
+        raise ValueError(f"scans: must be at least 1, got {params.scans}")
+    if params.resolution_m <= 0 or params.width_px < 1:
+        raise ValueError("resolution_m: the grid needs resolution_m > 0 and width_px >= 1")
+    if params.split_region_m <= 0:
+        raise ValueError(f"split_region_m: must be > 0, got {params.split_region_m:g}")
+    if params.split_padding_m < 0:
+        raise ValueError(f"split_padding_m: must not be negative, got {params.split_padding_m:g}")
+    unknown = sorted(set(params.split_fractions) - {"train", "val", "test"})
+    if unknown:
+        raise ValueError(f"split_fractions: unknown split {unknown[0]!r} (train, val, test)")
+    values = list(params.split_fractions.values())
+    if any(v < 0 for v in values) or abs(sum(values) - 1.0) > 1e-6:
+        raise ValueError(f"split_fractions: must be non-negative and sum to 1, got {sum(values):g}")
+
+
 def grid(params: Params) -> tuple[float, int]:
     """(resolution_m, width_px) after the preset."""
     if params.preset is None:
@@ -67,8 +85,6 @@ def item_key(seq_name: str, ts: int) -> str:
 
 def plan(ctx: PlanContext, params: Params) -> list[Item]:
     grid(params)
-    if int(params.scans) < 1:
-        raise ConfigError("stages.stack.scans: must be >= 1")
     acc = {it.key for it in ctx.upstream.get("accumulate", [])}
     items: list[Item] = []
     xy: list[tuple[float, float] | None] = []
