@@ -128,7 +128,7 @@ def _newest_positions(root: Path, cal, ctx: PlanContext, ts: np.ndarray) -> dict
     ok = ts[chain.covers(ts)]
     if ok.size == 0:
         return {}
-    T = chain.at(ok) @ T_vr
+    T = _radar_poses(chain, T_vr, ok, root)
     return {int(t): (float(p[0, 3]), float(p[1, 3])) for t, p in zip(ok, T)}
 
 
