@@ -14,6 +14,14 @@ from pipeline.errors import PipelineError
 
 OnResult = Callable[[str, Any], None]
 
+# glibc malloc settings for our own worker processes, set before they start (pre-spawn). Dask's
+# default, MALLOC_TRIM_THRESHOLD_=65536, hands freed memory straight back to the kernel and also
+# freezes the mmap threshold at 128 KiB, so every large numpy array is a fresh mmap that
+# page-faults on first touch: on the default drive that was 21.7M minor faults and 41 s of
+# kernel time in a 73 s run. Keeping up to 1 GiB of freed heap and serving arrays below 32 MiB
+# from it gave 167k faults, 8 s of kernel time and a 53 s run (workers stay far under 2 GB).
+MALLOC_ENV = {"MALLOC_TRIM_THRESHOLD_": str(1 << 30), "MALLOC_MMAP_THRESHOLD_": str(32 << 20)}
+
 
 class SyncExecutor:
     """Runs the graph in this process with dask's synchronous scheduler (debugging, tests)."""
@@ -101,8 +109,14 @@ def open_executor(scheduler: str = "local", workers: int | None = None,
         n = int(workers or os.cpu_count() or 1)
         if n < 1:
             raise PipelineError(f"--workers: expected at least 1, got {n}")
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                               silence_logs=logging.WARNING, env=dict(THREAD_ENV))
+        import dask.config
+
+        spawn_env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
+        spawn_env.update(MALLOC_ENV)
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": spawn_env}):
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                   dashboard_address=":0", silence_logs=logging.WARNING,
+                                   env=dict(THREAD_ENV))
         client = Client(cluster)
     else:
         try:
