@@ -167,3 +167,16 @@ def test_label_png_is_a_plain_8bit_greyscale_png_that_round_trips(tmp_path):
     assert len(data) < lab.size // 4                      # runs compress
     with pytest.raises(ValueError):
         write_label_png(tmp_path / "y.png", np.zeros((4, 4, 3), np.uint8))
+
+
+def test_inplace_steps_equal_the_copying_ones():
+    lab = _blocky((120, 160), 4, n_rect=80)
+    want = oracle.bloat_thin(lab, 2)
+    work = lab.copy()
+    assert oracle.bloat_thin(work, 2, inplace=True) is work and np.array_equal(work, want)
+    want = oracle.edge_noise(lab, 0.5, np.random.default_rng(1))
+    work = lab.copy()
+    assert oracle.edge_noise(work, 0.5, np.random.default_rng(1), inplace=True) is work
+    assert np.array_equal(work, want)
+    clean = oracle.corrupt(lab, bloat_px=0, edge_fraction=0.0, swap_prob=0.0, rng=np.random.default_rng(0))
+    assert clean is not lab and np.array_equal(clean, lab)

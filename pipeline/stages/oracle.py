@@ -51,13 +51,14 @@ def _padded_box(x: int, y: int, w: int, h: int, pad: int, H: int, W: int) -> tup
     return slice(max(y - pad, 0), min(y + h + pad, H)), slice(max(x - pad, 0), min(x + w + pad, W))
 
 
-def bloat_thin(label: np.ndarray, px: int) -> np.ndarray:
+def bloat_thin(label: np.ndarray, px: int, *, inplace: bool = False) -> np.ndarray:
     """Grow each thin class by ``px`` pixels into the surrounding (non-thin) pixels (one
     grey-level dilation of the thin classes' codes: where two thin classes compete, the one
     listed later in THIN_CLASSES wins).
 
     Only the bounding box of the thin pixels, grown by ``px``, can change: the dilation runs
-    there (outside it every code is 0, so cropping changes no maximum)."""
+    there (outside it every code is 0, so cropping changes no maximum). ``inplace`` writes
+    into ``label`` (the codes are read before any write) instead of a copy."""
     if px <= 0:
         return label
     code = cv2.LUT(label, _THIN_CODE)             # 0 = not thin, i + 1 = THIN_CLASSES[i]
@@ -69,7 +70,7 @@ def bloat_thin(label: np.ndarray, px: int) -> np.ndarray:
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
     grown = cv2.dilate(sub, kernel)
     take = (sub == 0) & (grown != 0)              # non-thin pixels a thin class reaches
-    out = label.copy()
+    out = label if inplace else label.copy()
     box = out[rows, cols]
     box[take] = cv2.LUT(grown, _THIN_FROM_CODE_LUT)[take]
     return out
@@ -90,9 +91,11 @@ def boundary_points(label: np.ndarray) -> np.ndarray:
     return pts.reshape(-1, 2)[:, ::-1]
 
 
-def edge_noise(label: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:
+def edge_noise(label: np.ndarray, fraction: float, rng: np.random.Generator, *,
+               inplace: bool = False) -> np.ndarray:
     """A ``fraction`` of boundary pixels (a 4-neighbour with another label) take the label of
-    a random 8-neighbour (which may differ or not, as blur would)."""
+    a random 8-neighbour (which may differ or not, as blur would). ``inplace`` writes into
+    ``label`` (all neighbour labels are gathered before the first write) instead of a copy."""
     if fraction <= 0:
         return label
     H, W = label.shape
@@ -100,8 +103,9 @@ def edge_noise(label: np.ndarray, fraction: float, rng: np.random.Generator) -> 
     flip = rng.random(len(rc)) < fraction
     r, c = rc[flip, 0], rc[flip, 1]
     d = _NEIGHBOURS[rng.integers(0, len(_NEIGHBOURS), r.size)]
-    out = label.copy()
-    out[r, c] = label[np.clip(r + d[:, 0], 0, H - 1), np.clip(c + d[:, 1], 0, W - 1)]
+    new = label[np.clip(r + d[:, 0], 0, H - 1), np.clip(c + d[:, 1], 0, W - 1)]
+    out = label if inplace else label.copy()
+    out[r, c] = new
     return out
 
 
@@ -163,7 +167,11 @@ def swap_objects(label: np.ndarray, prob: float, rng: np.random.Generator) -> np
 
 def corrupt(label: np.ndarray, *, bloat_px: int, edge_fraction: float, swap_prob: float,
             rng: np.random.Generator) -> np.ndarray:
-    """Apply swaps, then bloat, then edge noise (the order a network's errors compound in)."""
+    """Apply swaps, then bloat, then edge noise (the order a network's errors compound in).
+    Returns a new array (``label`` is never written); bloat and edge noise work in place on
+    the one copy."""
     out = swap_objects(label, swap_prob, rng)
-    out = bloat_thin(out, bloat_px)
-    return edge_noise(out, edge_fraction, rng)
+    if out is label:
+        out = label.copy()
+    out = bloat_thin(out, bloat_px, inplace=True)
+    return edge_noise(out, edge_fraction, rng, inplace=True)
