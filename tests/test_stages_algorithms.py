@@ -179,7 +179,8 @@ def test_accumulate_points_bins_known_cells_and_applies_azimuth_poses():
     rad = (r_true + 0.5) * 0.0432
     pts = np.stack([rad * np.cos(az[a_true]), rad * np.sin(az[a_true]), np.full(300, -0.5)], 1).astype(np.float32)
     cls = rng.integers(1, 7, 300).astype(np.uint8)
-    label, count = accumulate_points([(pts, cls)], az, None, (-1.0, 2.5), np.random.default_rng(0),
+    I4 = np.eye(4)
+    label, count = accumulate_points(pts.T, cls, az, I4, None, (-1.0, 2.5), np.random.default_rng(0),
                                      "vote", "ignore")
     # cells hit by exactly one point carry its class; everything else is ignore
     cell = a_true * 3768 + r_true
@@ -190,13 +191,13 @@ def test_accumulate_points_bins_known_cells_and_applies_azimuth_poses():
     # a point 3 m below the radar plane is outside the band [-1, 2.5] m
     low = pts.copy()
     low[:, 2] = 3.0
-    _, c2 = accumulate_points([(low, cls)], az, None, (-1.0, 2.5), np.random.default_rng(0), "vote", "ignore")
+    _, c2 = accumulate_points(low.T, cls, az, I4, None, (-1.0, 2.5), np.random.default_rng(0), "vote", "ignore")
     assert c2.sum() == 0
     # per-azimuth correction: every azimuth's pose shifts x by +2 m -> points land 2 m further
     C = np.tile(np.eye(4), (400, 1, 1))
     C[:, 0, 3] = 2.0
     ahead = np.array([[10.0, 0.01, 0.0]], np.float32)
-    _, c3 = accumulate_points([(ahead, np.array([2], np.uint8))], az, C, (-1.0, 2.5),
+    _, c3 = accumulate_points(ahead.T, np.array([2], np.uint8), az, I4, C, (-1.0, 2.5),
                               np.random.default_rng(0), "vote", "ignore")
     a3, r3 = np.nonzero(c3)
     assert r3[0] == int(12.0 / 0.0432)
@@ -248,3 +249,52 @@ def test_firing_time_blend_matches_per_point_poses():
     assert np.abs(blend - exact).max() < 0.001                  # 1 mm at up to 90 m, 0.6 rad/s
     scan = points_to_world(chain, T_vl, pts, 500_000, 49_800, "scan")
     assert np.abs(scan - exact).max() > 0.2                     # the scan time alone is off
+
+
+def _random_azimuth_poses(rng, n=400, tilt=0.08, shift_m=3.0):
+    """Per-azimuth radar poses (A, 4, 4) of a pitched, moving, turning radar (world -> radar)."""
+    from pipeline.geometry.se3 import se3_from_xyzrpy
+    s = np.linspace(-0.5, 0.5, n)
+    rows = np.column_stack([s * shift_m, s * shift_m * 0.3, s * 0.2, np.full(n, rng.uniform(-tilt, tilt)),
+                            np.full(n, rng.uniform(-tilt, tilt)) + s * 0.01, s * rng.uniform(-0.1, 0.1)])
+    return np.stack([se3_from_xyzrpy(r) for r in rows])
+
+
+def test_accumulate_height_prefilter_drops_only_points_the_exact_band_drops(monkeypatch):
+    """The mid-frame height pre-filter (widened by band_slack) must give exactly the grid that
+    binning every point gives: compare with the slack made huge, on random pitched motion."""
+    import pipeline.stages.accumulate as acc
+    az = _az()
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        n = 60000
+        xyz = np.stack([rng.uniform(-170, 170, n), rng.uniform(-170, 170, n), rng.uniform(-12, 12, n)])
+        xyz = xyz.astype(np.float32)
+        cls = rng.integers(0, 7, n).astype(np.uint8)
+        C = _random_azimuth_poses(rng)
+        T_mid = C[200]                                   # the scan's mid-time pose
+        args = (xyz, cls, az, T_mid, C, (-1.0, 2.5))
+        got = acc.accumulate_points(*args, np.random.default_rng(0), "vote", "ignore")
+        with monkeypatch.context() as m:
+            m.setattr(acc, "band_slack", lambda *a: 1e9)
+            want = acc.accumulate_points(*args, np.random.default_rng(0), "vote", "ignore")
+        assert got[1].sum() > 1000, "the test must bin something"
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), seed
+
+
+def test_band_slack_bounds_the_height_change_of_binned_points():
+    from pipeline.geometry.se3 import se3_inverse
+    from pipeline.stages.accumulate import band_slack
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        C = _random_azimuth_poses(rng, shift_m=rng.uniform(0, 6))
+        T_mid = C[200]
+        slack = band_slack(T_mid, C, (-1.0, 2.5))
+        K = C @ se3_inverse(T_mid)
+        # points that end inside the reach and the band, in each azimuth's frame ...
+        a = rng.integers(0, 400, 20000)
+        r, th = rng.uniform(0, 3768 * 0.0438, a.size), rng.uniform(-np.pi, np.pi, a.size)
+        p_a = np.column_stack([r * np.cos(th), r * np.sin(th), rng.uniform(-2.5, 1.0, a.size), np.ones(a.size)])
+        q = np.einsum("nij,nj->ni", np.linalg.inv(K[a]), p_a)        # ... and where they were at mid time
+        assert np.max(np.abs(q[:, 2] - p_a[:, 2])) <= slack
+        assert slack < 1.0                      # small enough to filter: the band is 3.5 m

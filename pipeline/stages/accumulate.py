@@ -127,9 +127,27 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
 
 
 # ------------------------------------------------------------------ per-scan LRU
+@dataclass(frozen=True)
+class CachedScan:
+    """One fused LiDAR scan reduced to what accumulation needs, computed once per process.
+
+    xyz:      (3, N) float32 world coordinates relative to ``origin`` (float32 keeps a
+              millimetre within 10 km), rows contiguous so a window is one concatenate.
+    cls:      (N,) uint8 radar class; static classes first, moving ones from ``n_static`` on,
+              so "static only" is a slice, not a mask.
+    """
+
+    xyz: np.ndarray
+    cls: np.ndarray
+    n_static: int
+
+    @property
+    def nbytes(self) -> int:
+        return self.xyz.nbytes + self.cls.nbytes
+
+
 class _ScanCache:
-    """LRU of fused scans reduced to what accumulation needs: labelled points (float32) in the
-    radar frame at the scan's own time, and their trainIds. Bounded by bytes."""
+    """LRU of CachedScans, bounded by bytes."""
 
     def __init__(self, max_bytes: int):
         self.max_bytes = max_bytes
@@ -144,35 +162,42 @@ class _ScanCache:
             return self.data[key]
         self.misses += 1
         val = load()
-        size = sum(a.nbytes for a in val)
         self.data[key] = val
-        self.bytes += size
+        self.bytes += val.nbytes
         while self.bytes > self.max_bytes and len(self.data) > 1:
             _, old = self.data.popitem(last=False)
-            self.bytes -= sum(a.nbytes for a in old)
+            self.bytes -= old.nbytes
         return val
 
 
 _CACHE = _ScanCache(int(os.environ.get("RSS_ACCUMULATE_CACHE_MB", "768")) * 2 ** 20)
 
 
-# Points are pre-filtered per LiDAR scan with the height band widened by this margin, in the
-# radar frame at the scan's own time (the radar plane tilts little between nearby scans); the
-# exact band is applied per radar scan.
-CACHE_BAND_MARGIN_M = 0.75
+def _moving_table() -> np.ndarray:
+    moving = np.zeros(256, bool)
+    moving[list(MOVING_CLASSES)] = True
+    return moving
 
 
-def _load_scan(path: Path, T_radar_world: np.ndarray, band: tuple[float, float]
-               ) -> tuple[np.ndarray, np.ndarray]:
+_MOVING = _moving_table()
+
+
+def _load_scan(path: Path, lut: np.ndarray, origin: np.ndarray) -> CachedScan:
+    """Read a fuse output; keep its points that carry a radar class.
+
+    No height filter here: the band is a slab around the *target* radar's plane, which is
+    pitched (0.05 rad on the RobotCar rig), so over a window of scans 80 m apart its height at
+    a given place differs by metres; a margin in the scan's own frame dropped 8 % of the
+    points that belong in the band. The exact band is applied per radar scan instead."""
     z = read_npz(path, ("points_world", "label"))
-    keep = z["label"] != 255
-    pw = z["points_world"][keep]
-    p = (pw @ T_radar_world[:3, :3].T + T_radar_world[:3, 3]).astype(np.float32)
-    h = -p[:, 2]
-    rmax = N_BINS * RADAR_RESOLUTION_M + 5.0
-    ok = ((h >= band[0] - CACHE_BAND_MARGIN_M) & (h <= band[1] + CACHE_BAND_MARGIN_M)
-          & (np.abs(p[:, 0]) < rmax) & (np.abs(p[:, 1]) < rmax))
-    return np.ascontiguousarray(p[ok]), z["label"][keep][ok].astype(np.uint8)
+    cls = lut[z["label"]]
+    keep = np.flatnonzero(cls != 255)
+    cls = cls[keep]
+    order = np.argsort(_MOVING[cls], kind="stable")          # static first
+    keep = keep[order]
+    xyz = np.ascontiguousarray((z["points_world"][keep] - origin).T, dtype=np.float32)
+    cls = cls[order]
+    return CachedScan(xyz, cls, int(np.count_nonzero(~_MOVING[cls])))
 
 
 def _radar_poses(chain, T_vr: np.ndarray, ts: np.ndarray, where: Path) -> np.ndarray:
@@ -182,46 +207,84 @@ def _radar_poses(chain, T_vr: np.ndarray, ts: np.ndarray, where: Path) -> np.nda
         raise PoseCoverageError(f"{where}: no pose coverage for this scan ({err})") from None
 
 
-def accumulate_points(parts: list[tuple[np.ndarray, np.ndarray]], azimuths: np.ndarray,
-                      az_correction: np.ndarray | None, height_band: tuple[float, float],
+def _apply_rows(M, x: np.ndarray, y: np.ndarray, z: np.ndarray, rows) -> list[np.ndarray]:
+    """Rows ``rows`` of an affine map given per point: M[i][j] is the (N,) column of entry (i, j)."""
+    out = []
+    for i in rows:
+        r = M[i][0] * x
+        r += M[i][1] * y
+        r += M[i][2] * z
+        r += M[i][3]
+        out.append(r)
+    return out
+
+
+def band_slack(T_mid: np.ndarray, az_poses: np.ndarray, height_band: tuple[float, float]) -> float:
+    """The most the per-azimuth poses can change the height of a point that ends in the grid.
+
+    K_a = az_poses[a] @ inv(T_mid) moves mid-frame points q into azimuth a's frame. For a point
+    that lands within the radar's reach R and the band, |q| <= sqrt(R^2 + Z^2) + |t(inv K_a)|,
+    so |z_a - q_z| <= |K_a[2, :3] - e_z| |q| + |K_a[2, 3]|. A point whose mid-frame height is
+    further than this from the band cannot be binned: the pre-filter drops nothing it should
+    keep."""
+    K = np.asarray(az_poses, np.float64) @ se3_inverse(np.asarray(T_mid, np.float64))
+    t_inv = -np.einsum("aji,aj->ai", K[:, :3, :3], K[:, :3, 3])          # translation of inv(K_a)
+    reach = np.hypot(N_BINS * RADAR_RESOLUTION_M, max(abs(height_band[0]), abs(height_band[1])))
+    q = reach + np.linalg.norm(t_inv, axis=1)
+    tilt = np.linalg.norm(K[:, 2, :3] - np.array([0.0, 0.0, 1.0]), axis=1)
+    return float(np.max(tilt * q + np.abs(K[:, 2, 3]))) + 1e-3      # + float32 rounding
+
+
+def accumulate_points(xyz: np.ndarray, cls: np.ndarray, azimuths: np.ndarray, T_mid: np.ndarray,
+                      az_poses: np.ndarray | None, height_band: tuple[float, float],
                       rng: np.random.Generator, resolve: str, unlabelled: str
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Bin points (in the radar frame at the scan's mid time) into the polar grid.
+    """Bin points into the polar grid of one radar scan.
 
-    parts: (points (N,3) float32 mid-time radar frame, radar class (N,) uint8) per LiDAR scan.
-    az_correction: (A, 4, 4) T_radar(t_a)_radar(t_mid) or None (one pose for the whole scan).
+    xyz (3, N) float32 in any frame F; cls (N,) uint8 radar class. T_mid (4, 4): F -> radar
+    at the scan's mid time. az_poses (A, 4, 4): F -> radar at each azimuth's own time, or
+    None (one pose for the whole scan). With az_poses, a point's azimuth under T_mid picks
+    the pose that moves it; its cell is then recomputed in that azimuth's frame.
     """
     A = azimuths.size
-    if parts:
-        p = np.concatenate([q for q, _ in parts]) if len(parts) > 1 else parts[0][0]
-        cls = np.concatenate([c for _, c in parts]) if len(parts) > 1 else parts[0][1]
-    else:
-        p, cls = np.zeros((0, 3), np.float32), np.zeros(0, np.uint8)
     lo, hi = float(height_band[0]), float(height_band[1])
-    margin = 1.0 if az_correction is not None else 0.0
-    h = -p[:, 2]                                  # z is down: height above the radar plane
-    rmax = N_BINS * RADAR_RESOLUTION_M + margin
-    keep = (h >= lo - margin) & (h <= hi + margin) & (np.abs(p[:, 0]) < rmax) & (np.abs(p[:, 1]) < rmax)
-    p, cls = p[keep], cls[keep]
-    x, y, z = (np.ascontiguousarray(p[:, i]) for i in range(3))
-    if az_correction is not None and p.shape[0]:
-        a = azimuth_index(x, y, azimuths)
-        C = az_correction.astype(np.float32)
-        col = {(i, j): np.ascontiguousarray(C[:, i, j]) for i in range(3) for j in range(4)}
-
-        def row(i):
-            out = np.take(col[i, 0], a) * x
-            out += np.take(col[i, 1], a) * y
-            out += np.take(col[i, 2], a) * z
-            out += np.take(col[i, 3], a)
-            return out
-        x, y, z = row(0), row(1), row(2)
-    a = azimuth_index(x, y, azimuths)
+    M = np.asarray(T_mid, np.float32)
+    q = M[:3, :3] @ np.asarray(xyz, np.float32)       # one BLAS pass: 4x faster than by rows
+    q += M[:3, 3:4]
+    # height first, so everything after runs on the points near the band only; with az_poses
+    # the test is widened by the most any azimuth's pose can move a point's height
+    # (``band_slack``), then made exact in the point's own azimuth frame
+    slack = 0.0 if az_poses is None else band_slack(T_mid, az_poses, height_band)
+    near = np.flatnonzero((q[2] <= slack - lo) & (q[2] >= -hi - slack))
+    x, y, z, cls = q[0][near], q[1][near], q[2][near], cls[near]
+    del q
+    if az_poses is not None and x.size:
+        a = azimuth_index(x, y, azimuths).astype(np.intp)     # intp: take would convert per call
+        K = (np.asarray(az_poses, np.float64) @ se3_inverse(np.asarray(T_mid, np.float64))).astype(np.float32)
+        col = [[np.take(np.ascontiguousarray(K[:, i, j]), a) for j in range(4)] for i in (2,)]
+        (za,) = _apply_rows(col, x, y, z, (0,))       # mid frame -> azimuth a's frame
+        keep = np.flatnonzero((za <= -lo) & (za >= -hi))
+        a, x, y, z, cls = a[keep], x[keep], y[keep], z[keep], cls[keep]
+        col = [[np.take(np.ascontiguousarray(K[:, i, j]), a) for j in range(4)] for i in (0, 1)]
+        x, y = _apply_rows(col, x, y, z, (0, 1))
     r = range_bin(x, y, RADAR_RESOLUTION_M)
-    ok = (z <= -lo) & (z >= -hi) & (r < N_BINS)       # height = -z within the band
-    cell = a[ok] * np.int32(N_BINS) + r[ok]
+    ok = np.flatnonzero(r < N_BINS)
+    a = azimuth_index(x[ok], y[ok], azimuths).astype(np.intp)
+    cell = a * N_BINS + r[ok]
     label, count = resolve_cells(cell, cls[ok], A * N_BINS, resolve, rng, unlabelled)
     return label.reshape(A, N_BINS), count.reshape(A, N_BINS)
+
+
+def _origin(chain) -> np.ndarray:
+    """A per-sequence world origin (the first pose, whole metres) for float32 world points."""
+    return np.round(np.asarray(chain.poses[0][:3, 3], np.float64))
+
+
+def _shift(T: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """T (..., 4, 4) acting on world points -> the same map acting on points minus ``origin``."""
+    out = np.array(T, dtype=np.float64, copy=True)
+    out[..., :3, 3] += out[..., :3, :3] @ origin
+    return out
 
 
 def run(item: Item, params: Params, ctx: RunContext) -> dict:
@@ -232,38 +295,32 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     scan = load_radar(src)
     chain = _seq.pose_chain(m["sequence"], m["calibration"], m["pose_source"])
     T_vr = _seq.extrinsics(m["sequence"], m["calibration"], "radar")
+    origin = _origin(chain)
     az_ts = scan.timestamps.astype(np.int64)
     t_mid = int(az_ts[0] + (az_ts[-1] - az_ts[0]) // 2)
-    T_w_rmid = _radar_poses(chain, T_vr, np.array([t_mid]), src)[0]
-    T_rmid_w = se3_inverse(T_w_rmid)
-    correction = None
+    T_rmid_w = se3_inverse(_radar_poses(chain, T_vr, np.array([t_mid]), src)[0])
+    az_poses = None
     if params.motion_compensation:
-        T_w_ra = _radar_poses(chain, T_vr, az_ts, src)
-        correction = se3_inverse(T_w_ra) @ T_w_rmid          # T_radar(t_a)_radar(t_mid)
+        az_poses = _shift(se3_inverse(_radar_poses(chain, T_vr, az_ts, src)), origin)   # T_radar(t_a)_world
 
     lut = trainid_lut(params.class_map)
-    moving = np.zeros(256, bool)
-    moving[list(MOVING_CLASSES)] = True
     t_radar = int(m["timestamp"])
     mw = None if params.moving_window_s is None else int(round(float(params.moving_window_s) * 1e6))
     scan_ts = np.asarray(m["scan_timestamps"], np.int64)
-    T_w_rscans = _radar_poses(chain, T_vr, scan_ts, src) if scan_ts.size else np.zeros((0, 4, 4))
-    parts = []
-    for (stage, key), ts, T_w_rs in zip(item.deps, scan_ts, T_w_rscans):
+    band = tuple(float(b) for b in params.height_band_m)
+    lut_key = lut.tobytes()
+    xyz_parts, cls_parts = [], []
+    for (stage, key), ts in zip(item.deps, scan_ts):
         path = ctx.upstream_output(stage, key)
-        T_rs_w = se3_inverse(T_w_rs)
-        band = tuple(float(b) for b in params.height_band_m)
-        p_s, tid = _CACHE.get((str(path), os.path.getmtime(path), band),
-                              lambda: _load_scan(path, T_rs_w, band))
-        cls = lut[tid]
-        keep = cls != 255
-        if mw is not None and abs(int(ts) - t_radar) > mw:
-            keep &= ~moving[cls]
-        T_mid_s = (T_rmid_w @ T_w_rs).astype(np.float32)     # small: scan frame -> mid frame
-        p = p_s[keep] @ T_mid_s[:3, :3].T + T_mid_s[:3, 3]
-        parts.append((p, cls[keep]))
-    label, count = accumulate_points(parts, scan.azimuths, correction, tuple(params.height_band_m),
-                                     rng_for(ctx.seed, NAME, item.key), params.resolve,
+        c = _CACHE.get((str(path), os.path.getmtime(path), lut_key, tuple(origin)),
+                       lambda: _load_scan(path, lut, origin))
+        n = c.n_static if (mw is not None and abs(int(ts) - t_radar) > mw) else c.cls.size
+        xyz_parts.append(c.xyz[:, :n])
+        cls_parts.append(c.cls[:n])
+    xyz = np.concatenate(xyz_parts, axis=1) if xyz_parts else np.zeros((3, 0), np.float32)
+    cls = np.concatenate(cls_parts) if cls_parts else np.zeros(0, np.uint8)
+    label, count = accumulate_points(xyz, cls, scan.azimuths, _shift(T_rmid_w, origin), az_poses,
+                                     band, rng_for(ctx.seed, NAME, item.key), params.resolve,
                                      params.unlabelled)
     write_npz(ctx.output_path, label=label, count=count)
-    return {"scans": len(parts), "labelled_cells": int((count > 0).sum()), "peak_rss_mb": peak_rss_mb()}
+    return {"scans": len(xyz_parts), "labelled_cells": int((count > 0).sum()), "peak_rss_mb": peak_rss_mb()}

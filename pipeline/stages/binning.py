@@ -64,10 +64,13 @@ def resolve_cells(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: str,
     (label uint8 (n_cells,), count uint16 (n_cells,) saturating).
     """
     total = np.bincount(cell, minlength=n_cells)
-    occ = np.flatnonzero(total)
-    compact = np.zeros(n_cells, np.int64)           # cell -> index among occupied cells
+    occ = np.flatnonzero(total.astype(bool))
+    compact = np.empty(n_cells, np.intp)            # cell -> index among occupied cells
     compact[occ] = np.arange(occ.size)
-    per = np.bincount(compact[cell] * 8 + cls.astype(np.int64), minlength=8 * occ.size).reshape(occ.size, 8)
+    key = compact[cell]
+    key *= 8
+    key += cls
+    per = np.bincount(key, minlength=8 * occ.size).reshape(occ.size, 8)
     if unlabelled == "empty":
         label = np.full(n_cells, EMPTY, dtype=np.uint8)
     elif unlabelled == "ignore":
@@ -75,12 +78,14 @@ def resolve_cells(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: str,
     else:
         raise ValueError(f"unlabelled must be 'empty' or 'ignore', got {unlabelled!r}")
     c = per[:, :N_CLASSES].T                # (7, M)
+    n_pts = total[occ]
     if rule == "random":
-        r = rng.random(occ.size) * total[occ]
+        r = rng.random(occ.size) * n_pts
         label[occ] = (np.cumsum(c, axis=0) <= r[None, :]).sum(axis=0).astype(np.uint8)
     elif rule == "vote":
         label[occ] = np.argmax(c, axis=0).astype(np.uint8)
     else:
         raise ValueError(f"resolve must be 'random' or 'vote', got {rule!r}")
-    count = np.minimum(total, np.iinfo(np.uint16).max).astype(np.uint16)
+    count = np.zeros(n_cells, np.uint16)
+    count[occ] = np.minimum(n_pts, np.iinfo(np.uint16).max)
     return label, count
