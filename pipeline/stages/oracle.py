@@ -3,7 +3,8 @@
 A real Cityscapes network errs in three ways, each reproduced here on the simulator's true
 trainId image, seeded: thin objects bleed into their surroundings (boundary bloat), labels
 along object edges are unreliable (edge noise), and whole objects get a confusable class
-(class swaps). All operations are whole-image numpy/OpenCV passes.
+(class swaps). All operations are numpy/OpenCV passes over the image, or over the bounding
+box of the pixels that can change (same result, less work).
 """
 
 from __future__ import annotations
