@@ -31,18 +31,33 @@ def zbuffer_visible(row: np.ndarray, col: np.ndarray, depth: np.ndarray, shape: 
     never a filter over the whole image.
     """
     H, W = shape
-    zbuf = np.full(H * W, np.inf, dtype=np.float32)
+    zbuf = _depth_buffer(H * W)
     flat = row * W + col
-    np.minimum.at(zbuf, flat, depth.astype(np.float32))
-    nearest = zbuf[flat]
-    s = int(splat_px)
-    if s > 0:
-        rows = [np.clip(row + d, 0, H - 1) * W for d in range(-s, s + 1)]
-        cols = [np.clip(col + d, 0, W - 1) for d in range(-s, s + 1)]
-        for r in rows:
-            for c in cols:
-                np.minimum(nearest, zbuf[r + c], out=nearest)
+    try:
+        np.minimum.at(zbuf, flat, depth.astype(np.float32))
+        nearest = zbuf[flat]
+        s = int(splat_px)
+        if s > 0:
+            rows = [np.clip(row + d, 0, H - 1) * W for d in range(-s, s + 1)]
+            cols = [np.clip(col + d, 0, W - 1) for d in range(-s, s + 1)]
+            for r in rows:
+                for c in cols:
+                    np.minimum(nearest, zbuf[r + c], out=nearest)
+    finally:
+        zbuf[flat] = np.inf          # back to empty: only the touched pixels, never a full fill
     return depth <= nearest + tolerance_m
+
+
+_DEPTH_BUFFERS: dict[int, np.ndarray] = {}
+
+
+def _depth_buffer(n: int) -> np.ndarray:
+    """A per-process all-inf float32 buffer of n pixels, reused (filling 1.2M pixels per camera
+    per scan cost more than the z-buffer itself)."""
+    buf = _DEPTH_BUFFERS.get(n)
+    if buf is None:
+        buf = _DEPTH_BUFFERS[n] = np.full(n, np.inf, dtype=np.float32)
+    return buf
 
 
 def choose_labels(candidates: np.ndarray, rule: str, rng: np.random.Generator
