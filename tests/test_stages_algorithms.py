@@ -180,7 +180,7 @@ def test_accumulate_points_bins_known_cells_and_applies_azimuth_poses():
     pts = np.stack([rad * np.cos(az[a_true]), rad * np.sin(az[a_true]), np.full(300, -0.5)], 1).astype(np.float32)
     cls = rng.integers(1, 7, 300).astype(np.uint8)
     I4 = np.eye(4)
-    label, count = accumulate_points(pts.T, cls, az, I4, None, (-1.0, 2.5), np.random.default_rng(0),
+    label, count = accumulate_points([(pts.T, cls)], az, I4, None, (-1.0, 2.5), np.random.default_rng(0),
                                      "vote", "ignore")
     # cells hit by exactly one point carry its class; everything else is ignore
     cell = a_true * 3768 + r_true
@@ -191,13 +191,13 @@ def test_accumulate_points_bins_known_cells_and_applies_azimuth_poses():
     # a point 3 m below the radar plane is outside the band [-1, 2.5] m
     low = pts.copy()
     low[:, 2] = 3.0
-    _, c2 = accumulate_points(low.T, cls, az, I4, None, (-1.0, 2.5), np.random.default_rng(0), "vote", "ignore")
+    _, c2 = accumulate_points([(low.T, cls)], az, I4, None, (-1.0, 2.5), np.random.default_rng(0), "vote", "ignore")
     assert c2.sum() == 0
     # per-azimuth correction: every azimuth's pose shifts x by +2 m -> points land 2 m further
     C = np.tile(np.eye(4), (400, 1, 1))
     C[:, 0, 3] = 2.0
     ahead = np.array([[10.0, 0.01, 0.0]], np.float32)
-    _, c3 = accumulate_points(ahead.T, np.array([2], np.uint8), az, I4, C, (-1.0, 2.5),
+    _, c3 = accumulate_points([(ahead.T, np.array([2], np.uint8))], az, I4, C, (-1.0, 2.5),
                               np.random.default_rng(0), "vote", "ignore")
     a3, r3 = np.nonzero(c3)
     assert r3[0] == int(12.0 / 0.0432)
@@ -273,7 +273,7 @@ def test_accumulate_height_prefilter_drops_only_points_the_exact_band_drops(monk
         cls = rng.integers(0, 7, n).astype(np.uint8)
         C = _random_azimuth_poses(rng)
         T_mid = C[200]                                   # the scan's mid-time pose
-        args = (xyz, cls, az, T_mid, C, (-1.0, 2.5))
+        args = ([(xyz[:, :n // 2], cls[:n // 2]), (xyz[:, n // 2:], cls[n // 2:])], az, T_mid, C, (-1.0, 2.5))
         got = acc.accumulate_points(*args, np.random.default_rng(0), "vote", "ignore")
         with monkeypatch.context() as m:
             m.setattr(acc, "band_slack", lambda *a: 1e9)

@@ -235,13 +235,30 @@ def band_slack(T_mid: np.ndarray, az_poses: np.ndarray, height_band: tuple[float
     return float(np.max(tilt * q + np.abs(K[:, 2, 3]))) + 1e-3      # + float32 rounding
 
 
-def accumulate_points(xyz: np.ndarray, cls: np.ndarray, azimuths: np.ndarray, T_mid: np.ndarray,
+def _near_band(parts, M: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mid-frame coordinates (3, n) and classes of the points whose mid-frame height lies in
+    [lo, hi], part by part (a matmul per part into cache-sized pieces is 3x faster than one
+    over their concatenation, and only the survivors are ever concatenated)."""
+    R, t = M[:3, :3], M[:3, 3:4]
+    qs, cs = [], []
+    for xyz, cls in parts:
+        q = R @ xyz
+        q += t
+        keep = np.flatnonzero((q[2] <= -lo) & (q[2] >= -hi))      # height = -z
+        qs.append(q[:, keep])
+        cs.append(cls[keep])
+    if not qs:
+        return np.zeros((3, 0), np.float32), np.zeros(0, np.uint8)
+    return np.concatenate(qs, axis=1), np.concatenate(cs)
+
+
+def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
                       az_poses: np.ndarray | None, height_band: tuple[float, float],
                       rng: np.random.Generator, resolve: str, unlabelled: str
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Bin points into the polar grid of one radar scan.
 
-    xyz (3, N) float32 in any frame F; cls (N,) uint8 radar class. T_mid (4, 4): F -> radar
+    parts: [(xyz (3, n) float32 in any frame F, cls (n,) uint8 radar class)]. T_mid (4, 4): F -> radar
     at the scan's mid time. az_poses (A, 4, 4): F -> radar at each azimuth's own time, or
     None (one pose for the whole scan). With az_poses, a point's azimuth under T_mid picks
     the pose that moves it; its cell is then recomputed in that azimuth's frame.
@@ -249,15 +266,12 @@ def accumulate_points(xyz: np.ndarray, cls: np.ndarray, azimuths: np.ndarray, T_
     A = azimuths.size
     lo, hi = float(height_band[0]), float(height_band[1])
     M = np.asarray(T_mid, np.float32)
-    q = M[:3, :3] @ np.asarray(xyz, np.float32)       # one BLAS pass: 4x faster than by rows
-    q += M[:3, 3:4]
     # height first, so everything after runs on the points near the band only; with az_poses
     # the test is widened by the most any azimuth's pose can move a point's height
     # (``band_slack``), then made exact in the point's own azimuth frame
     slack = 0.0 if az_poses is None else band_slack(T_mid, az_poses, height_band)
-    near = np.flatnonzero((q[2] <= slack - lo) & (q[2] >= -hi - slack))
-    x, y, z, cls = q[0][near], q[1][near], q[2][near], cls[near]
-    del q
+    q, cls = _near_band([(np.asarray(p, np.float32), c) for p, c in parts], M, lo - slack, hi + slack)
+    x, y, z = q
     if az_poses is not None and x.size:
         a = azimuth_index(x, y, azimuths).astype(np.intp)     # intp: take would convert per call
         K = (np.asarray(az_poses, np.float64) @ se3_inverse(np.asarray(T_mid, np.float64))).astype(np.float32)
@@ -317,9 +331,7 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
         n = c.n_static if (mw is not None and abs(int(ts) - t_radar) > mw) else c.cls.size
         xyz_parts.append(c.xyz[:, :n])
         cls_parts.append(c.cls[:n])
-    xyz = np.concatenate(xyz_parts, axis=1) if xyz_parts else np.zeros((3, 0), np.float32)
-    cls = np.concatenate(cls_parts) if cls_parts else np.zeros(0, np.uint8)
-    label, count = accumulate_points(xyz, cls, scan.azimuths, _shift(T_rmid_w, origin), az_poses,
+    label, count = accumulate_points(list(zip(xyz_parts, cls_parts)), scan.azimuths, _shift(T_rmid_w, origin), az_poses,
                                      band, rng_for(ctx.seed, NAME, item.key), params.resolve,
                                      params.unlabelled)
     write_npz(ctx.output_path, label=label, count=count)
