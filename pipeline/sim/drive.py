@@ -81,8 +81,13 @@ def schedule(seconds: float) -> dict[str, np.ndarray]:
     return out
 
 
+# truth label maps are read back once per image by the oracle segmenter: without row filters
+# they decode in 0.75 ms instead of 1.9 (files 16 kB instead of 12; same pixels)
+_PNG_TRUTH = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+
+
 def _write_png(path: Path, img: np.ndarray) -> None:
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, buf = cv2.imencode(".png", img, _PNG_TRUTH)
     if not ok:
         raise OSError(f"{path}: could not encode PNG")
     tmp = path.with_name(path.name + ".tmp")
