@@ -3,13 +3,14 @@ points_to_polar, and per-azimuth motion compensation."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from pipeline.geometry import se3_from_xyzrpy, se3_inverse, transform_points
 from pipeline.geometry.polar import (ENCODER_SIZE, N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M,
-                                     _static_grid, cartesian_grid, points_to_polar,
-                                     polar_to_cartesian)
+                                     PolarResampler, _static_grid, cartesian_grid,
+                                     points_to_polar, polar_to_cartesian)
 
 AZ = (13 + 14 * np.arange(N_AZIMUTHS)) / ENCODER_SIZE * 2 * np.pi   # the real encoder values
 
@@ -164,3 +165,123 @@ def test_identity_poses_equal_no_poses():
     c = polar_to_cartesian(polar, AZ, 0.5, 160, interpolation="nearest")
     d = polar_to_cartesian(polar, AZ, 0.5, 160, interpolation="nearest", azimuth_poses=eye)
     assert np.mean(c == d) > 0.999
+
+
+# --- the float32 fast path against the float64 search as first written -----------------------
+
+def _angle64(x, y):
+    a = np.arctan2(y, x)
+    return np.where(a < 0, a + 2 * np.pi, a)
+
+
+def reference_search(res, width, azimuths, poses, nearest):
+    """The slow reference: float64 fixed-point search, three iterations from the pixel's own
+    angle, planar inverse poses (z ignored); returns (source range m, fractional row)."""
+    X, Y = cartesian_grid(res, width)
+    A, az0, step = azimuths.size, azimuths[0], azimuths[1] - azimuths[0]
+    R = np.swapaxes(poses[:, :2, :2], 1, 2)
+    t = -np.einsum("aij,aj->ai", R, poses[:, :2, 3])
+    p = np.stack([X.ravel(), Y.ravel()], 1)
+    v = (_angle64(p[:, 0], p[:, 1]) - az0) / step
+    for it in range(3):
+        if it:
+            v = (_angle64(q[:, 0], q[:, 1]) - az0) / step
+        if nearest:
+            i = np.mod(np.rint(v).astype(int), A)
+            Rg, tg = R[i], t[i]
+        else:
+            vc = np.clip(v, 0, A - 1)
+            i0 = np.minimum(vc.astype(int), A - 2)
+            f = (vc - i0)[:, None]
+            Rg = R[i0] + f[:, :, None] * (R[i0 + 1] - R[i0])
+            tg = t[i0] + f * (t[i0 + 1] - t[i0])
+        q = np.einsum("nij,nj->ni", Rg, p) + tg
+    return (np.hypot(q[:, 0], q[:, 1]).reshape(X.shape),
+            ((_angle64(q[:, 0], q[:, 1]) - az0) / step).reshape(X.shape))
+
+
+def reference_image(polar, res, width, poses, nearest, fill=0):
+    rng, v = reference_search(res, width, AZ, poses, nearest)
+    if nearest:
+        a, b = np.mod(np.rint(v).astype(int), N_AZIMUTHS), np.floor(rng / RADAR_RESOLUTION_M).astype(int)
+        out = np.full(b.shape, fill, polar.dtype)
+        ok = b < polar.shape[1]
+        out[ok] = polar[a[ok], b[ok]]
+        return out
+    u = np.maximum((rng - RADAR_RESOLUTION_M / 2) / RADAR_RESOLUTION_M, 0).astype(np.float32)
+    src = polar.astype(np.float32)
+    return cv2.remap(np.concatenate([src[-1:], src, src[:1]]), u, (v + 1).astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=float(fill))
+
+
+def tilted_moving_poses(seed, seconds_ago, speed, yaw_rate, tilt=0.05):
+    """Per-azimuth T_target_radar of a scan that ended ``seconds_ago`` before the target time,
+    driving on an arc with some roll and pitch (the planar 2x2 block is then no rotation)."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(-0.25, 0.0, N_AZIMUTHS) - seconds_ago
+    yaw = yaw_rate * t + rng.uniform(-0.1, 0.1)
+    xyz = np.stack([speed * t * np.cos(yaw), speed * t * np.sin(yaw), 0.02 * np.sin(9 * t)], 1)
+    roll = tilt * np.sin(7 * t + rng.uniform(0, 6))
+    pitch = tilt * np.cos(5 * t + rng.uniform(0, 6))
+    return se3_from_xyzrpy(np.column_stack([xyz, roll, pitch, yaw]))
+
+
+CELL_IDS = (np.arange(N_AZIMUTHS)[:, None] * N_BINS + np.arange(N_BINS)).astype(np.int64)
+
+MOTIONS = [(0.5, 320, 0.0, 8.0, 0.0), (0.5, 320, 0.25, 15.0, 0.6), (0.5, 320, 0.5, 25.0, -1.2),
+           (0.2, 301, 0.5, 25.0, 1.0),                        # odd: a pixel sits on the sensor
+           (N_BINS * RADAR_RESOLUTION_M * 2 / 1000, 1000, 0.5, 20.0, 0.8)]   # the paper preset
+
+
+@pytest.mark.parametrize("res,width,ago,speed,yaw_rate", MOTIONS)
+def test_compensated_search_matches_the_float64_reference(res, width, ago, speed, yaw_rate):
+    poses = tilted_moving_poses(int(width + 10 * speed), ago, speed, yaw_rate)
+    sampler = PolarResampler(AZ, res, width, azimuth_poses=poses)
+    # linear: the source of every pixel within 1e-4 m and 1e-3 azimuth rows (a bin: 0.0432 m)
+    r_new, v_new = sampler._search(nearest=False)
+    r_ref, v_ref = reference_search(res, width, AZ, poses, nearest=False)
+    dv = np.abs(v_new - v_ref)
+    assert np.abs(r_new - r_ref).max() < 1e-4
+    assert np.minimum(dv, N_AZIMUTHS - dv).max() < 1e-3
+    rng = np.random.default_rng(width)
+    polar = rng.integers(0, 256, (N_AZIMUTHS, N_BINS), dtype=np.uint8)
+    assert np.abs(sampler.linear(polar) - reference_image(polar, res, width, poses, False)).max() < 0.5
+    # nearest: the same cell almost everywhere; elsewhere a neighbouring one (a tie within ~1e-5)
+    cells = sampler.nearest(CELL_IDS, fill=-1)
+    ref = reference_image(CELL_IDS, res, width, poses, True, fill=-1)
+    differ = cells != ref
+    assert differ.mean() < 1e-3
+    da = np.abs(cells[differ] // N_BINS - ref[differ] // N_BINS)
+    assert np.all(np.minimum(da, N_AZIMUTHS - da) <= 1)
+    assert np.all(np.abs(cells[differ] % N_BINS - ref[differ] % N_BINS) <= 1)
+
+
+@pytest.mark.parametrize("width,moving,fill", [(320, False, 0), (301, True, 0), (320, True, 9)])
+def test_linear_uint8_is_the_rounded_linear_image(width, moving, fill):
+    rng = np.random.default_rng(width + fill)
+    polar = rng.integers(0, 256, (N_AZIMUTHS, N_BINS), dtype=np.uint8)
+    polar[:, -50:] = 255                                  # bright near the last bin and the fill
+    poses = tilted_moving_poses(3, 0.25, 15.0, 0.6) if moving else None
+    sampler = PolarResampler(AZ, 0.8, width, azimuth_poses=poses)   # corners beyond the last bin
+    img = sampler.linear_uint8(polar, fill)
+    assert img.dtype == np.uint8 and img.shape == (width, width)
+    np.testing.assert_array_equal(img, np.clip(np.rint(sampler.linear(polar, fill)), 0, 255).astype(np.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        sampler.linear_uint8(polar.astype(np.float32))
+
+
+def test_resampler_is_polar_to_cartesian_for_each_grid():
+    poses = tilted_moving_poses(5, 0.0, 12.0, 0.4)
+    rng = np.random.default_rng(4)
+    power = rng.integers(0, 256, (N_AZIMUTHS, N_BINS), dtype=np.uint8)
+    labels = rng.integers(0, 7, (N_AZIMUTHS, N_BINS), dtype=np.uint8)
+    sampler = PolarResampler(AZ, 0.5, 320, azimuth_poses=poses)
+    np.testing.assert_array_equal(sampler.linear(power),
+                                  polar_to_cartesian(power, AZ, 0.5, 320, azimuth_poses=poses))
+    np.testing.assert_array_equal(
+        sampler.nearest(labels, fill=255),
+        polar_to_cartesian(labels, AZ, 0.5, 320, azimuth_poses=poses, interpolation="nearest", fill=255))
+    assert sampler.remap_grids() is sampler.remap_grids()        # one search per scan and kind
+    assert sampler.cells() is sampler.cells()
+    with pytest.raises(ValueError, match="azimuth_poses"):
+        PolarResampler(AZ, 0.5, 320, azimuth_poses=poses[:10])

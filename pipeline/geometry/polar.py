@@ -16,7 +16,9 @@ Motion compensation: ``azimuth_poses`` (A, 4, 4) = T_target_radar(t_a) moves the
 azimuth a's own time into the target frame. For each target pixel p we look for the cell
 (a, r) whose point, moved by T_target_radar(t_a), lands on p: start from p's own angle, map p
 back through inv(T(a)) (pose interpolated between neighbouring azimuths), recompute the angle,
-three fixed-point iterations; planar (x, y) only, z ignored.
+three fixed-point iterations; planar (x, y) only, z ignored. The search runs in float32 on the
+small displacement q - p and its result is added to the pixels' float64 range and angle (errors
+~1e-6 m, far below a bin). ``PolarResampler`` keeps one scan's search for several grids.
 """
 
 from __future__ import annotations
@@ -59,13 +61,16 @@ def _azimuth_step(azimuths: np.ndarray) -> float:
 
 
 def _angle(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Angle of (x, y) in [0, 2π): arctan2 with 2π added in place where it is negative."""
     a = np.arctan2(y, x)
-    return np.where(a < 0, a + TWO_PI, a)
+    np.add(a, TWO_PI, out=a, where=a < 0)
+    return a
 
 
 class _StaticGrid:
     """Everything about a Cartesian grid that does not depend on the scan's data or motion:
-    pixel coordinates, the remap grids and the nearest cells (cached: the hot path)."""
+    pixel coordinates, the remap grids, the nearest cells and the float32 inputs of the
+    motion-compensated search (cached: the hot path)."""
 
     def __init__(self, resolution_m: float, width_px: int, az0: float, step: float,
                  range_resolution_m: float, n_azimuths: int):
@@ -79,6 +84,13 @@ class _StaticGrid:
         self.v32 = (self.v + 1.0).astype(np.float32)
         self.azimuth_index = np.mod(np.rint(self.v).astype(np.intp), n_azimuths)
         self.range_bin = np.floor(self.range / range_resolution_m).astype(np.intp)
+        # float32 copies for the motion-compensated search, and the pixels at the sensor
+        self.x32 = self.X.astype(np.float32)
+        self.y32 = self.Y.astype(np.float32)
+        self.v_start = self.v.astype(np.float32)
+        self.range32 = self.range.astype(np.float32)
+        self.range2_32 = (self.range * self.range).astype(np.float32)
+        self.at_sensor = np.flatnonzero(self.range == 0)
         for a in vars(self).values():
             a.setflags(write=False)
 
@@ -98,32 +110,259 @@ def _inverse_planar(azimuth_poses: np.ndarray) -> np.ndarray:
     return np.stack([Rt[:, 0, 0], Rt[:, 0, 1], Rt[:, 1, 0], Rt[:, 1, 1], t[:, 0], t[:, 1]], axis=1)
 
 
-def _compensated_polar(X: np.ndarray, Y: np.ndarray, v_static: np.ndarray, azimuths: np.ndarray,
-                       step: float, azimuth_poses: np.ndarray,
-                       nearest: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Fixed-point search of each target pixel's polar source: (range m, fractional row v).
-    ``v_static`` is the pixels' own fractional azimuth row (the first guess)."""
+def _pose_table(azimuth_poses: np.ndarray, nearest: bool) -> np.ndarray:
+    """The planar inverse poses minus the identity (the displacement q - p = (R - I) p + t is
+    small, so float32 keeps it to ~1e-7 m) as float32 gather rows, one column per azimuth.
+
+    nearest: (6, A) = x row (r00 - 1, r01, tx), y row (r10, r11 - 1, ty). linear: (12, A), each
+    triple followed by its step to the next azimuth (zero at the last one: the pose is held)."""
+    P = _inverse_planar(azimuth_poses)[:, [0, 1, 4, 2, 3, 5]]
+    P[:, 0] -= 1.0
+    P[:, 4] -= 1.0
+    if nearest:
+        rows = P.T
+    else:
+        D = np.zeros_like(P)
+        D[:-1] = np.diff(P, axis=0)
+        rows = np.concatenate([P[:, :3], D[:, :3], P[:, 3:], D[:, 3:]], axis=1).T
+    return np.ascontiguousarray(rows, dtype=np.float32)
+
+
+def _affine(c: np.ndarray, px: np.ndarray, py: np.ndarray, out: np.ndarray,
+            tmp: np.ndarray) -> None:
+    """out = c[0] * px + c[1] * py + c[2] (per pixel coefficients)."""
+    np.multiply(c[0], px, out=out)
+    np.multiply(c[1], py, out=tmp)
+    out += tmp
+    out += c[2]
+
+
+def _interpolated_affine(c: np.ndarray, frac: np.ndarray, px: np.ndarray, py: np.ndarray,
+                         out: np.ndarray) -> None:
+    """out = (c[0:3] + frac * c[3:6]) . (px, py, 1); overwrites c[3:6]."""
+    for k in range(3):
+        d = c[3 + k]
+        d *= frac
+        d += c[k]
+    np.multiply(c[3], px, out=out)
+    c[4] *= py
+    out += c[4]
+    out += c[5]
+
+
+class _Search:
+    """Buffers of one fixed-point search over a grid's pixels (flat float32)."""
+
+    def __init__(self, grid: _StaticGrid, rows: int):
+        n = grid.X.size
+        self.H = np.empty((rows, n), np.float32)
+        self.dx, self.dy, self.qx, self.qy, self.v, self.tmp, self.frac = (
+            np.empty(n, np.float32) for _ in range(7))
+        self.neg = np.empty(n, bool)
+
+
+def _search_row(s: _Search, px: np.ndarray, py: np.ndarray, az0: float, step: float) -> None:
+    """s.v = fractional azimuth row of q = p + d, the angle in [0, 2π) (float32)."""
+    np.add(px, s.dx, out=s.qx)
+    np.add(py, s.dy, out=s.qy)
+    np.arctan2(s.qy, s.qx, out=s.tmp)
+    np.less(s.tmp, 0, out=s.neg)
+    np.multiply(s.tmp, np.float32(1.0 / step), out=s.v)
+    s.v += np.float32(-az0 / step)
+    np.add(s.v, np.float32(TWO_PI / step), out=s.v, where=s.neg)
+
+
+def _displacement_at(s: _Search, T: np.ndarray, index: np.ndarray, px: np.ndarray,
+                     py: np.ndarray) -> None:
+    """(s.dx, s.dy) = q - p for the pose of azimuth ``index`` per pixel (nearest table;
+    -1 wraps to the last azimuth)."""
+    np.take(T, index, axis=1, out=s.H[:6], mode="wrap")
+    _affine(s.H[0:3], px, py, s.dx, s.tmp)
+    _affine(s.H[3:6], px, py, s.dy, s.tmp)
+
+
+def _displacement(s: _Search, T: np.ndarray, px: np.ndarray, py: np.ndarray, A: int,
+                  nearest: bool) -> None:
+    """(s.dx, s.dy) = q - p for the pose at row s.v: the nearest azimuth's, or interpolated
+    between neighbouring azimuths (held at the ends)."""
+    if nearest:
+        _displacement_at(s, T, np.rint(s.v, out=s.tmp).astype(np.intp), px, py)
+    else:
+        np.clip(s.v, 0.0, A - 1.0, out=s.frac)
+        np.floor(s.frac, out=s.tmp)
+        np.take(T, s.tmp.astype(np.intp), axis=1, out=s.H, mode="wrap")
+        s.frac -= s.tmp                                  # fraction towards the next azimuth
+        _interpolated_affine(s.H[0:6], s.frac, px, py, s.dx)
+        _interpolated_affine(s.H[6:12], s.frac, px, py, s.dy)
+
+
+def _compensated_polar(grid: _StaticGrid, azimuths: np.ndarray, step: float,
+                       azimuth_poses: np.ndarray, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed-point search of each target pixel's polar source, starting from the pixel's own
+    azimuth row: (range change m, angle change rad), float32 (H, W), relative to the pixel's own.
+
+    The search runs in float32 on the displacement q - p (small), and the result is returned
+    as changes to add to the float64 static grid: errors ~1e-7 m, far below a bin."""
     A = azimuths.size
-    P6 = np.ascontiguousarray(_inverse_planar(azimuth_poses).T)   # (6, A): rows gather fast
-    D6 = np.diff(P6, axis=1)
-    px, py = X.ravel(), Y.ravel()
-    v = np.asarray(v_static, dtype=np.float64).ravel()
+    az0 = float(azimuths[0])
+    T = _pose_table(azimuth_poses, nearest)
+    px, py = grid.x32.ravel(), grid.y32.ravel()
+    s = _Search(grid, T.shape[0])
+    s.v[:] = grid.v_start.ravel()
     for it in range(_FIXED_POINT_ITERATIONS):
         if it:
-            v = (_angle(qx, qy) - azimuths[0]) / step   # fractional azimuth row of the guess
-        if nearest:
-            g = np.take(P6, np.mod(np.rint(v).astype(np.intp), A), axis=1)
-        else:  # pose interpolated between neighbouring azimuths (held at the ends, not wrapped)
-            vc = np.clip(v, 0.0, A - 1.0)
-            i0 = np.minimum(vc.astype(np.intp), A - 2)
-            vc -= i0                                   # fraction towards the next azimuth
-            g = np.take(P6, i0, axis=1)
-            g += vc * np.take(D6, i0, axis=1)
-        qx = g[0] * px + g[1] * py + g[4]
-        qy = g[2] * px + g[3] * py + g[5]
-    v = (_angle(qx, qy) - azimuths[0]) / step
-    rng = np.sqrt(qx * qx + qy * qy)
-    return rng.reshape(X.shape), v.reshape(X.shape)
+            _search_row(s, px, py, az0, step)
+        _displacement(s, T, px, py, A, nearest)
+    return _polar_change(s, grid)
+
+
+def _polar_change(s: _Search, grid: _StaticGrid) -> tuple[np.ndarray, np.ndarray]:
+    """(range change m, angle change rad) from each pixel p to q = p + (s.dx, s.dy), float32
+    (H, W), computed from the small displacement so that float32 keeps ~1e-7 m."""
+    # angle p -> q: atan2(p x d, p . p + p . d); range: |q| - |p| = (2 p.d + d.d) / (|q| + |p|)
+    px, py = grid.x32.ravel(), grid.y32.ravel()
+    dx, dy, pd, cross, num = s.dx, s.dy, s.qx, s.qy, s.tmp
+    np.multiply(px, dx, out=pd)
+    np.multiply(py, dy, out=s.frac)
+    pd += s.frac
+    np.multiply(px, dy, out=cross)
+    np.multiply(py, dx, out=s.frac)
+    cross -= s.frac
+    np.multiply(dx, dx, out=num)
+    np.multiply(dy, dy, out=s.frac)
+    num += s.frac
+    num += pd
+    num += pd                                          # |q|^2 - |p|^2
+    r2 = grid.range2_32.ravel()
+    pd += r2                                           # p . q
+    d_angle = np.arctan2(cross, pd, out=s.v)
+    np.add(r2, num, out=s.frac)
+    np.sqrt(s.frac, out=s.frac)
+    s.frac += grid.range32.ravel()                     # |q| + |p|
+    i = grid.at_sensor
+    s.frac[i] = 1.0                                    # (0 / 0 there: set below)
+    d_range = np.divide(num, s.frac, out=s.frac)
+    if i.size:                                         # p = 0: q = d
+        d_range[i] = np.hypot(dx[i], dy[i])
+        d_angle[i] = np.arctan2(dy[i], dx[i]) - _angle(grid.X.ravel()[i], grid.Y.ravel()[i])
+    return d_range.reshape(grid.X.shape), d_angle.reshape(grid.X.shape)
+
+
+def _compensated_rows(grid: _StaticGrid, d_angle: np.ndarray, az0: float, step: float) -> np.ndarray:
+    """Fractional azimuth row (float64) of the compensated sources, wrapped as the static grid's
+    ([0, 2π) of angle)."""
+    v = d_angle.astype(np.float64)
+    v *= 1.0 / step
+    v += grid.v
+    period = TWO_PI / step
+    lo = -az0 / step
+    v[v < lo] += period
+    v[v >= lo + period] -= period
+    return v
+
+
+def _sample_nearest(polar: np.ndarray, a: np.ndarray, b: np.ndarray, fill) -> np.ndarray:
+    """polar[a, b] per pixel, ``fill`` where b is beyond the last bin (a, b: int arrays)."""
+    B = polar.shape[1]
+    flat = a * B
+    flat += np.minimum(b, B - 1)
+    vals = np.ascontiguousarray(polar).ravel().take(flat)
+    return np.where(b < B, vals, np.array(fill, dtype=polar.dtype))
+
+
+def _check_polar(polar: np.ndarray, n_azimuths: int) -> np.ndarray:
+    polar = np.asarray(polar)
+    if polar.ndim != 2 or polar.shape[0] != n_azimuths:
+        raise ValueError(f"polar_to_cartesian: polar {polar.shape} does not match "
+                         f"{n_azimuths} azimuths")
+    return polar
+
+
+def _seam_padded(polar: np.ndarray) -> np.ndarray:
+    """The polar grid with its last row copied in front and its first row behind (the seam)."""
+    return np.concatenate([polar[-1:], polar, polar[:1]], axis=0)
+
+
+class PolarResampler:
+    """Where each pixel of the (W, W) Cartesian grid samples one scan's polar grids, as
+    ``polar_to_cartesian`` does: the motion-compensated searches (see the module docstring)
+    run once per scan, on first use, and serve every grid of that scan sampled the same way.
+
+    ``linear`` is ``polar_to_cartesian(..., interpolation="linear")``, ``nearest`` the same with
+    ``"nearest"`` (its search follows each azimuth's own pose: a cell belongs to one azimuth),
+    ``linear_uint8`` is ``clip(rint(linear))`` as uint8 for a uint8 grid, done by OpenCV's
+    8-bit bilinear without the float32 copy of the grid (the same values: tested).
+    """
+
+    def __init__(self, azimuths: np.ndarray, resolution_m: float, width_px: int, *,
+                 azimuth_poses: np.ndarray | None = None,
+                 range_resolution_m: float = RADAR_RESOLUTION_M):
+        self.azimuths = np.asarray(azimuths, dtype=np.float64)
+        self._step = _azimuth_step(self.azimuths)
+        A = self.azimuths.size
+        self.range_resolution_m = float(range_resolution_m)
+        self._grid = _static_grid(float(resolution_m), int(width_px), float(self.azimuths[0]),
+                                  self._step, self.range_resolution_m, A)
+        if azimuth_poses is not None:
+            azimuth_poses = np.asarray(azimuth_poses, dtype=np.float64)
+            if azimuth_poses.shape != (A, 4, 4):
+                raise ValueError(f"azimuth_poses must be ({A}, 4, 4), got {azimuth_poses.shape}")
+        self._poses = azimuth_poses
+        self._maps: tuple[np.ndarray, np.ndarray] | None = None
+        self._cells: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _search(self, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(source range m, fractional azimuth row), both float64 (W, W)."""
+        g = self._grid
+        d_range, d_angle = _compensated_polar(g, self.azimuths, self._step, self._poses, nearest)
+        return g.range + d_range, _compensated_rows(g, d_angle, float(self.azimuths[0]), self._step)
+
+    def remap_grids(self) -> tuple[np.ndarray, np.ndarray]:
+        """cv2.remap maps (u, v) float32 (W, W) into the seam-padded grid (bilinear)."""
+        if self._maps is None:
+            if self._poses is None:
+                self._maps = (self._grid.u32, self._grid.v32)
+            else:
+                rng, rows = self._search(nearest=False)
+                rng -= self.range_resolution_m / 2
+                rng /= self.range_resolution_m
+                u = np.maximum(rng, 0.0, out=rng).astype(np.float32)   # clamped as the SDK
+                rows += 1.0
+                self._maps = (u, rows.astype(np.float32))
+        return self._maps
+
+    def cells(self) -> tuple[np.ndarray, np.ndarray]:
+        """(azimuth index, range bin) intp (W, W) of each pixel's nearest cell."""
+        if self._cells is None:
+            if self._poses is None:
+                self._cells = (self._grid.azimuth_index, self._grid.range_bin)
+            else:
+                rng, rows = self._search(nearest=True)
+                a = np.mod(np.rint(rows).astype(np.intp), self.azimuths.size)
+                self._cells = (a, np.floor(rng / self.range_resolution_m).astype(np.intp))
+        return self._cells
+
+    def linear(self, polar: np.ndarray, fill: float = 0) -> np.ndarray:
+        """Bilinear, float32 (W, W) in the input's units; ``fill`` beyond the last bin."""
+        src = _check_polar(polar, self.azimuths.size).astype(np.float32, copy=False)
+        u, v = self.remap_grids()
+        # cv2.remap needs columns < 32767 px: true for every radar (3768 bins).
+        return cv2.remap(_seam_padded(src), u, v, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=float(fill))
+
+    def linear_uint8(self, polar: np.ndarray, fill: int = 0) -> np.ndarray:
+        """``clip(rint(linear(polar, fill)), 0, 255)`` as uint8, for a uint8 grid."""
+        polar = _check_polar(polar, self.azimuths.size)
+        if polar.dtype != np.uint8:
+            raise ValueError(f"linear_uint8 wants a uint8 polar grid, got {polar.dtype}")
+        u, v = self.remap_grids()
+        return cv2.remap(_seam_padded(polar), u, v, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=int(fill))
+
+    def nearest(self, polar: np.ndarray, fill: float = 0) -> np.ndarray:
+        """The one polar cell each pixel centre falls in (input dtype, no blending)."""
+        polar = _check_polar(polar, self.azimuths.size)
+        return _sample_nearest(polar, *self.cells(), fill)
 
 
 def polar_to_cartesian(polar: np.ndarray, azimuths: np.ndarray, resolution_m: float,
@@ -136,47 +375,15 @@ def polar_to_cartesian(polar: np.ndarray, azimuths: np.ndarray, resolution_m: fl
     linear: bilinear, float32 output in the input's units. nearest: the input dtype, each pixel
     takes exactly one polar cell's value. Pixels beyond the last range bin get ``fill``.
     """
-    polar = np.asarray(polar)
     azimuths = np.asarray(azimuths, dtype=np.float64)
-    if polar.ndim != 2 or polar.shape[0] != azimuths.size:
-        raise ValueError(f"polar_to_cartesian: polar {polar.shape} does not match "
-                         f"{azimuths.size} azimuths")
+    polar = _check_polar(polar, azimuths.size)
     if interpolation not in ("linear", "nearest"):
         raise ValueError(f"interpolation must be 'linear' or 'nearest', got {interpolation!r}")
-    step = _azimuth_step(azimuths)
-    A, B = polar.shape
-    if azimuth_poses is not None:
-        azimuth_poses = np.asarray(azimuth_poses, dtype=np.float64)
-        if azimuth_poses.shape != (A, 4, 4):
-            raise ValueError(f"azimuth_poses must be ({A}, 4, 4), got {azimuth_poses.shape}")
-
-    grid = _static_grid(float(resolution_m), int(width_px), float(azimuths[0]), step,
-                        float(range_resolution_m), A)
-    nearest = interpolation == "nearest"
-    if azimuth_poses is None:
-        u, v, a, b = grid.u32, grid.v32, grid.azimuth_index, grid.range_bin
-    else:
-        rng, vf = _compensated_polar(grid.X, grid.Y, grid.v, azimuths, step, azimuth_poses,
-                                     nearest=nearest)
-        if nearest:
-            a = np.mod(np.rint(vf).astype(np.intp), A)
-            b = np.floor(rng / range_resolution_m).astype(np.intp)
-        else:
-            u = np.maximum((rng - range_resolution_m / 2) / range_resolution_m, 0.0).astype(np.float32)
-            v = (vf + 1.0).astype(np.float32)
-
-    if not nearest:
-        src = polar.astype(np.float32, copy=False)
-        padded = np.concatenate([src[-1:], src, src[:1]], axis=0)
-        # cv2.remap needs columns < 32767 px: true for every radar (3768 bins).
-        return cv2.remap(padded, u, v, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=float(fill))
-
-    # nearest: the one cell the (compensated) pixel centre falls in, no blending
-    inside = b < B
-    out = np.full(b.shape, fill, dtype=polar.dtype)
-    out[inside] = polar[a[inside], b[inside]]
-    return out
+    sampler = PolarResampler(azimuths, resolution_m, width_px, azimuth_poses=azimuth_poses,
+                             range_resolution_m=range_resolution_m)
+    if interpolation == "linear":
+        return sampler.linear(polar, fill)
+    return sampler.nearest(polar, fill)
 
 
 def points_to_polar(points_radar: np.ndarray, azimuths: np.ndarray, *,

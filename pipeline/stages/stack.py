@@ -22,7 +22,7 @@ import numpy as np
 
 from pipeline.classes import IGNORE
 from pipeline.errors import ConfigError, FormatError, PipelineError
-from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M, polar_to_cartesian
+from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M, PolarResampler
 from pipeline.geometry.se3 import se3_inverse
 from pipeline.stage_api import Item, PlanContext, RunContext
 
@@ -157,7 +157,7 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     T_w_ref = _radar_poses(chain, T_vr, np.array([t_ref]), newest_path)[0]
     T_ref_w = se3_inverse(T_w_ref)
     radar = np.empty((len(scans), width, width), np.uint8)
-    poses_newest = None
+    newest = None
     for c, (scan, path) in enumerate(zip(scans, item.inputs)):
         az_ts = scan.timestamps.astype(np.int64)
         if params.motion_compensation:
@@ -166,18 +166,16 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
             t_mid = int(az_ts[0] + (az_ts[-1] - az_ts[0]) // 2)
             T_one = T_ref_w @ _radar_poses(chain, T_vr, np.array([t_mid]), Path(path))[0]
             T = np.broadcast_to(T_one, (az_ts.size, 4, 4))
+        sampler = PolarResampler(scan.azimuths, res, width, azimuth_poses=T)
+        radar[c] = sampler.linear_uint8(scan.power)
         if c == 0:
-            poses_newest = T
-        cart = polar_to_cartesian(scan.power, scan.azimuths, res, width, azimuth_poses=T,
-                                  interpolation="linear")
-        radar[c] = np.clip(np.rint(cart), 0, 255).astype(np.uint8)
+            newest = sampler
     acc_path = ctx.upstream_output(*item.deps[0])
     polar_label = read_npz(acc_path, ("label",))["label"]
     if polar_label.shape != scans[0].power.shape:
         raise FormatError(acc_path, f"label grid {polar_label.shape} does not match the radar "
                                     f"scan {scans[0].power.shape}")
-    label = polar_to_cartesian(polar_label, scans[0].azimuths, res, width,
-                               azimuth_poses=poses_newest, interpolation="nearest", fill=IGNORE)
+    label = newest.nearest(polar_label, fill=IGNORE)
     split = str(m["split"])
     write_npz(ctx.output_path, radar=radar, label=label.astype(np.uint8),
               timestamp=np.int64(t_ref), pose=T_w_ref, sequence=np.array(Path(m["sequence"]).name),
