@@ -34,6 +34,7 @@ N_BINS = 3768
 ENCODER_SIZE = 5600           # encoder ticks per revolution
 TWO_PI = 2.0 * np.pi
 _FIXED_POINT_ITERATIONS = 3
+_BLOCK = 16384                # pixels per search block: its float32 buffers stay in cache
 
 
 def cartesian_grid(resolution_m: float, width_px: int) -> tuple[np.ndarray, np.ndarray]:
@@ -84,15 +85,38 @@ class _StaticGrid:
         self.v32 = (self.v + 1.0).astype(np.float32)
         self.azimuth_index = np.mod(np.rint(self.v).astype(np.intp), n_azimuths)
         self.range_bin = np.floor(self.range / range_resolution_m).astype(np.intp)
-        # float32 copies for the motion-compensated search, and the pixels at the sensor
-        self.x32 = self.X.astype(np.float32)
-        self.y32 = self.Y.astype(np.float32)
-        self.v_start = self.v.astype(np.float32)
-        self.range32 = self.range.astype(np.float32)
-        self.range2_32 = (self.range * self.range).astype(np.float32)
-        self.at_sensor = np.flatnonzero(self.range == 0)
         for a in vars(self).values():
             a.setflags(write=False)
+        # the motion-compensated search's inputs, in blocks of pixels that stay in cache
+        n = self.X.size
+        self.blocks = [_Pixels(self, slice(i, min(i + _BLOCK, n)), n_azimuths)
+                       for i in range(0, n, _BLOCK)]
+
+
+class _Pixels:
+    """One block of a grid's pixels as the search wants them: flat float32 coordinates, range
+    and squared range, the first step's gather indices (the pixel's own row), the pixels at the
+    sensor (local indices)."""
+
+    def __init__(self, grid: "_StaticGrid", block: slice, n_azimuths: int):
+        self.block = block
+        self.x = grid.X.ravel()[block].astype(np.float32)
+        self.y = grid.Y.ravel()[block].astype(np.float32)
+        rng = grid.range.ravel()[block]
+        self.range = rng.astype(np.float32)
+        self.range2 = (rng * rng).astype(np.float32)
+        self.at_sensor = np.flatnonzero(rng == 0)
+        self.angle_at_sensor = _angle(grid.X.ravel()[block][self.at_sensor],
+                                      grid.Y.ravel()[block][self.at_sensor])
+        v_start = grid.v.ravel()[block].astype(np.float32)
+        held = np.clip(v_start, 0.0, n_azimuths - 1.0)
+        self.start_index = np.floor(held).astype(np.intp)
+        self.start_frac = held - np.floor(held)
+        self.start_nearest = np.rint(v_start).astype(np.intp)
+        self.size = self.x.size
+        for a in vars(self).values():
+            if isinstance(a, np.ndarray):
+                a.setflags(write=False)
 
 
 @lru_cache(maxsize=16)
@@ -153,18 +177,17 @@ def _interpolated_affine(c: np.ndarray, frac: np.ndarray, px: np.ndarray, py: np
 class _Search:
     """Buffers of one fixed-point search over a grid's pixels (flat float32)."""
 
-    def __init__(self, grid: _StaticGrid, rows: int):
-        n = grid.X.size
-        self.H = np.empty((rows, n), np.float32)
+    def __init__(self, n: int):
+        self.H = np.empty((6, n), np.float32)
         self.dx, self.dy, self.qx, self.qy, self.v, self.tmp, self.frac = (
             np.empty(n, np.float32) for _ in range(7))
         self.neg = np.empty(n, bool)
 
 
-def _search_row(s: _Search, px: np.ndarray, py: np.ndarray, az0: float, step: float) -> None:
+def _search_row(s: _Search, pix: _Pixels, az0: float, step: float) -> None:
     """s.v = fractional azimuth row of q = p + d, the angle in [0, 2π) (float32)."""
-    np.add(px, s.dx, out=s.qx)
-    np.add(py, s.dy, out=s.qy)
+    np.add(pix.x, s.dx, out=s.qx)
+    np.add(pix.y, s.dy, out=s.qy)
     np.arctan2(s.qy, s.qx, out=s.tmp)
     np.less(s.tmp, 0, out=s.neg)
     np.multiply(s.tmp, np.float32(1.0 / step), out=s.v)
@@ -181,19 +204,25 @@ def _displacement_at(s: _Search, T: np.ndarray, index: np.ndarray, px: np.ndarra
     _affine(s.H[3:6], px, py, s.dy, s.tmp)
 
 
-def _displacement(s: _Search, T: np.ndarray, px: np.ndarray, py: np.ndarray, A: int,
-                  nearest: bool) -> None:
-    """(s.dx, s.dy) = q - p for the pose at row s.v: the nearest azimuth's, or interpolated
-    between neighbouring azimuths (held at the ends)."""
+def _displacement(s: _Search, T: np.ndarray, pix: _Pixels, A: int, nearest: bool,
+                  start: bool) -> None:
+    """(s.dx, s.dy) = q - p for the pose at row s.v (or at the pixels' own row: ``start``): the
+    nearest azimuth's, or interpolated between neighbouring azimuths (held at the ends)."""
+    px, py = pix.x, pix.y
     if nearest:
-        _displacement_at(s, T, np.rint(s.v, out=s.tmp).astype(np.intp), px, py)
+        index = pix.start_nearest if start else np.rint(s.v, out=s.tmp).astype(np.intp)
+        _displacement_at(s, T, index, px, py)
+        return
+    if start:
+        index, frac = pix.start_index, pix.start_frac
     else:
-        np.clip(s.v, 0.0, A - 1.0, out=s.frac)
-        np.floor(s.frac, out=s.tmp)
-        np.take(T, s.tmp.astype(np.intp), axis=1, out=s.H, mode="wrap")
-        s.frac -= s.tmp                                  # fraction towards the next azimuth
-        _interpolated_affine(s.H[0:6], s.frac, px, py, s.dx)
-        _interpolated_affine(s.H[6:12], s.frac, px, py, s.dy)
+        frac = np.clip(s.v, 0.0, A - 1.0, out=s.frac)
+        np.floor(frac, out=s.tmp)
+        index = s.tmp.astype(np.intp)
+        frac -= s.tmp                                    # fraction towards the next azimuth
+    for rows, out in ((slice(0, 6), s.dx), (slice(6, 12), s.dy)):   # half the gathered rows at a time: cache
+        np.take(T[rows], index, axis=1, out=s.H[:6], mode="wrap")
+        _interpolated_affine(s.H[:6], frac, px, py, out)
 
 
 def _compensated_polar(grid: _StaticGrid, azimuths: np.ndarray, step: float,
@@ -206,21 +235,24 @@ def _compensated_polar(grid: _StaticGrid, azimuths: np.ndarray, step: float,
     A = azimuths.size
     az0 = float(azimuths[0])
     T = _pose_table(azimuth_poses, nearest)
-    px, py = grid.x32.ravel(), grid.y32.ravel()
-    s = _Search(grid, T.shape[0])
-    s.v[:] = grid.v_start.ravel()
-    for it in range(_FIXED_POINT_ITERATIONS):
-        if it:
-            _search_row(s, px, py, az0, step)
-        _displacement(s, T, px, py, A, nearest)
-    return _polar_change(s, grid)
+    d_range = np.empty(grid.X.size, np.float32)
+    d_angle = np.empty(grid.X.size, np.float32)
+    s = _Search(grid.blocks[0].size)
+    for pix in grid.blocks:
+        b = s if pix.size == s.dx.size else _Search(pix.size)
+        for it in range(_FIXED_POINT_ITERATIONS):
+            if it:
+                _search_row(b, pix, az0, step)
+            _displacement(b, T, pix, A, nearest, start=not it)
+        _polar_change(b, pix, d_range[pix.block], d_angle[pix.block])
+    return d_range.reshape(grid.X.shape), d_angle.reshape(grid.X.shape)
 
 
-def _polar_change(s: _Search, grid: _StaticGrid) -> tuple[np.ndarray, np.ndarray]:
-    """(range change m, angle change rad) from each pixel p to q = p + (s.dx, s.dy), float32
-    (H, W), computed from the small displacement so that float32 keeps ~1e-7 m."""
+def _polar_change(s: _Search, pix: _Pixels, d_range: np.ndarray, d_angle: np.ndarray) -> None:
+    """(range change m, angle change rad) from each pixel p to q = p + (s.dx, s.dy) into the
+    float32 outputs, computed from the small displacement so that float32 keeps ~1e-7 m."""
     # angle p -> q: atan2(p x d, p . p + p . d); range: |q| - |p| = (2 p.d + d.d) / (|q| + |p|)
-    px, py = grid.x32.ravel(), grid.y32.ravel()
+    px, py = pix.x, pix.y
     dx, dy, pd, cross, num = s.dx, s.dy, s.qx, s.qy, s.tmp
     np.multiply(px, dx, out=pd)
     np.multiply(py, dy, out=s.frac)
@@ -233,19 +265,17 @@ def _polar_change(s: _Search, grid: _StaticGrid) -> tuple[np.ndarray, np.ndarray
     num += s.frac
     num += pd
     num += pd                                          # |q|^2 - |p|^2
-    r2 = grid.range2_32.ravel()
-    pd += r2                                           # p . q
-    d_angle = np.arctan2(cross, pd, out=s.v)
-    np.add(r2, num, out=s.frac)
+    pd += pix.range2                                   # p . q
+    np.arctan2(cross, pd, out=d_angle)
+    np.add(pix.range2, num, out=s.frac)
     np.sqrt(s.frac, out=s.frac)
-    s.frac += grid.range32.ravel()                     # |q| + |p|
-    i = grid.at_sensor
+    s.frac += pix.range                                # |q| + |p|
+    i = pix.at_sensor
     s.frac[i] = 1.0                                    # (0 / 0 there: set below)
-    d_range = np.divide(num, s.frac, out=s.frac)
+    np.divide(num, s.frac, out=d_range)
     if i.size:                                         # p = 0: q = d
         d_range[i] = np.hypot(dx[i], dy[i])
-        d_angle[i] = np.arctan2(dy[i], dx[i]) - _angle(grid.X.ravel()[i], grid.Y.ravel()[i])
-    return d_range.reshape(grid.X.shape), d_angle.reshape(grid.X.shape)
+        d_angle[i] = np.arctan2(dy[i], dx[i]) - pix.angle_at_sensor
 
 
 def _compensated_rows(grid: _StaticGrid, d_angle: np.ndarray, az0: float, step: float) -> np.ndarray:
