@@ -15,10 +15,11 @@ no blending across azimuths.
 Motion compensation: ``azimuth_poses`` (A, 4, 4) = T_target_radar(t_a) moves the radar frame at
 azimuth a's own time into the target frame. For each target pixel p we look for the cell
 (a, r) whose point, moved by T_target_radar(t_a), lands on p: start from p's own angle, map p
-back through inv(T(a)) (pose interpolated between neighbouring azimuths), recompute the angle,
-three fixed-point iterations; planar (x, y) only, z ignored. The search runs in float32 on the
-small displacement q - p and its result is added to the pixels' float64 range and angle (errors
-~1e-6 m, far below a bin). ``PolarResampler`` keeps one scan's search for several grids.
+back through inv(T(a)) (linear: pose interpolated between neighbouring azimuths; nearest: the
+nearest azimuth's own pose), recompute the angle, three fixed-point iterations; planar (x, y)
+only, z ignored. The search runs in float32 on the small displacement q - p and its result is
+added to the pixels' float64 range and angle (errors ~1e-6 m, far below a bin; tested against
+the float64 search). ``PolarResampler`` keeps one scan's searches for several of its grids.
 """
 
 from __future__ import annotations
@@ -136,7 +137,7 @@ def _inverse_planar(azimuth_poses: np.ndarray) -> np.ndarray:
 
 def _pose_table(azimuth_poses: np.ndarray, nearest: bool) -> np.ndarray:
     """The planar inverse poses minus the identity (the displacement q - p = (R - I) p + t is
-    small, so float32 keeps it to ~1e-7 m) as float32 gather rows, one column per azimuth.
+    small, so float32 keeps it to ~1e-6 m) as float32 gather rows, one column per azimuth.
 
     nearest: (6, A) = x row (r00 - 1, r01, tx), y row (r10, r11 - 1, ty). linear: (12, A), each
     triple followed by its step to the next azimuth (zero at the last one: the pose is held)."""
@@ -220,7 +221,7 @@ def _displacement(s: _Search, T: np.ndarray, pix: _Pixels, A: int, nearest: bool
         np.floor(frac, out=s.tmp)
         index = s.tmp.astype(np.intp)
         frac -= s.tmp                                    # fraction towards the next azimuth
-    for rows, out in ((slice(0, 6), s.dx), (slice(6, 12), s.dy)):   # half the gathered rows at a time: cache
+    for rows, out in ((slice(0, 6), s.dx), (slice(6, 12), s.dy)):   # x, then y: 6 rows each
         np.take(T[rows], index, axis=1, out=s.H[:6], mode="wrap")
         _interpolated_affine(s.H[:6], frac, px, py, out)
 
@@ -230,8 +231,9 @@ def _compensated_polar(grid: _StaticGrid, azimuths: np.ndarray, step: float,
     """Fixed-point search of each target pixel's polar source, starting from the pixel's own
     azimuth row: (range change m, angle change rad), float32 (H, W), relative to the pixel's own.
 
-    The search runs in float32 on the displacement q - p (small), and the result is returned
-    as changes to add to the float64 static grid: errors ~1e-7 m, far below a bin."""
+    The search runs in float32 on the displacement q - p (small), block by block, and the
+    result is returned as changes to add to the float64 static grid: errors ~1e-6 m (up to
+    ~1e-4 m right by the sensor in fast turns), far below a bin (0.0432 m)."""
     A = azimuths.size
     az0 = float(azimuths[0])
     T = _pose_table(azimuth_poses, nearest)
@@ -250,7 +252,7 @@ def _compensated_polar(grid: _StaticGrid, azimuths: np.ndarray, step: float,
 
 def _polar_change(s: _Search, pix: _Pixels, d_range: np.ndarray, d_angle: np.ndarray) -> None:
     """(range change m, angle change rad) from each pixel p to q = p + (s.dx, s.dy) into the
-    float32 outputs, computed from the small displacement so that float32 keeps ~1e-7 m."""
+    float32 outputs, computed from the small displacement so that float32 keeps ~1e-6 m."""
     # angle p -> q: atan2(p x d, p . p + p . d); range: |q| - |p| = (2 p.d + d.d) / (|q| + |p|)
     px, py = pix.x, pix.y
     dx, dy, pd, cross, num = s.dx, s.dy, s.qx, s.qy, s.tmp
@@ -278,7 +280,8 @@ def _polar_change(s: _Search, pix: _Pixels, d_range: np.ndarray, d_angle: np.nda
         d_angle[i] = np.arctan2(dy[i], dx[i]) - pix.angle_at_sensor
 
 
-def _compensated_rows(grid: _StaticGrid, d_angle: np.ndarray, az0: float, step: float) -> np.ndarray:
+def _compensated_rows(grid: _StaticGrid, d_angle: np.ndarray, az0: float,
+                      step: float) -> np.ndarray:
     """Fractional azimuth row (float64) of the compensated sources, wrapped as the static grid's
     ([0, 2π) of angle)."""
     v = d_angle.astype(np.float64)
