@@ -370,3 +370,15 @@ def test_portable_paths_rewrite_roots_and_keep_other_strings():
                    "files": ["@seq/seq1/radar/1.png", "/a/projX/y", "radar"], "n": 3}
     moved = portable_paths({"sequence": "/b/elsewhere/seq1"}, [("/b/elsewhere/seq1", "@seq/seq1")])
     assert moved["sequence"] == out["sequence"]
+
+
+def test_auto_batch_packs_short_stages_but_leaves_every_worker_several_tasks():
+    from pipeline.engine.runner import AUTO_BATCH_MAX, AUTO_TASKS_PER_WORKER, auto_batch
+    rng = np.random.default_rng(3)
+    for n, w in zip(rng.integers(0, 5000, 300), rng.integers(1, 33, 300)):
+        b = auto_batch(int(n), int(w))
+        tasks = -(-int(n) // b)
+        assert 1 <= b <= AUTO_BATCH_MAX
+        assert tasks >= min(int(n), AUTO_TASKS_PER_WORKER * int(w)), (n, w, b)
+        if n >= AUTO_BATCH_MAX * AUTO_TASKS_PER_WORKER * w:
+            assert b == AUTO_BATCH_MAX

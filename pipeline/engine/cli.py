@@ -25,8 +25,9 @@ def run_main(argv: list[str]) -> int:
     ap.add_argument("--dry-run", action="store_true", help="say per stage what would run and why")
     ap.add_argument("--scheduler", default="local", help="local | synchronous | tcp://host:port")
     ap.add_argument("--workers", type=int, default=None, help="local cluster worker processes (default: cores)")
-    ap.add_argument("--batch", type=int, default=1,
-                    help="items per Dask task (default 1; raise it for many very short items)")
+    ap.add_argument("--batch", type=int, default=None,
+                    help="items per Dask task (default: per stage, up to 8 consecutive items while "
+                         "every worker keeps at least 4 tasks of the stage; 1 = one task per item)")
     ap.add_argument("--no-remote", action="store_true", help="do not pull a matching dataset from remote.url")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)

@@ -22,6 +22,19 @@ from pipeline.errors import PipelineError
 
 MAX_FAILURES_SHOWN = 5
 
+# Automatic items per task (``batch=None``): consecutive items of a stage share inputs (an
+# image serves several LiDAR scans, a radar scan three stack samples, a LiDAR scan forty
+# radar scans), and every task costs the scheduler ~2.5 ms. Packing up to AUTO_BATCH_MAX of
+# them per task while leaving each worker at least AUTO_TASKS_PER_WORKER tasks of the stage
+# took the default drive from 47.4 s to 35.0 s on 2 workers (measured: 1 vs 8 per task).
+AUTO_BATCH_MAX = 8
+AUTO_TASKS_PER_WORKER = 4
+
+
+def auto_batch(n_items: int, n_workers: int) -> int:
+    """Items per task for a stage of ``n_items`` items on ``n_workers`` workers."""
+    return max(1, min(AUTO_BATCH_MAX, int(n_items) // (AUTO_TASKS_PER_WORKER * max(1, int(n_workers)))))
+
 
 def task_key(stage: str, key: str) -> str:
     return f"{stage}|{key}"
@@ -43,9 +56,9 @@ def work_lock(work: Path):
 
 
 def build_graph(plan: Plan, runs: list[PlannedItem], *, pin_threads: bool = True,
-                batch: int = 1) -> tuple[dict, list[str], dict[str, list[PlannedItem]]]:
-    """The Dask graph: one task per ``batch`` consecutive items of a stage (default: one task
-    per item); a task's arguments are its stage's spec (small, embedded in every task) and the
+                batch: int | None = 1, n_workers: int = 1) -> tuple[dict, list[str], dict[str, list[PlannedItem]]]:
+    """The Dask graph: one task per ``batch`` consecutive items of a stage (None: per stage,
+    ``auto_batch`` for ``n_workers``); a task's arguments are its stage's spec (small, embedded in every task) and the
     results of the tasks holding the upstream items that also run. Returns (graph, task keys,
     task key -> its items).
 
@@ -67,8 +80,9 @@ def build_graph(plan: Plan, runs: list[PlannedItem], *, pin_threads: bool = True
     for pi in runs:
         by_stage.setdefault(pi.stage, []).append(pi)
     for stage, items in by_stage.items():
-        for i in range(0, len(items), max(1, batch)):
-            chunk = items[i:i + max(1, batch)]
+        size = max(1, int(batch)) if batch else auto_batch(len(items), n_workers)
+        for i in range(0, len(items), size):
+            chunk = items[i:i + size]
             tk = task_key(stage, chunk[0].key)
             deps = list(dict.fromkeys(task_of[d] for pi in chunk for d in pi.item.deps if d in task_of))
             graph[tk] = (run_batch, specs[stage], [ItemTask(pi.item, pi.rel_output) for pi in chunk], deps)
@@ -174,12 +188,12 @@ def _reason_head(reason: str) -> str:
 
 def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tuple[str, ...] = (),
                  dry_run: bool = False, scheduler: str = "local", workers: int | None = None,
-                 remote: bool = True, progress: bool = True, batch: int = 1,
+                 remote: bool = True, progress: bool = True, batch: int | None = None,
                  shards: str | ModuleType = "pipeline.shards",
                  out: Callable[[str], None] = print, timings: dict[str, float] | None = None) -> int:
     """Run the pipeline of ``config``; returns the exit code (0 = dataset written and verified).
     ``timings`` (optional) receives seconds spent in plan / startup / graph / dataset.
-    ``batch`` = items per Dask task (1: one task per item)."""
+    ``batch`` = items per Dask task (None: chosen per stage by ``auto_batch``)."""
     timings = {} if timings is None else timings
     clock = time.perf_counter
     for s in list(stages or []) + list(force):
@@ -212,10 +226,11 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         results: dict[tuple[str, str], dict] = {}
         if runs:
             from pipeline.engine.scheduler import open_executor
-            graph, keys, members = build_graph(plan, runs, pin_threads=scheduler != "synchronous", batch=batch)
             t0 = clock()
             with open_executor(scheduler, workers, out) as ex:
                 timings["startup"] = clock() - t0
+                graph, keys, members = build_graph(plan, runs, pin_threads=scheduler != "synchronous",
+                                                   batch=batch, n_workers=ex.n_workers)
                 rec = _Recorder(plan, members, progress)
                 t0 = clock()
                 try:
