@@ -4,8 +4,8 @@ per worker, and the per-stage time breakdown (summed item time from the stage ma
 
 Runs only when the default drive exists at data/raw/sim-default (``make simulate``; or
 RSS_BENCH_DRIVE=<sequence dir>) or with RSS_BENCH_FULL=1 (which simulates it first). Target: >= 4 radar scans/s and < 2 GB per worker
-on a 2-core machine. Variants (single LiDAR, larger stride) are measured beside the default
-so the options are numbers, not guesses; RSS_BENCH_VARIANTS=0 skips them (=only: only them).
+on a 2-core machine. Variants (one Dask task per item instead of the automatic packing, a
+single LiDAR) are measured beside the default so the options are numbers, not guesses; RSS_BENCH_VARIANTS=0 skips them (=only: only them).
 RSS_BENCH_KEEP=<dir> keeps each variant's work dir and config there (for evaluate-labels).
 """
 
@@ -43,7 +43,7 @@ def _ensure_drive() -> bool:
     return True
 
 
-def _run_once(tmp: Path, name: str, overrides: dict) -> dict:
+def _run_once(tmp: Path, name: str, overrides: dict, batch: int | None = None) -> dict:
     from pipeline.config import load_config
     from pipeline.engine.manifest import StageManifest
     from pipeline.engine.runner import run_pipeline
@@ -61,7 +61,7 @@ def _run_once(tmp: Path, name: str, overrides: dict) -> dict:
     cfg = load_config(cfg_path)
     t0 = time.perf_counter()
     lines: list[str] = []
-    rc = run_pipeline(cfg, progress=False, out=lines.append)
+    rc = run_pipeline(cfg, progress=False, out=lines.append, batch=batch)
     if rc != 0:
         print("\n".join(lines[-20:]), file=sys.stderr)
     wall = time.perf_counter() - t0
@@ -79,19 +79,19 @@ def _run_once(tmp: Path, name: str, overrides: dict) -> dict:
 def run() -> list[Row]:
     if not _ensure_drive():
         return []
-    variants = {"default (2 LiDARs, stride 2)": {}}
+    variants = {"default (2 LiDARs, stride 4)": ({}, None)}
     if os.environ.get("RSS_BENCH_VARIANTS", "1") == "only":
         variants = {}
     if os.environ.get("RSS_BENCH_VARIANTS", "1") != "0":
-        variants["1 LiDAR (velodyne_left)"] = {"segment": {"lidars": ["velodyne_left"]}}
-        variants["2 LiDARs, stride 4"] = {"accumulate": {"lidar_stride": 4}}
+        variants["default, one task per item (--batch 1)"] = ({}, 1)
+        variants["1 LiDAR (velodyne_left)"] = ({"segment": {"lidars": ["velodyne_left"]}}, None)
     rows: list[Row] = []
     keep = os.environ.get("RSS_BENCH_KEEP")          # a directory: keep the work dirs there
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as d:
         root = Path(keep) if keep else Path(d)
         root.mkdir(parents=True, exist_ok=True)
-        for i, (name, over) in enumerate(variants.items()):
-            r = _run_once(root, "v" + "".join(ch if ch.isalnum() else "-" for ch in name)[:24], over)
+        for i, (name, (over, batch)) in enumerate(variants.items()):
+            r = _run_once(root, "v" + "".join(ch if ch.isalnum() else "-" for ch in name)[:24], over, batch)
             print(f"{name}: {json.dumps(r)}", file=sys.stderr)
             rate = r["radar_scans"] / r["wall_s"]
             rows.append(Row("pipeline", f"{name}: end to end", rate, "radar scans/s", target=">= 4"))
