@@ -298,3 +298,29 @@ def test_band_slack_bounds_the_height_change_of_binned_points():
         q = np.einsum("nij,nj->ni", np.linalg.inv(K[a]), p_a)        # ... and where they were at mid time
         assert np.max(np.abs(q[:, 2] - p_a[:, 2])) <= slack
         assert slack < 1.0                      # small enough to filter: the band is 3.5 m
+
+
+def test_height_sorted_point_groups_bin_exactly_like_plain_points(monkeypatch):
+    """A PointGroup is cut to a height slice before the exact band test: on random scans seen
+    from random other (tilted, moved, turned) radar frames, the grid must equal the one from
+    the same points given plainly."""
+    import pipeline.stages.accumulate as acc
+    from pipeline.geometry.se3 import se3_from_xyzrpy
+    az = _az()
+    for seed in range(4):
+        rng = np.random.default_rng(100 + seed)
+        C = _random_azimuth_poses(rng)                   # the target scan: pitched, moving
+        groups, plain = [], []
+        for _ in range(5):                                # five LiDAR scans along a drive:
+            W = se3_from_xyzrpy(np.r_[rng.uniform(-60, 60, 2), 0, 0, 0, rng.uniform(-0.3, 0.3)])
+            T_scan = C[200] @ W                           # the radar moved and turned on the ground
+            p = np.column_stack([rng.uniform(-120, 120, (8000, 2)), rng.uniform(-6, 6, 8000)])
+            cls = rng.integers(0, 7, 8000).astype(np.uint8)
+            groups.append(acc.PointGroup.of_points(p, cls, T_scan))
+            plain.append((p.T.astype(np.float32), cls))
+        args = (az, C[200], C, (-1.0, 2.5), np.random.default_rng(0), "vote", "ignore")
+        got, want = acc.accumulate_points(groups, *args), acc.accumulate_points(plain, *args)
+        assert want[1].sum() > 1000
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), seed
+        cut = sum(g.near_band(C[200], -1.0, 2.5).stop - g.near_band(C[200], -1.0, 2.5).start for g in groups)
+        assert cut < sum(len(g.cls) for g in groups)          # the slice does cut something

@@ -127,23 +127,89 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
 
 
 # ------------------------------------------------------------------ per-scan LRU
-@dataclass(frozen=True)
-class CachedScan:
-    """One fused LiDAR scan reduced to what accumulation needs, computed once per process.
+HEIGHT_BUCKET_M = 0.25
 
-    xyz:      (3, N) float32 world coordinates relative to ``origin`` (float32 keeps a
-              millimetre within 10 km), rows contiguous so a window is one concatenate.
-    cls:      (N,) uint8 radar class; static classes first, moving ones from ``n_static`` on,
-              so "static only" is a slice, not a mask.
+
+@dataclass(frozen=True)
+class PointGroup:
+    """Labelled points ordered by height bucket above one radar plane (their own scan's), so
+    that a height band in any other radar frame is a searchsorted slice plus an exact test.
+
+    xyz (3, N) float32 world coordinates relative to the sequence origin (float32 keeps a
+    millimetre within 10 km); cls (N,) uint8 radar class; bucket (N,) int32 ascending:
+    floor(h / HEIGHT_BUCKET_M) with h = normal . p + offset. Within a bucket the points keep
+    the LiDAR's firing order: binning points in a spatially coherent order is 2x faster than
+    in sorted-by-height order (cache misses in the cell histograms). centre and reach: the
+    plane's radar position and the points' largest distance from it (what bounds how
+    differently another plane sees their height).
     """
 
     xyz: np.ndarray
     cls: np.ndarray
-    n_static: int
+    bucket: np.ndarray
+    normal: np.ndarray
+    offset: float
+    centre: np.ndarray
+    reach: float
 
     @property
     def nbytes(self) -> int:
-        return self.xyz.nbytes + self.cls.nbytes
+        return self.xyz.nbytes + self.cls.nbytes + self.bucket.nbytes
+
+    @classmethod
+    def of_points(cls_, p: np.ndarray, cls: np.ndarray, T_radar_world: np.ndarray) -> "PointGroup":
+        """Points p (N, 3) float64 with classes, bucketed by height in the radar frame
+        ``T_radar_world``."""
+        normal, offset = -np.asarray(T_radar_world[2, :3], np.float64), -float(T_radar_world[2, 3])
+        centre = -T_radar_world[:3, :3].T @ T_radar_world[:3, 3]
+        reach = float(np.sqrt(((p - centre) ** 2).sum(axis=1).max())) if len(p) else 0.0
+        bucket = np.floor((p @ normal + offset) / HEIGHT_BUCKET_M).astype(np.int32)
+        order = np.argsort(bucket, kind="stable")
+        return cls_(np.ascontiguousarray(p[order].T, dtype=np.float32), cls[order], bucket[order],
+                    normal, offset, centre, reach)
+
+    def near_band(self, T: np.ndarray, lo: float, hi: float) -> slice:
+        """The slice of points whose height -(T p)_z in the frame T (4x4, float64) can lie in
+        [lo, hi]; ``band_slices`` for many groups at once."""
+        return band_slices([self], T, lo, hi)[0]
+
+
+def band_slices(groups: list[PointGroup], T: np.ndarray, lo: float, hi: float) -> list[slice]:
+    """Per group, the slice of points whose height in the frame T (4x4, float64) can lie in
+    [lo, hi]: h_T(p) - h(p) = (n_T - n) . (p - centre) + shift, so |h_T - h - shift| <=
+    |n_T - n| reach. Vectorised over the groups (a Python loop of small numpy calls cost more
+    than the points it saved)."""
+    if not groups:
+        return []
+    normal = np.array([g.normal for g in groups])
+    centre = np.array([g.centre for g in groups])
+    offset = np.array([g.offset for g in groups])
+    reach = np.array([g.reach for g in groups])
+    n_T, d_T = -np.asarray(T[2, :3], np.float64), -float(T[2, 3])
+    dn = n_T - normal
+    shift = np.einsum("ij,ij->i", dn, centre) + d_T - offset
+    spread = np.sqrt(np.einsum("ij,ij->i", dn, dn)) * reach + 1e-2          # + float32 rounding
+    b0 = np.floor((lo - shift - spread) / HEIGHT_BUCKET_M)
+    b1 = np.floor((hi - shift + spread) / HEIGHT_BUCKET_M)
+    out = []
+    for g, x0, x1 in zip(groups, b0, b1):
+        i0 = int(g.bucket.searchsorted(x0, "left"))
+        out.append(slice(i0, max(i0, int(g.bucket.searchsorted(x1, "right")))))
+    return out
+
+
+@dataclass(frozen=True)
+class CachedScan:
+    """One fused LiDAR scan reduced to what accumulation needs, computed once per process:
+    its static-class and moving-class points as two PointGroups (the moving-class window
+    takes or leaves the second whole)."""
+
+    static: PointGroup
+    moving: PointGroup
+
+    @property
+    def nbytes(self) -> int:
+        return self.static.nbytes + self.moving.nbytes
 
 
 class _ScanCache:
@@ -182,8 +248,10 @@ def _moving_table() -> np.ndarray:
 _MOVING = _moving_table()
 
 
-def _load_scan(path: Path, lut: np.ndarray, origin: np.ndarray) -> CachedScan:
-    """Read a fuse output; keep its points that carry a radar class.
+def _load_scan(path: Path, lut: np.ndarray, origin: np.ndarray, T_radar_world: np.ndarray) -> CachedScan:
+    """Read a fuse output; keep its points that carry a radar class, split static / moving,
+    each sorted by height above the scan's own radar plane (``T_radar_world``, relative to
+    ``origin``).
 
     No height filter here: the band is a slab around the *target* radar's plane, which is
     pitched (0.05 rad on the RobotCar rig), so over a window of scans 80 m apart its height at
@@ -192,12 +260,10 @@ def _load_scan(path: Path, lut: np.ndarray, origin: np.ndarray) -> CachedScan:
     z = read_npz(path, ("points_world", "label"))
     cls = lut[z["label"]]
     keep = np.flatnonzero(cls != 255)
+    p = z["points_world"][keep] - origin
     cls = cls[keep]
-    order = np.argsort(_MOVING[cls], kind="stable")          # static first
-    keep = keep[order]
-    xyz = np.ascontiguousarray((z["points_world"][keep] - origin).T, dtype=np.float32)
-    cls = cls[order]
-    return CachedScan(xyz, cls, int(np.count_nonzero(~_MOVING[cls])))
+    moving = _MOVING[cls]
+    return CachedScan(*(PointGroup.of_points(p[sel], cls[sel], T_radar_world) for sel in (~moving, moving)))
 
 
 def _radar_poses(chain, T_vr: np.ndarray, ts: np.ndarray, where: Path) -> np.ndarray:
@@ -235,14 +301,23 @@ def band_slack(T_mid: np.ndarray, az_poses: np.ndarray, height_band: tuple[float
     return float(np.max(tilt * q + np.abs(K[:, 2, 3]))) + 1e-3      # + float32 rounding
 
 
-def _near_band(parts, M: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
-    """Mid-frame coordinates (3, n) and classes of the points whose mid-frame height lies in
-    [lo, hi], part by part (a matmul per part into cache-sized pieces is 3x faster than one
-    over their concatenation, and only the survivors are ever concatenated)."""
+def _near_band(parts, T: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """Frame-T coordinates (3, n) float32 and classes of the points whose height in T
+    (4x4: F -> frame) lies in [lo, hi], part by part (a matmul per part into cache-sized
+    pieces is 3x faster than one over their concatenation, and only the survivors are ever
+    concatenated). A PointGroup part is first cut to its height slice."""
+    M = np.asarray(T, np.float32)
     R, t = M[:3, :3], M[:3, 3:4]
+    groups = [p for p in parts if isinstance(p, PointGroup)]
+    cuts = dict(zip(map(id, groups), band_slices(groups, T, lo, hi)))
     qs, cs = [], []
-    for xyz, cls in parts:
-        q = R @ xyz
+    for part in parts:
+        if isinstance(part, PointGroup):
+            cut = cuts[id(part)]
+            xyz, cls = part.xyz[:, cut], part.cls[cut]
+        else:
+            xyz, cls = part
+        q = R @ np.asarray(xyz, np.float32)
         q += t
         keep = np.flatnonzero((q[2] <= -lo) & (q[2] >= -hi))      # height = -z
         qs.append(q[:, keep])
@@ -258,19 +333,19 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Bin points into the polar grid of one radar scan.
 
-    parts: [(xyz (3, n) float32 in any frame F, cls (n,) uint8 radar class)]. T_mid (4, 4): F -> radar
+    parts: PointGroups or (xyz (3, n) float32 in any frame F, cls (n,) uint8 radar class)
+    pairs. T_mid (4, 4): F -> radar
     at the scan's mid time. az_poses (A, 4, 4): F -> radar at each azimuth's own time, or
     None (one pose for the whole scan). With az_poses, a point's azimuth under T_mid picks
     the pose that moves it; its cell is then recomputed in that azimuth's frame.
     """
     A = azimuths.size
     lo, hi = float(height_band[0]), float(height_band[1])
-    M = np.asarray(T_mid, np.float32)
     # height first, so everything after runs on the points near the band only; with az_poses
     # the test is widened by the most any azimuth's pose can move a point's height
     # (``band_slack``), then made exact in the point's own azimuth frame
     slack = 0.0 if az_poses is None else band_slack(T_mid, az_poses, height_band)
-    q, cls = _near_band([(np.asarray(p, np.float32), c) for p, c in parts], M, lo - slack, hi + slack)
+    q, cls = _near_band(parts, np.asarray(T_mid, np.float64), lo - slack, hi + slack)
     x, y, z = q
     if az_poses is not None and x.size:
         a = azimuth_index(x, y, azimuths).astype(np.intp)     # intp: take would convert per call
@@ -323,16 +398,17 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     scan_ts = np.asarray(m["scan_timestamps"], np.int64)
     band = tuple(float(b) for b in params.height_band_m)
     lut_key = lut.tobytes()
-    xyz_parts, cls_parts = [], []
-    for (stage, key), ts in zip(item.deps, scan_ts):
+    T_w_rscans = _radar_poses(chain, T_vr, scan_ts, src) if scan_ts.size else np.zeros((0, 4, 4))
+    parts = []
+    for (stage, key), ts, T_w_rs in zip(item.deps, scan_ts, T_w_rscans):
         path = ctx.upstream_output(stage, key)
         c = _CACHE.get((str(path), os.path.getmtime(path), lut_key, tuple(origin)),
-                       lambda: _load_scan(path, lut, origin))
-        n = c.n_static if (mw is not None and abs(int(ts) - t_radar) > mw) else c.cls.size
-        xyz_parts.append(c.xyz[:, :n])
-        cls_parts.append(c.cls[:n])
-    label, count = accumulate_points(list(zip(xyz_parts, cls_parts)), scan.azimuths, _shift(T_rmid_w, origin), az_poses,
+                       lambda: _load_scan(path, lut, origin, _shift(se3_inverse(T_w_rs), origin)))
+        parts.append(c.static)
+        if mw is None or abs(int(ts) - t_radar) <= mw:
+            parts.append(c.moving)
+    label, count = accumulate_points(parts, scan.azimuths, _shift(T_rmid_w, origin), az_poses,
                                      band, rng_for(ctx.seed, NAME, item.key), params.resolve,
                                      params.unlabelled)
     write_npz(ctx.output_path, label=label, count=count)
-    return {"scans": len(xyz_parts), "labelled_cells": int((count > 0).sum()), "peak_rss_mb": peak_rss_mb()}
+    return {"scans": len(item.deps), "labelled_cells": int((count > 0).sum()), "peak_rss_mb": peak_rss_mb()}

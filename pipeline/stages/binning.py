@@ -37,8 +37,11 @@ def azimuth_index(x: np.ndarray, y: np.ndarray, azimuths: np.ndarray) -> np.ndar
         ang -= np.asarray(az0, ang.dtype)
         ang *= np.asarray(1.0 / step, ang.dtype)
         idx = np.rint(ang, out=ang).astype(np.int32)
-        idx[idx < 0] += A                            # arctan2 spans (-π, π]: one wrap at most
-        idx[idx >= A] -= A
+        # arctan2 spans (-π, π]: one wrap at most, done with arithmetic on the comparison
+        # (masked adds and integer modulo branch per element: 3-4x slower on points in no
+        # particular order)
+        idx += (idx < 0) * np.int32(A)
+        idx -= (idx >= A) * np.int32(A)
         return idx
     from pipeline.geometry.polar import points_to_polar
     pts = np.stack([x, y, np.zeros_like(x)], axis=1).astype(np.float64)
