@@ -81,7 +81,7 @@ stages:                              # run in this order; each item writes one f
 shards:
   samples_per_shard: 16
   compression: gzip                  # gzip | lzf (every h5py has both)
-  compression_level: 4
+  compression_level: 1                # gzip 1: 1.0 s for the default drive vs 1.7 s at 4, files 3.5 % larger
 
 remote:
   url: null                          # shared location: a directory or any fsspec URL

@@ -47,7 +47,7 @@ class PathsSection:
 class ShardsSection:
     samples_per_shard: int = 16
     compression: Literal["gzip", "lzf"] = "gzip"
-    compression_level: int = 4
+    compression_level: int = 1
 
 
 @dataclass(frozen=True)

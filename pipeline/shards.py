@@ -290,7 +290,7 @@ def _write_shard(path: Path, metas: Sequence[_SampleMeta], *, split: str, finger
 
 def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.PathLike, *,
                   name: str, fingerprint: str, config: Mapping[str, Any] | Any,
-                  samples_per_shard: int, compression: str = "gzip", compression_level: int = 4,
+                  samples_per_shard: int, compression: str = "gzip", compression_level: int = 1,
                   progress: bool = True) -> dict:
     """Write the samples (stack-stage .npz files) as a dataset of shards at ``out_dir``.
 

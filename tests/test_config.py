@@ -47,7 +47,7 @@ def test_default_config_loads_with_typed_params(tmp_path):
     assert cfg.work_dir == (tmp_path / "data" / "work").resolve()
     assert cfg.raw["dataset"]["sequences"] == [str((tmp_path / "data/raw/sim-default").resolve())]
     assert cfg.raw["stages"]["stack"]["width_px"] == 320
-    assert cfg.raw["shards"] == {"samples_per_shard": 16, "compression": "gzip", "compression_level": 4}
+    assert cfg.raw["shards"] == {"samples_per_shard": 16, "compression": "gzip", "compression_level": 1}
 
 
 def test_wrong_type_names_file_line_and_key(tmp_path):
@@ -91,7 +91,7 @@ def test_missing_sequence_says_how_to_fix(tmp_path):
 
 @pytest.mark.parametrize("edit, key, fragment", [
     ((re.escape("samples_per_shard: 16"), "samples_per_shard: 0"), "shards.samples_per_shard", "at least 1"),
-    ((re.escape("compression_level: 4"), "compression_level: 12"), "shards.compression_level", "0..9"),
+    ((r"compression_level: \d+", "compression_level: 12"), "shards.compression_level", "0..9"),
     ((r"epochs: \d+", "epochs: 0"), "train.epochs", "must be >= 1"),
     ((r"epochs: \d+", "epochs: eight"), "train.epochs", "expected an integer, got 'eight'"),
     ((re.escape("half: false"), "half: 1"), "stages.segment.half", "expected true or false, got 1"),
