@@ -6,7 +6,8 @@ import numpy as np
 
 from pipeline.classes import CONSTRUCTION, EMPTY, POLE, VEHICLE
 from pipeline.stages import evaluate_labels as ev
-from pipeline.stages._io import write_label_png, write_npz
+from pipeline.stages._io import write_label_png
+from pipeline.stages.accumulate import write_polar_labels
 
 
 def _truth():
@@ -57,7 +58,7 @@ def test_score_outputs_reads_files_and_ignores_255(tmp_path):
     pred = np.full_like(t, 255)
     pred[:, :300] = EMPTY
     count = np.zeros(t.shape, np.uint16)
-    write_npz(tmp_path / "p.npz", label=pred, count=count)
+    write_polar_labels(tmp_path / "p.npz", pred, count)
     write_label_png(tmp_path / "t.png", t)
     r = ev.score_outputs([(tmp_path / "p.npz", tmp_path / "t.png")])
     assert r["classes"]["Empty"]["true_cells"] == 400 * 300     # only non-ignored cells scored

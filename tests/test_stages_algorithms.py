@@ -324,3 +324,28 @@ def test_height_sorted_point_groups_bin_exactly_like_plain_points(monkeypatch):
         assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), seed
         cut = sum(g.near_band(C[200], -1.0, 2.5).stop - g.near_band(C[200], -1.0, 2.5).start for g in groups)
         assert cut < sum(len(g.cls) for g in groups)          # the slice does cut something
+
+
+def test_polar_labels_round_trip_sparse_and_reject_bad_files(tmp_path):
+    from pipeline.errors import FormatError
+    from pipeline.stages._io import write_npz
+    from pipeline.stages.accumulate import read_polar_labels, write_polar_labels
+    rng = np.random.default_rng(5)
+    for fill in (0, 255):
+        label = np.full((400, 3768), fill, np.uint8)
+        count = np.zeros((400, 3768), np.uint16)
+        hit = rng.choice(label.size, 40000, replace=False)
+        label.ravel()[hit] = rng.integers(0, 7, hit.size)
+        count.ravel()[hit] = rng.integers(1, 65535, hit.size)
+        write_polar_labels(tmp_path / "a.npz", label, count)
+        got_l, got_c = read_polar_labels(tmp_path / "a.npz")
+        assert np.array_equal(got_l, label) and np.array_equal(got_c, count)
+        assert (tmp_path / "a.npz").stat().st_size < label.nbytes / 4
+    write_npz(tmp_path / "bad.npz", shape=np.array([400, 3768]), fill=np.uint8(0),
+              cells=np.array([400 * 3768], np.int32), cell_label=np.zeros(1, np.uint8),
+              cell_count=np.ones(1, np.uint16))
+    with pytest.raises(FormatError, match="bad.npz.*outside"):
+        read_polar_labels(tmp_path / "bad.npz")
+    write_npz(tmp_path / "old.npz", label=label, count=count)
+    with pytest.raises(FormatError, match="old.npz.*missing"):
+        read_polar_labels(tmp_path / "old.npz")

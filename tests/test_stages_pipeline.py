@@ -16,6 +16,7 @@ import yaml
 from pipeline.classes import TRAIN_ID
 from pipeline.stages import local_runner
 from pipeline.stages._io import read_npz
+from pipeline.stages.accumulate import read_polar_labels
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -70,7 +71,8 @@ def test_accumulated_labels_reach_beyond_40m(clean_run):
     acc = runs["accumulate"]
     far = 0
     for it in acc.items:
-        z = read_npz(acc.output(it.key, ".npz"), ("label", "count"))
+        label, count = read_polar_labels(acc.output(it.key, ".npz"))
+        z = {"label": label, "count": count}
         assert z["label"].shape == (400, 3768) and z["count"].dtype == np.uint16
         far += int((z["count"][:, int(40 / 0.0432):] > 0).sum())
     assert far > 100

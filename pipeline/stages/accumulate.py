@@ -23,7 +23,7 @@ from typing import Literal
 
 import numpy as np
 
-from pipeline.classes import MOVING_CLASSES, TRAIN_ID, trainid_lut
+from pipeline.classes import IGNORE, MOVING_CLASSES, TRAIN_ID, trainid_lut
 from pipeline.errors import ConfigError, FormatError, PoseCoverageError
 from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
 from pipeline.geometry.se3 import se3_inverse
@@ -364,6 +364,38 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     return label.reshape(A, N_BINS), count.reshape(A, N_BINS)
 
 
+def write_polar_labels(path: str | os.PathLike, label: np.ndarray, count: np.ndarray) -> None:
+    """The polar grid as the stage's output: the cells that points reached (about 3 % of the
+    1.5M; any other cell whose label differs too) plus the one label of all others. The dense grids were 4.5 MB per scan, and writing
+    and hashing them cost more than 10 % of the stage."""
+    flat_l, flat_c = np.ascontiguousarray(label, np.uint8).ravel(), np.ascontiguousarray(count, np.uint16).ravel()
+    empty = np.flatnonzero(flat_c == 0)
+    fill = np.uint8(flat_l[empty[0]] if empty.size else IGNORE)
+    cells = np.flatnonzero((flat_c > 0) | (flat_l != fill)).astype(np.int32)    # exact for any grid
+    write_npz(path, shape=np.array(label.shape, np.int64), fill=fill, cells=cells,
+              cell_label=flat_l[cells], cell_count=flat_c[cells])
+
+
+def read_polar_labels(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """(label (400, 3768) uint8, count (400, 3768) uint16) of an accumulate output;
+    FormatError naming the file when it is not one."""
+    z = read_npz(path, ("shape", "fill", "cells", "cell_label", "cell_count"))
+    shape = tuple(int(v) for v in np.asarray(z["shape"]).ravel())
+    cells, lab, cnt = z["cells"], z["cell_label"], z["cell_count"]
+    if shape != (N_AZIMUTHS, N_BINS):
+        raise FormatError(path, f"polar label grid is {shape}, expected {(N_AZIMUTHS, N_BINS)}")
+    if not (cells.ndim == lab.ndim == cnt.ndim == 1 and cells.size == lab.size == cnt.size):
+        raise FormatError(path, f"cells / cell_label / cell_count differ in shape: "
+                                f"{cells.shape}, {lab.shape}, {cnt.shape}")
+    if cells.size and (cells.min() < 0 or cells.max() >= N_AZIMUTHS * N_BINS):
+        raise FormatError(path, "cell index outside the polar grid")
+    label = np.full(N_AZIMUTHS * N_BINS, np.asarray(z["fill"], np.uint8), np.uint8)
+    count = np.zeros(N_AZIMUTHS * N_BINS, np.uint16)
+    label[cells] = lab
+    count[cells] = cnt
+    return label.reshape(shape), count.reshape(shape)
+
+
 def _origin(chain) -> np.ndarray:
     """A per-sequence world origin (the first pose, whole metres) for float32 world points."""
     return np.round(np.asarray(chain.poses[0][:3, 3], np.float64))
@@ -410,5 +442,5 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     label, count = accumulate_points(parts, scan.azimuths, _shift(T_rmid_w, origin), az_poses,
                                      band, rng_for(ctx.seed, NAME, item.key), params.resolve,
                                      params.unlabelled)
-    write_npz(ctx.output_path, label=label, count=count)
+    write_polar_labels(ctx.output_path, label, count)
     return {"scans": len(item.deps), "labelled_cells": int((count > 0).sum()), "peak_rss_mb": peak_rss_mb()}

@@ -40,7 +40,8 @@ from pipeline.classes import EMPTY, IGNORE, RADAR_CLASSES
 from pipeline.errors import FormatError, PipelineError
 from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
 
-from ._io import read_label_png, read_npz
+from ._io import read_label_png
+from .accumulate import read_polar_labels
 
 BANDS_M: tuple[tuple[float, float], ...] = ((0, 20), (20, 40), (40, 80), (80, np.inf))
 BAND_NAMES = ("0-20m", "20-40m", "40-80m", "80m+")
@@ -169,12 +170,12 @@ def score_outputs(pairs: Iterable[tuple[Path, Path]]) -> dict[str, Any]:
     """Score (accumulate output .npz, truth .png) pairs."""
     s = LabelScore()
     for pred_path, truth_path in pairs:
-        z = read_npz(pred_path, ("label", "count"))
+        label, count = read_polar_labels(pred_path)
         truth = read_label_png(truth_path)
-        if truth.shape != z["label"].shape:
+        if truth.shape != label.shape:
             raise FormatError(truth_path, f"truth {truth.shape} does not match prediction "
-                                          f"{z['label'].shape} in {pred_path}")
-        s.add(z["label"], z["count"], truth)
+                                          f"{label.shape} in {pred_path}")
+        s.add(label, count, truth)
     if s.scans == 0:
         raise PipelineError("no accumulated label grid with a simulator truth found "
                             "(run the stages first: python -m pipeline run)")

@@ -28,7 +28,7 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq
 from ._io import FileCache, peak_rss_mb, read_npz, write_npz
-from .accumulate import _radar_poses
+from .accumulate import _radar_poses, read_polar_labels
 from .accumulate import item_key as accumulate_key
 from .splits import assign_splits
 
@@ -171,7 +171,7 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
         if c == 0:
             newest = sampler
     acc_path = ctx.upstream_output(*item.deps[0])
-    polar_label = read_npz(acc_path, ("label",))["label"]
+    polar_label, _ = read_polar_labels(acc_path)
     if polar_label.shape != scans[0].power.shape:
         raise FormatError(acc_path, f"label grid {polar_label.shape} does not match the radar "
                                     f"scan {scans[0].power.shape}")
