@@ -27,6 +27,7 @@ Not included: other config sections (paths, shards, remote, train) and other sta
 from __future__ import annotations
 
 import ast
+import functools
 import hashlib
 import importlib.util
 import json
@@ -141,7 +142,13 @@ def _module_file(name: str) -> str | None:
 
 def _imported_names(source: str, module: str, is_package: bool) -> list[str]:
     """Fully-qualified names of the modules ``source`` imports (and ``from x import y`` as
-    both ``x`` and ``x.y``, one of which is a module)."""
+    both ``x`` and ``x.y``, one of which is a module). Memoised on the source: the four
+    stages' closures share most modules, and parsing them was half of planning."""
+    return list(_imported_names_cached(source, module, is_package))
+
+
+@functools.lru_cache(maxsize=1024)
+def _imported_names_cached(source: str, module: str, is_package: bool) -> tuple[str, ...]:
     names: list[str] = []
     package = module if is_package else module.rpartition(".")[0]
     for node in ast.walk(ast.parse(source)):
@@ -156,7 +163,7 @@ def _imported_names(source: str, module: str, is_package: bool) -> list[str]:
                     continue
             names.append(base)
             names += [f"{base}.{a.name}" for a in node.names if a.name != "*"]
-    return names
+    return tuple(names)
 
 
 def module_closure(name: str, packages: tuple[str, ...] = REPO_PACKAGES) -> dict[str, str]:
