@@ -65,6 +65,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
         cal = _seq.calibration_dir(ctx.calibration, root)
         seq = _seq.open_sequence(str(root), cal)
         cameras = [c for c in seg.cameras if c in seq.sensors and len(seq.timestamps(c))]
+        first = len(items)
         for lidar in seg.lidars:
             if lidar not in seq.sensors:
                 continue
@@ -81,6 +82,9 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
                           "image_timestamps": [int(img_ts[c][i]) for c in cams],
                           "all_cameras": list(seg.cameras), "pose_source": _seq.pose_source(ctx.config),
                           "period_us": _scan_period_us(seq, lidar)}))
+        # in time order across the LiDARs: neighbouring items (packed into one task) then
+        # share camera images, which the label-map cache decodes once
+        items[first:] = sorted(items[first:], key=lambda it: (it.meta["timestamp"], it.meta["lidar"]))
     return items
 
 

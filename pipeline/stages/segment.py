@@ -75,6 +75,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
     for root in _seq.sequences_of(ctx):
         cal = _seq.calibration_dir(ctx.calibration, root)
         seq = _seq.open_sequence(str(root), cal)
+        first = len(items)
         lidars = [l for l in params.lidars if l in seq.sensors]
         for camera in params.cameras:
             if camera not in seq.sensors:
@@ -86,6 +87,9 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
                     inputs=(str(src),),
                     meta={"sequence": str(root), "calibration": cal, "camera": camera,
                           "timestamp": int(ts)}))
+        # in time order across the cameras, so the LiDAR scans that need all four cameras'
+        # images can start (fuse) while later images are still being segmented
+        items[first:] = sorted(items[first:], key=lambda it: (it.meta["timestamp"], it.meta["camera"]))
     return items
 
 
