@@ -350,9 +350,15 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     if az_poses is not None and x.size:
         a = azimuth_index(x, y, azimuths).astype(np.intp)     # intp: take would convert per call
         K = (np.asarray(az_poses, np.float64) @ se3_inverse(np.asarray(T_mid, np.float64))).astype(np.float32)
-        col = [[np.take(np.ascontiguousarray(K[:, i, j]), a) for j in range(4)] for i in (2,)]
-        (za,) = _apply_rows(col, x, y, z, (0,))       # mid frame -> azimuth a's frame
-        keep = np.flatnonzero((za <= -lo) & (za >= -hi))
+        # a point whose mid-frame height is inside the band by more than the slack stays
+        # inside in its azimuth's frame; only the thin shell near the band's edges (a few
+        # per mille of the points) needs its exact azimuth-frame height
+        inside = (z <= -lo - slack) & (z >= -hi + slack)
+        shell = np.flatnonzero(~inside)
+        col = [[np.take(np.ascontiguousarray(K[:, 2, j]), a[shell]) for j in range(4)]]
+        (za,) = _apply_rows(col, x[shell], y[shell], z[shell], (0,))     # mid -> azimuth frame
+        inside[shell] = (za <= -lo) & (za >= -hi)
+        keep = np.flatnonzero(inside)
         a, x, y, z, cls = a[keep], x[keep], y[keep], z[keep], cls[keep]
         col = [[np.take(np.ascontiguousarray(K[:, i, j]), a) for j in range(4)] for i in (0, 1)]
         x, y = _apply_rows(col, x, y, z, (0, 1))
