@@ -6,12 +6,16 @@ Runs only when the default drive exists at data/raw/sim-default (``make simulate
 RSS_BENCH_DRIVE=<sequence dir>) or with RSS_BENCH_FULL=1 (which simulates it first). Target: >= 4 radar scans/s and < 2 GB per worker
 on a 2-core machine. Variants (one Dask task per item instead of the automatic packing, a
 single LiDAR) are measured beside the default so the options are numbers, not guesses; RSS_BENCH_VARIANTS=0 skips them (=only: only them).
-RSS_BENCH_KEEP=<dir> keeps each variant's work dir and config there (for evaluate-labels).
+RSS_BENCH_REPEATS (default 3) runs every variant that many times, interleaved; the table
+shows medians and the slowest run. RSS_BENCH_KEEP=<dir> keeps each variant's work dir and
+config there (for evaluate-labels).
 """
 
 from __future__ import annotations
 
 import json
+import shutil
+import statistics
 import os
 import sys
 import tempfile
@@ -48,6 +52,7 @@ def _run_once(tmp: Path, name: str, overrides: dict, batch: int | None = None) -
     from pipeline.engine.manifest import StageManifest
     from pipeline.engine.runner import run_pipeline
 
+    shutil.rmtree(tmp / name, ignore_errors=True)   # every run starts from nothing
     raw = yaml.safe_load((REPO / "stages.yaml").read_text())
     raw["dataset"]["sequences"] = [str(DRIVE)]
     raw["dataset"]["name"] = f"bench-{name}"
@@ -79,28 +84,43 @@ def _run_once(tmp: Path, name: str, overrides: dict, batch: int | None = None) -
 def run() -> list[Row]:
     if not _ensure_drive():
         return []
-    variants = {"default (2 LiDARs, stride 4)": ({}, None)}
+    default = "default (2 LiDARs, stride 4)"
+    variants = {default: ({}, None)}
     if os.environ.get("RSS_BENCH_VARIANTS", "1") == "only":
         variants = {}
     if os.environ.get("RSS_BENCH_VARIANTS", "1") != "0":
         variants["default, one task per item (--batch 1)"] = ({}, 1)
         variants["1 LiDAR (velodyne_left)"] = ({"segment": {"lidars": ["velodyne_left"]}}, None)
-    rows: list[Row] = []
+    # the machine is shared and its two cores do not always run two processes at full speed:
+    # every variant runs RSS_BENCH_REPEATS times, interleaved, and the table shows medians
+    repeats = max(1, int(os.environ.get("RSS_BENCH_REPEATS", "3")))
+    runs: dict[str, list[dict]] = {name: [] for name in variants}
     keep = os.environ.get("RSS_BENCH_KEEP")          # a directory: keep the work dirs there
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as d:
         root = Path(keep) if keep else Path(d)
         root.mkdir(parents=True, exist_ok=True)
-        for i, (name, (over, batch)) in enumerate(variants.items()):
-            r = _run_once(root, "v" + "".join(ch if ch.isalnum() else "-" for ch in name)[:24], over, batch)
-            print(f"{name}: {json.dumps(r)}", file=sys.stderr)
-            rate = r["radar_scans"] / r["wall_s"]
-            rows.append(Row("pipeline", f"{name}: end to end", rate, "radar scans/s", target=">= 4"))
-            rows.append(Row("pipeline", f"{name}: peak RSS per worker", r["peak_rss_mb"], "MB", target="< 2048"))
-            for s, t in r["per_stage_s"].items():
-                rows.append(Row("pipeline", f"{name}: {s} (summed item time)", 1000 * t / max(r["radar_scans"], 1),
-                                "ms/radar scan"))
-            if r["rc"] != 0:
-                rows.append(Row("pipeline", f"{name}: exit code", r["rc"], "rc", target="0"))
+        for _ in range(repeats):
+            for name, (over, batch) in variants.items():
+                r = _run_once(root, "v" + "".join(ch if ch.isalnum() else "-" for ch in name)[:24], over, batch)
+                print(f"{name}: {json.dumps(r)}", file=sys.stderr)
+                runs[name].append(r)
+    med = statistics.median
+    rate = {name: med([r["radar_scans"] / r["wall_s"] for r in rs]) for name, rs in runs.items()}
+    rows: list[Row] = []
+    for name, rs in runs.items():
+        base = (default, rate[default]) if name != default and default in rate else (None, None)
+        rows.append(Row("pipeline", f"{name}: end to end (median of {len(rs)})", rate[name], "radar scans/s",
+                        *base, target=">= 4"))
+        rows.append(Row("pipeline", f"{name}: slowest of {len(rs)}", min(r["radar_scans"] / r["wall_s"] for r in rs),
+                        "radar scans/s"))
+        rows.append(Row("pipeline", f"{name}: peak RSS per worker", max(r["peak_rss_mb"] for r in rs), "MB",
+                        target="< 2048"))
+        for s in STAGES:
+            rows.append(Row("pipeline", f"{name}: {s} (summed item time)",
+                            med([1000 * r["per_stage_s"][s] / max(r["radar_scans"], 1) for r in rs]), "ms/radar scan"))
+        bad = [r["rc"] for r in rs if r["rc"] != 0]
+        if bad:
+            rows.append(Row("pipeline", f"{name}: exit code", bad[0], "rc", target="0"))
     return rows
 
 
