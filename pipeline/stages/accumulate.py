@@ -347,23 +347,25 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     slack = 0.0 if az_poses is None else band_slack(T_mid, az_poses, height_band)
     q, cls = _near_band(parts, np.asarray(T_mid, np.float64), lo - slack, hi + slack)
     x, y, z = q
+    in_band = None                      # all of them, unless the azimuth poses say otherwise
     if az_poses is not None and x.size:
         a = azimuth_index(x, y, azimuths).astype(np.intp)     # intp: take would convert per call
         K = (np.asarray(az_poses, np.float64) @ se3_inverse(np.asarray(T_mid, np.float64))).astype(np.float32)
         # a point whose mid-frame height is inside the band by more than the slack stays
         # inside in its azimuth's frame; only the thin shell near the band's edges (a few
         # per mille of the points) needs its exact azimuth-frame height
-        inside = (z <= -lo - slack) & (z >= -hi + slack)
-        shell = np.flatnonzero(~inside)
+        in_band = (z <= -lo - slack) & (z >= -hi + slack)
+        shell = np.flatnonzero(~in_band)
         col = [[np.take(np.ascontiguousarray(K[:, 2, j]), a[shell]) for j in range(4)]]
         (za,) = _apply_rows(col, x[shell], y[shell], z[shell], (0,))     # mid -> azimuth frame
-        inside[shell] = (za <= -lo) & (za >= -hi)
-        keep = np.flatnonzero(inside)
-        a, x, y, z, cls = a[keep], x[keep], y[keep], z[keep], cls[keep]
+        in_band[shell] = (za <= -lo) & (za >= -hi)
         col = [[np.take(np.ascontiguousarray(K[:, i, j]), a) for j in range(4)] for i in (0, 1)]
         x, y = _apply_rows(col, x, y, z, (0, 1))
     r = range_bin(x, y, RADAR_RESOLUTION_M)
-    ok = np.flatnonzero(r < N_BINS)
+    ok = r < N_BINS
+    if in_band is not None:
+        ok &= in_band
+    ok = np.flatnonzero(ok)                                   # one compress for both tests
     a = azimuth_index(x[ok], y[ok], azimuths).astype(np.intp)
     cell = a * N_BINS + r[ok]
     label, count = resolve_cells(cell, cls[ok], A * N_BINS, resolve, rng, unlabelled)
