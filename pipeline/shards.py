@@ -28,7 +28,7 @@ import zipfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import h5py
 import numpy as np
@@ -288,15 +288,34 @@ def _write_shard(path: Path, metas: Sequence[_SampleMeta], *, split: str, finger
     return counts
 
 
+class _NoBar:
+    def update(self, n: int = 1) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class _ShardJob:
+    """Writes one shard of a job list (picklable, for ``map_fn``)."""
+
+    tmp: Path
+    opts: dict
+
+    def __call__(self, job: tuple) -> np.ndarray:
+        file, split, part = job
+        return _write_shard(self.tmp / file, part, split=split, progress_bar=_NoBar(), **self.opts)
+
+
 def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.PathLike, *,
                   name: str, fingerprint: str, config: Mapping[str, Any] | Any,
                   samples_per_shard: int, compression: str = "gzip", compression_level: int = 1,
-                  progress: bool = True) -> dict:
+                  progress: bool = True, map_fn: Callable[[Callable, list], list] | None = None) -> dict:
     """Write the samples (stack-stage .npz files) as a dataset of shards at ``out_dir``.
 
     Samples of split ``none`` are left out; the rest are ordered by (split, sequence,
     timestamp) and cut into ``samples_per_shard``-sized shards. Everything is written into a
     temporary sibling folder and renamed into place at the end. Returns the manifest dict.
+    ``map_fn(fn, jobs) -> results`` (e.g. over a Dask cluster) writes the shards in parallel;
+    the bytes are the same either way.
     Raises ``FormatError`` naming the sample for a bad or inconsistent sample.
     """
     from tqdm import tqdm
@@ -338,22 +357,27 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
     tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
     tmp.mkdir()
     try:
-        entries = []
         splits = {s: 0 for s in SPLITS}
-        with tqdm(total=len(kept), desc=f"shards: {name}", unit="sample", disable=not progress) as bar:
-            for split in SPLITS:
-                group = [m for m in kept if m.split == split]
-                splits[split] = len(group)
-                n = math.ceil(len(group) / samples_per_shard)
-                for i in range(n):
-                    part = group[i * samples_per_shard:(i + 1) * samples_per_shard]
-                    file = shard_name(split, i, n)
-                    counts = _write_shard(tmp / file, part, split=split, fingerprint=fingerprint,
-                                          resolution_m=first.resolution_m, compression=compression,
-                                          compression_level=int(compression_level), progress_bar=bar)
-                    entries.append({"file": file, "split": split, "samples": len(part),
-                                    "sha256": sha256_of(tmp / file), "bytes": (tmp / file).stat().st_size,
-                                    "class_pixels": [int(x) for x in counts]})
+        jobs = []                                  # (file, split, samples) in manifest order
+        for split in SPLITS:
+            group = [m for m in kept if m.split == split]
+            splits[split] = len(group)
+            n = math.ceil(len(group) / samples_per_shard)
+            jobs += [(shard_name(split, i, n), split, group[i * samples_per_shard:(i + 1) * samples_per_shard])
+                     for i in range(n)]
+        opts = dict(fingerprint=fingerprint, resolution_m=first.resolution_m, compression=compression,
+                    compression_level=int(compression_level))
+        if map_fn is None:
+            counts_of = []
+            with tqdm(total=len(kept), desc=f"shards: {name}", unit="sample", disable=not progress) as bar:
+                for file, split, part in jobs:
+                    counts_of.append(_write_shard(tmp / file, part, split=split, progress_bar=bar, **opts))
+        else:                                      # shards are independent: one task each
+            counts_of = map_fn(_ShardJob(tmp, opts), jobs)
+        entries = [{"file": file, "split": split, "samples": len(part),
+                    "sha256": sha256_of(tmp / file), "bytes": (tmp / file).stat().st_size,
+                    "class_pixels": [int(x) for x in counts]}
+                   for (file, split, part), counts in zip(jobs, counts_of)]
         manifest = {
             "schema_version": SCHEMA_VERSION,
             "name": name,

@@ -121,6 +121,28 @@ def test_same_samples_give_byte_identical_shards(samples, tmp_path):
         assert e["bytes"] == (tmp_path / "a" / e["file"]).stat().st_size
 
 
+def test_parallel_shard_writing_gives_the_same_dataset(samples, tmp_path):
+    """map_fn (the engine passes its workers') writes shards as independent jobs, in another
+    order here: same files, same manifest entries."""
+    import pickle
+    from concurrent.futures import ThreadPoolExecutor
+    used = []
+
+    def reversed_pool_map(fn, jobs):
+        pickle.loads(pickle.dumps(fn))                # what a cluster would ship must pickle
+        used.append(len(jobs))
+        with ThreadPoolExecutor(2) as pool:
+            done = dict(zip(reversed(range(len(jobs))), pool.map(fn, list(reversed(jobs)))))
+        return [done[i] for i in range(len(jobs))]
+
+    a = write(samples, tmp_path / "a")
+    b = write(samples, tmp_path / "b", map_fn=reversed_pool_map)
+    assert used and used[0] == len(a["shards"]) > 1
+    assert a["shards"] == b["shards"]
+    for e in a["shards"]:
+        assert (tmp_path / "a" / e["file"]).read_bytes() == (tmp_path / "b" / e["file"]).read_bytes()
+
+
 def test_lzf_and_empty_split(tmp_path):
     samples = make_samples(tmp_path / "samples", 7, seed=2, splits=("train", "test"))
     out = tmp_path / "ds"

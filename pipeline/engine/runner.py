@@ -223,35 +223,42 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         runs, blocked = select_runs(plan, stages=stages, force=force)
         for line in describe_runs(plan, runs, blocked):
             out(line)
-        results: dict[tuple[str, str], dict] = {}
-        if runs:
-            from pipeline.engine.scheduler import open_executor
-            t0 = clock()
-            with open_executor(scheduler, workers, out) as ex:
-                timings["startup"] = clock() - t0
-                graph, keys, members = build_graph(plan, runs, pin_threads=scheduler != "synchronous",
-                                                   batch=batch, n_workers=ex.n_workers)
-                rec = _Recorder(plan, members, progress)
-                t0 = clock()
-                try:
-                    ex.execute(graph, keys, rec)
-                finally:
-                    rec.close()
-                    timings["graph"] = clock() - t0
-                    timings["n_workers"] = ex.n_workers
-                    timings["task_s"] = sum(r.get("duration_s", 0.0) for r in rec.results.values())
-            results = rec.results
-        failures = [r for r in results.values() if r["status"] != "done"]
-        if failures or blocked:
-            _print_failures(plan, failures, blocked, out)
-            return 1
-        if not whole:
-            out(f"stages {', '.join(stages)} done; the dataset is written when {plan.last_stage} runs")
-            return 0
+        if not runs:
+            return _finish(plan, fp, {}, blocked, whole, stages, shards, progress, out, timings, None)
+        from pipeline.engine.scheduler import open_executor
         t0 = clock()
-        rc = _write_dataset(plan, fp, _shards_module(shards), progress, out)
-        timings["dataset"] = clock() - t0
-        return rc
+        with open_executor(scheduler, workers, out) as ex:
+            timings["startup"] = clock() - t0
+            graph, keys, members = build_graph(plan, runs, pin_threads=scheduler != "synchronous",
+                                               batch=batch, n_workers=ex.n_workers)
+            rec = _Recorder(plan, members, progress)
+            t0 = clock()
+            try:
+                ex.execute(graph, keys, rec)
+            finally:
+                rec.close()
+                timings["graph"] = clock() - t0
+                timings["n_workers"] = ex.n_workers
+                timings["task_s"] = sum(r.get("duration_s", 0.0) for r in rec.results.values())
+            # the shards are written by the workers too, while they are still up
+            return _finish(plan, fp, rec.results, blocked, whole, stages, shards, progress, out, timings,
+                           ex.map if ex.n_workers > 1 else None)
+
+
+def _finish(plan: Plan, fp: str, results: dict, blocked: list[PlannedItem], whole: bool, stages,
+            shards: str | ModuleType, progress: bool, out, timings: dict, map_fn) -> int:
+    """After the graph: report failures, or write and verify the dataset."""
+    failures = [r for r in results.values() if r["status"] != "done"]
+    if failures or blocked:
+        _print_failures(plan, failures, blocked, out)
+        return 1
+    if not whole:
+        out(f"stages {', '.join(stages)} done; the dataset is written when {plan.last_stage} runs")
+        return 0
+    t0 = time.perf_counter()
+    rc = _write_dataset(plan, fp, _shards_module(shards), progress, out, map_fn)
+    timings["dataset"] = time.perf_counter() - t0
+    return rc
 
 
 def _dry_run(config: Config, *, stages, force, remote, out) -> int:
@@ -287,7 +294,12 @@ def _print_failures(plan: Plan, failures: list[dict], blocked: list[PlannedItem]
         "the next run retries only the failed and skipped items")
 
 
-def _write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out) -> int:
+def _accepts(fn: Callable, name: str) -> bool:
+    import inspect
+    return name in inspect.signature(fn).parameters
+
+
+def _write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out, map_fn=None) -> int:
     cfg = plan.config
     last = sorted(plan.items[plan.last_stage], key=lambda pi: pi.key)
     out_dir = cfg.dataset_dir
@@ -295,7 +307,8 @@ def _write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out)
     manifest = shards.write_dataset([pi.output for pi in last], out_dir, name=cfg.dataset.name, fingerprint=fp,
                                     config=cfg.raw, samples_per_shard=s.samples_per_shard,
                                     compression=s.compression, compression_level=s.compression_level,
-                                    progress=progress)
+                                    progress=progress,
+                                    **({"map_fn": map_fn} if map_fn and _accepts(shards.write_dataset, "map_fn") else {}))
     problems = shards.verify_dataset(out_dir)
     if problems:
         out(f"dataset at {out_dir} FAILED verification:")

@@ -43,6 +43,9 @@ class SyncExecutor:
         with _Record():
             get_sync(graph, keys)
 
+    def map(self, fn: Callable, jobs: list) -> list:
+        return [fn(j) for j in jobs]
+
 
 class DistributedExecutor:
     """Submits the whole graph at once to a distributed client and reports results as they come."""
@@ -65,6 +68,10 @@ class DistributedExecutor:
                 if f.status != "finished":
                     on_result(f.key, f.exception())
         del futures
+
+    def map(self, fn: Callable, jobs: list) -> list:
+        """fn over jobs on the workers, results in order (independent jobs, e.g. shards)."""
+        return self.client.gather(self.client.map(fn, jobs, pure=False))
 
 
 def _make_plugin() -> Any:
