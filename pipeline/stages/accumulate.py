@@ -9,21 +9,23 @@ band around the radar plane are binned; a cell's label is drawn from its points 
 equal probability per point, the paper; or vote), trainIds mapped to the 7 radar classes by
 ``class_map``. Moving classes can be limited to scans within ``moving_window_s``.
 
-Per LiDAR scan work (loading the fuse output, moving it into its own radar frame) is done
-once per process and kept in an LRU shared by consecutive radar scans.
+Per LiDAR scan work (loading the fuse output, class mapping, bucketing its points by height
+above its own radar plane: ``PointGroup``) is done once per process and kept in an LRU shared
+by consecutive radar scans; per radar scan, each LiDAR scan contributes one height slice.
+The output is sparse (``write_polar_labels`` / ``read_polar_labels``).
 """
 
 from __future__ import annotations
 
 import os
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
-from pipeline.classes import IGNORE, MOVING_CLASSES, TRAIN_ID, trainid_lut
+from pipeline.classes import IGNORE, MOVING_CLASSES, trainid_lut
 from pipeline.errors import ConfigError, FormatError, PoseCoverageError
 from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
 from pipeline.geometry.se3 import se3_inverse

@@ -27,7 +27,7 @@ from pipeline.geometry.se3 import se3_inverse
 from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq
-from ._io import FileCache, peak_rss_mb, read_npz, write_npz
+from ._io import FileCache, peak_rss_mb, write_npz
 from .accumulate import _radar_poses, read_polar_labels
 from .accumulate import item_key as accumulate_key
 from .splits import assign_splits
