@@ -273,15 +273,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split", default="test", help="default: %(default)s")
     parser.add_argument("--no-progress", action="store_true")
     args, overrides = parser.parse_known_args(argv)
-    try:
-        cfg, dataset_dir, runs_dir = load_train_config(args.config, overrides)
-        evaluate(cfg, dataset_dir, runs_dir / cfg.run_name, checkpoint=args.checkpoint, split=args.split,
-                 progress=not args.no_progress)
-    except PipelineError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    cfg, dataset_dir, runs_dir = load_train_config(args.config, overrides)
+    evaluate(cfg, dataset_dir, runs_dir / cfg.run_name, checkpoint=args.checkpoint, split=args.split,
+             progress=not args.no_progress)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from pipeline.__main__ import run_verb
+    sys.exit(run_verb(main, sys.argv[1:]))

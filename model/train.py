@@ -250,14 +250,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fresh", action="store_true", help="ignore last.pt and start over")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args, overrides = parser.parse_known_args(argv)
-    try:
-        cfg, dataset_dir, runs_dir = load_train_config(args.config, overrides)
-        train(cfg, dataset_dir, runs_dir / cfg.run_name, fresh=args.fresh, progress=not args.no_progress)
-    except PipelineError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    cfg, dataset_dir, runs_dir = load_train_config(args.config, overrides)
+    train(cfg, dataset_dir, runs_dir / cfg.run_name, fresh=args.fresh, progress=not args.no_progress)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from pipeline.__main__ import run_verb
+    sys.exit(run_verb(main, sys.argv[1:]))

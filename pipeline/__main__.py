@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import sys
+from typing import Callable
 
 from pipeline.errors import PipelineError
 
@@ -39,8 +40,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"unknown verb {verb!r}\n\n{usage()}", file=sys.stderr)
         return 2
     module, func, _ = VERBS[verb]
+    return run_verb(lambda argv: getattr(importlib.import_module(module), func)(argv), rest)
+
+
+def run_verb(fn: Callable[[list[str]], int | None], argv: list[str]) -> int:
+    """Every command line's one error policy: a PipelineError is one line and exit code 1,
+    Ctrl-C is 130 (also used by ``python -m model.train`` / ``model.evaluate``)."""
     try:
-        return int(getattr(importlib.import_module(module), func)(rest) or 0)
+        return int(fn(argv) or 0)
     except PipelineError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

@@ -179,3 +179,14 @@ def test_config_overrides_and_errors(tmp_path, monkeypatch):
     assert not (tmp_path / "runs" / "default" / "best.pt").exists()
     assert evaluate_mod.main(argv[:2] + ["--device", "cpu", "--no-progress"]) == 0
     assert (tmp_path / "runs" / "default" / "eval.json").exists()
+
+
+def test_model_command_lines_share_the_pipeline_error_policy(tmp_path, capsys):
+    """A bad config is one 'error:' line and exit code 1, as for every python -m pipeline verb."""
+    from model import evaluate as evaluate_mod, train as train_mod
+    from pipeline.__main__ import run_verb
+    missing = str(tmp_path / "missing.yaml")
+    for main in (train_mod.main, evaluate_mod.main):
+        assert run_verb(main, ["--config", missing]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ") and "missing.yaml" in err[0]
