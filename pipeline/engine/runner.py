@@ -294,11 +294,6 @@ def _print_failures(plan: Plan, failures: list[dict], blocked: list[PlannedItem]
         "the next run retries only the failed and skipped items")
 
 
-def _accepts(fn: Callable, name: str) -> bool:
-    import inspect
-    return name in inspect.signature(fn).parameters
-
-
 def _write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out, map_fn=None) -> int:
     cfg = plan.config
     last = sorted(plan.items[plan.last_stage], key=lambda pi: pi.key)
@@ -307,8 +302,7 @@ def _write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out,
     manifest = shards.write_dataset([pi.output for pi in last], out_dir, name=cfg.dataset.name, fingerprint=fp,
                                     config=cfg.raw, samples_per_shard=s.samples_per_shard,
                                     compression=s.compression, compression_level=s.compression_level,
-                                    progress=progress,
-                                    **({"map_fn": map_fn} if map_fn and _accepts(shards.write_dataset, "map_fn") else {}))
+                                    progress=progress, map_fn=map_fn)
     problems = shards.verify_dataset(out_dir)
     if problems:
         out(f"dataset at {out_dir} FAILED verification:")

@@ -43,9 +43,6 @@ class SyncExecutor:
         with _Record():
             get_sync(graph, keys)
 
-    def map(self, fn: Callable, jobs: list) -> list:
-        return [fn(j) for j in jobs]
-
 
 class DistributedExecutor:
     """Submits the whole graph at once to a distributed client and reports results as they come."""
