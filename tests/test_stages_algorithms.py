@@ -284,13 +284,14 @@ def test_accumulate_height_prefilter_drops_only_points_the_exact_band_drops(monk
 
 def test_band_slack_bounds_the_height_change_of_binned_points():
     from pipeline.geometry.se3 import se3_inverse
-    from pipeline.stages.accumulate import band_slack
+    from pipeline.stages.accumulate import band_slack, mid_to_azimuth
     rng = np.random.default_rng(7)
     for _ in range(5):
         C = _random_azimuth_poses(rng, shift_m=rng.uniform(0, 6))
         T_mid = C[200]
-        slack = band_slack(T_mid, C, (-1.0, 2.5))
         K = C @ se3_inverse(T_mid)
+        assert np.allclose(mid_to_azimuth(T_mid, C), K)
+        slack = band_slack(K, (-1.0, 2.5))
         # points that end inside the reach and the band, in each azimuth's frame ...
         a = rng.integers(0, 400, 20000)
         r, th = rng.uniform(0, 3768 * 0.0438, a.size), rng.uniform(-np.pi, np.pi, a.size)

@@ -275,27 +275,33 @@ def _radar_poses(chain, T_vr: np.ndarray, ts: np.ndarray, where: Path) -> np.nda
         raise PoseCoverageError(f"{where}: no pose coverage for this scan ({err})") from None
 
 
-def _apply_rows(M, x: np.ndarray, y: np.ndarray, z: np.ndarray, rows) -> list[np.ndarray]:
-    """Rows ``rows`` of an affine map given per point: M[i][j] is the (N,) column of entry (i, j)."""
+def _apply_rows(M, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> list[np.ndarray]:
+    """Each row of an affine map given per point (row[j] is the (N,) column of entry j)."""
     out = []
-    for i in rows:
-        r = M[i][0] * x
-        r += M[i][1] * y
-        r += M[i][2] * z
-        r += M[i][3]
+    for row in M:
+        r = row[0] * x
+        r += row[1] * y
+        r += row[2] * z
+        r += row[3]
         out.append(r)
     return out
 
 
-def band_slack(T_mid: np.ndarray, az_poses: np.ndarray, height_band: tuple[float, float]) -> float:
+def mid_to_azimuth(T_mid: np.ndarray, az_poses: np.ndarray) -> np.ndarray:
+    """K (A, 4, 4) = az_poses[a] @ inv(T_mid): the radar frame at the scan's mid time -> at
+    azimuth a's own time."""
+    return np.asarray(az_poses, np.float64) @ se3_inverse(np.asarray(T_mid, np.float64))
+
+
+def band_slack(K: np.ndarray, height_band: tuple[float, float]) -> float:
     """The most the per-azimuth poses can change the height of a point that ends in the grid.
 
-    K_a = az_poses[a] @ inv(T_mid) moves mid-frame points q into azimuth a's frame. For a point
+    K_a (``mid_to_azimuth``) moves mid-frame points q into azimuth a's frame. For a point
     that lands within the radar's reach R and the band, |q| <= sqrt(R^2 + Z^2) + |t(inv K_a)|,
     so |z_a - q_z| <= |K_a[2, :3] - e_z| |q| + |K_a[2, 3]|. A point whose mid-frame height is
     further than this from the band cannot be binned: the pre-filter drops nothing it should
     keep."""
-    K = np.asarray(az_poses, np.float64) @ se3_inverse(np.asarray(T_mid, np.float64))
+    K = np.asarray(K, np.float64)
     t_inv = -np.einsum("aji,aj->ai", K[:, :3, :3], K[:, :3, 3])          # translation of inv(K_a)
     reach = np.hypot(N_BINS * RADAR_RESOLUTION_M, max(abs(height_band[0]), abs(height_band[1])))
     q = reach + np.linalg.norm(t_inv, axis=1)
@@ -346,23 +352,24 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     # height first, so everything after runs on the points near the band only; with az_poses
     # the test is widened by the most any azimuth's pose can move a point's height
     # (``band_slack``), then made exact in the point's own azimuth frame
-    slack = 0.0 if az_poses is None else band_slack(T_mid, az_poses, height_band)
+    K = None if az_poses is None else mid_to_azimuth(T_mid, az_poses)
+    slack = 0.0 if K is None else band_slack(K, height_band)
     q, cls = _near_band(parts, np.asarray(T_mid, np.float64), lo - slack, hi + slack)
     x, y, z = q
     in_band = None                      # all of them, unless the azimuth poses say otherwise
-    if az_poses is not None and x.size:
+    if K is not None and x.size:
         a = azimuth_index(x, y, azimuths).astype(np.intp)     # intp: take would convert per call
-        K = (np.asarray(az_poses, np.float64) @ se3_inverse(np.asarray(T_mid, np.float64))).astype(np.float32)
+        K = K.astype(np.float32)
         # a point whose mid-frame height is inside the band by more than the slack stays
         # inside in its azimuth's frame; only the thin shell near the band's edges (a few
         # per mille of the points) needs its exact azimuth-frame height
         in_band = (z <= -lo - slack) & (z >= -hi + slack)
         shell = np.flatnonzero(~in_band)
         col = [[np.take(np.ascontiguousarray(K[:, 2, j]), a[shell]) for j in range(4)]]
-        (za,) = _apply_rows(col, x[shell], y[shell], z[shell], (0,))     # mid -> azimuth frame
+        (za,) = _apply_rows(col, x[shell], y[shell], z[shell])          # mid -> azimuth frame
         in_band[shell] = (za <= -lo) & (za >= -hi)
         col = [[np.take(np.ascontiguousarray(K[:, i, j]), a) for j in range(4)] for i in (0, 1)]
-        x, y = _apply_rows(col, x, y, z, (0, 1))
+        x, y = _apply_rows(col, x, y, z)
     r = range_bin(x, y, RADAR_RESOLUTION_M)
     ok = r < N_BINS
     if in_band is not None:
@@ -376,8 +383,8 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
 
 def write_polar_labels(path: str | os.PathLike, label: np.ndarray, count: np.ndarray) -> None:
     """The polar grid as the stage's output: the cells that points reached (about 3 % of the
-    1.5M; any other cell whose label differs too) plus the one label of all others. The dense grids were 4.5 MB per scan, and writing
-    and hashing them cost more than 10 % of the stage."""
+    1.5M; any other cell whose label differs too) plus the one label of all others. The dense
+    grids were 4.5 MB per scan, and writing and hashing them cost more than 10 % of the stage."""
     flat_l, flat_c = np.ascontiguousarray(label, np.uint8).ravel(), np.ascontiguousarray(count, np.uint16).ravel()
     empty = np.flatnonzero(flat_c == 0)
     fill = np.uint8(flat_l[empty[0]] if empty.size else IGNORE)
