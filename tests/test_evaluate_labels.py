@@ -6,6 +6,7 @@ import numpy as np
 
 from pipeline.classes import CONSTRUCTION, EMPTY, POLE, VEHICLE
 from pipeline.stages import evaluate_labels as ev
+from pipeline.stages import label_report
 from pipeline.stages._io import write_label_png
 from pipeline.stages.accumulate import write_polar_labels
 
@@ -63,7 +64,76 @@ def test_score_outputs_reads_files_and_ignores_255(tmp_path):
     r = ev.score_outputs([(tmp_path / "p.npz", tmp_path / "t.png")])
     assert r["classes"]["Empty"]["true_cells"] == 400 * 300     # only non-ignored cells scored
     assert r["classes"]["Empty"]["precision"] == 1.0 and r["coverage"] == 0.0
-    table = ev.format_table(r)
+    table = label_report.format_table(r)
     assert "Construction" in table and "80m+" in table
-    ev.plot_summary(r, tmp_path / "fig.png", {"a": r, "b": r})
+    label_report.plot_summary(r, tmp_path / "fig.png", {"a": r, "b": r})
     assert (tmp_path / "fig.png").stat().st_size > 1000
+
+
+def _visible():
+    """A wall at bins 500.. on azimuths 100-109: Empty in front, Construction for 23 bins
+    (~1 m), hidden (255) beyond; every other ray Empty."""
+    t = np.zeros((400, 3768), np.uint8)
+    t[100:110, 500:523] = CONSTRUCTION
+    t[100:110, 523:] = 255
+    return t
+
+
+def test_labels_on_hidden_cells_are_not_judged_but_wrong_seen_labels_are():
+    t = _visible()
+    pred = np.zeros_like(t)
+    count = np.zeros(t.shape, np.uint16)
+    pred[100:110, 500] = CONSTRUCTION          # the wall's face: right
+    pred[100:110, 900] = CONSTRUCTION          # a building behind it: hidden, not judged
+    count[100:110, 500] = count[100:110, 900] = 2
+    s = ev.LabelScore()
+    s.add(pred, count, t)
+    assert s.summary()["classes"]["Construction"]["precision_tol"] == 1.0
+    pred[300, 400] = CONSTRUCTION              # on a seen, truly Empty cell: wrong
+    count[300, 400] = 1
+    s = ev.LabelScore()
+    s.add(pred, count, t)
+    assert s.summary()["classes"]["Construction"]["precision_tol"] == round(10 / 11, 4)
+
+
+def test_strong_return_audit_counts_object_echoes_labelled_empty():
+    t = _visible()
+    power = np.zeros(t.shape, np.uint8)
+    power[100:110, 500:504] = 200               # the wall's echo: 40 strong object cells
+    power[200:205, 1000] = 90                   # clutter on truly Empty cells: 5 strong Empty
+    pred = np.zeros_like(t)                     # 'unlabelled: empty': everything Empty
+    count = np.zeros(t.shape, np.uint16)
+    s = ev.LabelScore()
+    s.add(pred, count, t, power)
+    a = s.summary()["audit"]
+    assert a["object_as_empty"] == 1.0 and a["empty_precision"] == round(5 / 45, 4)
+    assert a["bands"]["20-40m"]["strong_object_cells"] == 40
+    pred[100:110, 500:504] = CONSTRUCTION       # the wall's echo labelled: no object is Empty
+    pred[:, 1500:] = 255                        # far cells unobserved: not Empty either
+    s = ev.LabelScore()
+    s.add(pred, count, t, power)
+    a = s.summary()["audit"]
+    assert a["object_as_empty"] == 0.0 and a["empty_precision"] == 1.0
+    # over all cells: the wall's depth behind its face (10 x 19 cells) is labelled Empty, wrongly
+    n_empty = 10 * (500 + 19) + 390 * 1500
+    assert s.summary()["empty_precision"] == round((n_empty - 190) / n_empty, 4)
+
+
+def test_cartesian_score_counts_ignore_as_empty_and_where_labelled():
+    from pipeline.stages.label_audit import CartesianScore
+
+    truth = np.zeros((8, 8), np.uint8)
+    truth[2:4, 2:4] = VEHICLE
+    truth[7] = 255
+    label = truth.copy()
+    s = CartesianScore()
+    s.add(label, truth)
+    r = s.summary()
+    assert r["ignore_as_empty"]["miou_non_empty"] == 1.0 and r["where_labelled"]["miou"] == 1.0
+    label[2:4, 2:4] = 255                        # the vehicle unlabelled
+    s = CartesianScore()
+    s.add(label, truth)
+    r = s.summary()
+    assert r["ignore_as_empty"]["iou"][VEHICLE] == 0.0          # taught as Empty
+    assert r["where_labelled"]["iou"][VEHICLE] is None          # not scored where unlabelled
+    assert r["labelled_fraction"] == round((56 - 4) / 56, 4)

@@ -1,29 +1,42 @@
 """``python -m pipeline evaluate-labels``: score the weak radar labels against the simulator's
 truth, and (``--ablations``) show what each design choice is worth.
 
-What counts (per polar cell, 400 x 3768 per radar scan):
-- prediction = the accumulate output ``label``; truth = ``<seq>/sim/radar/<ts>.png``, which is
-  *occupancy*: every cell whose centre lies inside an object's footprint (a building's
-  interior too), so LiDAR-derived labels, which sit on surfaces, can never fill it.
-- strict (per cell): over cells with prediction != 255 and truth != 255 (with
-  ``unlabelled: empty`` every cell: cells no point fell in are predicted Empty, as the network
-  is trained): precision TP/(TP+FP), recall TP/(TP+FN), IoU TP/(TP+FP+FN); mIoU over the
-  classes present. Interiors make strict recall small by construction.
+Two truths, per polar cell (400 x 3768 per radar scan), both on the beam-centre ray at each
+azimuth's own time and pose:
+- *visible* (``<seq>/sim/radar_visible/<ts>.png``, the main table): what the radar can see.
+  Empty in front of the first object surface the beam meets, that object's class from its
+  surface to ~1 m behind it, 255 (hidden) beyond. Hidden cells are never scored.
+- *occupancy* (``<seq>/sim/radar/<ts>.png``, the second table): every cell whose centre lies
+  inside an object's footprint (a building's interior too), so LiDAR-derived labels, which
+  sit on surfaces, can never fill it.
+
+What counts, against either truth:
+- strict (per cell): over cells with prediction != 255 and truth != 255: precision
+  TP/(TP+FP), recall TP/(TP+FN), IoU TP/(TP+FP+FN); mIoU over the classes present.
 - tolerant (what a weak label can be judged on): labelled cells are those with ``count > 0``.
   A label of class k is right where the truth has k within ±1 azimuth and ±3 range bins
   (0.9°, ±0.13 m: a surface point and the footprint's first cell centre differ by up to one
-  bin, a thin pole can fall between beam-centre rays). Object boundary cells are where a ray
-  enters an object (truth non-Empty, inner neighbour Empty), occluded ones included.
-  precision_tol = right labels k / labels k; recall_tol = boundary cells of k with a label k
-  within tolerance / boundary cells of k; f1_tol; mF1 = mean f1_tol over the object classes.
+  bin, a thin pole can fall between beam-centre rays); a label on a hidden cell with no k
+  within tolerance is not judged. Object boundary cells are where a ray enters an object
+  (truth non-Empty, inner neighbour Empty). precision_tol = right labels k / judged labels k;
+  recall_tol = boundary cells of k with a label k within tolerance / boundary cells of k;
+  f1_tol; mF1 = mean f1_tol over the object classes.
 - coverage = boundary cells with any label within tolerance / boundary cells.
-- accuracy = labelled cells whose label is right (Empty: strict; objects: tolerant) / labelled.
-- coverage and accuracy also by range band: 0-20, 20-40, 40-80, 80+ m (bin centre range).
+- accuracy = judged labelled cells whose label is right (Empty: strict; objects: tolerant).
+- Empty precision = cells labelled Empty that are truly Empty / cells labelled Empty (truth
+  seen); Empty recall = truly Empty cells labelled Empty / truly Empty cells.
+- the strong-return audit (``label_audit``): strong object returns labelled Empty, and the
+  precision of Empty on strong returns.
+- all of it also by range band: 0-20, 20-40, 40-80, 80+ m (bin centre range).
+- Cartesian (the stacked samples, where stack wrote a ``truth``): the samples' labels
+  against their visible truth, per pixel, 255 labels counted as Empty and only where
+  labelled; mIoU over 7 and over the 6 non-Empty classes.
 
-Ablations (each switches one design choice off, same drive, same seed; segment and fuse
-outputs are shared where their params agree): no z-buffer; no per-azimuth motion
-compensation; no accumulation (only the nearest LiDAR scan of each LiDAR); moving classes
-accumulated from the whole window.
+Ablations (each switches one design choice off, same drive, same seed, through the engine
+in one shared work dir so only what changed reruns): nearest Cartesian sampling; unobserved
+cells Empty / ignore instead of LiDAR free space; no boundary doubt in fuse; no per-azimuth
+motion compensation; no accumulation (only the nearest LiDAR scan of each LiDAR); moving
+classes from the whole window; no z-buffer.
 """
 
 from __future__ import annotations
@@ -32,7 +45,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, NamedTuple
 
 import numpy as np
 
@@ -42,17 +55,21 @@ from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
 
 from ._io import read_label_png
 from .accumulate import read_polar_labels
+from .label_audit import BAND_NAMES, BANDS_M, StrongReturnAudit, score_stacked
+from .label_report import format_ablations, format_report, plot_summary
 
-BANDS_M: tuple[tuple[float, float], ...] = ((0, 20), (20, 40), (40, 80), (80, np.inf))
-BAND_NAMES = ("0-20m", "20-40m", "40-80m", "80m+")
 K = len(RADAR_CLASSES)
 
 # Ordered so that one shared work dir reruns as little as possible: the fuse variant last.
 ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     "full method": {},
+    "nearest Cartesian sampling": {"stack": {"label_sampling": "nearest"}},
+    "unobserved = Empty": {"accumulate": {"unlabelled": "empty"}},
+    "unobserved = ignore (no free space)": {"accumulate": {"unlabelled": "ignore"}},
     "no per-azimuth motion comp.": {"accumulate": {"motion_compensation": False}},
     "no accumulation (nearest scan)": {"accumulate": {"single_scan": True}},
     "moving classes, whole window": {"accumulate": {"moving_window_s": None}},
+    "no boundary doubt": {"fuse": {"boundary_px": 0}},
     "no z-buffer": {"fuse": {"zbuffer": False}},
 }
 
@@ -98,34 +115,53 @@ class LabelScore:
         self.surf_k = np.zeros((nb, K), np.int64)        # object boundary cells of class k
         self.surf_hit = np.zeros((nb, K), np.int64)      # ... with a label k within tolerance
         self.surf_cov = np.zeros(nb, np.int64)           # ... with any label within tolerance
+        self.empty_pred = np.zeros(nb, np.int64)         # cells labelled Empty (truth seen)
+        self.empty_hit = np.zeros(nb, np.int64)          # ... truly Empty
+        self.empty_true = np.zeros(nb, np.int64)         # truly Empty cells
+        self.obj_labelled = np.zeros(nb, np.int64)       # cells with an object label (count > 0)
+        self.audit = StrongReturnAudit()
         self.scans = 0
         self._band = np.broadcast_to(_band_of_bins(), (N_AZIMUTHS, N_BINS))
 
     def _by_band(self, mask: np.ndarray, band: np.ndarray) -> np.ndarray:
         return np.bincount(band[mask], minlength=len(BANDS_M))
 
-    def add(self, pred: np.ndarray, count: np.ndarray, truth: np.ndarray) -> None:
+    def add(self, pred: np.ndarray, count: np.ndarray, truth: np.ndarray,
+            power: np.ndarray | None = None) -> None:
+        """Score one scan. ``truth`` 255 (hidden, in the visible truth) is never scored: a
+        label there counts only where its class lies within tolerance. ``power`` (the radar
+        scan, uint8) adds the strong-return audit."""
         band = self._band if pred.shape == (N_AZIMUTHS, N_BINS) else \
             np.broadcast_to(_band_of_bins()[:pred.shape[1]], pred.shape)
         scored = (pred != IGNORE) & (truth != IGNORE) & (truth < K) & (pred < K)
         idx = (band * K + truth.astype(np.int64)) * K + pred.astype(np.int64)
         self.conf += np.bincount(idx[scored], minlength=len(BANDS_M) * K * K).reshape(self.conf.shape)
+        seen = truth != IGNORE
         labelled = (count > 0) & (pred < K)
         surf = surface_cells(truth)
         correct = labelled & (pred == truth)
+        judged = labelled & seen
         for k in range(1, K):
             pk = labelled & (pred == k)
             tk_near = _dilate(truth == k)
             hit = pk & tk_near
             correct |= hit
-            self.pred_k[:, k] += self._by_band(pk, band)
+            judged |= hit
+            self.pred_k[:, k] += self._by_band(pk & (seen | tk_near), band)
             self.pred_hit[:, k] += self._by_band(hit, band)
             sk = surf & (truth == k)
             self.surf_k[:, k] += self._by_band(sk, band)
             self.surf_hit[:, k] += self._by_band(sk & _dilate(pk), band)
         self.surf_cov += self._by_band(surf & _dilate(labelled), band)
-        self.lab_total += self._by_band(labelled, band)
-        self.lab_correct += self._by_band(correct, band)
+        self.lab_total += self._by_band(judged, band)
+        self.lab_correct += self._by_band(correct & judged, band)
+        said_empty = (pred == EMPTY) & seen
+        self.empty_pred += self._by_band(said_empty, band)
+        self.empty_hit += self._by_band(said_empty & (truth == EMPTY), band)
+        self.empty_true += self._by_band(truth == EMPTY, band)
+        self.obj_labelled += self._by_band(labelled & (pred != EMPTY), band)
+        if power is not None:
+            self.audit.add(pred, truth, power, band)
         self.scans += 1
 
     def summary(self) -> dict[str, Any]:
@@ -159,191 +195,114 @@ class LabelScore:
             "mf1_tol": nan(np.mean(f1_objs)) if f1_objs else None,
             "coverage": nan(self.surf_cov.sum() / max(self.surf_k.sum(), 1)),
             "accuracy_labelled": nan(self.lab_correct.sum() / max(self.lab_total.sum(), 1)),
+            "empty_precision": nan(self.empty_hit.sum() / max(self.empty_pred.sum(), 1)),
+            "empty_recall": nan(self.empty_hit.sum() / max(self.empty_true.sum(), 1)),
+            "audit": self.audit.summary(),
             "bands": {BAND_NAMES[b]: {"coverage": nan(cov_b[b]), "accuracy_labelled": nan(acc_b[b]),
                                       "labelled_cells": int(self.lab_total[b]),
+                                      "object_labelled_cells": int(self.obj_labelled[b]),
+                                      "empty_precision": nan(div(self.empty_hit[b], self.empty_pred[b])),
+                                      "empty_recall": nan(div(self.empty_hit[b], self.empty_true[b])),
                                       "true_boundary_cells": int(self.surf_k[b].sum())}
                       for b in range(len(BANDS_M))},
         }
 
 
-def score_outputs(pairs: Iterable[tuple[Path, Path]]) -> dict[str, Any]:
-    """Score (accumulate output .npz, truth .png) pairs."""
+class ScanFiles(NamedTuple):
+    """One radar scan's files to score: the accumulate output, a truth PNG (visible or
+    occupancy) and, for the strong-return audit, the radar scan PNG."""
+
+    pred: Path
+    truth: Path
+    radar: Path | None = None
+
+
+def score_outputs(scans: Iterable[tuple[Path, ...]]) -> dict[str, Any]:
+    """Score ``ScanFiles`` (or (prediction .npz, truth .png[, radar .png]) tuples)."""
+    from pipeline.robotcar import load_radar
+
     s = LabelScore()
-    for pred_path, truth_path in pairs:
-        label, count = read_polar_labels(pred_path)
-        truth = read_label_png(truth_path)
+    for f in map(lambda t: ScanFiles(*t), scans):
+        label, count = read_polar_labels(f.pred)
+        truth = read_label_png(f.truth)
         if truth.shape != label.shape:
-            raise FormatError(truth_path, f"truth {truth.shape} does not match prediction "
-                                          f"{label.shape} in {pred_path}")
-        s.add(label, count, truth)
+            raise FormatError(f.truth, f"truth {truth.shape} does not match prediction "
+                                       f"{label.shape} in {f.pred}")
+        power = None if f.radar is None else load_radar(f.radar).power
+        s.add(label, count, truth, power)
     if s.scans == 0:
         raise PipelineError("no accumulated label grid with a simulator truth found "
                             "(run the stages first: python -m pipeline run)")
     return s.summary()
 
 
-def format_table(summary: Mapping[str, Any]) -> str:
-    rows = [f"{'class':<14}{'prec':>8}{'recall':>8}{'IoU':>8}  |{'prec~':>8}{'recall~':>9}{'F1~':>8}"
-            f"{'true cells':>12}{'boundary':>10}"]
-    f = lambda v: "   -" if v is None else f"{v:.3f}"  # noqa: E731
-    for name, m in summary["classes"].items():
-        rows.append(f"{name:<14}{f(m['precision']):>8}{f(m['recall']):>8}{f(m['iou']):>8}  |"
-                    f"{f(m['precision_tol']):>8}{f(m['recall_tol']):>9}{f(m['f1_tol']):>8}"
-                    f"{m['true_cells']:>12}{m['true_boundary_cells']:>10}")
-    rows.append(f"strict mIoU {f(summary['miou'])}   tolerant mF1 (objects) {f(summary['mf1_tol'])}   "
-                f"coverage {f(summary['coverage'])}   accuracy (labelled cells) "
-                f"{f(summary['accuracy_labelled'])}   scans {summary['scans']}")
-    rows.append("(~ = within ±1 azimuth, ±3 bins; recall~ over object boundary cells)")
-    rows.append(f"{'range band':<14}{'coverage':>10}{'accuracy':>10}{'labelled':>12}")
-    for b, m in summary["bands"].items():
-        rows.append(f"{b:<14}{f(m['coverage']):>10}{f(m['accuracy_labelled']):>10}{m['labelled_cells']:>12}")
-    return "\n".join(rows)
+TRUTHS = {"visible": "radar_visible", "occupancy": "radar"}
 
 
-def format_ablations(results: Mapping[str, Mapping[str, Any]]) -> str:
-    names = list(RADAR_CLASSES[1:])
-    head = f"{'variant':<32}{'mIoU':>7}{'mF1~':>7}" + "".join(f"{n[:6]:>8}" for n in names) + \
-        f"{'cover':>7}{'acc':>7}{'acc40+':>7}"
-    rows = [head, "-" * len(head)]
-    f = lambda v: "  -" if v is None else f"{v:.3f}"  # noqa: E731
-    for variant, s in results.items():
-        far = [s["bands"][b] for b in ("40-80m", "80m+")]
-        n_far = sum(b["labelled_cells"] for b in far)
-        acc_far = (sum((b["accuracy_labelled"] or 0) * b["labelled_cells"] for b in far) / n_far) if n_far else None
-        rows.append(f"{variant:<32}{f(s['miou']):>7}{f(s['mf1_tol']):>7}"
-                    + "".join(f"{f(s['classes'][n]['f1_tol']):>8}" for n in names)
-                    + f"{f(s['coverage']):>7}{f(s['accuracy_labelled']):>7}{f(acc_far):>7}")
-    rows.append("mIoU: strict per cell; mF1~ and per class: tolerant F1; cover: object boundary "
-                "cells with a label; acc: right labels / labelled cells (acc40+: beyond 40 m)")
-    return "\n".join(rows)
-
-
-def plot_summary(summary: Mapping[str, Any], path: Path, ablations: Mapping[str, Any] | None = None) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = 3 if ablations else 2
-    fig, axes = plt.subplots(1, n, figsize=(6 * n, 4.2))
-    names = list(summary["classes"])
-    x = np.arange(len(names))
-    for i, metric in enumerate(("precision_tol", "recall_tol", "iou")):
-        vals = [summary["classes"][c][metric] or 0 for c in names]
-        axes[0].bar(x + (i - 1) * 0.27, vals, 0.27, label=metric.replace("iou", "IoU (strict)"))
-    axes[0].set_xticks(x, names, rotation=30, ha="right")
-    axes[0].set_ylim(0, 1)
-    axes[0].set_title("weak labels vs simulator truth")
-    axes[0].legend()
-    bands = list(summary["bands"])
-    xb = np.arange(len(bands))
-    axes[1].bar(xb - 0.2, [summary["bands"][b]["coverage"] or 0 for b in bands], 0.4, label="coverage")
-    axes[1].bar(xb + 0.2, [summary["bands"][b]["accuracy_labelled"] or 0 for b in bands], 0.4,
-                label="accuracy (labelled)")
-    axes[1].set_xticks(xb, bands)
-    axes[1].set_ylim(0, 1)
-    axes[1].set_title("by range band")
-    axes[1].legend()
-    if ablations:
-        v = list(ablations)
-        axes[2].barh(np.arange(len(v)), [ablations[k]["mf1_tol"] or 0 for k in v])
-        axes[2].set_yticks(np.arange(len(v)), v)
-        axes[2].invert_yaxis()
-        axes[2].set_title("ablations: tolerant mF1 (object classes)")
-    fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-
-
-def pairs_in(work: Path, sequences: list[Path]) -> list[tuple[Path, Path]]:
-    """(prediction, truth) for every accumulated scan of ``sequences`` in the engine's work dir
-    (``<work>/<seq>/accumulate/radar/<ts>.npz``)."""
+def pairs_in(work: Path, sequences: list[Path], truth: str = "occupancy") -> list[ScanFiles]:
+    """ScanFiles for every accumulated scan of ``sequences`` in the engine's work dir
+    (``<work>/<seq>/accumulate/radar/<ts>.npz``) that has a ``truth`` (visible | occupancy)
+    PNG under ``<seq>/sim/``."""
     out = []
     for seq in sequences:
         for p in sorted((work / seq.name / "accumulate" / "radar").glob("*.npz")):
-            t = seq / "sim" / "radar" / f"{p.stem}.png"
+            t = seq / "sim" / TRUTHS[truth] / f"{p.stem}.png"
             if t.is_file():
-                out.append((p, t))
+                out.append(ScanFiles(p, t, seq / "radar" / f"{p.stem}.png"))
     return out
+
+
+def score_work(work: Path, sequences: list[Path]) -> dict[str, Any]:
+    """Both tables for a work dir: ``visible`` (None on a drive simulated before the visible
+    truth existed) and ``occupancy``."""
+    vis = pairs_in(work, sequences, "visible")
+    return {"visible": score_outputs(vis) if vis else None,
+            "occupancy": score_outputs(pairs_in(work, sequences, "occupancy"))}
+
+
+def stacked_in(work: Path, sequences: list[Path]) -> list[Path]:
+    """The stack outputs of ``sequences`` in the engine's work dir."""
+    return [p for seq in sequences for p in sorted((work / seq.name / "stack" / "radar").glob("*.npz"))]
+
+
+def score_all(work: Path, sequences: list[Path]) -> dict[str, Any]:
+    """Polar tables (visible, occupancy) and the Cartesian one (stacked labels vs stacked
+    visible truth) of one work dir."""
+    doc = score_work(work, sequences)
+    doc["cartesian"] = score_stacked(stacked_in(work, sequences))
+    return doc
 
 
 def run_ablations_engine(config, out: Path, *, variants: Mapping[str, Any] = ABLATIONS,
                          workers: int | None = None, progress: bool = True) -> dict[str, dict[str, Any]]:
     """Each variant through the engine (one Dask graph, its caching) in ONE ablation work dir,
-    ``out/ablation-work``: variants run one after the other, so a variant that only changes
-    accumulate reruns only accumulate; each is scored right after its run."""
+    ``out/ablation-work`` (shards to ``out/ablation-shards``): variants run one after the
+    other, so a variant that only changes stack reruns only stack; each is scored right after
+    its run (``score_all``)."""
     import copy
 
     import yaml
 
-    from pipeline.config import load_config
+    from pipeline.config import load_config, to_plain
     from pipeline.engine.runner import run_pipeline as engine_run
 
     results = {}
     for name, over in variants.items():
         raw = copy.deepcopy(config.raw)
         raw["paths"]["work"] = str(out / "ablation-work")
+        raw["paths"]["shards"] = str(out / "ablation-shards")
         for stage, kv in over.items():
             raw["stages"][stage].update(kv)
         cfg_path = out / "ablation.yaml"
-        cfg_path.write_text(yaml.safe_dump(_plain(raw), sort_keys=False))
+        cfg_path.write_text(yaml.safe_dump(to_plain(raw), sort_keys=False))
         cfg = load_config(cfg_path)
-        rc = engine_run(cfg, stages=["segment", "fuse", "accumulate"], workers=workers,
-                        progress=progress, remote=False, out=lambda s: print(s, file=sys.stderr))
+        rc = engine_run(cfg, workers=workers, progress=progress, remote=False,
+                        out=lambda s: print(s, file=sys.stderr))
         if rc != 0:
             print(f"{name}: some items failed (see python -m pipeline status --config {cfg_path})",
                   file=sys.stderr)
-        results[name] = score_outputs(pairs_in(cfg.work_dir, [Path(s) for s in cfg.sequences]))
-        print(f"{name}: mIoU {results[name]['miou']}", file=sys.stderr)
-    return results
-
-
-def _plain(v):
-    if isinstance(v, dict):
-        return {k: _plain(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
-    if isinstance(v, Path):
-        return str(v)
-    return v
-
-
-def run_ablations(config, out: Path, *, every: int = 1, variants: Mapping[str, Any] = ABLATIONS,
-                  progress: bool = True) -> dict[str, dict[str, Any]]:
-    """Run segment..accumulate for each variant in this process (``local_runner``) into
-    ``out/ablation-work-local`` (each stage's outputs keyed by its params, so variants share
-    their common upstreams) and score each; ``every`` keeps every k-th radar scan (and only
-    the LiDAR scans and images they need)."""
-    from .local_runner import run_pipeline
-
-    raw = config.raw
-    seqs = list(config.sequences)
-    cal = config.calibration()
-
-    def thin(stage, items):
-        return items[::every] if (stage == "accumulate" and every > 1) else items
-
-    results = {}
-    for name, over in variants.items():
-        runs = run_pipeline(seqs, out / "ablation-work-local", raw, seed=config.seed, calibration=cal,
-                            stages=("segment", "fuse", "accumulate"), overrides=over,
-                            progress=progress, item_filter=thin)
-        acc = runs["accumulate"]
-        errs = sum(len(r.errors) for r in runs.values())
-        if errs:
-            print(f"{name}: {errs} items failed (first: {next(e for r in runs.values() for e in r.errors.values())})",
-                  file=sys.stderr)
-        pairs = []
-        for it in acc.items:
-            if it.key in acc.errors:
-                continue
-            seq = Path(it.meta["sequence"])
-            t = seq / "sim" / "radar" / f"{it.meta['timestamp']}.png"
-            if t.is_file():
-                pairs.append((acc.output(it.key, ".npz"), t))
-        results[name] = score_outputs(pairs)
-        print(f"{name}: mIoU {results[name]['miou']}", file=sys.stderr)
+        results[name] = score_all(cfg.work_dir, [Path(s) for s in cfg.sequences])
+        print(f"{name}: done", file=sys.stderr)
     return results
 
 
@@ -353,8 +312,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="where label_eval.json/.png go (default <runs>/label-eval)")
     ap.add_argument("--ablations", action="store_true",
                     help="also run the stages with each design choice switched off and compare")
-    ap.add_argument("--every", type=int, default=1,
-                    help="ablations in this process (no engine), scoring every k-th radar scan only")
     ap.add_argument("--workers", type=int, default=None, help="engine worker processes for the ablations")
     args = ap.parse_args(argv)
 
@@ -362,21 +319,17 @@ def main(argv: list[str] | None = None) -> int:
     config = load_config(args.config)
     out = Path(args.out) if args.out else Path(config.paths.runs) / "label-eval"
     out.mkdir(parents=True, exist_ok=True)
-    seqs = list(config.sequences)
-    summary = score_outputs(pairs_in(Path(config.work_dir), [Path(s) for s in seqs]))
-    print(format_table(summary))
-    doc: dict[str, Any] = {"labels": summary}
+    doc: dict[str, Any] = score_all(Path(config.work_dir), [Path(s) for s in config.sequences])
+    print(format_report(doc))
     abl = None
     if args.ablations:
-        if args.every > 1:
-            abl = run_ablations(config, out, every=args.every)
-        else:
-            abl = run_ablations_engine(config, out, workers=args.workers, progress=sys.stderr.isatty())
+        abl = run_ablations_engine(config, out, workers=args.workers, progress=sys.stderr.isatty())
         print()
         print(format_ablations(abl))
         doc["ablations"] = abl
     (out / "label_eval.json").write_text(json.dumps(doc, indent=2))
-    plot_summary(summary, out / "label_eval.png", abl)
+    main_table = doc["visible"] or doc["occupancy"]
+    plot_summary(main_table, out / "label_eval.png",
+                 {k: v["visible"] or v["occupancy"] for k, v in abl.items()} if abl else None)
     print(f"\nwrote {out / 'label_eval.json'} and {out / 'label_eval.png'}")
     return 0
-
