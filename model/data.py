@@ -11,12 +11,15 @@ file format and ``manifest.json`` directly with h5py (no pipeline import needed)
 - reads are contiguous: ``block_samples`` samples at a time (default: the whole shard), then a
   seeded permutation within the block (so with shards no bigger than a block this is a full
   in-shard permutation; larger shards are shuffled block by block);
-- training flips: horizontal and vertical, 50% each, the same for radar and label, drawn from
-  ``(seed, epoch, shard file, sample index)`` so an epoch is reproducible on any worker count.
+- training flips: horizontal and vertical, 50% each, the same for radar, label (and truth),
+  drawn from ``(seed, epoch, shard file, sample index)`` so an epoch is reproducible on any
+  worker count.
 
-Yields ``(radar float32 (3, H, W) in [0, 1], label int64 (H, W), 255 = ignore)``. Call
-``set_epoch(e)`` before each epoch (with non-persistent workers, the default, each epoch's
-workers see the new epoch).
+Yields ``(radar float32 (3, H, W) in [0, 1], label int64 (H, W), 255 = ignore)``; with
+``with_truth=True`` (evaluation on a dataset whose manifest says ``has_truth``: synthetic
+drives) ``(radar, label, truth int64 (H, W))``, truth being the simulator's visible radar truth
+(255 = hidden, never scored). Call ``set_epoch(e)`` before each epoch (with non-persistent
+workers, the default, each epoch's workers see the new epoch).
 """
 
 from __future__ import annotations
@@ -82,14 +85,18 @@ def rank_and_world() -> tuple[int, int]:
     return 0, 1
 
 
-def flip_pair(radar: np.ndarray, label: np.ndarray, hflip: bool, vflip: bool
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """Flip radar (C, H, W) and label (H, W) together: h = left-right, v = up-down."""
+def has_truth(manifest: dict) -> bool:
+    """Whether the dataset's shards hold ``truth`` (manifest ``has_truth``; schema 1 had none)."""
+    return manifest.get("has_truth") is True
+
+
+def flip_all(arrays: tuple[np.ndarray, ...], hflip: bool, vflip: bool) -> tuple[np.ndarray, ...]:
+    """Flip images (..., H, W) together: h = left-right, v = up-down (views, no copies)."""
     if hflip:
-        radar, label = radar[..., ::-1], label[..., ::-1]
+        arrays = tuple(a[..., ::-1] for a in arrays)
     if vflip:
-        radar, label = radar[..., ::-1, :], label[..., ::-1, :]
-    return radar, label
+        arrays = tuple(a[..., ::-1, :] for a in arrays)
+    return arrays
 
 
 class ShardDataset(IterableDataset):
@@ -100,10 +107,11 @@ class ShardDataset(IterableDataset):
     shuffle:       shuffle shard order and samples within blocks (by ``(seed, epoch)``).
     flips:         random horizontal/vertical flips (training only).
     block_samples: samples read at once per shard (None = the whole shard).
+    with_truth:    also yield the truth (``(radar, label, truth)``); the dataset must have it.
     """
 
     def __init__(self, dataset_dir: str | Path, split: str, *, seed: int = 0, shuffle: bool = True,
-                 flips: bool = True, block_samples: int | None = None):
+                 flips: bool = True, block_samples: int | None = None, with_truth: bool = False):
         super().__init__()
         self.dir = Path(dataset_dir)
         self.split = split
@@ -115,6 +123,11 @@ class ShardDataset(IterableDataset):
         self.manifest = read_manifest(self.dir)
         self.shards = split_shards(self.manifest, split, self.dir / MANIFEST)
         self.num_samples = sum(s.samples for s in self.shards)
+        self.with_truth = with_truth
+        if with_truth and not has_truth(self.manifest):
+            raise FormatError(self.dir / MANIFEST, "the dataset has no truth (has_truth is not true: a real "
+                                                   "drive, a mix, or written before schema 2); it can only be "
+                                                   "scored against its labels")
 
     def __len__(self) -> int:
         """Samples in the split (all ranks together)."""
@@ -150,14 +163,15 @@ class ShardDataset(IterableDataset):
         consumer, consumers = rank * nworkers + wid, world * nworkers
         return self.epoch_order()[consumer::consumers]
 
-    def __iter__(self) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    def __iter__(self) -> Iterator[tuple[torch.Tensor, ...]]:
         for shard in self.my_shards():
-            for radar, label in self.iter_shard(shard):
-                yield torch.from_numpy(radar.astype(np.float32) / np.float32(255.0)), \
-                      torch.from_numpy(label.astype(np.int64))
+            for radar, *images in self.iter_shard(shard):
+                yield (torch.from_numpy(radar.astype(np.float32) / np.float32(255.0)),
+                       *(torch.from_numpy(im.astype(np.int64)) for im in images))
 
-    def iter_shard(self, shard: ShardEntry) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        """uint8 (radar (3, H, W), label (H, W)) of one shard, permuted and flipped."""
+    def iter_shard(self, shard: ShardEntry) -> Iterator[tuple[np.ndarray, ...]]:
+        """uint8 (radar (3, H, W), label (H, W)[, truth (H, W)]) of one shard, permuted and
+        flipped together."""
         path = self.dir / shard.file
         keys = (str(self.epoch), shard.file)
         try:
@@ -165,7 +179,7 @@ class ShardDataset(IterableDataset):
         except (OSError, ValueError) as e:
             raise FormatError(path, f"cannot open shard ({e})") from None
         with f:
-            radar_ds, label_ds = check_shard(f, path, shard.samples)
+            datasets = check_shard(f, path, shard.samples, self.with_truth)
             n = shard.samples
             flips = (rng_for(self.seed, "flips", *keys).random((n, 2)) < 0.5) if self.flips \
                 else np.zeros((n, 2), bool)
@@ -175,31 +189,35 @@ class ShardDataset(IterableDataset):
                 starts = starts[rng_for(self.seed, "block-order", *keys).permutation(len(starts))]
             for start in starts:
                 stop = min(n, int(start) + block)
-                radar = radar_ds[start:stop]          # one contiguous read per block
-                label = label_ds[start:stop]
+                blocks = [ds[start:stop] for ds in datasets]   # one contiguous read per block
                 order = np.arange(stop - start)
                 if self.shuffle:
                     order = rng_for(self.seed, "in-shard", *keys, str(start)).permutation(len(order))
                 for j in order:
                     i = int(start) + int(j)
-                    r, lab = flip_pair(radar[j], label[j], bool(flips[i, 0]), bool(flips[i, 1]))
-                    yield np.ascontiguousarray(r), np.ascontiguousarray(lab)
+                    flipped = flip_all(tuple(b[j] for b in blocks), bool(flips[i, 0]), bool(flips[i, 1]))
+                    yield tuple(np.ascontiguousarray(a) for a in flipped)
 
 
-def check_shard(f: h5py.File, path: Path, samples: int) -> tuple[h5py.Dataset, h5py.Dataset]:
-    """The radar and label datasets of an open shard, after checking shapes and dtypes."""
-    for name in ("radar", "label"):
+def check_shard(f: h5py.File, path: Path, samples: int, with_truth: bool = False
+                ) -> tuple[h5py.Dataset, ...]:
+    """The radar and label (and, ``with_truth``, truth) datasets of an open shard, after
+    checking shapes and dtypes."""
+    names = ("radar", "label") + (("truth",) if with_truth else ())
+    for name in names:
         if name not in f:
             raise FormatError(path, f"no {name!r} dataset in shard")
-    radar, label = f["radar"], f["label"]
+    radar = f["radar"]
     if radar.dtype != np.uint8 or radar.ndim != 4 or radar.shape[1] != 3:
         raise FormatError(path, f"'radar' must be uint8 (K, 3, H, W), got {radar.dtype} {radar.shape}")
-    if label.dtype != np.uint8 or label.shape != (radar.shape[0],) + radar.shape[2:]:
-        raise FormatError(path, f"'label' must be uint8 (K, H, W) matching radar {radar.shape}, "
-                                f"got {label.dtype} {label.shape}")
+    for name in names[1:]:
+        images = f[name]
+        if images.dtype != np.uint8 or images.shape != (radar.shape[0],) + radar.shape[2:]:
+            raise FormatError(path, f"{name!r} must be uint8 (K, H, W) matching radar {radar.shape}, "
+                                    f"got {images.dtype} {images.shape}")
     if radar.shape[0] != samples:
         raise FormatError(path, f"holds {radar.shape[0]} samples, manifest says {samples}")
-    return radar, label
+    return tuple(f[name] for name in names)
 
 
 def make_loader(dataset: ShardDataset, batch_size: int, num_workers: int, *,

@@ -14,23 +14,32 @@ Writes ``<paths.runs>/<run_name>/eval.json`` and PNG figures under ``.../figures
 - figures: the confusion matrices, and raw scan / target / prediction side by side for the
   first ``train.eval_figures`` test samples (Cartesian, row 0 = ahead, a fixed palette).
 
+When the dataset has truth (manifest ``has_truth``: the simulator's *visible* radar truth, on
+synthetic drives), ``eval.json`` also holds ``truth``: on both horizons, the model against the
+truth, the weak labels themselves against the truth (twice: label 255 counted as Empty, and
+only where the label is not 255, with the labelled fraction) and the two baselines against the
+truth. Truth 255 (hidden) is never scored. The label scores above stay as they were, so runs on
+real and synthetic drives compare; the truth scores say how much of the model's error is the
+labels'. Figures add the model-vs-truth and labels-vs-truth confusions and a truth panel.
+
 The checkpoint defaults to ``best.pt`` of the run (else ``last.pt``).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
+from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from model.config import TrainConfig, load_train_config
-from model.data import ShardDataset, make_loader
+from model.data import MANIFEST, ShardDataset, has_truth, make_loader
 from model.losses import train_class_pixels
 from model.metrics import confusion_matrix, iou_per_class, json_float, mean_iou, row_normalised
 from model.rssnet import N_CLASSES, RSSNet
@@ -49,6 +58,13 @@ PALETTE = np.array([
     (60, 200, 60),      # Vegetation
 ], dtype=np.uint8)
 IGNORE_RGB = (128, 128, 128)
+HORIZONS = ("full", "foreshortened")
+# eval.json ``truth`` sections: what is scored against the truth, and the table's row names.
+TRUTH_ROWS = {
+    "model": "RSS-Net vs truth",
+    "labels_ignore_as_empty": "labels vs truth (255 = Empty)",
+    "labels_where_labelled": "labels vs truth (labelled only)",
+}
 
 
 def colourise(label: np.ndarray) -> np.ndarray:
@@ -67,18 +83,12 @@ def radius_mask(width_px: int, resolution_m: float, radius_m: float) -> np.ndarr
 
 
 def shard_resolution(ds: ShardDataset) -> float:
-    """The ``resolution_m`` attr of the split's shards (all must agree)."""
-    values = set()
-    for s in ds.shards:
-        path = ds.dir / s.file
-        try:
-            with h5py.File(path, "r") as f:
-                values.add(float(f.attrs["resolution_m"]))
-        except (OSError, KeyError) as e:
-            raise FormatError(path, f"cannot read the resolution_m attr ({e})") from None
-    if len(values) != 1:
-        raise FormatError(ds.dir, f"shards of split {ds.split!r} disagree on resolution_m: {sorted(values)}")
-    return values.pop()
+    """The dataset's ``resolution_m`` from its manifest (``verify`` checks that every shard's
+    attribute matches it, so no shard needs opening here)."""
+    value = ds.manifest.get("resolution_m")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise FormatError(ds.dir / MANIFEST, f"resolution_m {value!r} is not a positive number")
+    return float(value)
 
 
 def batch_histogram(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None = None) -> np.ndarray:
@@ -147,21 +157,26 @@ def plot_confusion(conf: np.ndarray, title: str, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_sample(radar: np.ndarray, target: np.ndarray, pred: np.ndarray, title: str, path: Path) -> None:
-    """Raw scan (channel 0, newest) / target / prediction side by side, with a class legend."""
+def plot_sample(radar: np.ndarray, target: np.ndarray, pred: np.ndarray, title: str, path: Path,
+                truth: np.ndarray | None = None) -> None:
+    """Raw scan (channel 0, newest) / target / prediction (/ truth, when given) side by side,
+    with a class legend."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
 
-    fig, axes = plt.subplots(1, 3, figsize=(12, 4.4))
-    for ax, img, name in zip(axes, (radar, colourise(target), colourise(pred)),
-                             ("radar scan (newest)", "target", "prediction")):
+    panels = [(radar, "radar scan (newest)"), (colourise(target), "target (weak label)"),
+              (colourise(pred), "prediction")]
+    if truth is not None:
+        panels.append((colourise(truth), "truth (visible)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 4.4))
+    for ax, (img, name) in zip(axes, panels):
         ax.imshow(img, cmap="gray" if img.ndim == 2 else None, interpolation="nearest")
         ax.set_title(name)
         ax.axis("off")
     handles = [Patch(color=PALETTE[i] / 255, label=n) for i, n in enumerate(RADAR_CLASSES)]
-    handles.append(Patch(color=np.array(IGNORE_RGB) / 255, label="ignore"))
+    handles.append(Patch(color=np.array(IGNORE_RGB) / 255, label="ignore / hidden"))
     fig.legend(handles=handles, loc="lower center", ncol=8, fontsize=8, frameon=False)
     fig.suptitle(title)
     fig.tight_layout(rect=(0, 0.07, 1, 1))
@@ -176,10 +191,125 @@ def default_checkpoint(run_dir: Path) -> Path:
     raise PipelineError(f"{run_dir}: no {BEST} or {LAST}: train first (make train)")
 
 
+def labels_vs_truth(label: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Confusions of the weak labels (as predictions; rows = truth) against the truth: with
+    label 255 counted as Empty (what a "no point here" cell claims), and only where the label is
+    not 255 (how right the labels that exist are). Truth 255 is left out of both."""
+    as_empty = torch.where(label == IGNORE, torch.full_like(label, EMPTY), label)
+    labelled = label != IGNORE
+    if mask is not None:
+        labelled = labelled & mask
+    return confusion_matrix(truth, as_empty, mask=mask), confusion_matrix(truth, label, mask=labelled)
+
+
+class Tally:
+    """What one pass over the evaluated split adds up, per horizon: confusion matrices (by what
+    is compared) and channel-0 intensity histograms per target class (for the baselines)."""
+
+    def __init__(self, mask: np.ndarray):
+        self.masks: dict[str, torch.Tensor | None] = {"full": None, "foreshortened": torch.from_numpy(mask)}
+        self.conf: dict[tuple[str, str], np.ndarray] = defaultdict(lambda: np.zeros((N_CLASSES,) * 2, np.int64))
+        self.hist: dict[tuple[str, str], np.ndarray] = defaultdict(lambda: np.zeros((N_CLASSES, 256), np.int64))
+
+    def add(self, x: torch.Tensor, y: torch.Tensor, pred: torch.Tensor, truth: torch.Tensor | None) -> None:
+        """Score one batch: model vs labels, and with truth, model and labels vs truth."""
+        for horizon, m in self.masks.items():
+            self.conf["labels", horizon] += confusion_matrix(y, pred, mask=m)
+            self.hist["labels", horizon] += batch_histogram(x, y, m)
+            if truth is None:
+                continue
+            self.conf["truth:model", horizon] += confusion_matrix(truth, pred, mask=m)
+            as_empty, labelled = labels_vs_truth(y, truth, m)
+            self.conf["truth:labels_ignore_as_empty", horizon] += as_empty
+            self.conf["truth:labels_where_labelled", horizon] += labelled
+            self.hist["truth", horizon] += batch_histogram(x, truth, m)
+
+
+def on_horizons(conf: dict[tuple[str, str], np.ndarray], key: str, radius_m: float) -> dict[str, Any]:
+    """``{"full": summary, "foreshortened": {"radius_m", **summary}}`` of one comparison."""
+    return {"full": summary(conf[key, "full"]),
+            "foreshortened": {"radius_m": radius_m, **summary(conf[key, "foreshortened"])}}
+
+
+def baselines_for(hist: dict[tuple[str, str], np.ndarray], target: str, majority: int, commonest: int,
+                  tau: int, radius_m: float) -> dict[str, Any]:
+    """The majority and threshold baselines (fitted on the train labels) scored against
+    ``target`` ("labels" or "truth") on both horizons."""
+    conf: dict[tuple[str, str], np.ndarray] = {}
+    for horizon in HORIZONS:
+        h = hist[target, horizon]
+        maj = np.zeros((N_CLASSES, N_CLASSES), np.int64)
+        maj[:, majority] = h.sum(1)
+        conf["majority", horizon] = maj
+        conf["threshold", horizon] = threshold_confusions(h, commonest)[tau + 1]
+    return {"majority": {"class": RADAR_CLASSES[majority], **on_horizons(conf, "majority", radius_m)},
+            "threshold": {"class": RADAR_CLASSES[commonest], "tau": tau, **on_horizons(conf, "threshold", radius_m)}}
+
+
+def truth_section(tally: Tally, baselines: dict[str, Any], radius_m: float) -> dict[str, Any]:
+    """eval.json ``truth``: the model, the weak labels and the baselines against the truth."""
+    out: dict[str, Any] = {"note": "rows = the visible truth's class; pixels where the truth is 255 (hidden) are never scored"}
+    for name in TRUTH_ROWS:
+        out[name] = on_horizons(tally.conf, f"truth:{name}", radius_m)
+    for horizon in HORIZONS:
+        scored = tally.conf["truth:labels_ignore_as_empty", horizon].sum()
+        labelled = tally.conf["truth:labels_where_labelled", horizon].sum()
+        out["labels_where_labelled"][horizon]["labelled_fraction"] = json_float(labelled / scored if scored else math.nan)
+    out["baselines"] = baselines
+    return out
+
+
+def print_table(result: dict[str, Any], radius_m: float) -> None:
+    """Non-Empty mIoU (full / within the radius) of every scored comparison, one line each."""
+    def line(name: str, entry: dict[str, Any]) -> None:
+        full, near = entry["full"], entry["foreshortened"]
+        print(f"  {name:<34} {full['miou_non_empty'] or 0:.3f} / {near['miou_non_empty'] or 0:.3f}"
+              f"   (all 7: {full['miou'] or 0:.3f})")
+
+    b = result["baselines"]
+    print(f"{result['split']}: {result['samples']} samples; mIoU over non-Empty classes (full / within "
+          f"{radius_m:g} m):")
+    line("RSS-Net vs labels", result)
+    line("majority vs labels", b["majority"])
+    line(f"threshold (tau={b['threshold']['tau']}) vs labels", b["threshold"])
+    truth = result.get("truth")
+    if truth:
+        print("  against the visible truth (pixels the truth marks hidden, 255, never scored):")
+        for name, row in TRUTH_ROWS.items():
+            line(row, truth[name])
+        line("majority vs truth", truth["baselines"]["majority"])
+        line("threshold vs truth", truth["baselines"]["threshold"])
+
+
+def write_figures(result: dict[str, Any], tally: Tally, samples: list[tuple], run_dir: Path,
+                  radius_m: float) -> list[str]:
+    """Confusion plots (vs labels; with truth also model and labels vs truth) and sample panels;
+    returns their paths relative to ``run_dir``."""
+    split, horizon_m = result["split"], result["width_px"] * result["resolution_m"] / 2
+    plots = [("labels", "full", f"{split}: full horizon ({horizon_m:.0f} m)", "confusion_full"),
+             ("labels", "foreshortened", f"{split}: within {radius_m:g} m", "confusion_foreshortened")]
+    if result.get("truth"):
+        plots += [("truth:model", "full", f"{split}: RSS-Net vs truth, full horizon", "confusion_truth_full"),
+                  ("truth:model", "foreshortened", f"{split}: RSS-Net vs truth, within {radius_m:g} m",
+                   "confusion_truth_foreshortened"),
+                  ("truth:labels_where_labelled", "full", f"{split}: labels (labelled only) vs truth",
+                   "confusion_labels_vs_truth_full")]
+    names = []
+    for key, horizon, title, stem in plots:
+        names.append(f"figures/{stem}.png")
+        plot_confusion(tally.conf[key, horizon], title, run_dir / names[-1])
+    for i, (radar, target, pred, truth) in enumerate(samples):
+        names.append(f"figures/sample_{i:02d}.png")
+        plot_sample(radar, target, pred, f"{split} sample {i}", run_dir / names[-1], truth=truth)
+    return names
+
+
 @torch.no_grad()
 def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
              checkpoint: str | Path | None = None, split: str = "test", progress: bool = True) -> dict:
-    """Score a checkpoint on ``split`` and the two baselines; writes eval.json and figures."""
+    """Score a checkpoint on ``split`` and the two baselines (against the labels, and against the
+    truth when the dataset has it); writes eval.json and figures."""
     dataset_dir, run_dir = Path(dataset_dir), Path(run_dir)
     ckpt_path = Path(checkpoint) if checkpoint else default_checkpoint(run_dir)
     if not ckpt_path.exists():
@@ -191,77 +321,53 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
     model.load_state_dict(ckpt["model"])
     model.eval()
 
-    test = ShardDataset(dataset_dir, split, shuffle=False, flips=False)
     train = ShardDataset(dataset_dir, "train", shuffle=False, flips=False)
+    with_truth = has_truth(train.manifest)
+    test = ShardDataset(dataset_dir, split, shuffle=False, flips=False, with_truth=with_truth)
     if len(test) == 0:
         raise PipelineError(f"{dataset_dir}: the {split} split has no samples")
     resolution = shard_resolution(test)
     width_px = int(test.manifest.get("width_px") or 0)
-    figures_dir = run_dir / "figures"
-    figures_dir.mkdir(parents=True, exist_ok=True)
+    radius = cfg.foreshortened_radius_m
+    (run_dir / "figures").mkdir(parents=True, exist_ok=True)
 
     workers = min(cfg.num_workers, len(test.shards))
-    conf_full = np.zeros((N_CLASSES, N_CLASSES), np.int64)
-    conf_near = np.zeros_like(conf_full)
-    mask = None
-    hist_full = np.zeros((N_CLASSES, 256), np.int64)      # for the threshold baseline
-    hist_near = np.zeros_like(hist_full)
-    samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    for x, y in tqdm(make_loader(test, cfg.batch_size, workers), desc=f"evaluate ({split})",
-                     total=-(-len(test) // cfg.batch_size), disable=not progress):
-        if mask is None:
+    tally: Tally | None = None
+    samples: list[tuple] = []
+    for x, y, *rest in tqdm(make_loader(test, cfg.batch_size, workers), desc=f"evaluate ({split})",
+                            total=-(-len(test) // cfg.batch_size), disable=not progress):
+        truth = rest[0] if rest else None
+        if tally is None:
             width_px = width_px or x.shape[-1]
-            mask = radius_mask(x.shape[-1], resolution, cfg.foreshortened_radius_m)
+            tally = Tally(radius_mask(x.shape[-1], resolution, radius))
         with autocast():
             pred = model(x.to(device)).argmax(1).cpu()
-        conf_full += confusion_matrix(y, pred)
-        conf_near += confusion_matrix(y, pred, mask=torch.from_numpy(mask))
-        hist_full += batch_histogram(x, y)
-        hist_near += batch_histogram(x, y, torch.from_numpy(mask))
+        tally.add(x, y, pred, truth)
         for i in range(min(len(x), cfg.eval_figures - len(samples))):
-            samples.append((np.round(x[i, 0].numpy() * 255).astype(np.uint8), y[i].numpy(), pred[i].numpy()))
+            samples.append((np.round(x[i, 0].numpy() * 255).astype(np.uint8), y[i].numpy(), pred[i].numpy(),
+                            None if truth is None else truth[i].numpy()))
+    assert tally is not None
 
     # Baselines, from the train split's counts (majority) and intensities (threshold).
     pixels = train_class_pixels(train.manifest, N_CLASSES)
     majority = int(np.argmax(pixels))
     commonest = int(np.argmax(pixels[1:]) + 1)
-    train_hist = intensity_histograms(train, min(cfg.num_workers, len(train.shards)), progress)
-    tau = fit_threshold(train_hist, commonest)
-    baselines: dict[str, Any] = {}
-    for horizon, hist in (("full", hist_full), ("foreshortened", hist_near)):
-        maj = np.zeros((N_CLASSES, N_CLASSES), np.int64)
-        maj[:, majority] = hist.sum(1)
-        thr = threshold_confusions(hist, commonest)[tau + 1]
-        baselines.setdefault("majority", {"class": RADAR_CLASSES[majority]})[horizon] = summary(maj)
-        baselines.setdefault("threshold", {"class": RADAR_CLASSES[commonest], "tau": tau})[horizon] = summary(thr)
+    tau = fit_threshold(intensity_histograms(train, min(cfg.num_workers, len(train.shards)), progress), commonest)
 
     result = {
         "checkpoint": str(ckpt_path), "epoch": int(ckpt["epoch"]), "split": split, "samples": len(test),
         "resolution_m": resolution, "width_px": width_px, "class_names": list(RADAR_CLASSES),
-        "full": summary(conf_full),
-        "foreshortened": {"radius_m": cfg.foreshortened_radius_m, **summary(conf_near)},
-        "baselines": baselines,
+        **on_horizons(tally.conf, "labels", radius),
+        "baselines": baselines_for(tally.hist, "labels", majority, commonest, tau, radius),
+        "has_truth": with_truth,
     }
-    plot_confusion(conf_full, f"{split}: full horizon ({width_px * resolution / 2:.0f} m)",
-                   figures_dir / "confusion_full.png")
-    plot_confusion(conf_near, f"{split}: within {cfg.foreshortened_radius_m:g} m",
-                   figures_dir / "confusion_foreshortened.png")
-    result["figures"] = ["figures/confusion_full.png", "figures/confusion_foreshortened.png"]
-    for i, (radar, target, pred) in enumerate(samples):
-        name = f"figures/sample_{i:02d}.png"
-        plot_sample(radar, target, pred, f"{split} sample {i}", run_dir / name)
-        result["figures"].append(name)
+    if with_truth:
+        result["truth"] = truth_section(tally, baselines_for(tally.hist, "truth", majority, commonest, tau, radius),
+                                        radius)
+    result["figures"] = write_figures(result, tally, samples, run_dir, radius)
     save_json(run_dir / "eval.json", result)
-
-    rows = [("RSS-Net", result["full"], result["foreshortened"]),
-            ("majority", baselines["majority"]["full"], baselines["majority"]["foreshortened"]),
-            (f"threshold (tau={tau})", baselines["threshold"]["full"], baselines["threshold"]["foreshortened"])]
-    print(f"{split}: {len(test)} samples; mIoU over non-Empty classes (full / within "
-          f"{cfg.foreshortened_radius_m:g} m):")
-    for name, full, near in rows:
-        print(f"  {name:<22} {full['miou_non_empty'] or 0:.3f} / {near['miou_non_empty'] or 0:.3f}"
-              f"   (all 7: {full['miou'] or 0:.3f})")
-    print(f"wrote {run_dir / 'eval.json'} and {len(result['figures'])} figures in {figures_dir}")
+    print_table(result, radius)
+    print(f"wrote {run_dir / 'eval.json'} and {len(result['figures'])} figures in {run_dir / 'figures'}")
     return result
 
 

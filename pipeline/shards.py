@@ -10,6 +10,12 @@ order), so checksums are stable across machines and reruns.
 Everything read back (``open_dataset``, ``read_shard``, ``verify_dataset``) treats the files as
 untrusted: names are checked against the shard pattern, schema versions and shapes are checked,
 and problems are ``FormatError``s naming the file.
+
+Schema 2 adds the simulator's *visible* radar truth: a ``truth`` dataset (like ``label``) in every
+shard of a dataset exactly when every written sample carries ``truth`` (synthetic drives); a mix
+(e.g. synthetic and real drives in one dataset) is written without truth and with a warning, as
+truth is for scoring only and the weak labels are still good training data. Schema-1 datasets
+(written before truth existed) are still read and verified, as datasets without truth.
 """
 
 from __future__ import annotations
@@ -36,7 +42,8 @@ import numpy as np
 from pipeline.classes import IGNORE, RADAR_CLASSES
 from pipeline.errors import FormatError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2                       # what write_dataset writes
+READABLE_SCHEMAS: tuple[int, ...] = (1, 2)  # 1 = before truth: read as a dataset without truth
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 LEFT_OUT_SPLIT = "none"
 MANIFEST = "manifest.json"
@@ -89,6 +96,7 @@ class _SampleMeta:
     timestamp: int
     resolution_m: float
     radar_shape: tuple[int, ...]
+    has_truth: bool = False
 
 
 _SAMPLE_SPEC: dict[str, tuple[str, int | None]] = {
@@ -100,6 +108,10 @@ _SAMPLE_SPEC: dict[str, tuple[str, int | None]] = {
     "resolution_m": ("float64", 0),
     "sequence": ("U", 0),
     "split": ("U", 0),
+}
+# Arrays a sample may hold: the simulator's visible radar truth (synthetic drives only).
+_OPTIONAL_SPEC: dict[str, tuple[str, int | None]] = {
+    "truth": ("uint8", 2),
 }
 
 
@@ -120,7 +132,7 @@ def _npy_header(zf: zipfile.ZipFile, key: str, path: Path) -> tuple[tuple[int, .
 
 
 def _check_dtype(path: Path, key: str, shape: tuple[int, ...], dtype: np.dtype) -> None:
-    want, ndim = _SAMPLE_SPEC[key]
+    want, ndim = {**_SAMPLE_SPEC, **_OPTIONAL_SPEC}[key]
     ok = dtype.kind == "U" if want == "U" else dtype == np.dtype(want)
     if not ok:
         raise FormatError(path, f"sample array {key!r} has dtype {dtype}, expected {want if want != 'U' else 'str'}")
@@ -137,14 +149,17 @@ def _read_sample_meta(path: Path) -> _SampleMeta:
     except (zipfile.BadZipFile, OSError) as err:
         raise FormatError(path, f"not a readable .npz sample: {err}") from None
     with zf:
-        headers = {key: _npy_header(zf, key, path) for key in _SAMPLE_SPEC}
+        members = set(zf.namelist())
+        keys = list(_SAMPLE_SPEC) + [k for k in _OPTIONAL_SPEC if k + ".npy" in members]
+        headers = {key: _npy_header(zf, key, path) for key in keys}
     for key, (shape, dtype) in headers.items():
         _check_dtype(path, key, shape, dtype)
     radar_shape = headers["radar"][0]
     if radar_shape[0] != 3 or min(radar_shape) < 1:
         raise FormatError(path, f"sample radar has shape {radar_shape}, expected (3, H, W)")
-    if headers["label"][0] != radar_shape[1:]:
-        raise FormatError(path, f"sample label has shape {headers['label'][0]}, expected {radar_shape[1:]} (radar's H, W)")
+    for key in ("label", "truth"):
+        if key in headers and headers[key][0] != radar_shape[1:]:
+            raise FormatError(path, f"sample {key} has shape {headers[key][0]}, expected {radar_shape[1:]} (radar's H, W)")
     if headers["pose"][0] != (4, 4):
         raise FormatError(path, f"sample pose has shape {headers['pose'][0]}, expected (4, 4)")
     with _load_npz(path) as npz:
@@ -156,7 +171,7 @@ def _read_sample_meta(path: Path) -> _SampleMeta:
         raise FormatError(path, f"sample split {split!r} is not one of {SPLITS + (LEFT_OUT_SPLIT,)}")
     if not (math.isfinite(resolution_m) and resolution_m > 0):
         raise FormatError(path, f"sample resolution_m {resolution_m!r} is not a positive number")
-    return _SampleMeta(path, split, sequence, timestamp, resolution_m, radar_shape)
+    return _SampleMeta(path, split, sequence, timestamp, resolution_m, radar_shape, "truth" in headers)
 
 
 def _load_npz(path: Path):
@@ -166,25 +181,31 @@ def _load_npz(path: Path):
         raise FormatError(path, f"not a readable .npz sample: {err}") from None
 
 
-def _load_images(meta: _SampleMeta) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """radar, label, pose of one sample, re-checked against what the first pass saw."""
+def _load_images(meta: _SampleMeta, with_truth: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """radar, label, pose and (when ``with_truth``) truth of one sample, re-checked against what
+    the first pass saw."""
     try:
         with _load_npz(meta.path) as npz:
             radar, label, pose = npz["radar"], npz["label"], npz["pose"]
+            truth = npz["truth"] if with_truth and "truth" in npz.files else None
     except (ValueError, OSError, zipfile.BadZipFile) as err:
         raise FormatError(meta.path, f"sample arrays are unreadable: {err}") from None
-    if radar.shape != meta.radar_shape or radar.dtype != np.uint8 or label.shape != meta.radar_shape[1:] \
-            or label.dtype != np.uint8 or pose.shape != (4, 4) or pose.dtype != np.float64:
+    image = meta.radar_shape[1:]
+    if radar.shape != meta.radar_shape or radar.dtype != np.uint8 or label.shape != image \
+            or label.dtype != np.uint8 or pose.shape != (4, 4) or pose.dtype != np.float64 \
+            or (with_truth and (truth is None or truth.shape != image or truth.dtype != np.uint8)):
         raise FormatError(meta.path, "sample changed while the dataset was being written")
-    return radar, label, pose
+    return radar, label, pose, truth
 
 
-def _class_counts(label: np.ndarray, path: Path | str) -> np.ndarray:
-    """Pixels of each class 0..6 (int64 (7,)); any value other than 0..6 or 255 is an error."""
+def _class_counts(label: np.ndarray, path: Path | str, what: str = "label") -> np.ndarray:
+    """Pixels of each class 0..6 (int64 (7,)) of a label or truth image; any value other than
+    0..6 or 255 is an error (``what`` names the array in it)."""
     counts = np.bincount(label.ravel(), minlength=256)
     bad = np.flatnonzero(counts[N_CLASSES:IGNORE])
     if bad.size:
-        raise FormatError(path, f"label holds values {(bad + N_CLASSES).tolist()[:8]} (allowed: 0..{N_CLASSES - 1}, {IGNORE})")
+        raise FormatError(path, f"{what} holds values {(bad + N_CLASSES).tolist()[:8]} (allowed: 0..{N_CLASSES - 1}, {IGNORE})")
     return counts[:N_CLASSES].astype(np.int64)
 
 
@@ -248,15 +269,17 @@ def install_directory(tmp: Path, dest: Path) -> None:
 
 
 def _write_shard(path: Path, metas: Sequence[_SampleMeta], *, split: str, fingerprint: str,
-                 resolution_m: float, compression: str, compression_level: int,
-                 progress_bar) -> np.ndarray:
-    """Write one shard, one sample at a time; returns its class pixel counts."""
+                 resolution_m: float, compression: str, compression_level: int, with_truth: bool,
+                 progress_bar) -> tuple[np.ndarray, np.ndarray | None]:
+    """Write one shard, one sample at a time; returns its class pixel counts of label and of
+    truth (None without truth)."""
     k = len(metas)
     c, h, w = metas[0].radar_shape
     comp = {"compression": compression}
     if compression == "gzip":
         comp["compression_opts"] = compression_level
     counts = np.zeros(N_CLASSES, dtype=np.int64)
+    truth_counts = np.zeros(N_CLASSES, dtype=np.int64) if with_truth else None
     with h5py.File(path, "w") as f:
         # Attributes first, in a fixed order (part of the deterministic bytes).
         f.attrs["schema_version"] = np.int64(SCHEMA_VERSION)
@@ -265,18 +288,24 @@ def _write_shard(path: Path, metas: Sequence[_SampleMeta], *, split: str, finger
         f.attrs["resolution_m"] = np.float64(resolution_m)
         f.attrs["width_px"] = np.int64(w)
         f.attrs["split"] = split
+        f.attrs["has_truth"] = np.bool_(with_truth)
         radar = f.create_dataset("radar", shape=(k, c, h, w), dtype=np.uint8, chunks=(1, c, h, w),
                                  track_times=False, **comp)
         label = f.create_dataset("label", shape=(k, h, w), dtype=np.uint8, chunks=(1, h, w),
                                  track_times=False, **comp)
+        truth = f.create_dataset("truth", shape=(k, h, w), dtype=np.uint8, chunks=(1, h, w),
+                                 track_times=False, **comp) if with_truth else None
         timestamps = np.array([m.timestamp for m in metas], dtype=np.int64)
         sequences = [m.sequence for m in metas]
         poses = np.empty((k, 4, 4), dtype=np.float64)
         for i, meta in enumerate(metas):
-            r, lab, pose = _load_images(meta)
+            r, lab, pose, tru = _load_images(meta, with_truth)
             counts += _class_counts(lab, meta.path)
             radar[i] = r
             label[i] = lab
+            if truth is not None:
+                truth_counts += _class_counts(tru, meta.path, "truth")
+                truth[i] = tru
             poses[i] = pose
             progress_bar.update(1)
         # Small per-sample fields: whole arrays, contiguous (the loader reads them at once).
@@ -285,7 +314,7 @@ def _write_shard(path: Path, metas: Sequence[_SampleMeta], *, split: str, finger
         f.create_dataset("sequence", data=sequences, dtype=_STR_DTYPE, track_times=False)
     with open(path, "rb+") as fh:
         os.fsync(fh.fileno())
-    return counts
+    return counts, truth_counts
 
 
 class _NoBar:
@@ -300,22 +329,44 @@ class _ShardJob:
     tmp: Path
     opts: dict
 
-    def __call__(self, job: tuple) -> np.ndarray:
+    def __call__(self, job: tuple) -> tuple[np.ndarray, np.ndarray | None]:
         file, split, part = job
         return _write_shard(self.tmp / file, part, split=split, progress_bar=_NoBar(), **self.opts)
+
+
+def _print_warning(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _decide_truth(kept: Sequence[_SampleMeta], warn: Callable[[str], None]) -> bool:
+    """True when every written sample carries truth. Some but not all (e.g. synthetic and real
+    drives in one dataset) gives False and a warning naming one sample of each kind: truth is
+    for scoring only, so the weak labels still make a good dataset, but half a truth would make
+    truth scores silently cover a different set of samples than the label scores."""
+    having = [m for m in kept if m.has_truth]
+    if not having or len(having) == len(kept):
+        return bool(having)
+    lacking = next(m for m in kept if not m.has_truth)
+    warn(f"warning: {len(having)} of {len(kept)} samples carry truth (e.g. {having[0].path}) but "
+         f"{len(kept) - len(having)} do not (e.g. {lacking.path}): writing the dataset WITHOUT truth "
+         f"(has_truth false); evaluate will score against the weak labels only")
+    return False
 
 
 def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.PathLike, *,
                   name: str, fingerprint: str, config: Mapping[str, Any] | Any,
                   samples_per_shard: int, compression: str = "gzip", compression_level: int = 1,
-                  progress: bool = True, map_fn: Callable[[Callable, list], list] | None = None) -> dict:
+                  progress: bool = True, map_fn: Callable[[Callable, list], list] | None = None,
+                  warn: Callable[[str], None] | None = None) -> dict:
     """Write the samples (stack-stage .npz files) as a dataset of shards at ``out_dir``.
 
     Samples of split ``none`` are left out; the rest are ordered by (split, sequence,
     timestamp) and cut into ``samples_per_shard``-sized shards. Everything is written into a
     temporary sibling folder and renamed into place at the end. Returns the manifest dict.
     ``map_fn(fn, jobs) -> results`` (e.g. over a Dask cluster) writes the shards in parallel;
-    the bytes are the same either way.
+    the bytes are the same either way. The shards hold ``truth`` exactly when every written
+    sample does; a mix is written without it and reported through ``warn`` (default: a line on
+    stderr).
     Raises ``FormatError`` naming the sample for a bad or inconsistent sample.
     """
     from tqdm import tqdm
@@ -352,6 +403,7 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
         other = seen.setdefault((m.sequence, m.timestamp), m)
         if other is not m:
             raise FormatError(m.path, f"duplicate sample: {other.path} has the same sequence and timestamp (splits {other.split}, {m.split})")
+    has_truth = _decide_truth(kept, warn or _print_warning)
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
@@ -366,7 +418,7 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
             jobs += [(shard_name(split, i, n), split, group[i * samples_per_shard:(i + 1) * samples_per_shard])
                      for i in range(n)]
         opts = dict(fingerprint=fingerprint, resolution_m=first.resolution_m, compression=compression,
-                    compression_level=int(compression_level))
+                    compression_level=int(compression_level), with_truth=has_truth)
         if map_fn is None:
             counts_of = []
             with tqdm(total=len(kept), desc=f"shards: {name}", unit="sample", disable=not progress) as bar:
@@ -374,10 +426,8 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
                     counts_of.append(_write_shard(tmp / file, part, split=split, progress_bar=bar, **opts))
         else:                                      # shards are independent: one task each
             counts_of = map_fn(_ShardJob(tmp, opts), jobs)
-        entries = [{"file": file, "split": split, "samples": len(part),
-                    "sha256": sha256_of(tmp / file), "bytes": (tmp / file).stat().st_size,
-                    "class_pixels": [int(x) for x in counts]}
-                   for (file, split, part), counts in zip(jobs, counts_of)]
+        entries = [_manifest_entry(tmp / file, split, len(part), counts, truth_counts)
+                   for (file, split, part), (counts, truth_counts) in zip(jobs, counts_of)]
         manifest = {
             "schema_version": SCHEMA_VERSION,
             "name": name,
@@ -387,6 +437,7 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
             "class_names": list(RADAR_CLASSES),
             "resolution_m": first.resolution_m,
             "width_px": int(first.radar_shape[2]),
+            "has_truth": has_truth,
             "splits": splits,
             "shards": entries,
         }
@@ -403,6 +454,16 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
     return manifest
 
 
+def _manifest_entry(path: Path, split: str, samples: int, counts: np.ndarray,
+                    truth_counts: np.ndarray | None) -> dict:
+    """The manifest's record of one written shard (``truth_class_pixels`` only with truth)."""
+    entry = {"file": path.name, "split": split, "samples": samples, "sha256": sha256_of(path),
+             "bytes": path.stat().st_size, "class_pixels": [int(x) for x in counts]}
+    if truth_counts is not None:
+        entry["truth_class_pixels"] = [int(x) for x in truth_counts]
+    return entry
+
+
 # --------------------------------------------------------------------------------------------
 # The manifest, read back (untrusted input)
 
@@ -417,10 +478,14 @@ class ShardEntry:
     bytes: int
     class_pixels: tuple[int, ...]
     path: Path
+    truth_class_pixels: tuple[int, ...] | None = None    # None: the dataset has no truth
 
     def to_dict(self) -> dict:
-        return {"file": self.file, "split": self.split, "samples": self.samples, "sha256": self.sha256,
-                "bytes": self.bytes, "class_pixels": list(self.class_pixels)}
+        out = {"file": self.file, "split": self.split, "samples": self.samples, "sha256": self.sha256,
+               "bytes": self.bytes, "class_pixels": list(self.class_pixels)}
+        if self.truth_class_pixels is not None:
+            out["truth_class_pixels"] = list(self.truth_class_pixels)
+        return out
 
 
 @dataclass(frozen=True)
@@ -438,6 +503,7 @@ class DatasetManifest:
     width_px: int
     splits: dict[str, int]
     entries: tuple[ShardEntry, ...] = field(repr=False)
+    has_truth: bool = False          # shards hold the simulator's visible truth (schema >= 2)
 
     def shards(self, split: str | None = None) -> list[ShardEntry]:
         """The shards of ``split`` (all when None), in manifest order."""
@@ -450,6 +516,15 @@ class DatasetManifest:
         total = np.zeros(N_CLASSES, dtype=np.int64)
         for e in self.shards(split):
             total += np.asarray(e.class_pixels, dtype=np.int64)
+        return total
+
+    def truth_class_pixels(self, split: str = "train") -> np.ndarray:
+        """Like ``class_pixels`` for the truth; ValueError for a dataset without truth."""
+        if not self.has_truth:
+            raise ValueError(f"{self.root}: the dataset has no truth (has_truth is false)")
+        total = np.zeros(N_CLASSES, dtype=np.int64)
+        for e in self.shards(split):
+            total += np.asarray(e.truth_class_pixels, dtype=np.int64)
         return total
 
     @property
@@ -479,8 +554,8 @@ def manifest_from_dict(data: object, root: str | os.PathLike, *, source: str | o
     _need(isinstance(data, dict), src, "manifest is not a JSON object")
     assert isinstance(data, dict)
     version = data.get("schema_version")
-    _need(version == SCHEMA_VERSION and _is_int(version), src,
-          f"schema_version {version!r} is not supported (this reader knows {SCHEMA_VERSION})")
+    _need(_is_int(version) and version in READABLE_SCHEMAS, src, _unsupported_schema(version))
+    has_truth = _manifest_has_truth(data, version, src)
     missing = [k for k in ("name", "fingerprint", "created", "config", "class_names", "resolution_m",
                            "width_px", "splits", "shards") if k not in data]
     _need(not missing, src, f"manifest lacks {missing}")
@@ -522,9 +597,17 @@ def manifest_from_dict(data: object, root: str | os.PathLike, *, source: str | o
         _need(_is_int(size) and size >= 0, src, f"{where}.bytes {size!r} is not a byte count")
         _need(isinstance(pixels, list) and len(pixels) == N_CLASSES and all(_is_int(p) and p >= 0 for p in pixels),
               src, f"{where}.class_pixels must be {N_CLASSES} non-negative integers")
+        truth_pixels = e.get("truth_class_pixels")
+        if has_truth:
+            _need(isinstance(truth_pixels, list) and len(truth_pixels) == N_CLASSES
+                  and all(_is_int(p) and p >= 0 for p in truth_pixels), src,
+                  f"{where}.truth_class_pixels must be {N_CLASSES} non-negative integers (has_truth is true)")
+        else:
+            _need("truth_class_pixels" not in e, src, f"{where} has truth_class_pixels but has_truth is false")
         per_split[split].append((int(match.group(2)), int(match.group(3))))
         samples[split] += n_samples
-        entries.append(ShardEntry(file, split, n_samples, sha, size, tuple(pixels), root / file))
+        entries.append(ShardEntry(file, split, n_samples, sha, size, tuple(pixels), root / file,
+                                  tuple(truth_pixels) if has_truth else None))
     for split in SPLITS:
         numbers = per_split[split]
         if numbers:
@@ -536,7 +619,25 @@ def manifest_from_dict(data: object, root: str | os.PathLike, *, source: str | o
     return DatasetManifest(root=root, schema_version=version, name=data["name"], fingerprint=data["fingerprint"],
                            created=data["created"], config=data["config"], class_names=tuple(data["class_names"]),
                            resolution_m=float(res), width_px=data["width_px"],
-                           splits={s: int(splits.get(s, 0)) for s in SPLITS}, entries=tuple(entries))
+                           splits={s: int(splits.get(s, 0)) for s in SPLITS}, entries=tuple(entries),
+                           has_truth=has_truth)
+
+
+def _unsupported_schema(version: object) -> str:
+    """The reason for a schema version this code cannot read, with the way out."""
+    known = ", ".join(str(v) for v in READABLE_SCHEMAS)
+    return (f"schema_version {version!r} is not supported (this code reads {known}; "
+            f"update the code, or rebuild the dataset with `make labels`)")
+
+
+def _manifest_has_truth(data: dict, version: int, src: str) -> bool:
+    """The manifest's ``has_truth``: a required bool from schema 2 on; schema 1 had no truth."""
+    value = data.get("has_truth")
+    if version == 1:
+        _need("has_truth" not in data, src, "schema_version 1 manifest has has_truth (truth came with schema 2)")
+        return False
+    _need(isinstance(value, bool), src, f"has_truth {value!r} is not true or false")
+    return bool(value)
 
 
 def parse_manifest_bytes(raw: bytes, root: str | os.PathLike, *, source: str | os.PathLike) -> DatasetManifest:
@@ -575,14 +676,25 @@ def open_dataset(path: str | os.PathLike) -> DatasetManifest:
 _SHARD_DATASETS = ("radar", "label", "timestamp", "pose", "sequence")
 
 
-def _check_attrs_version(f: h5py.File, path: Path | str) -> None:
+def _check_layout(f: h5py.File, path: Path | str) -> bool:
+    """Check a shard's schema version and datasets before reading; True when it holds truth
+    (schema 2 with has_truth; a schema-1 shard never does)."""
     version = f.attrs.get("schema_version")
     version = version.item() if isinstance(version, np.generic) else version
-    if not _is_int(version) or version != SCHEMA_VERSION:
-        raise FormatError(path, f"shard schema_version {version!r} is not supported (this reader knows {SCHEMA_VERSION})")
+    if not _is_int(version) or version not in READABLE_SCHEMAS:
+        raise FormatError(path, "shard " + _unsupported_schema(version))
     missing = [k for k in _SHARD_DATASETS if k not in f]
     if missing:
         raise FormatError(path, f"shard lacks datasets {missing}")
+    if version == 1:
+        return False
+    has_truth = f.attrs.get("has_truth")
+    if not isinstance(has_truth, (bool, np.bool_)):
+        raise FormatError(path, f"shard attribute has_truth is {has_truth!r}, not true or false")
+    if bool(has_truth) != ("truth" in f):
+        raise FormatError(path, "shard has_truth is true but it has no truth dataset" if has_truth
+                          else "shard has a truth dataset but has_truth is false")
+    return bool(has_truth)
 
 
 def _open_h5(path: Path | str) -> h5py.File:
@@ -596,11 +708,12 @@ def _open_h5(path: Path | str) -> h5py.File:
 
 def read_shard(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """All arrays of one shard: radar (K,3,H,W), label (K,H,W), timestamp (K,), pose (K,4,4),
-    sequence (K,) str."""
+    sequence (K,) str, and truth (K,H,W) when the shard holds it."""
     with _open_h5(path) as f:
-        _check_attrs_version(f, path)
+        has_truth = _check_layout(f, path)
         try:
-            out = {k: f[k][()] for k in ("radar", "label", "timestamp", "pose")}
+            names = ("radar", "label", "timestamp", "pose") + (("truth",) if has_truth else ())
+            out = {k: f[k][()] for k in names}
             out["sequence"] = np.array(f["sequence"].asstr()[()], dtype=str)
         except (OSError, TypeError, ValueError) as err:
             raise FormatError(path, f"shard data is unreadable: {err}") from None
@@ -627,7 +740,8 @@ def _attrs_dict(f: h5py.File) -> dict[str, Any]:
 
 
 class ShardReader:
-    """Lazy per-sample access to one shard: ``len(r)``, ``r[i]`` -> dict of one sample.
+    """Lazy per-sample access to one shard: ``len(r)``, ``r[i]`` -> dict of one sample (with
+    ``truth`` when the shard holds it, see ``has_truth``).
 
     The HDF5 file opens on first use (so a reader can be built in one process and used in a
     DataLoader worker: pickling drops the open handle). Use as a context manager or ``close()``.
@@ -637,12 +751,13 @@ class ShardReader:
         self.path = Path(path)
         self._f: h5py.File | None = None
         self._small: dict[str, np.ndarray] | None = None
+        self._has_truth = False
 
     def _file(self) -> h5py.File:
         if self._f is None:
             f = _open_h5(self.path)
             try:
-                _check_attrs_version(f, self.path)
+                self._has_truth = _check_layout(f, self.path)
                 self._small = {"timestamp": f["timestamp"][()], "pose": f["pose"][()],
                                "sequence": np.array(f["sequence"].asstr()[()], dtype=str)}
             except BaseException:
@@ -655,6 +770,12 @@ class ShardReader:
     def attrs(self) -> dict[str, Any]:
         return _attrs_dict(self._file())
 
+    @property
+    def has_truth(self) -> bool:
+        """Whether samples carry ``truth`` (opens the file)."""
+        self._file()
+        return self._has_truth
+
     def __len__(self) -> int:
         return int(self._file()["radar"].shape[0])
 
@@ -665,8 +786,11 @@ class ShardReader:
             raise IndexError(f"{self.path}: sample {i} out of range (shard holds {n})")
         i %= n
         assert self._small is not None
-        return {"radar": f["radar"][i], "label": f["label"][i], "timestamp": self._small["timestamp"][i],
-                "pose": self._small["pose"][i], "sequence": str(self._small["sequence"][i])}
+        out = {"radar": f["radar"][i], "label": f["label"][i], "timestamp": self._small["timestamp"][i],
+               "pose": self._small["pose"][i], "sequence": str(self._small["sequence"][i])}
+        if self._has_truth:
+            out["truth"] = f["truth"][i]
+        return out
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         for i in range(len(self)):
@@ -694,8 +818,39 @@ class ShardReader:
 # --------------------------------------------------------------------------------------------
 # Verification
 
+def _truth_layout_problems(f: h5py.File, attrs: dict[str, Any], manifest: DatasetManifest,
+                           label_shape: tuple[int, ...]) -> list[str]:
+    """Reasons the shard's truth does not match the manifest's ``has_truth``: the attribute, and
+    a uint8 ``truth`` shaped like ``label`` exactly when the dataset has truth."""
+    reasons = []
+    if manifest.schema_version == 1:
+        if "has_truth" in attrs:
+            reasons.append("attribute has_truth in a schema-1 shard (truth came with schema 2)")
+    elif not isinstance(attrs.get("has_truth"), bool) or attrs["has_truth"] != manifest.has_truth:
+        reasons.append(f"attribute has_truth = {attrs.get('has_truth')!r}, manifest says {manifest.has_truth!r}")
+    if not manifest.has_truth:
+        if "truth" in f:
+            reasons.append("holds a truth dataset but the manifest says has_truth is false")
+        return reasons
+    truth = f.get("truth")
+    if not isinstance(truth, h5py.Dataset):
+        reasons.append("missing dataset truth (the manifest says has_truth is true)")
+    elif truth.dtype != np.uint8 or truth.shape != label_shape:
+        reasons.append(f"truth is {truth.dtype} {truth.shape}, expected uint8 {label_shape} (like label)")
+    return reasons
+
+
+def _recount(images: h5py.Dataset, path: Path, what: str) -> np.ndarray:
+    """Class pixel counts of a label or truth dataset, read 8 samples at a time."""
+    counts = np.zeros(N_CLASSES, dtype=np.int64)
+    for start in range(0, images.shape[0], 8):
+        counts += _class_counts(images[start:start + 8], path, what)
+    return counts
+
+
 def _check_shard_contents(entry: ShardEntry, manifest: DatasetManifest) -> tuple[list[str], list[tuple[str, int]]]:
-    """Problems inside one shard (attrs, shapes, dtypes, counts, class pixels) and its sample keys."""
+    """Problems inside one shard (attrs, shapes, dtypes, counts, class pixels of label and
+    truth) and its sample keys."""
     path = entry.path
     problems: list[str] = []
 
@@ -710,8 +865,8 @@ def _check_shard_contents(entry: ShardEntry, manifest: DatasetManifest) -> tuple
     with f:
         try:
             attrs = _attrs_dict(f)
-            if attrs.get("schema_version") != SCHEMA_VERSION:
-                bad(f"schema_version attribute {attrs.get('schema_version')!r}, expected {SCHEMA_VERSION}")
+            if attrs.get("schema_version") != manifest.schema_version:
+                bad(f"schema_version attribute {attrs.get('schema_version')!r}, expected {manifest.schema_version} (the manifest's)")
             for key, want in (("fingerprint", manifest.fingerprint), ("split", entry.split),
                               ("class_names", list(manifest.class_names)), ("width_px", manifest.width_px)):
                 if attrs.get(key) != want:
@@ -736,14 +891,18 @@ def _check_shard_contents(entry: ShardEntry, manifest: DatasetManifest) -> tuple
             seq = f["sequence"]
             if h5py.check_string_dtype(seq.dtype) is None or seq.shape != (k,):
                 bad(f"sequence is {seq.dtype} {seq.shape}, expected str ({k},)")
+            for reason in _truth_layout_problems(f, attrs, manifest, (k,) + tuple(radar.shape[2:])):
+                bad(reason)
             if problems:
                 return problems, keys
-            counts = np.zeros(N_CLASSES, dtype=np.int64)
-            step = 8
-            for start in range(0, k, step):
-                counts += _class_counts(label[start:start + step], path)
+            counts = _recount(label, path, "label")
             if counts.tolist() != list(entry.class_pixels):
                 bad(f"class_pixels recount {counts.tolist()} differs from the manifest's {list(entry.class_pixels)}")
+            if manifest.has_truth:
+                counts = _recount(f["truth"], path, "truth")
+                if counts.tolist() != list(entry.truth_class_pixels or ()):
+                    bad(f"truth_class_pixels recount {counts.tolist()} differs from the manifest's "
+                        f"{list(entry.truth_class_pixels or ())}")
             keys = list(zip(seq.asstr()[()].tolist(), f["timestamp"][()].tolist()))
             if keys != sorted(keys):
                 bad("samples are not ordered by (sequence, timestamp)")
@@ -757,7 +916,8 @@ def _check_shard_contents(entry: ShardEntry, manifest: DatasetManifest) -> tuple
 def verify_dataset(path: str | os.PathLike) -> list[str]:
     """Every problem of the dataset at ``path`` (empty list = good): manifest validity, each
     shard's size, sha256, schema version, attrs, shapes, dtypes, sample counts and class pixel
-    counts, sample order, and .h5 files the manifest does not list."""
+    counts (of label, and of truth when the dataset has it; truth must be absent when not),
+    sample order, and .h5 files the manifest does not list."""
     try:
         manifest = open_dataset(path)
     except FormatError as err:
@@ -803,5 +963,6 @@ def verify_main(argv: list[str]) -> int:
         return 1
     m = open_dataset(args.dataset)
     counts = ", ".join(f"{s} {m.splits[s]}" for s in SPLITS)
-    print(f"OK {args.dataset}: {len(m.entries)} shards, {counts} samples, fingerprint {m.fingerprint}")
+    truth = "with truth" if m.has_truth else "no truth"
+    print(f"OK {args.dataset}: {len(m.entries)} shards, {counts} samples, {truth}, fingerprint {m.fingerprint}")
     return 0

@@ -1,5 +1,5 @@
-"""ShardDataset: every sample once per epoch over workers, flips that keep input and label
-together, reproducible order, and clear errors."""
+"""ShardDataset: every sample once per epoch over workers, flips that keep input, label (and
+truth) together, reproducible order, and clear errors."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import torch
 
 from model.data import ShardDataset, make_loader
 from pipeline.errors import FormatError
-from test_model_support import label_mod7, make_dataset
+from test_model_support import label_mod7, make_dataset, truth_shifted
 
 
 @pytest.fixture(scope="module")
@@ -112,3 +112,33 @@ def test_ranks_split_the_shards_between_them(tiny, monkeypatch):
         per_rank.append(epoch_samples(ds, 0)[0])
     assert not set(per_rank[0]) & set(per_rank[1])
     assert sorted(per_rank[0] + per_rank[1]) == list(range(14))
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_truth_is_yielded_and_flipped_with_radar_and_label(tmp_path, workers):
+    root = make_dataset(tmp_path, {"train": 10}, size=32, per_shard=4, truth_fn=truth_shifted)
+    # Training reads stay (radar, label) even when the dataset has truth.
+    assert all(len(batch) == 2 for batch in make_loader(ShardDataset(root, "train"), 3, 0))
+    ds = ShardDataset(root, "train", seed=1, with_truth=True)
+    ids, orientations = [], set()
+    for x, y, t in make_loader(ds, 3, workers):
+        assert t.dtype == torch.int64 and t.shape == y.shape
+        for radar, lab, truth in zip(torch.round(x * 255).to(torch.uint8).numpy(), y.numpy(), t.numpy()):
+            ids.append(int(radar[2, 0, 0]))
+            orientations.add((bool(radar[1, 0, 31] == 0 or radar[1, 31, 31] == 0),
+                              bool(radar[1, 31, 0] == 0 or radar[1, 31, 31] == 0)))
+            assert np.array_equal(lab, label_mod7(radar[0]))
+            assert np.array_equal(truth, truth_shifted(radar[0]))
+            assert not np.array_equal(truth, lab)
+    assert sorted(ids) == list(range(10)) and len(orientations) > 1
+
+
+def test_with_truth_needs_a_dataset_with_truth(tmp_path):
+    plain = make_dataset(tmp_path, {"test": 4}, size=32, per_shard=4)
+    with pytest.raises(FormatError, match=r"manifest.json: the dataset has no truth"):
+        ShardDataset(plain, "test", with_truth=True)
+    root = make_dataset(tmp_path, {"test": 4}, size=32, per_shard=4, truth_fn=truth_shifted, name="t")
+    with h5py.File(root / "test-00000-of-00001.h5", "a") as f:
+        del f["truth"]
+    with pytest.raises(FormatError, match="test-00000-of-00001.h5: no 'truth' dataset"):
+        list(ShardDataset(root, "test", with_truth=True))

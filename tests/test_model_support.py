@@ -3,7 +3,8 @@
 
 Each sample's radar is random uint8 except channel 2, which is constant = the sample's id (so a
 test can tell samples apart after flips); channel 1 carries an asymmetric ramp (row + column)
-so flips are visible; the label is a deterministic function of channel 0 (``label_fn``)."""
+so flips are visible; the label is a deterministic function of channel 0 (``label_fn``), and so
+is the truth when asked for (``truth_fn``: schema 2's ``truth`` dataset, ``has_truth``)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,17 @@ def label_mod7(radar0: np.ndarray) -> np.ndarray:
     lab = (radar0 % 7).astype(np.uint8)
     lab[radar0 >= 250] = 255
     return lab
+
+
+def truth_shifted(radar0: np.ndarray) -> np.ndarray:
+    """A truth unlike label_mod7: (radar[0] // 3) % 7, and 255 (hidden) where radar[0] < 10."""
+    truth = ((radar0 // 3) % 7).astype(np.uint8)
+    truth[radar0 < 10] = 255
+    return truth
+
+
+def _class_pixels(images: np.ndarray) -> list[int]:
+    return np.bincount(images[images != 255], minlength=7).astype(int).tolist()
 
 
 def label_bands(radar0: np.ndarray) -> np.ndarray:
@@ -54,7 +66,7 @@ def make_radar(rng: np.random.Generator, sample_id: int, size: int, blobby: bool
 def make_dataset(root: Path, splits: dict[str, int], *, size: int = 32, per_shard: int = 4, seed: int = 0,
                  label_fn: Callable[[np.ndarray], np.ndarray] = label_mod7, resolution_m: float = 0.5,
                  compression: str = "gzip", blobby: bool = False, block_px: int = 1,
-                 name: str = "tiny") -> Path:
+                 name: str = "tiny", truth_fn: Callable[[np.ndarray], np.ndarray] | None = None) -> Path:
     """Write ``root/name`` with ``<split>-<i>-of-<n>.h5`` shards and manifest.json; returns it."""
     out = Path(root) / name
     out.mkdir(parents=True, exist_ok=True)
@@ -78,19 +90,24 @@ def make_dataset(root: Path, splits: dict[str, int], *, size: int = 32, per_shar
             with h5py.File(path, "w") as f:
                 f.create_dataset("radar", data=radar, chunks=(1, 3, size, size), **opts)
                 f.create_dataset("label", data=label, chunks=(1, size, size), **opts)
+                if truth_fn is not None:
+                    truth = np.stack([truth_fn(r[0]) for r in radar])
+                    f.create_dataset("truth", data=truth, chunks=(1, size, size), **opts)
                 f.create_dataset("timestamp", data=np.arange(k, dtype=np.int64) + 10**15, chunks=(1,))
                 f.create_dataset("pose", data=np.tile(np.eye(4), (k, 1, 1)), chunks=(1, 4, 4))
                 f.create_dataset("sequence", data=np.array(["tiny-seq"] * k, dtype=object),
                                  dtype=h5py.string_dtype("utf-8"), chunks=(1,))
-                f.attrs.update(schema_version=1, fingerprint="f" * 16, class_names=CLASS_NAMES,
+                f.attrs.update(schema_version=2, fingerprint="f" * 16, class_names=CLASS_NAMES,
                                resolution_m=resolution_m, width_px=size, split=split)
-            valid = label[label != 255]
+                f.attrs["has_truth"] = np.bool_(truth_fn is not None)
             shards.append({"file": fname, "split": split, "samples": k,
                            "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
-                           "bytes": path.stat().st_size,
-                           "class_pixels": np.bincount(valid, minlength=7).astype(int).tolist()})
-    manifest = {"schema_version": 1, "name": name, "fingerprint": "f" * 16, "created": "2026-01-01T00:00:00Z",
+                           "bytes": path.stat().st_size, "class_pixels": _class_pixels(label)})
+            if truth_fn is not None:
+                shards[-1]["truth_class_pixels"] = _class_pixels(truth)
+    manifest = {"schema_version": 2, "name": name, "fingerprint": "f" * 16, "created": "2026-01-01T00:00:00Z",
                 "config": {}, "class_names": CLASS_NAMES, "resolution_m": resolution_m, "width_px": size,
+                "has_truth": truth_fn is not None,
                 "splits": {s: int(v) for s, v in splits.items()}, "shards": shards}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return out

@@ -110,6 +110,7 @@ def test_evaluate_writes_report_and_figures(tiny, tmp_path):
     mask = evaluate_mod.radius_mask(32, 0.5, 5.0)
     assert saved["foreshortened"]["pixels"] <= 4 * mask.sum() < saved["full"]["pixels"]
     assert set(saved["baselines"]) == {"majority", "threshold"}
+    assert saved["has_truth"] is False and "truth" not in saved     # no truth: today's report only
     for f in saved["figures"]:
         assert (run / f).stat().st_size > 1000
     assert len(saved["figures"]) == 2 + 2
