@@ -111,11 +111,13 @@ def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
     for t in starts:
         rng = rng_for(seed, "sim", sensor, str(t))
         if sensor == "radar":
-            ts, enc, power, truth = radar.simulate_scan(world, route, calib.T_vehicle_sensor("radar"), t, rng)
+            ts, enc, power, truth, visible = radar.simulate_scan(world, route, calib.T_vehicle_sensor("radar"),
+                                                                 t, rng)
             save_radar(out / "radar" / f"{t}.png",
                        RadarScan(timestamps=ts, encoder=enc, valid=np.ones(len(ts), bool), power=power),
                        compression=1)
             _write_png(out / "sim" / "radar" / f"{t}.png", truth)
+            _write_png(out / "sim" / "radar_visible" / f"{t}.png", visible)
             names.append(int(ts[0]))
         elif sensor.startswith("velodyne"):
             scan = lidar.simulate_scan(world, route, calib.T_vehicle_sensor(sensor), t, VELODYNE_AZ0, rng)
@@ -201,6 +203,7 @@ def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | N
         (partial / sub).mkdir(parents=True, exist_ok=True)
         if sub not in ("gps", "vo", "gt"):
             (partial / "sim" / sub).mkdir(parents=True, exist_ok=True)
+    (partial / "sim" / "radar_visible").mkdir(parents=True, exist_ok=True)
 
     args = (int(seed), seconds, p.camera_scale, str(partial), bool(lidar_png))
     tasks = []
@@ -257,6 +260,19 @@ def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | N
                         "centre on the beam-centre ray at that azimuth's time and pose (occupancy, any "
                         "height, not only the first surface), else 0 Empty; overlaps: "
                         "Pedestrian > Bike-like > Vehicle > Pole-like > Construction > Vegetation"),
+        "radar_visible_truth": {
+            "file": "sim/radar_visible/<ts>.png, uint8 (400, 3768), same names as sim/radar",
+            "ray": "the beam-centre ray at that azimuth's time and pose (the one of radar_truth)",
+            "seen": (f"an object with a radar class (1..6) whose elevation gain exp(-0.5 (gap / "
+                     f"sigma_el)^2) >= {radar.VISIBLE_MIN_GAIN}; objects below or above the beam "
+                     f"neither label nor block"),
+            "rule": (f"cells with centre before the first seen surface s_in: 0 Empty; centre in "
+                     f"[s_in, s_in + {radar.VISIBLE_DEPTH_M} m]: that object's class; beyond: 255 "
+                     f"hidden; no seen object: Empty to the last bin. The first seen object ends "
+                     f"visibility whatever its transmission (poles, trees too); equal s_in: the "
+                     f"radar_truth overlap order"),
+            "visible_depth_m": radar.VISIBLE_DEPTH_M, "min_elevation_gain": radar.VISIBLE_MIN_GAIN,
+        },
         "velodyne": {"timestamp": "file name = time of the middle firing (column N // 2); raw .png "
                                   "columns carry each firing's time",
                      "firings_per_revolution": lidar.FIRINGS, "period_us": lidar.PERIOD_US,

@@ -5,15 +5,25 @@ attenuates per metre, so what is behind a tree still shows faintly), range fall-
 range-dependent noise floor, bright near-field clutter, quantisation to uint8. Also the true
 polar class grid: per cell, the radar class of the object whose footprint contains the cell
 centre on the beam-centre ray at that azimuth's own time and pose (occupancy, any height, not
-only the first surface), else Empty; overlapping footprints resolve by TRUTH_PRIORITY."""
+only the first surface), else Empty; overlapping footprints resolve by TRUTH_PRIORITY.
+
+And the *visible* polar class grid (sim/radar_visible/<ts>.png), on the same beam-centre ray:
+an object is *seen* where the radar beam meets it (elevation gain exp(-0.5 (gap / sigma_el)^2),
+the echo's own gain, >= VISIBLE_MIN_GAIN = 0.1) and it has a radar class (1..6). Cells whose
+centre lies in front of the first seen surface s_in are Empty, cells with centre in [s_in,
+s_in + VISIBLE_DEPTH_M (1.0 m)] take that object's class, every cell beyond is 255 (hidden).
+The first seen object ends visibility whatever its transmission (poles, fences, trees, people
+let some energy through, but what lies behind them is not labelled as visible). Objects below
+or above the beam neither label nor block. A ray that sees nothing is Empty to the last bin.
+Equal s_in on one ray resolve by TRUTH_PRIORITY, like the occupancy truth."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from pipeline.classes import (BIKE, CONSTRUCTION, PEDESTRIAN, POLE, TRAIN_ID, VEGETATION, VEHICLE,
-                              trainid_lut)
-from pipeline.sim.raycast import candidates, cast
+from pipeline.classes import (BIKE, CONSTRUCTION, IGNORE, PEDESTRIAN, POLE, RADAR_CLASSES, TRAIN_ID,
+                              VEGETATION, VEHICLE, trainid_lut)
+from pipeline.sim.raycast import Intervals, candidates, cast
 from pipeline.sim.route import Route
 from pipeline.sim.world import World
 
@@ -44,6 +54,21 @@ for _name, (_r, _t) in {"building": (1.0, 0.0), "wall": (0.8, 0.0), "fence": (0.
 _TO_RADAR = trainid_lut()
 # overlapping footprints: the later class in this order wins a truth cell
 TRUTH_PRIORITY = (VEGETATION, CONSTRUCTION, POLE, VEHICLE, BIKE, PEDESTRIAN)
+_RANK = np.zeros(256, dtype=np.int64)                # radar class -> TRUTH_PRIORITY position
+_RANK[np.array(TRUTH_PRIORITY)] = np.arange(len(TRUTH_PRIORITY))
+# visible truth: how deep behind the first seen surface cells carry its class, about the extent
+# of an echo in range (the range PSF spans 19 bins, 0.8 m; vegetation scatters through its
+# depth); cells beyond are hidden (255)
+VISIBLE_DEPTH_M = 1.0
+# an object is seen when its elevation gain reaches 0.1 (-10 dB, at most ~2.15 sigma_el = 3.3 deg
+# off the beam centre), where its echo is 18 uint8 levels (GAIN_DB per decade) below on-beam.
+# Then even the weakest reflector, a pedestrian (rho 0.06), at 12 m (the median range of the
+# nearest object on a ray in the small drive) peaks at ~66, 10 levels above the noise (p99 of
+# the max over 10 bins of an empty scan: 56); a car or a building does so out to ~50 m. In the
+# small drive 97% of the nearest objects with gain >= 0.1 clear that noise by 5 levels. Lower
+# gains are counted out although close strong reflectors still show through the 1/r^2 fall-off
+# and the 0.002 gain floor (76% of the clearing echoes have gain >= 0.1, 91% have >= 0.01).
+VISIBLE_MIN_GAIN = 0.1
 
 
 def azimuth_times(t0_us: int) -> np.ndarray:
@@ -89,8 +114,41 @@ def _fill_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, s_out: np.nd
     return flat.reshape(N_AZ, N_BINS)
 
 
+def visible_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, el_gain: np.ndarray) -> np.ndarray:
+    """Visible class grid uint8 (N_AZ, N_BINS) from the beam-centre intervals (ray = azimuth,
+    radar class, entry distance, elevation gain): Empty before the first seen surface, its
+    class for VISIBLE_DEPTH_M, IGNORE beyond; rays that see nothing are all Empty."""
+    seen = (el_gain >= VISIBLE_MIN_GAIN) & (cls > 0) & (cls < len(RADAR_CLASSES))
+    a, c, s = ray[seen], cls[seen], s_in[seen]
+    order = np.lexsort((-_RANK[c], s, a))                     # per ray: nearest first, then priority
+    a, c, s = a[order], c[order], s[order]
+    first = np.r_[True, a[1:] != a[:-1]] if len(a) else np.zeros(0, bool)
+    s_first = np.full(N_AZ, np.inf)
+    s_first[a[first]] = s[first]
+    c_first = np.zeros(N_AZ, dtype=np.uint8)
+    c_first[a[first]] = c[first]
+    # same cell-centre rule as _fill_truth: centre (k + 0.5) * RES_M inside [s_in, s_in + depth]
+    k0 = np.clip(np.ceil(s_first / RES_M - 0.5), 0, N_BINS).astype(np.int64)
+    k1 = np.clip(np.floor((s_first + VISIBLE_DEPTH_M) / RES_M - 0.5) + 1, 0, N_BINS).astype(np.int64)
+    # each row is three runs: Empty, the class, hidden (np.repeat: ~0.1 ms, a masked where ~5 ms)
+    vals = np.stack([np.zeros(N_AZ, np.uint8), c_first, np.full(N_AZ, IGNORE, np.uint8)], axis=1)
+    runs = np.stack([k0, k1 - k0, N_BINS - k1], axis=1)
+    return np.repeat(vals.ravel(), runs.ravel()).reshape(N_AZ, N_BINS)
+
+
+def _elevation_gain(world: World, iv: Intervals, o_r: np.ndarray, slope: np.ndarray) -> np.ndarray:
+    """exp(-0.5 (gap / sigma_el)^2) per interval: gap = angle between the object's vertical
+    extent and the beam centre at its entry distance (0 when the beam centre meets it)."""
+    s = np.maximum(iv.s_in, 0.5)
+    zc = o_r[iv.ray, 2] + slope[iv.ray] * s
+    zt, zb = world.z_top[iv.obj], world.z_bot[iv.obj]
+    gap = np.where(zc < zt, zt - zc, np.where(zc > zb, zc - zb, 0.0)) / s
+    return np.exp(-0.5 * (gap / _SIGMA_EL) ** 2)
+
+
 def simulate_scan(world: World, route: Route, T_vr: np.ndarray, t0_us: int, rng: np.random.Generator):
-    """One rotation whose row 0 is at t0_us: (timestamps, encoder, power uint8 (400, 3768), truth uint8)."""
+    """One rotation whose row 0 is at t0_us: (timestamps, encoder, power uint8 (400, 3768),
+    occupancy truth uint8, visible truth uint8), both truths from the beam-centre sub-ray."""
     t = azimuth_times(t0_us)
     S = len(SUB_RAYS)
     iv, o_r, slope = _cast_scan(world, route, T_vr, t, SUB_RAYS)
@@ -100,14 +158,13 @@ def simulate_scan(world: World, route: Route, T_vr: np.ndarray, t0_us: int, rng:
 
     # truth from the beam-centre sub-ray
     centre = sub == S // 2
-    truth = _fill_truth(az[centre], _TO_RADAR[tid[centre]], iv.s_in[centre], iv.s_out[centre])
+    cls_c = _TO_RADAR[tid[centre]]
+    truth = _fill_truth(az[centre], cls_c, iv.s_in[centre], iv.s_out[centre])
 
     # elevation gain of each object: angular gap between its vertical extent and the beam centre
-    s = np.maximum(iv.s_in, 0.5)
-    zc = o_r[iv.ray, 2] + slope[iv.ray] * s
-    zt, zb = world.z_top[iv.obj], world.z_bot[iv.obj]
-    gap = np.where(zc < zt, zt - zc, np.where(zc > zb, zc - zb, 0.0)) / s
-    gain = np.exp(-0.5 * (gap / _SIGMA_EL) ** 2) + 0.002
+    el_gain = _elevation_gain(world, iv, o_r, slope)
+    visible = visible_truth(az[centre], cls_c, iv.s_in[centre], el_gain[centre])
+    gain = el_gain + 0.002
     gain = np.minimum(gain, 1.0)
     veg = tid == TRAIN_ID["vegetation"]
     tau = np.where(veg, np.exp(-VEG_ATTENUATION_PER_M * (iv.s_out - iv.s_in)), _TAU[tid])
@@ -136,7 +193,8 @@ def simulate_scan(world: World, route: Route, T_vr: np.ndarray, t0_us: int, rng:
     falloff = 1.0 / np.maximum(r_rep[ok], 2.0) ** 2
     signal = np.bincount(az[rep][ok] * N_BINS + k[ok], weights=a_rep[ok] * falloff,
                          minlength=N_AZ * N_BINS).reshape(N_AZ, N_BINS)
-    return t, encoder_values(), _to_power(signal, slope.reshape(N_AZ, S)[:, S // 2], o_r[::S, 2], rng), truth
+    power = _to_power(signal, slope.reshape(N_AZ, S)[:, S // 2], o_r[::S, 2], rng)
+    return t, encoder_values(), power, truth, visible
 
 
 _PSF = np.exp(-0.5 * (np.arange(-6, 13) / 2.5) ** 2) + 0.15 * np.exp(-np.abs(np.arange(-6, 13)) / 4.0)
