@@ -15,7 +15,7 @@ import pytest
 from pipeline import sharing
 from pipeline.__main__ import main as cli_main
 from pipeline.errors import FormatError, PipelineError
-from pipeline.shards import MANIFEST, open_dataset, sha256_of, verify_dataset, write_dataset
+from pipeline.shards import MANIFEST, SCHEMA_VERSION, open_dataset, sha256_of, verify_dataset, write_dataset
 from pipeline.sharing import find_remote, list_remote, pull, pull_if_available, push
 
 REPO = Path(__file__).resolve().parents[1]
@@ -182,11 +182,12 @@ def test_schema_version_mismatch_is_refused(dataset, tmp_path):
     url = str(tmp_path / "shared")
     push(dataset, url, progress=False)
     fp = open_dataset(dataset).fingerprint
-    _edit_remote_manifest(url, dataset, lambda d: d.update(schema_version=2))
-    with pytest.raises(FormatError, match="schema_version 2 is not supported"):
+    future = SCHEMA_VERSION + 1
+    _edit_remote_manifest(url, dataset, lambda d: d.update(schema_version=future))
+    with pytest.raises(FormatError, match=f"schema_version {future} is not supported"):
         pull(url, fingerprint=fp, shards_dir=tmp_path / "mine", progress=False)
     # A shard whose own attrs carry another schema version (checksums made to match) is refused too.
-    _edit_remote_manifest(url, dataset, lambda d: d.update(schema_version=1))
+    _edit_remote_manifest(url, dataset, lambda d: d.update(schema_version=SCHEMA_VERSION))
     m = open_dataset(dataset)
     shard = _remote_dir(url, dataset) / m.entries[0].file
     with h5py.File(shard, "a") as f:

@@ -9,7 +9,7 @@ only the first surface), else Empty; overlapping footprints resolve by TRUTH_PRI
 
 And the *visible* polar class grid (sim/radar_visible/<ts>.png), on the same beam-centre ray:
 an object is *seen* where the radar beam meets it (elevation gain exp(-0.5 (gap / sigma_el)^2),
-the echo's own gain, >= VISIBLE_MIN_GAIN = 0.1) and it has a radar class (1..6). Cells whose
+the echo's own gain, >= VISIBLE_MIN_GAIN = 0.01) and it has a radar class (1..6). Cells whose
 centre lies in front of the first seen surface s_in are Empty, cells with centre in [s_in,
 s_in + VISIBLE_DEPTH_M (1.0 m)] take that object's class, every cell beyond is 255 (hidden).
 The first seen object ends visibility whatever its transmission (poles, fences, trees, people
@@ -60,15 +60,15 @@ _RANK[np.array(TRUTH_PRIORITY)] = np.arange(len(TRUTH_PRIORITY))
 # of an echo in range (the range PSF spans 19 bins, 0.8 m; vegetation scatters through its
 # depth); cells beyond are hidden (255)
 VISIBLE_DEPTH_M = 1.0
-# an object is seen when its elevation gain reaches 0.1 (-10 dB, at most ~2.15 sigma_el = 3.3 deg
-# off the beam centre), where its echo is 18 uint8 levels (GAIN_DB per decade) below on-beam.
-# Then even the weakest reflector, a pedestrian (rho 0.06), at 12 m (the median range of the
-# nearest object on a ray in the small drive) peaks at ~66, 10 levels above the noise (p99 of
-# the max over 10 bins of an empty scan: 56); a car or a building does so out to ~50 m. In the
-# small drive 97% of the nearest objects with gain >= 0.1 clear that noise by 5 levels. Lower
-# gains are counted out although close strong reflectors still show through the 1/r^2 fall-off
-# and the 0.002 gain floor (76% of the clearing echoes have gain >= 0.1, 91% have >= 0.01).
-VISIBLE_MIN_GAIN = 0.1
+# an object is seen when its elevation gain reaches 0.01 (-20 dB, at most ~3 sigma_el = 4.6 deg
+# off the beam centre), where its echo is 36 uint8 levels (GAIN_DB per decade) below on-beam.
+# The radar sits 1.85 m up with its beam tilted ~2.9 deg upwards, so cars and people 8-50 m away
+# are met by the beam's lower flank: a 1.6 m car at 18 m has gain 0.06 and its echo still
+# clears 60. Measured on the small drive: of the nearest objects whose echo clears the noise
+# (p99 of the max over 10 bins of an empty scan: 56) by 5 levels, 91 % have gain >= 0.01 (76 %
+# >= 0.1), and 94 % of the nearest objects with gain >= 0.01 clear it (97 % at 0.1). 0.01 makes
+# the truth say "seen" where the radar image shows the object, which is what it is for.
+VISIBLE_MIN_GAIN = 0.01
 
 
 def azimuth_times(t0_us: int) -> np.ndarray:
