@@ -302,7 +302,7 @@ def _write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out,
     manifest = shards.write_dataset([pi.output for pi in last], out_dir, name=cfg.dataset.name, fingerprint=fp,
                                     config=cfg.raw, samples_per_shard=s.samples_per_shard,
                                     compression=s.compression, compression_level=s.compression_level,
-                                    progress=progress, map_fn=map_fn)
+                                    progress=progress, map_fn=map_fn, warn=out)
     problems = shards.verify_dataset(out_dir)
     if problems:
         out(f"dataset at {out_dir} FAILED verification:")

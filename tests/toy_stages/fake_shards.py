@@ -22,7 +22,7 @@ def _sha256(path: Path) -> str:
 
 
 def write_dataset(sample_paths, out_dir, *, name, fingerprint, config, samples_per_shard, compression,
-                  compression_level, progress, map_fn=None):    # map_fn: tiny shards, written here
+                  compression_level, progress, map_fn=None, warn=None):   # map_fn: tiny shards, written here; no warnings
     out_dir = Path(out_dir)
     samples = []
     for p in sample_paths:
