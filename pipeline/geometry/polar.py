@@ -20,6 +20,9 @@ nearest azimuth's own pose), recompute the angle, three fixed-point iterations; 
 only, z ignored. The search runs in float32 on the small displacement q - p and its result is
 added to the pixels' float64 range and angle (errors ~1e-6 m, far below a bin; tested against
 the float64 search). ``PolarResampler`` keeps one scan's searches for several of its grids.
+
+Label grids can also be sampled by footprint (``PolarResampler.footprint``, ``footprint.py``):
+every cell whose moved centre lies in a pixel counts, not only the cell under its centre.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+
+from . import footprint as _footprint
 
 RADAR_RESOLUTION_M = 0.0432   # metres per range bin (the SDK's value)
 N_AZIMUTHS = 400
@@ -325,6 +330,8 @@ class PolarResampler:
     ``"nearest"`` (its search follows each azimuth's own pose: a cell belongs to one azimuth),
     ``linear_uint8`` is ``clip(rint(linear))`` as uint8 for a uint8 grid, done by OpenCV's
     8-bit bilinear without the float32 copy of the grid (the same values: tested).
+    ``footprint`` samples a label grid from every cell centre inside each pixel, moved by its
+    azimuth's pose (``geometry.footprint``), falling back to ``nearest`` where a pixel holds none.
     """
 
     def __init__(self, azimuths: np.ndarray, resolution_m: float, width_px: int, *,
@@ -334,6 +341,7 @@ class PolarResampler:
         self._step = _azimuth_step(self.azimuths)
         A = self.azimuths.size
         self.range_resolution_m = float(range_resolution_m)
+        self.resolution_m, self.width_px = float(resolution_m), int(width_px)
         self._grid = _static_grid(float(resolution_m), int(width_px), float(self.azimuths[0]),
                                   self._step, self.range_resolution_m, A)
         if azimuth_poses is not None:
@@ -343,6 +351,7 @@ class PolarResampler:
         self._poses = azimuth_poses
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
         self._cells: tuple[np.ndarray, np.ndarray] | None = None
+        self._footprints: dict[int, _footprint.CellPixels] = {}
 
     def _search(self, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
         """(source range m, fractional azimuth row), both float64 (W, W)."""
@@ -396,6 +405,22 @@ class PolarResampler:
         """The one polar cell each pixel centre falls in (input dtype, no blending)."""
         polar = _check_polar(polar, self.azimuths.size)
         return _sample_nearest(polar, *self.cells(), fill)
+
+    def footprint(self, polar: np.ndarray, *, resolve: _footprint.Resolve = "vote",
+                  rng: np.random.Generator | None = None, fill: int = 255) -> np.ndarray:
+        """A uint8 label grid by its cells' footprints (``geometry.footprint``): each pixel
+        from every cell centre inside it, moved by its azimuth's pose; pixels with none take
+        ``nearest(polar, fill)``. The cell geometry is kept for the scan's other label grids."""
+        polar = _check_polar(polar, self.azimuths.size)
+        B = polar.shape[1]
+        if B not in self._footprints:
+            self._footprints[B] = _footprint.cell_pixels(
+                self.azimuths, self.resolution_m, self.width_px, azimuth_poses=self._poses,
+                range_resolution_m=self.range_resolution_m, n_bins=B)
+        cells = self._footprints[B]
+        a, b = (c.ravel()[cells.uncovered] for c in self.cells())
+        return _footprint.footprint_labels(polar, cells, _sample_nearest(polar, a, b, fill),
+                                           resolve=resolve, rng=rng)
 
 
 def polar_to_cartesian(polar: np.ndarray, azimuths: np.ndarray, resolution_m: float,

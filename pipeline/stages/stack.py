@@ -4,11 +4,20 @@ The scans are motion-compensated into the frame of the newest scan at its timest
 (``T_target_radar(t_a) = inv(T_world_radar(t_ref)) @ T_world_radar(t_a)`` per azimuth, so
 stationary objects line up across channels; ``motion_compensation: false`` uses one pose per
 scan, at its mid time), converted to Cartesian (channel 0 newest), and the newest scan's polar
-label grid is sampled the same way (nearest). The split is assigned by location at plan time,
-jointly over every sequence of the dataset (``splits.py``), and carried in the item's meta; the
-squares start at ``split_offset_m`` so that a street grid on round coordinates (the simulator's
-streets every 100 m) does not run along their edges, where every sample would fall in the
-padding. Preset ``paper``: 1000 px across the full sensing horizon in both directions,
+label grid is sampled with the same poses: ``label_sampling: footprint`` (default) gives each
+pixel the label of every polar cell whose moved centre lies in it (any object cell wins, then
+Empty, then ignore; several object classes: ``label_resolve`` random in proportion to their
+cells, seeded per item, or vote; pixels with no cell centre, beyond ~30 m, take the nearest
+cell: ``geometry.footprint``), ``nearest`` the one cell each pixel centre falls in (an
+ablation: it loses half or more of the pixels that hold an object cell). Where the simulator
+wrote the newest scan's visible truth (``<sequence>/sim/radar_visible/<ts>.png``, found at plan
+time and listed in the item's inputs, so it enters the fingerprint) it is sampled by footprint
+with vote (deterministic) into ``truth``, whatever ``label_sampling`` says.
+
+The split is assigned by location at plan time, jointly over every sequence of the dataset
+(``splits.py``), and carried in the item's meta; the squares start at ``split_offset_m`` so
+that a street grid on round coordinates (the simulator's streets every 100 m) does not run
+along their edges, where every sample would fall in the padding. Preset ``paper``: 1000 px across the full sensing horizon in both directions,
 resolution = 3768 * 0.0432 * 2 / 1000 = 0.3255 m/px (162.8 m radius).
 """
 
@@ -24,10 +33,11 @@ from pipeline.classes import IGNORE
 from pipeline.errors import ConfigError, FormatError, PipelineError
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M, PolarResampler
 from pipeline.geometry.se3 import se3_inverse
+from pipeline.seeding import rng_for
 from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq
-from ._io import FileCache, peak_rss_mb, write_npz
+from ._io import FileCache, peak_rss_mb, read_label_png, write_npz
 from .accumulate import _radar_poses, read_polar_labels
 from .accumulate import item_key as accumulate_key
 from .splits import assign_splits
@@ -37,6 +47,8 @@ OUTPUT_EXT = ".npz"
 UPSTREAM: tuple[str, ...] = ("accumulate",)
 
 PRESETS = {"paper": (N_BINS * RADAR_RESOLUTION_M * 2 / 1000, 1000)}
+LABEL_SAMPLING = ("footprint", "nearest")
+LABEL_RESOLVE = ("random", "vote")
 
 
 @dataclass(frozen=True)
@@ -50,6 +62,8 @@ class Params:
     split_fractions: dict[str, float] = field(default_factory=lambda: {"train": 0.7, "val": 0.15, "test": 0.15})
     split_padding_m: float = 10.0
     split_offset_m: float = 25.0   # square edges at 25 + k*50 m: off a street grid on round numbers
+    label_sampling: Literal["footprint", "nearest"] = "footprint"
+    label_resolve: Literal["random", "vote"] = "random"
 
 
 def validate(params: Params) -> None:
@@ -60,6 +74,10 @@ def validate(params: Params) -> None:
         raise ValueError("resolution_m: the grid needs resolution_m > 0 and width_px >= 1")
     if params.split_region_m <= 0:
         raise ValueError(f"split_region_m: must be > 0, got {params.split_region_m:g}")
+    if params.label_sampling not in LABEL_SAMPLING:
+        raise ValueError(f"label_sampling: {params.label_sampling!r} is not footprint | nearest")
+    if params.label_resolve not in LABEL_RESOLVE:
+        raise ValueError(f"label_resolve: {params.label_resolve!r} is not random | vote")
     if params.split_padding_m < 0:
         raise ValueError(f"split_padding_m: must not be negative, got {params.split_padding_m:g}")
     unknown = sorted(set(params.split_fractions) - {"train", "val", "test"})
@@ -83,6 +101,11 @@ def item_key(seq_name: str, ts: int) -> str:
     return f"{seq_name}/radar/{int(ts)}"
 
 
+def truth_path(sequence: str | Path, ts: int) -> Path:
+    """The simulator's visible radar truth of scan ``ts`` (uint8 (400, 3768), 255 = hidden)."""
+    return Path(sequence) / "sim" / "radar_visible" / f"{int(ts)}.png"
+
+
 def plan(ctx: PlanContext, params: Params) -> list[Item]:
     grid(params)
     acc = {it.key for it in ctx.upstream.get("accumulate", [])}
@@ -100,12 +123,14 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
             if key not in acc:
                 continue
             group = [int(t) for t in ts[i - n + 1:i + 1][::-1]]      # newest first
+            truth = truth_path(root, newest)
+            truth = str(truth) if truth.is_file() else None
             items.append(Item(
                 key=item_key(root.name, newest),
-                inputs=tuple(str(seq.path("radar", t)) for t in group),
+                inputs=tuple(str(seq.path("radar", t)) for t in group) + ((truth,) if truth else ()),
                 deps=(("accumulate", key),),
                 meta={"sequence": str(root), "calibration": cal, "timestamps": group,
-                      "pose_source": _seq.pose_source(ctx.config)}))
+                      "pose_source": _seq.pose_source(ctx.config), "truth": truth}))
             xy.append(where.get(newest))
     located = [i for i, p in enumerate(xy) if p is not None]
     splits = assign_splits(np.array([xy[i] for i in located]).reshape(-1, 2), ctx.seed,
@@ -149,18 +174,45 @@ def _load_radar_cached(path: str):
 def run(item: Item, params: Params, ctx: RunContext) -> dict:
     m = item.meta
     res, width = grid(params)
+    radar_paths = item.inputs[:len(m["timestamps"])]
+    scans = [_load_radar_cached(p) for p in radar_paths]
+    t_ref = int(m["timestamps"][0])
+    radar, newest, T_w_ref = _stack_radar(m, scans, radar_paths, res, width,
+                                          bool(params.motion_compensation))
+    acc_path = ctx.upstream_output(*item.deps[0])
+    polar_label, _ = read_polar_labels(acc_path)
+    _check_grid(polar_label, scans[0].power, acc_path, "label grid")
+    if params.label_sampling == "nearest":
+        label = newest.nearest(polar_label, fill=IGNORE)
+    else:
+        label = newest.footprint(polar_label, resolve=params.label_resolve,
+                                 rng=rng_for(ctx.seed, NAME, item.key), fill=IGNORE)
+    extra = {}
+    if m.get("truth"):
+        visible = read_label_png(m["truth"])
+        _check_grid(visible, scans[0].power, m["truth"], "visible truth")
+        extra["truth"] = newest.footprint(visible, resolve="vote", fill=IGNORE)
+    split = str(m["split"])
+    write_npz(ctx.output_path, radar=radar, label=label.astype(np.uint8),
+              timestamp=np.int64(t_ref), pose=T_w_ref, sequence=np.array(Path(m["sequence"]).name),
+              split=np.array(split), resolution_m=np.float64(res), **extra)
+    return {"split": split, "peak_rss_mb": peak_rss_mb()}
+
+
+def _stack_radar(m: dict, scans: list, paths: tuple[str, ...], res: float, width: int,
+                 motion_compensation: bool) -> tuple[np.ndarray, PolarResampler, np.ndarray]:
+    """(radar (scans, W, W) uint8, the newest scan's resampler, T_world_radar at t_ref): every
+    scan moved into the newest scan's frame at t_ref, per azimuth or at its mid time."""
     chain = _seq.pose_chain(m["sequence"], m["calibration"], m["pose_source"])
     T_vr = _seq.extrinsics(m["sequence"], m["calibration"], "radar")
-    scans = [_load_radar_cached(p) for p in item.inputs]
-    newest_path = Path(item.inputs[0])
     t_ref = int(m["timestamps"][0])
-    T_w_ref = _radar_poses(chain, T_vr, np.array([t_ref]), newest_path)[0]
+    T_w_ref = _radar_poses(chain, T_vr, np.array([t_ref]), Path(paths[0]))[0]
     T_ref_w = se3_inverse(T_w_ref)
     radar = np.empty((len(scans), width, width), np.uint8)
     newest = None
-    for c, (scan, path) in enumerate(zip(scans, item.inputs)):
+    for c, (scan, path) in enumerate(zip(scans, paths)):
         az_ts = scan.timestamps.astype(np.int64)
-        if params.motion_compensation:
+        if motion_compensation:
             T = T_ref_w @ _radar_poses(chain, T_vr, az_ts, Path(path))
         else:
             t_mid = int(az_ts[0] + (az_ts[-1] - az_ts[0]) // 2)
@@ -170,14 +222,10 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
         radar[c] = sampler.linear_uint8(scan.power)
         if c == 0:
             newest = sampler
-    acc_path = ctx.upstream_output(*item.deps[0])
-    polar_label, _ = read_polar_labels(acc_path)
-    if polar_label.shape != scans[0].power.shape:
-        raise FormatError(acc_path, f"label grid {polar_label.shape} does not match the radar "
-                                    f"scan {scans[0].power.shape}")
-    label = newest.nearest(polar_label, fill=IGNORE)
-    split = str(m["split"])
-    write_npz(ctx.output_path, radar=radar, label=label.astype(np.uint8),
-              timestamp=np.int64(t_ref), pose=T_w_ref, sequence=np.array(Path(m["sequence"]).name),
-              split=np.array(split), resolution_m=np.float64(res))
-    return {"split": split, "peak_rss_mb": peak_rss_mb()}
+    return radar, newest, T_w_ref
+
+
+def _check_grid(grid: np.ndarray, power: np.ndarray, path, what: str) -> None:
+    """FormatError naming ``path`` unless the polar grid has the radar scan's shape."""
+    if grid.shape != power.shape:
+        raise FormatError(path, f"{what} {grid.shape} does not match the radar scan {power.shape}")

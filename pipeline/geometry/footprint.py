@@ -1,0 +1,255 @@
+"""Footprint sampling of polar label grids onto the Cartesian grid.
+
+Nearest sampling gives each Cartesian pixel the one polar cell its centre falls in; a 0.5 m
+pixel holds ~12 range bins (4.32 cm) of one or more azimuths, so a thin object labelled in a
+few cells is lost in most of its pixels. Footprint sampling gives each pixel the label of ALL
+polar cells whose centre falls inside it, each cell centre moved by its own azimuth's pose
+T_target_radar(t_a) (planar: the centre lies in the radar plane, z = 0, so x, y of the moved
+point use only the pose's top-left 2x2 block and translation; exact, no approximation).
+
+Rule per pixel: any object cell (classes 1..6) -> an object class (several: ``vote`` takes
+the one with most cells, ties to the lower class id; ``random`` draws one with probability
+proportional to its cell count); else any Empty cell (0) -> Empty; else (only ignore cells,
+255 or any value > 6) -> 255. Pixels that hold no cell centre (far out, where the azimuth
+spacing exceeds the pixel) keep the caller's ``fallback`` (the nearest cell's value).
+
+Pixel of a point (x, y) in the target frame: row floor((R - x)/res + 0.5), column
+floor((y + R)/res + 0.5) with R = (W - 1)/2 * res, the convention of ``polar.cartesian_grid``.
+The geometry (the pixel of every cell centre within the grid's reach) depends only on the
+scan's azimuths and poses: ``cell_pixels`` computes it once (float64, blocks of azimuth rows
+as one BLAS product each) and ``footprint_labels`` serves every label grid of that scan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+EMPTY = 0
+N_OBJECT = 6                  # object classes 1..6
+IGNORE = 255
+_ROWS_PER_BLOCK = 16          # azimuth rows per BLAS product: the float64 buffers stay in cache
+
+Resolve = Literal["random", "vote"]
+
+
+@dataclass(frozen=True)
+class CellPixels:
+    """Where the cell centres of one scan land: ``pixel`` (A, n_bins) int32 index into the
+    padded (W + 2)^2 grid (its one-pixel border = outside the grid), ``count`` (W + 2)^2 int64
+    cell centres per padded pixel, ``inside`` True on the W x W grid, ``uncovered`` the flat
+    indices into the (W, W) image of the pixels that hold no cell centre, ``base`` (W + 2)^2
+    uint8: Empty where a pixel holds a cell, else 255 (a grid with no object or ignore cell)."""
+
+    pixel: np.ndarray
+    count: np.ndarray
+    inside: np.ndarray
+    uncovered: np.ndarray
+    base: np.ndarray
+    width_px: int
+
+    @property
+    def n_bins(self) -> int:
+        """Range bins per azimuth row that can reach the grid (the rest never land in it)."""
+        return int(self.pixel.shape[1])
+
+
+def _padded_inside(width_px: int) -> np.ndarray:
+    """Flat bool mask of the padded (W + 2)^2 grid: True off the border."""
+    m = np.zeros((width_px + 2, width_px + 2), bool)
+    m[1:-1, 1:-1] = True
+    return m.ravel()
+
+
+def _ray_coefficients(azimuths: np.ndarray, azimuth_poses: np.ndarray | None,
+                      resolution_m: float, width_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per azimuth, padded (row, column) as affine functions of range: (A, 2) each, so that
+    row_f = c[:, 0] + c[:, 1] * range (the floor is the padded row)."""
+    res = float(resolution_m)
+    half = (width_px - 1) / 2 * res + 1.5 * res       # R plus the half pixel plus the border
+    c, s = np.cos(azimuths), np.sin(azimuths)
+    if azimuth_poses is None:
+        dx, dy, tx, ty = c, s, np.zeros_like(c), np.zeros_like(c)
+    else:
+        P = np.asarray(azimuth_poses, dtype=np.float64)
+        dx = P[:, 0, 0] * c + P[:, 0, 1] * s
+        dy = P[:, 1, 0] * c + P[:, 1, 1] * s
+        tx, ty = P[:, 0, 3], P[:, 1, 3]
+    rows = np.stack([(half - tx) / res, -dx / res], axis=1)
+    cols = np.stack([(half + ty) / res, dy / res], axis=1)
+    return rows, cols
+
+
+def _reach_bins(azimuth_poses: np.ndarray | None, resolution_m: float, width_px: int,
+                range_resolution_m: float, n_bins: int) -> int:
+    """Range bins that can land in the grid: centres within the grid's half diagonal plus the
+    largest planar translation of the poses (rotations keep ranges)."""
+    half = (width_px / 2) * resolution_m
+    shift = 0.0
+    if azimuth_poses is not None:
+        shift = float(np.hypot(azimuth_poses[:, 0, 3], azimuth_poses[:, 1, 3]).max())
+    reach = np.sqrt(2.0) * half + shift
+    return int(min(n_bins, np.ceil(reach / range_resolution_m) + 1))
+
+
+def cell_pixels(azimuths: np.ndarray, resolution_m: float, width_px: int, *,
+                azimuth_poses: np.ndarray | None = None, range_resolution_m: float,
+                n_bins: int) -> CellPixels:
+    """The padded pixel of every cell centre (a, b) at range (b + 0.5) * range_resolution_m
+    on azimuth a, moved by ``azimuth_poses[a]`` (None: identity)."""
+    azimuths = np.asarray(azimuths, dtype=np.float64)
+    W = int(width_px)
+    A = azimuths.size
+    if azimuth_poses is not None:
+        azimuth_poses = np.asarray(azimuth_poses, dtype=np.float64)
+        if azimuth_poses.shape != (A, 4, 4):
+            raise ValueError(f"azimuth_poses must be ({A}, 4, 4), got {azimuth_poses.shape}")
+    nb = _reach_bins(azimuth_poses, float(resolution_m), W, float(range_resolution_m), int(n_bins))
+    rows, cols = _ray_coefficients(azimuths, azimuth_poses, resolution_m, W)
+    basis = np.stack([np.ones(nb), (np.arange(nb) + 0.5) * float(range_resolution_m)])
+    safe = _safe_bins(azimuth_poses, float(resolution_m), W, float(range_resolution_m), nb)
+    pixel = np.empty((A, nb), np.int32)
+    k = _ROWS_PER_BLOCK
+    coef, f, ints = np.empty((2 * k, 2)), np.empty((2 * k, nb)), np.empty((2 * k, nb), np.int32)
+    for a0 in range(0, A, k):
+        n = min(k, A - a0)
+        _block_pixels(rows[a0:a0 + n], cols[a0:a0 + n], basis, W, safe, coef[:2 * n],
+                      f[:2 * n], ints[:2 * n], pixel[a0:a0 + n])
+    count = _run_counts(pixel.ravel(), (W + 2) ** 2)
+    fp = CellPixels(pixel=pixel, count=count, inside=_padded_inside(W),
+                    uncovered=np.flatnonzero(_unpadded(count, W) == 0),
+                    base=np.where(count > 0, np.uint8(EMPTY), np.uint8(IGNORE)), width_px=W)
+    for a in (fp.pixel, fp.count, fp.inside, fp.uncovered, fp.base):
+        a.setflags(write=False)
+    return fp
+
+
+def _safe_bins(azimuth_poses: np.ndarray | None, resolution_m: float, width_px: int,
+               range_resolution_m: float, nb: int) -> int:
+    """Leading range bins whose moved centres surely lie in the padded grid (range plus the
+    largest translation inside its half width, one bin to spare): they need no clipping."""
+    shift = 0.0
+    if azimuth_poses is not None:
+        shift = float(np.hypot(azimuth_poses[:, 0, 3], azimuth_poses[:, 1, 3]).max())
+    inner = (width_px / 2 + 1) * resolution_m - shift
+    return int(np.clip(np.floor(inner / range_resolution_m - 0.5) - 1, 0, nb))
+
+
+def _block_pixels(rows: np.ndarray, cols: np.ndarray, basis: np.ndarray, W: int, safe: int,
+                  coef: np.ndarray, f: np.ndarray, ints: np.ndarray, out: np.ndarray) -> None:
+    """Padded pixel index of a block of n azimuth rows into ``out`` (n, nb): one product gives
+    the fractional rows and columns, the bins from ``safe`` on clipped to the border (0 and
+    W + 1), floored by the cast (all values are >= 0 then)."""
+    n = rows.shape[0]
+    coef[:n], coef[n:] = rows, cols
+    np.matmul(coef, basis, out=f)
+    far = f[:, safe:]
+    np.clip(far, 0.0, W + 1.0, out=far)
+    np.copyto(ints, f, casting="unsafe")
+    np.multiply(ints[:n], W + 2, out=out)
+    out += ints[n:]
+
+
+def _run_counts(pixel: np.ndarray, n: int) -> np.ndarray:
+    """Cells per pixel (int64, n) of a flat pixel array that changes value only every ~10
+    entries (a ray crosses a pixel in a run of bins): a bincount over the runs."""
+    starts = np.flatnonzero(pixel[1:] != pixel[:-1]) + 1
+    starts = np.concatenate([[0], starts])
+    lengths = np.diff(np.append(starts, pixel.size))
+    return np.bincount(pixel[starts], weights=lengths, minlength=n).astype(np.int64)
+
+
+def _unpadded(flat: np.ndarray, W: int) -> np.ndarray:
+    """The (W, W) grid of a flat padded (W + 2)^2 array (a view)."""
+    return flat.reshape(W + 2, W + 2)[1:-1, 1:-1]
+
+
+def footprint_labels(polar: np.ndarray, cells: CellPixels, fallback: np.ndarray, *,
+                     resolve: Resolve = "vote",
+                     rng: np.random.Generator | None = None) -> np.ndarray:
+    """(W, W) uint8 labels of ``polar`` (A, B) uint8 by the footprint rule (module docstring).
+    ``fallback``: the values of the pixels without a cell centre, in the order of
+    ``cells.uncovered`` (e.g. their nearest cells' values). ``random`` needs ``rng``."""
+    if resolve not in ("random", "vote"):
+        raise ValueError(f"resolve must be 'random' or 'vote', got {resolve!r}")
+    if resolve == "random" and rng is None:
+        raise ValueError("resolve='random' needs a numpy Generator (rng)")
+    polar = np.asarray(polar)
+    if polar.dtype != np.uint8 or polar.ndim != 2 or polar.shape[0] != cells.pixel.shape[0]:
+        raise ValueError(f"footprint_labels wants a uint8 polar grid with {cells.pixel.shape[0]} "
+                         f"rows, got {polar.shape} {polar.dtype}")
+    if polar.shape[1] < cells.n_bins:
+        raise ValueError(f"polar grid has {polar.shape[1]} bins, the cells {cells.n_bins}")
+    W = cells.width_px
+    fallback = np.asarray(fallback)
+    if fallback.shape != cells.uncovered.shape:
+        raise ValueError(f"fallback must hold {cells.uncovered.size} values (the uncovered "
+                         f"pixels), got shape {fallback.shape}")
+    lab = polar[:, :cells.n_bins]
+    pix = cells.pixel.ravel()
+    out = _empty_or_ignore(lab, pix, cells)
+    at, cls = _object_pixels(lab, pix, cells.inside, resolve, rng)
+    out[at] = cls
+    img = _unpadded(out, W).copy()
+    img.ravel()[cells.uncovered] = fallback
+    return img
+
+
+def _empty_or_ignore(lab: np.ndarray, pix: np.ndarray, cells: CellPixels) -> np.ndarray:
+    """Flat padded uint8: Empty where a pixel holds a cell that is not ignore (> 6), else 255.
+    Right for every pixel without an object cell (objects overwrite the rest). Counts the
+    rarer side: the ignore cells of a label grid, the kept cells of a mostly hidden truth."""
+    ignored = lab > N_OBJECT
+    n = np.count_nonzero(ignored)
+    if n == 0:
+        return cells.base.copy()
+    if 2 * n <= ignored.size:
+        n_ignored = np.bincount(pix[np.flatnonzero(ignored)], minlength=cells.count.size)
+        out = cells.base.copy()
+        out[cells.count == n_ignored] = IGNORE       # only ignore cells (or none: already 255)
+        return out
+    n_kept = np.bincount(pix[np.flatnonzero(lab <= N_OBJECT)], minlength=cells.count.size)
+    return np.where(n_kept > 0, np.uint8(EMPTY), np.uint8(IGNORE))
+
+
+def _object_pixels(lab: np.ndarray, pix: np.ndarray, inside: np.ndarray, resolve: Resolve,
+                   rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+    """(padded pixel, class uint8) of every grid pixel holding object cells, resolved."""
+    obj = np.flatnonzero((lab - np.uint8(1)) < N_OBJECT)      # 1..6; 0 wraps to 255
+    at = pix[obj]
+    keep = inside[at]
+    at, cls = at[keep], lab.ravel()[obj[keep]]
+    if at.size == 0:
+        return at, cls
+    pixels, which = _compact(at, inside.size)
+    counts = np.bincount(which * N_OBJECT + (cls.astype(np.intp) - 1),
+                         minlength=pixels.size * N_OBJECT).reshape(pixels.size, N_OBJECT)
+    return pixels, resolve_counts(counts, resolve, rng)
+
+
+def _compact(at: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(the distinct values of ``at`` sorted, the position of each entry among them), for
+    values in [0, n): a mark and a rank table instead of a sort."""
+    mark = np.zeros(n, bool)
+    mark[at] = True
+    pixels = np.flatnonzero(mark)
+    rank = np.empty(n, np.intp)
+    rank[pixels] = np.arange(pixels.size)
+    return pixels, rank[at]
+
+
+def resolve_counts(counts: np.ndarray, resolve: Resolve,
+                   rng: np.random.Generator | None = None) -> np.ndarray:
+    """One object class (1..6, uint8) per row of cell counts (n, 6), each row with at least one
+    cell: ``vote`` the largest count (ties: lower class), ``random`` drawn in proportion to the
+    counts (only rows with several classes draw, in row order)."""
+    chosen = np.argmax(counts, axis=1)
+    if resolve == "random":
+        several = np.flatnonzero(np.count_nonzero(counts, axis=1) > 1)
+        if several.size:
+            cum = np.cumsum(counts[several], axis=1)
+            u = rng.integers(0, cum[:, -1])
+            chosen[several] = np.count_nonzero(cum <= u[:, None], axis=1)
+    return (chosen + 1).astype(np.uint8)
