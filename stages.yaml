@@ -77,6 +77,8 @@ stages:                              # run in this order; each item writes one f
     split_offset_m: 25.0             # ...starting here (keeps a street grid on round numbers off their edges)
     split_fractions: {train: 0.7, val: 0.15, test: 0.15}   # squares assigned jointly to meet these
     split_padding_m: 10.0            # samples this close to a square of another split are dropped
+    label_sampling: footprint        # footprint: every polar cell centre inside a pixel counts (object > Empty > ignore) | nearest (ablation: the cell under the pixel centre)
+    label_resolve: random            # several object classes in a pixel: random (in proportion to their cells, seeded) | vote (most cells)
 
 shards:
   samples_per_shard: 16
