@@ -137,3 +137,20 @@ def test_cartesian_score_counts_ignore_as_empty_and_where_labelled():
     assert r["ignore_as_empty"]["iou"][VEHICLE] == 0.0          # taught as Empty
     assert r["where_labelled"]["iou"][VEHICLE] is None          # not scored where unlabelled
     assert r["labelled_fraction"] == round((56 - 4) / 56, 4)
+
+
+def test_object_pixels_kept_counts_what_the_cartesian_sampling_keeps():
+    from pipeline.geometry.polar import PolarResampler
+    from pipeline.stages.stack import _object_pixels
+
+    az = np.arange(400) * (2 * np.pi / 400)
+    sampler = PolarResampler(az, 0.5, 320)
+    polar = np.zeros((400, 3768), np.uint8)
+    rng = np.random.default_rng(3)
+    polar[rng.integers(0, 400, 60), rng.integers(100, 1800, 60)] = VEHICLE   # single cells
+    foot = sampler.footprint(polar, fill=255)
+    c = _object_pixels(sampler, polar, foot)
+    assert c["object_pixels_held"] >= 50 and c["object_pixels_kept"] == c["object_pixels_held"]
+    near = sampler.nearest(polar, fill=255)
+    c = _object_pixels(sampler, polar, near)
+    assert c["object_pixels_kept"] < 0.6 * c["object_pixels_held"]     # nearest misses most single cells

@@ -112,6 +112,7 @@ class CartesianScore:
         self.conf_all = np.zeros((n_classes, n_classes), np.int64)
         self.conf_labelled = np.zeros((n_classes, n_classes), np.int64)
         self.pixels = self.labelled = self.samples = 0
+        self.held = self.kept = 0
 
     def add(self, label: np.ndarray, truth: np.ndarray) -> None:
         seen = truth != IGNORE
@@ -126,10 +127,17 @@ class CartesianScore:
         self.labelled += int(lab.sum())
         self.samples += 1
 
+    def add_kept(self, held: int, kept: int) -> None:
+        """Stack's count of pixels holding an object-labelled polar cell, and of those that
+        came out as an object (``stack._object_pixels``)."""
+        self.held += int(held)
+        self.kept += int(kept)
+
     def summary(self) -> dict[str, Any] | None:
         if self.samples == 0:
             return None
         return {"samples": self.samples, "labelled_fraction": _round(self.labelled / max(self.pixels, 1)),
+                "object_pixels_kept": _round(self.kept / self.held) if self.held else None,
                 "ignore_as_empty": _iou_summary(self.conf_all),
                 "where_labelled": _iou_summary(self.conf_labelled)}
 
@@ -143,4 +151,6 @@ def score_stacked(paths) -> dict[str, Any] | None:
             if "truth" not in z.files:
                 continue
             s.add(z["label"], z["truth"])
+            if "object_pixels_held" in z.files:
+                s.add_kept(z["object_pixels_held"], z["object_pixels_kept"])
     return s.summary()

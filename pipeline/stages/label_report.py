@@ -53,8 +53,9 @@ def format_cartesian(cart: Mapping[str, Any] | None) -> str:
         return "(no stacked samples with a visible truth: Cartesian scores skipped)"
     f = lambda v: "   -" if v is None else f"{v:.3f}"  # noqa: E731
     head = f"{'stacked labels vs truth':<26}{'mIoU':>7}{'mIoU*':>7}" + "".join(f"{n[:6]:>8}" for n in RADAR_CLASSES)
-    rows = [f"Cartesian, {cart['samples']} samples, labelled pixels {f(cart['labelled_fraction'])} "
-            "(* = the 6 non-Empty classes)", head]
+    rows = [f"Cartesian, {cart['samples']} samples, labelled pixels {f(cart['labelled_fraction'])}, "
+            f"object pixels kept {f(cart.get('object_pixels_kept'))} (of the pixels holding an "
+            "object-labelled polar cell; * = the 6 non-Empty classes)", head]
     for key, name in (("ignore_as_empty", "ignore counted as Empty"), ("where_labelled", "only where labelled")):
         m = cart[key]
         rows.append(f"{name:<26}{f(m['miou']):>7}{f(m['miou_non_empty']):>7}" + "".join(f"{f(v):>8}" for v in m["iou"]))
@@ -80,7 +81,7 @@ def format_ablations(results: Mapping[str, Mapping[str, Any]]) -> str:
     truth (occupancy where there is none), the audit, and the stacked samples' mIoU."""
     names = list(RADAR_CLASSES[1:])
     head = (f"{'variant':<30}{'mF1~':>7}" + "".join(f"{n[:6]:>8}" for n in names)
-            + f"{'cover':>7}{'Eprec':>7}{'o->E':>7}{'sEprec':>7}{'obj40-80':>10}{'cart*':>7}{'cartL*':>7}")
+            + f"{'kept':>7}{'cover':>7}{'Eprec':>7}{'o->E':>7}{'sEprec':>7}{'obj40-80':>10}{'cart*':>7}{'cartL*':>7}")
     rows = [head, "-" * len(head)]
     f = lambda v: "  -" if v is None else f"{v:.3f}"  # noqa: E731
     for variant, doc in results.items():
@@ -90,10 +91,11 @@ def format_ablations(results: Mapping[str, Mapping[str, Any]]) -> str:
         cm = lambda k: (cart.get(k) or {}).get("miou_non_empty")  # noqa: E731
         rows.append(f"{variant:<30}{f(s['mf1_tol']):>7}"
                     + "".join(f"{f(s['classes'][n]['precision_tol']):>8}" for n in names)
-                    + f"{f(s['coverage']):>7}{f(s['empty_precision']):>7}{f(au.get('object_as_empty')):>7}"
+                    + f"{f(cart.get('object_pixels_kept')):>7}"
+            + f"{f(s['coverage']):>7}{f(s['empty_precision']):>7}{f(au.get('object_as_empty')):>7}"
                     + f"{f(au.get('empty_precision')):>7}{s['bands']['40-80m']['object_labelled_cells']:>10}"
                     + f"{f(cm('ignore_as_empty')):>7}{f(cm('where_labelled')):>7}")
-    rows.append("per class: tolerant precision; cover: object boundary cells with a label; Eprec: Empty "
+    rows.append("per class: tolerant precision; kept: object pixels kept by the Cartesian sampling; cover: object boundary cells with a label; Eprec: Empty "
                 "precision (all cells); o->E: strong object returns labelled Empty; sEprec: Empty precision "
                 "on strong returns; obj40-80: object-labelled cells 40-80 m; cart*/cartL*: stacked labels' "
                 "non-Empty mIoU vs truth (ignore as Empty / where labelled)")

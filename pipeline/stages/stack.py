@@ -29,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 
-from pipeline.classes import IGNORE
+from pipeline.classes import IGNORE, RADAR_CLASSES
 from pipeline.errors import ConfigError, FormatError, PipelineError
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M, PolarResampler
 from pipeline.geometry.se3 import se3_inverse
@@ -187,7 +187,7 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     else:
         label = newest.footprint(polar_label, resolve=params.label_resolve,
                                  rng=rng_for(ctx.seed, NAME, item.key), fill=IGNORE)
-    extra = {}
+    extra = _object_pixels(newest, polar_label, label)
     if m.get("truth"):
         visible = read_label_png(m["truth"])
         _check_grid(visible, scans[0].power, m["truth"], "visible truth")
@@ -197,6 +197,16 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
               timestamp=np.int64(t_ref), pose=T_w_ref, sequence=np.array(Path(m["sequence"]).name),
               split=np.array(split), resolution_m=np.float64(res), **extra)
     return {"split": split, "peak_rss_mb": peak_rss_mb()}
+
+
+def _object_pixels(sampler: PolarResampler, polar_label: np.ndarray, label: np.ndarray) -> dict:
+    """What the Cartesian sampling keeps of the objects, for evaluate-labels' audit:
+    ``object_pixels_held``, pixels holding at least one object-labelled polar cell (by their
+    footprint), and ``object_pixels_kept``, those of them that came out as an object."""
+    is_obj = (polar_label >= 1) & (polar_label < IGNORE) & (polar_label < len(RADAR_CLASSES))
+    held = sampler.footprint(np.where(is_obj, 1, IGNORE).astype(np.uint8), fill=IGNORE) == 1
+    kept = held & (label >= 1) & (label < len(RADAR_CLASSES))
+    return {"object_pixels_held": np.int64(held.sum()), "object_pixels_kept": np.int64(kept.sum())}
 
 
 def _stack_radar(m: dict, scans: list, paths: tuple[str, ...], res: float, width: int,
