@@ -16,6 +16,11 @@ shard of a dataset exactly when every written sample carries ``truth`` (syntheti
 (e.g. synthetic and real drives in one dataset) is written without truth and with a warning, as
 truth is for scoring only and the weak labels are still good training data. Schema-1 datasets
 (written before truth existed) are still read and verified, as datasets without truth.
+
+Every schema-2 dataset also has ``index.parquet`` (pipeline/sample_index.py): one row per sample
+(shard, row, sequence, timestamp, pose x/y/yaw, class pixels within 40 m and beyond, has_truth),
+computed while the shards are written and listed in the manifest's ``index`` with its sha256;
+``verify_dataset`` checks its rows against the shards, ``read_index`` reads it checked.
 """
 
 from __future__ import annotations
@@ -34,13 +39,18 @@ import zipfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import h5py
 import numpy as np
 
+from pipeline import sample_index
 from pipeline.classes import IGNORE, RADAR_CLASSES
 from pipeline.errors import FormatError
+from pipeline.sample_index import INDEX_FILE
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 SCHEMA_VERSION = 2                       # what write_dataset writes
 READABLE_SCHEMAS: tuple[int, ...] = (1, 2)  # 1 = before truth: read as a dataset without truth
@@ -268,18 +278,30 @@ def install_directory(tmp: Path, dest: Path) -> None:
             old.unlink(missing_ok=True)
 
 
+@dataclass(frozen=True)
+class _ShardResult:
+    """What writing one shard found (picklable: it comes back from parallel writers): the class
+    pixels of label and of truth (None without truth), and the shard's index rows."""
+
+    counts: np.ndarray
+    truth_counts: np.ndarray | None
+    rows: dict[str, np.ndarray]
+
+
 def _write_shard(path: Path, metas: Sequence[_SampleMeta], *, split: str, fingerprint: str,
                  resolution_m: float, compression: str, compression_level: int, with_truth: bool,
-                 progress_bar) -> tuple[np.ndarray, np.ndarray | None]:
-    """Write one shard, one sample at a time; returns its class pixel counts of label and of
-    truth (None without truth)."""
+                 progress_bar) -> _ShardResult:
+    """Write one shard, one sample at a time; counts each label's class pixels (in all, and
+    within 40 m and beyond for the index) as it passes."""
     k = len(metas)
     c, h, w = metas[0].radar_shape
     comp = {"compression": compression}
     if compression == "gzip":
         comp["compression_opts"] = compression_level
-    counts = np.zeros(N_CLASSES, dtype=np.int64)
     truth_counts = np.zeros(N_CLASSES, dtype=np.int64) if with_truth else None
+    near_mask = sample_index.near_mask((h, w), resolution_m)
+    near = np.zeros((k, N_CLASSES), dtype=np.int64)
+    far = np.zeros((k, N_CLASSES), dtype=np.int64)
     with h5py.File(path, "w") as f:
         # Attributes first, in a fixed order (part of the deterministic bytes).
         f.attrs["schema_version"] = np.int64(SCHEMA_VERSION)
@@ -300,7 +322,7 @@ def _write_shard(path: Path, metas: Sequence[_SampleMeta], *, split: str, finger
         poses = np.empty((k, 4, 4), dtype=np.float64)
         for i, meta in enumerate(metas):
             r, lab, pose, tru = _load_images(meta, with_truth)
-            counts += _class_counts(lab, meta.path)
+            near[i], far[i] = (a[0] for a in sample_index.label_counts(lab[None], near_mask, meta.path))
             radar[i] = r
             label[i] = lab
             if truth is not None:
@@ -314,7 +336,9 @@ def _write_shard(path: Path, metas: Sequence[_SampleMeta], *, split: str, finger
         f.create_dataset("sequence", data=sequences, dtype=_STR_DTYPE, track_times=False)
     with open(path, "rb+") as fh:
         os.fsync(fh.fileno())
-    return counts, truth_counts
+    rows = sample_index.shard_rows(split=split, shard=path.name, sequences=sequences, timestamps=timestamps,
+                                   poses=poses, near=near, far=far, has_truth=with_truth)
+    return _ShardResult(near.sum(axis=0) + far.sum(axis=0), truth_counts, rows)
 
 
 class _NoBar:
@@ -329,7 +353,7 @@ class _ShardJob:
     tmp: Path
     opts: dict
 
-    def __call__(self, job: tuple) -> tuple[np.ndarray, np.ndarray | None]:
+    def __call__(self, job: tuple) -> _ShardResult:
         file, split, part = job
         return _write_shard(self.tmp / file, part, split=split, progress_bar=_NoBar(), **self.opts)
 
@@ -409,25 +433,18 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
     tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
     tmp.mkdir()
     try:
-        splits = {s: 0 for s in SPLITS}
-        jobs = []                                  # (file, split, samples) in manifest order
-        for split in SPLITS:
-            group = [m for m in kept if m.split == split]
-            splits[split] = len(group)
-            n = math.ceil(len(group) / samples_per_shard)
-            jobs += [(shard_name(split, i, n), split, group[i * samples_per_shard:(i + 1) * samples_per_shard])
-                     for i in range(n)]
+        jobs, splits = _shard_jobs(kept, samples_per_shard)
         opts = dict(fingerprint=fingerprint, resolution_m=first.resolution_m, compression=compression,
                     compression_level=int(compression_level), with_truth=has_truth)
         if map_fn is None:
-            counts_of = []
+            results = []
             with tqdm(total=len(kept), desc=f"shards: {name}", unit="sample", disable=not progress) as bar:
                 for file, split, part in jobs:
-                    counts_of.append(_write_shard(tmp / file, part, split=split, progress_bar=bar, **opts))
+                    results.append(_write_shard(tmp / file, part, split=split, progress_bar=bar, **opts))
         else:                                      # shards are independent: one task each
-            counts_of = map_fn(_ShardJob(tmp, opts), jobs)
-        entries = [_manifest_entry(tmp / file, split, len(part), counts, truth_counts)
-                   for (file, split, part), (counts, truth_counts) in zip(jobs, counts_of)]
+            results = map_fn(_ShardJob(tmp, opts), jobs)
+        entries = [_manifest_entry(tmp / file, split, len(part), r.counts, r.truth_counts)
+                   for (file, split, part), r in zip(jobs, results)]
         manifest = {
             "schema_version": SCHEMA_VERSION,
             "name": name,
@@ -439,6 +456,7 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
             "width_px": int(first.radar_shape[2]),
             "has_truth": has_truth,
             "splits": splits,
+            "index": _write_index(tmp / INDEX_FILE, [r.rows for r in results]),
             "shards": entries,
         }
         with open(tmp / MANIFEST, "w", encoding="utf-8") as fh:
@@ -452,6 +470,26 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest
+
+
+def _shard_jobs(kept: Sequence[_SampleMeta], samples_per_shard: int) -> tuple[list[tuple], dict[str, int]]:
+    """(file, split, samples) of every shard in manifest order, and the samples per split."""
+    splits = {s: 0 for s in SPLITS}
+    jobs = []
+    for split in SPLITS:
+        group = [m for m in kept if m.split == split]
+        splits[split] = len(group)
+        n = math.ceil(len(group) / samples_per_shard)
+        jobs += [(shard_name(split, i, n), split, group[i * samples_per_shard:(i + 1) * samples_per_shard])
+                 for i in range(n)]
+    return jobs, splits
+
+
+def _write_index(path: Path, parts: Sequence[dict[str, np.ndarray]]) -> dict:
+    """Write index.parquet from the shards' rows (in manifest order) and return the manifest's
+    ``index`` record of it."""
+    rows = sample_index.write_index(path, parts)
+    return {"file": path.name, "sha256": sha256_of(path), "bytes": path.stat().st_size, "rows": rows}
 
 
 def _manifest_entry(path: Path, split: str, samples: int, counts: np.ndarray,
@@ -489,6 +527,20 @@ class ShardEntry:
 
 
 @dataclass(frozen=True)
+class IndexEntry:
+    """The manifest's ``index``: index.parquet, one row per sample; ``path`` is absolute."""
+
+    file: str
+    sha256: str
+    bytes: int
+    rows: int
+    path: Path
+
+    def to_dict(self) -> dict:
+        return {"file": self.file, "sha256": self.sha256, "bytes": self.bytes, "rows": self.rows}
+
+
+@dataclass(frozen=True)
 class DatasetManifest:
     """A validated manifest.json. ``root`` is the dataset folder the shard paths lie in."""
 
@@ -504,6 +556,7 @@ class DatasetManifest:
     splits: dict[str, int]
     entries: tuple[ShardEntry, ...] = field(repr=False)
     has_truth: bool = False          # shards hold the simulator's visible truth (schema >= 2)
+    index: IndexEntry | None = None  # index.parquet; required from schema 2, optional in schema 1
 
     def shards(self, split: str | None = None) -> list[ShardEntry]:
         """The shards of ``split`` (all when None), in manifest order."""
@@ -533,7 +586,18 @@ class DatasetManifest:
 
     @property
     def total_bytes(self) -> int:
+        """Bytes of the shards."""
         return sum(e.bytes for e in self.entries)
+
+    @property
+    def files(self) -> tuple[ShardEntry | IndexEntry, ...]:
+        """Every file the manifest lists (shards, then the index): what a copy must carry."""
+        return self.entries + ((self.index,) if self.index is not None else ())
+
+    @property
+    def files_bytes(self) -> int:
+        """Bytes of every listed file (shards and index)."""
+        return sum(f.bytes for f in self.files)
 
 
 def _need(cond: bool, source: str, reason: str) -> None:
@@ -616,11 +680,29 @@ def manifest_from_dict(data: object, root: str | os.PathLike, *, source: str | o
                   f"{split} shards are not numbered 0..{n - 1} of {n}")
         _need(samples[split] == splits.get(split, 0), src,
               f"splits.{split} = {splits.get(split, 0)} but its shards hold {samples[split]} samples")
+    index = _manifest_index(data, version, sum(samples.values()), root, src)
     return DatasetManifest(root=root, schema_version=version, name=data["name"], fingerprint=data["fingerprint"],
                            created=data["created"], config=data["config"], class_names=tuple(data["class_names"]),
                            resolution_m=float(res), width_px=data["width_px"],
                            splits={s: int(splits.get(s, 0)) for s in SPLITS}, entries=tuple(entries),
-                           has_truth=has_truth)
+                           has_truth=has_truth, index=index)
+
+
+def _manifest_index(data: dict, version: int, n_samples: int, root: Path, src: str) -> IndexEntry | None:
+    """The manifest's ``index`` ({file, sha256, bytes, rows}): required from schema 2 on, optional
+    in schema 1 (written before the index existed); ``rows`` must be the dataset's samples."""
+    if "index" not in data:
+        _need(version == 1, src, f"manifest lacks index ({INDEX_FILE}; required from schema 2; "
+                                 "rebuild the dataset with `make labels`)")
+        return None
+    e = data["index"]
+    _need(isinstance(e, dict), src, "index is not an object")
+    file, sha, size, rows = e.get("file"), e.get("sha256"), e.get("bytes"), e.get("rows")
+    _need(file == INDEX_FILE, src, f"index.file {file!r} is not {INDEX_FILE!r}")
+    _need(isinstance(sha, str) and bool(SHA256_RE.match(sha)), src, f"index.sha256 {sha!r} is not a sha256 hex digest")
+    _need(_is_int(size) and size >= 0, src, f"index.bytes {size!r} is not a byte count")
+    _need(_is_int(rows) and rows == n_samples, src, f"index.rows {rows!r} differs from the {n_samples} samples of the shards")
+    return IndexEntry(file, sha, size, rows, root / file)
 
 
 def _unsupported_schema(version: object) -> str:
@@ -662,12 +744,40 @@ def open_dataset(path: str | os.PathLike) -> DatasetManifest:
         raise FormatError(mpath, f"cannot read manifest: {err}") from None
     manifest = parse_manifest_bytes(raw, root, source=mpath)
     real_root = root.resolve()
-    for e in manifest.entries:
+    for e in manifest.files:
         if os.path.lexists(e.path):
             real = e.path.resolve()
             if not real.is_relative_to(real_root):
                 raise FormatError(e.path, f"is a link resolving outside the dataset folder (to {real})")
     return manifest
+
+
+def read_index(dataset_dir: str | os.PathLike) -> pa.Table:
+    """The dataset's index.parquet as a ``pyarrow.Table`` (one row per sample, columns
+    ``sample_index.SCHEMA``), read once and checked against the manifest's size and sha256
+    before it is parsed; FormatError naming the file otherwise (also for a schema-1 dataset,
+    which has no index)."""
+    manifest = open_dataset(dataset_dir)
+    index = manifest.index
+    if index is None:
+        raise FormatError(manifest.root / MANIFEST, f"lists no {INDEX_FILE} (a schema-1 dataset; "
+                                                    "rebuild it with `make labels` to get one)")
+    try:
+        data = index.path.read_bytes()
+    except FileNotFoundError:
+        raise FormatError(index.path, "missing (the manifest lists it)") from None
+    except OSError as err:
+        raise FormatError(index.path, f"cannot read index: {err}") from None
+    if len(data) != index.bytes:
+        raise FormatError(index.path, f"{len(data)} bytes, manifest says {index.bytes} (truncated or replaced)")
+    digest = hashlib.sha256(data).hexdigest()
+    if digest != index.sha256:
+        raise FormatError(index.path, f"sha256 {digest[:12]}... differs from the manifest's {index.sha256[:12]}... "
+                                      "(edited or corrupt)")
+    table = sample_index.load_index(index.path, data)
+    if table.num_rows != index.rows:
+        raise FormatError(index.path, f"{table.num_rows} rows, the manifest says {index.rows} (one per sample)")
+    return table
 
 
 # --------------------------------------------------------------------------------------------
@@ -848,9 +958,21 @@ def _recount(images: h5py.Dataset, path: Path, what: str) -> np.ndarray:
     return counts
 
 
-def _check_shard_contents(entry: ShardEntry, manifest: DatasetManifest) -> tuple[list[str], list[tuple[str, int]]]:
+def _recount_near_far(labels: h5py.Dataset, resolution_m: float, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample, the label's class pixels within 40 m and beyond (two int64 (K, 7)), read 8
+    samples at a time."""
+    mask = sample_index.near_mask(labels.shape[1:], resolution_m)
+    parts = [sample_index.label_counts(labels[start:start + 8], mask, path)
+             for start in range(0, labels.shape[0], 8)]
+    if not parts:
+        return np.zeros((0, N_CLASSES), np.int64), np.zeros((0, N_CLASSES), np.int64)
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def _check_shard_contents(entry: ShardEntry, manifest: DatasetManifest
+                          ) -> tuple[list[str], dict[str, np.ndarray] | None]:
     """Problems inside one shard (attrs, shapes, dtypes, counts, class pixels of label and
-    truth) and its sample keys."""
+    truth) and, when its data could be read, its index rows as the shard gives them."""
     path = entry.path
     problems: list[str] = []
 
@@ -860,8 +982,8 @@ def _check_shard_contents(entry: ShardEntry, manifest: DatasetManifest) -> tuple
     try:
         f = h5py.File(path, "r")
     except OSError as err:
-        return [f"{path}: not a readable HDF5 file ({err})"], []
-    keys: list[tuple[str, int]] = []
+        return [f"{path}: not a readable HDF5 file ({err})"], None
+    rows: dict[str, np.ndarray] | None = None
     with f:
         try:
             attrs = _attrs_dict(f)
@@ -877,7 +999,7 @@ def _check_shard_contents(entry: ShardEntry, manifest: DatasetManifest) -> tuple
             missing = [k for k in _SHARD_DATASETS if k not in f or not isinstance(f[k], h5py.Dataset)]
             if missing:
                 bad(f"missing datasets {missing}")
-                return problems, keys
+                return problems, None
             k = entry.samples
             radar, label = f["radar"], f["label"]
             if radar.dtype != np.uint8 or radar.ndim != 4 or radar.shape[0] != k or radar.shape[1] != 3 \
@@ -894,8 +1016,9 @@ def _check_shard_contents(entry: ShardEntry, manifest: DatasetManifest) -> tuple
             for reason in _truth_layout_problems(f, attrs, manifest, (k,) + tuple(radar.shape[2:])):
                 bad(reason)
             if problems:
-                return problems, keys
-            counts = _recount(label, path, "label")
+                return problems, None
+            near, far = _recount_near_far(label, manifest.resolution_m, path)
+            counts = near.sum(axis=0) + far.sum(axis=0)
             if counts.tolist() != list(entry.class_pixels):
                 bad(f"class_pixels recount {counts.tolist()} differs from the manifest's {list(entry.class_pixels)}")
             if manifest.has_truth:
@@ -903,21 +1026,78 @@ def _check_shard_contents(entry: ShardEntry, manifest: DatasetManifest) -> tuple
                 if counts.tolist() != list(entry.truth_class_pixels or ()):
                     bad(f"truth_class_pixels recount {counts.tolist()} differs from the manifest's "
                         f"{list(entry.truth_class_pixels or ())}")
-            keys = list(zip(seq.asstr()[()].tolist(), f["timestamp"][()].tolist()))
+            rows = sample_index.shard_rows(split=entry.split, shard=entry.file, sequences=seq.asstr()[()].tolist(),
+                                           timestamps=f["timestamp"][()], poses=f["pose"][()], near=near, far=far,
+                                           has_truth=manifest.has_truth)
+            keys = list(zip(rows["sequence"].tolist(), rows["timestamp"].tolist()))
             if keys != sorted(keys):
                 bad("samples are not ordered by (sequence, timestamp)")
         except FormatError as err:
             problems.append(str(err))
         except (OSError, KeyError, TypeError, ValueError) as err:
             bad(f"unreadable data ({err})")
-    return problems, keys
+    return problems, rows
+
+
+def _file_problems(entry: ShardEntry | IndexEntry) -> list[str]:
+    """A listed file that is missing, or whose size or sha256 differ from the manifest's."""
+    p = entry.path
+    if not p.is_file():
+        return [f"{p}: missing (or not a regular file)"]
+    problems = []
+    size = p.stat().st_size
+    if size != entry.bytes:
+        problems.append(f"{p}: {size} bytes, manifest says {entry.bytes} (truncated or replaced)")
+    digest = sha256_of(p)
+    if digest != entry.sha256:
+        problems.append(f"{p}: sha256 {digest[:12]}... differs from the manifest's {entry.sha256[:12]}... (edited or corrupt)")
+    return problems
+
+
+def _index_problems(manifest: DatasetManifest, rows_of: Mapping[str, dict[str, np.ndarray] | None]) -> list[str]:
+    """Problems of index.parquet: its size, sha256, columns, dtypes and row count, then its rows
+    against the shards (``rows_of``: each readable shard's rows as the shard gives them). A
+    schema-1 dataset may lack it, but an index.parquet the manifest does not list is refused."""
+    index = manifest.index
+    if index is None:
+        stray = manifest.root / INDEX_FILE
+        return [f"{stray}: {INDEX_FILE} not listed in manifest.json"] if os.path.lexists(stray) else []
+    problems = _file_problems(index)
+    if problems:
+        return problems
+    try:
+        table = sample_index.load_index(index.path)
+    except FormatError as err:
+        return [str(err)]
+    if table.num_rows != index.rows:
+        return [f"{index.path}: {table.num_rows} rows, the manifest says {index.rows} (one per sample)"]
+    return _index_row_problems(manifest, table, rows_of)
+
+
+def _index_row_problems(manifest: DatasetManifest, table: pa.Table, rows_of: Mapping[str, dict[str, np.ndarray] | None]
+                        ) -> list[str]:
+    """Per shard (its rows lie in manifest order): the rows' pixel counts sum to the manifest's
+    class_pixels, and every row matches what the shard gives."""
+    assert manifest.index is not None
+    path, start, problems = manifest.index.path, 0, []
+    for e in manifest.entries:
+        part = table.slice(start, e.samples)
+        sums = sample_index.pixel_sums(part)
+        if sums.tolist() != list(e.class_pixels):
+            problems.append(f"{path}: pixel counts of rows {start}..{start + e.samples - 1} sum to {sums.tolist()}, "
+                            f"the manifest's class_pixels of {e.file} are {list(e.class_pixels)}")
+        if rows_of.get(e.file) is not None:
+            problems += sample_index.row_problems(path, part, rows_of[e.file], start)
+        start += e.samples
+    return problems
 
 
 def verify_dataset(path: str | os.PathLike) -> list[str]:
     """Every problem of the dataset at ``path`` (empty list = good): manifest validity, each
     shard's size, sha256, schema version, attrs, shapes, dtypes, sample counts and class pixel
     counts (of label, and of truth when the dataset has it; truth must be absent when not),
-    sample order, and .h5 files the manifest does not list."""
+    sample order, .h5 files the manifest does not list, and index.parquet (checksum, columns,
+    one row per sample agreeing with the shards)."""
     try:
         manifest = open_dataset(path)
     except FormatError as err:
@@ -927,26 +1107,27 @@ def verify_dataset(path: str | os.PathLike) -> list[str]:
     for p in sorted(manifest.root.iterdir()):
         if p.suffix == ".h5" and p.name not in listed:
             problems.append(f"{p}: .h5 file not listed in manifest.json")
+    rows_of: dict[str, dict[str, np.ndarray] | None] = {}
     for split in SPLITS:
         last: tuple[str, int] | None = None
         for entry in manifest.shards(split):
-            p = entry.path
-            if not p.is_file():
-                problems.append(f"{p}: missing (or not a regular file)")
-                continue
-            size = p.stat().st_size
-            if size != entry.bytes:
-                problems.append(f"{p}: {size} bytes, manifest says {entry.bytes} (truncated or replaced)")
-            digest = sha256_of(p)
-            if digest != entry.sha256:
-                problems.append(f"{p}: sha256 {digest[:12]}... differs from the manifest's {entry.sha256[:12]}... (edited or corrupt)")
-            found, keys = _check_shard_contents(entry, manifest)
+            found = _file_problems(entry)
             problems += found
+            if not entry.path.is_file():
+                continue
+            found, rows_of[entry.file] = _check_shard_contents(entry, manifest)
+            problems += found
+            keys = _sample_keys(rows_of[entry.file])
             if keys:
                 if last is not None and keys[0] < last:
-                    problems.append(f"{p}: samples out of order with the previous {split} shard")
+                    problems.append(f"{entry.path}: samples out of order with the previous {split} shard")
                 last = keys[-1]
-    return problems
+    return problems + _index_problems(manifest, rows_of)
+
+
+def _sample_keys(rows: dict[str, np.ndarray] | None) -> list[tuple[str, int]]:
+    """(sequence, timestamp) of a shard's rows (none when the shard was unreadable)."""
+    return [] if rows is None else list(zip(rows["sequence"].tolist(), rows["timestamp"].tolist()))
 
 
 def verify_main(argv: list[str]) -> int:
@@ -964,5 +1145,6 @@ def verify_main(argv: list[str]) -> int:
     m = open_dataset(args.dataset)
     counts = ", ".join(f"{s} {m.splits[s]}" for s in SPLITS)
     truth = "with truth" if m.has_truth else "no truth"
-    print(f"OK {args.dataset}: {len(m.entries)} shards, {counts} samples, {truth}, fingerprint {m.fingerprint}")
+    index = f"{INDEX_FILE} {m.index.rows} rows" if m.index is not None else f"no {INDEX_FILE} (schema 1)"
+    print(f"OK {args.dataset}: {len(m.entries)} shards, {counts} samples, {truth}, {index}, fingerprint {m.fingerprint}")
     return 0

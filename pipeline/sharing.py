@@ -5,9 +5,9 @@ copy, not a recompute, and must be able to trust them. The shared location is a 
 (NFS, a mounted drive: a plain path or ``file://``) or any fsspec URL (``s3://``, ``gs://``...,
 with the user's own fsspec backend installed); one code path through fsspec serves all.
 
-Layout: ``<url>/<fingerprint>/`` holds the shards and ``manifest.json``. A dataset is visible
-iff its manifest.json exists, and the manifest is copied last, after every shard has arrived
-and matched its sha256: a push killed at any moment shows no dataset, and the next push resumes
+Layout: ``<url>/<fingerprint>/`` holds the shards, ``index.parquet`` (schema 2) and
+``manifest.json``. A dataset is visible iff its manifest.json exists, and the manifest is copied
+last, after every shard and the index have arrived and matched their sha256: a push killed at any moment shows no dataset, and the next push resumes
 (files already there with the right size and sha256 are skipped). Each file is copied to a
 temporary name and moved into place. A pull lands in a temporary local folder, every checksum
 and the schema are checked before any shard is used, and the folder is renamed into place.
@@ -30,11 +30,14 @@ from typing import Any, Callable
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
 
+from pipeline import sample_index
 from pipeline.errors import ConfigError, FormatError, PipelineError
 from pipeline.shards import (
-    MANIFEST, SPLITS, DatasetManifest, ShardEntry, install_directory, is_safe_component, open_dataset,
-    parse_manifest_bytes, verify_dataset,
+    MANIFEST, SPLITS, DatasetManifest, IndexEntry, ShardEntry, install_directory, is_safe_component, is_safe_name,
+    open_dataset, parse_manifest_bytes, read_index, verify_dataset,
 )
+
+ListedFile = ShardEntry | IndexEntry
 
 MAX_MANIFEST_BYTES = 64 << 20
 _BLOCK = 4 << 20
@@ -73,7 +76,7 @@ def copy_file(src_fs: fsspec.AbstractFileSystem, src: str, dst_fs: fsspec.Abstra
                 progress(len(block))
 
 
-def _matches(fs: fsspec.AbstractFileSystem, path: str, entry: ShardEntry) -> bool:
+def _matches(fs: fsspec.AbstractFileSystem, path: str, entry: ListedFile) -> bool:
     """True when ``path`` exists with the entry's size and sha256."""
     try:
         if fs.size(path) != entry.bytes:
@@ -83,9 +86,9 @@ def _matches(fs: fsspec.AbstractFileSystem, path: str, entry: ShardEntry) -> boo
     return file_sha256(fs, path) == entry.sha256
 
 
-def _transfer(src_fs, src: str, dst_fs, dst: str, entry: ShardEntry, progress=None) -> bool:
-    """Copy one shard unless ``dst`` already matches; checked at the destination before it is
-    moved to its final name. Returns True when bytes were copied."""
+def _transfer(src_fs, src: str, dst_fs, dst: str, entry: ListedFile, progress=None) -> bool:
+    """Copy one listed file (a shard or the index) unless ``dst`` already matches; checked at
+    the destination before it is moved to its final name. Returns True when bytes were copied."""
     if _matches(dst_fs, dst, entry):
         if progress is not None:
             progress(entry.bytes)
@@ -95,7 +98,7 @@ def _transfer(src_fs, src: str, dst_fs, dst: str, entry: ShardEntry, progress=No
     except FileNotFoundError:
         raise FormatError(_display(src_fs, src), "listed in the manifest but missing") from None
     if info.get("islink"):
-        raise FormatError(_display(src_fs, src), "is a link; shards must be plain files")
+        raise FormatError(_display(src_fs, src), "is a link; dataset files must be plain files")
     tmp = f"{dst}.partial-{uuid.uuid4().hex[:8]}"
     try:
         copy_file(src_fs, src, dst_fs, tmp, progress)
@@ -106,7 +109,7 @@ def _transfer(src_fs, src: str, dst_fs, dst: str, entry: ShardEntry, progress=No
         if digest != entry.sha256:
             raise FormatError(_display(src_fs, src),
                               f"sha256 {digest[:12]}... differs from the manifest's {entry.sha256[:12]}... "
-                              "(corrupt or tampered shard; refused)")
+                              "(corrupt or tampered file; refused)")
         dst_fs.mv(tmp, dst)
     except BaseException:
         try:
@@ -151,8 +154,8 @@ class TransferReport:
     location: str
     fingerprint: str
     name: str
-    copied: int
-    skipped: int
+    copied: int          # files (shards and index) copied
+    skipped: int         # files already there, matching
     bytes: int
 
 
@@ -171,23 +174,28 @@ def push(dataset_dir: str | os.PathLike, url: str, *, progress: bool = True) -> 
     rmanifest = f"{rdir}/{MANIFEST}"
     if fs.exists(rmanifest):
         remote, _ = _read_manifest(fs, rmanifest, dataset_dir)
-        if [e.to_dict() for e in remote.entries] != [e.to_dict() for e in manifest.entries]:
+        if _listing(remote) != _listing(manifest):
             raise PipelineError(f"{_display(fs, rdir)}: already holds a different dataset with fingerprint "
                                 f"{manifest.fingerprint} (published {remote.created}); shards are immutable, "
                                 "not overwriting")
     fs.makedirs(rdir, exist_ok=True)
     copied = skipped = 0
-    with _bar(manifest.total_bytes, f"push {manifest.name}", progress) as bar:
-        for entry in manifest.entries:
+    with _bar(manifest.files_bytes, f"push {manifest.name}", progress) as bar:
+        for entry in manifest.files:
             if _transfer(_LOCAL, str(entry.path), fs, f"{rdir}/{entry.file}", entry, bar.update):
                 copied += 1
             else:
                 skipped += 1
-    # Every shard is there and matched its checksum: now the dataset may appear.
+    # Every shard and the index are there and matched their checksums: now the dataset may appear.
     if not fs.exists(rmanifest):
         _put_bytes(fs, rmanifest, raw_manifest)
     return TransferReport(_display(fs, rdir), manifest.fingerprint, manifest.name, copied, skipped,
-                          manifest.total_bytes)
+                          manifest.files_bytes)
+
+
+def _listing(manifest: DatasetManifest) -> tuple[list[dict], dict | None]:
+    """What makes two manifests the same dataset: their shard entries and index record."""
+    return [e.to_dict() for e in manifest.entries], (manifest.index.to_dict() if manifest.index else None)
 
 
 def find_remote(url: str, *, fingerprint: str | None = None, name: str | None = None) -> str | None:
@@ -238,19 +246,19 @@ def pull(url: str, *, fingerprint: str | None = None, name: str | None = None,
         except FormatError:
             local = None
         if local is not None and local.fingerprint == manifest.fingerprint and not verify_dataset(dest):
-            return TransferReport(str(dest), manifest.fingerprint, manifest.name, 0, len(manifest.entries),
-                                  manifest.total_bytes)
+            return TransferReport(str(dest), manifest.fingerprint, manifest.name, 0, len(manifest.files),
+                                  manifest.files_bytes)
     tmp = dest.with_name(f".{dest.name}.pull-{manifest.fingerprint}")
     if tmp.is_symlink() or (tmp.exists() and not tmp.is_dir()):
         tmp.unlink()
     tmp.mkdir(parents=True, exist_ok=True)
-    wanted = {e.file for e in manifest.entries}
+    wanted = {e.file for e in manifest.files}
     for p in tmp.iterdir():  # leftovers of an earlier attempt that this manifest does not list
         if p.name not in wanted:
             shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
     copied = skipped = 0
-    with _bar(manifest.total_bytes, f"pull {manifest.name}", progress) as bar:
-        for entry in manifest.entries:
+    with _bar(manifest.files_bytes, f"pull {manifest.name}", progress) as bar:
+        for entry in manifest.files:
             if _transfer(fs, f"{rdir}/{entry.file}", _LOCAL, str(tmp / entry.file), entry, bar.update):
                 copied += 1
             else:
@@ -261,7 +269,7 @@ def pull(url: str, *, fingerprint: str | None = None, name: str | None = None,
         shutil.rmtree(tmp, ignore_errors=True)
         raise FormatError(_display(fs, rdir), "pulled dataset fails verify (nothing kept):\n  " + "\n  ".join(problems))
     install_directory(tmp, dest)
-    return TransferReport(str(dest), manifest.fingerprint, manifest.name, copied, skipped, manifest.total_bytes)
+    return TransferReport(str(dest), manifest.fingerprint, manifest.name, copied, skipped, manifest.files_bytes)
 
 
 def pull_if_available(url: str, fingerprint: str, dest: Path, *, progress: bool = True) -> bool:
@@ -432,7 +440,7 @@ def push_main(argv: list[str]) -> int:
     url = args.url or _need_url(settings.remote_url if settings else None, "--to", args.config)
     dataset = args.dataset or settings.dataset_dir
     r = push(dataset, url, progress=not args.no_progress)
-    print(f"pushed {r.name} ({r.fingerprint[:12]}) to {r.location}: {r.copied} shards copied, "
+    print(f"pushed {r.name} ({r.fingerprint[:12]}) to {r.location}: {r.copied} files copied, "
           f"{r.skipped} already there, {_size(r.bytes)}")
     return 0
 
@@ -456,7 +464,7 @@ def pull_main(argv: list[str]) -> int:
     into = args.into or settings.shards_dir
     r = pull(url, fingerprint=args.fingerprint, name=None if args.fingerprint else name, shards_dir=into,
              progress=not args.no_progress)
-    print(f"pulled {r.name} ({r.fingerprint[:12]}) into {r.location}: {r.copied} shards copied, "
+    print(f"pulled {r.name} ({r.fingerprint[:12]}) into {r.location}: {r.copied} files copied, "
           f"{r.skipped} already there, verified")
     return 0
 
@@ -466,11 +474,19 @@ def datasets_main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m pipeline datasets", description="List datasets: fingerprint, name, "
                                  "created, samples per split, size and the config that made them.")
     ap.add_argument("--config", type=Path, default=Path("stages.yaml"))
-    ap.add_argument("--remote", nargs="?", const="", default=None, metavar="URL",
-                    help="list the shared location (remote.url, or the URL given) instead of paths.shards")
+    where = ap.add_mutually_exclusive_group()
+    where.add_argument("--remote", nargs="?", const="", default=None, metavar="URL",
+                       help="list the shared location (remote.url, or the URL given) instead of paths.shards")
+    where.add_argument("--samples", metavar="NAME", help="summarise the samples of one local dataset from its "
+                       "index.parquet (NAME under paths.shards, or a folder path with a /)")
     ap.add_argument("--shards", type=Path, help="folder of local datasets (default paths.shards)")
     ap.add_argument("--json", action="store_true", help="full manifests (with the whole config) as JSON")
     args = ap.parse_args(argv)
+    if args.samples is not None:
+        if args.json:
+            ap.error("--samples prints a text summary; it takes no --json")
+        print(samples_summary(_samples_dir(args.samples, args.shards, args.config)))
+        return 0
     if args.remote is not None:
         url = args.remote or _need_url(_settings(args.config).remote_url, "--remote", args.config)
         found = list_remote(url)
@@ -490,3 +506,22 @@ def datasets_main(argv: list[str]) -> int:
     else:
         print(format_table(found))
     return 0
+
+
+def _samples_dir(name: str, shards: Path | None, config: Path) -> Path:
+    """The dataset folder of ``--samples NAME``: a plain name lies under ``--shards`` (default
+    paths.shards); a name with a separator (``./ds``, ``/data/ds``) is the folder itself."""
+    if not is_safe_name(name):
+        return Path(name)
+    return (shards or _settings(config).shards_dir) / name
+
+
+def samples_summary(dataset_dir: str | os.PathLike) -> str:
+    """What ``datasets --samples`` prints: samples per split, class pixel shares within 40 m and
+    beyond, samples holding each class within 40 m and each sequence's time span, all from the
+    dataset's index.parquet (checked against the manifest's sha256 first)."""
+    manifest = open_dataset(dataset_dir)
+    table = read_index(dataset_dir)
+    head = (f"{manifest.name} ({manifest.fingerprint[:12]}) at {manifest.root}: {table.num_rows} samples, "
+            f"{'with' if manifest.has_truth else 'no'} truth")
+    return "\n".join([head, ""] + sample_index.summary_lines(table))

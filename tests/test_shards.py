@@ -118,6 +118,8 @@ def test_roundtrip_order_counts_and_class_pixels(samples, tmp_path):
             assert f["label"].chunks == (1, H, W)
     assert m.n_samples == sum(str(s["split"]) != "none" for s in samples)
     assert manifest["has_truth"] is False and m.has_truth is False and m.schema_version == 2
+    assert list(manifest)[-2:] == ["index", "shards"] and manifest["index"]["rows"] == m.n_samples
+    assert sorted(p.name for p in out.iterdir() if not p.name.endswith(".h5")) == ["index.parquet", MANIFEST]
     assert not any(p.name.startswith(".") for p in out.parent.iterdir())
 
 
@@ -307,7 +309,9 @@ def test_verify_recounts_class_pixels_and_checks_attrs(samples, tmp_path):
     write(samples, out)
     _edit_manifest(out, lambda d: d["shards"][0]["class_pixels"].__setitem__(0, d["shards"][0]["class_pixels"][0] + 1))
     problems = verify_dataset(out)
-    assert len(problems) == 1 and "class_pixels recount" in problems[0]
+    # The shard's recount and index.parquet's rows both disagree with the edited manifest.
+    assert len(problems) == 2 and "class_pixels recount" in problems[0]
+    assert problems[1].startswith(f"{out.absolute() / 'index.parquet'}: pixel counts of rows 0..2 sum to")
     write(samples, out)
     _edit_manifest(out, lambda d: d.update(fingerprint="other"))
     problems = verify_dataset(out)
@@ -344,6 +348,7 @@ def test_shard_bytes_identical_across_processes(samples, tmp_path):
                    cwd=Path(__file__).resolve().parents[1])
     b = json.loads((tmp_path / "b" / MANIFEST).read_text())
     assert [(e["file"], e["sha256"]) for e in a["shards"]] == [(e["file"], e["sha256"]) for e in b["shards"]]
+    assert a["index"] == b["index"]                    # index.parquet too
 
 
 # --------------------------------------------------------------------------------------------
@@ -523,12 +528,13 @@ def test_verify_recounts_truth_pixels_and_refuses_stray_truth(truth_samples, sam
 
 
 def _downgrade_to_schema_1(out: Path) -> None:
-    """Turn a truth-less schema-2 dataset into what the schema-1 writer made."""
+    """Turn a truth-less schema-2 dataset into what the schema-1 writer made (no index either)."""
     for p in out.glob("*.h5"):
         with h5py.File(p, "a") as f:
             f.attrs["schema_version"] = np.int64(1)
             del f.attrs["has_truth"]
-    _edit_manifest(out, lambda d: (d.update(schema_version=1), d.pop("has_truth")))
+    (out / "index.parquet").unlink()
+    _edit_manifest(out, lambda d: (d.update(schema_version=1), d.pop("has_truth"), d.pop("index")))
     _fix_checksums(out)
 
 

@@ -71,8 +71,8 @@ def remote_files(url: str, fingerprint: str) -> list[str]:
 def test_push_then_pull_gives_identical_verified_shards(dataset, location, tmp_path):
     report = push(dataset, location, progress=False)
     m = open_dataset(dataset)
-    assert (report.copied, report.skipped) == (len(m.entries), 0)
-    assert remote_files(location, m.fingerprint) == sorted([e.file for e in m.entries] + [MANIFEST])
+    assert (report.copied, report.skipped) == (len(m.entries) + 1, 0)      # the shards and index.parquet
+    assert remote_files(location, m.fingerprint) == sorted([e.file for e in m.entries] + ["index.parquet", MANIFEST])
     dest_root = tmp_path / "teammate" / "shards"
     got = pull(location, fingerprint=m.fingerprint, shards_dir=dest_root, progress=False)
     dest = dest_root / "ds"
@@ -83,7 +83,7 @@ def test_push_then_pull_gives_identical_verified_shards(dataset, location, tmp_p
     assert sorted(p.name for p in dest_root.iterdir()) == ["ds"]  # no temporary folder left
     # A second push finds everything there; a pull by name finds the same dataset.
     again = push(dataset, location, progress=False)
-    assert (again.copied, again.skipped) == (0, len(m.entries))
+    assert (again.copied, again.skipped) == (0, len(m.entries) + 1)
     other = tmp_path / "third"
     pull(location, name="ds", shards_dir=other, progress=False)
     assert verify_dataset(other / "ds") == []
@@ -109,7 +109,7 @@ def test_interrupted_push_shows_nothing_and_resumes(dataset, location, tmp_path,
     assert pull_if_available(location, m.fingerprint, tmp_path / "cache" / "ds") is False
     monkeypatch.setattr(sharing, "copy_file", real_copy)
     report = push(dataset, location, progress=False)
-    assert (report.copied, report.skipped) == (len(m.entries) - 2, 2)
+    assert (report.copied, report.skipped) == (len(m.entries) + 1 - 2, 2)
     assert [r for r, _ in list_remote(location)] and find_remote(location, fingerprint=m.fingerprint)
     assert pull_if_available(location, m.fingerprint, tmp_path / "cache" / "ds") is True
     assert verify_dataset(tmp_path / "cache" / "ds") == []
@@ -118,7 +118,7 @@ def test_interrupted_push_shows_nothing_and_resumes(dataset, location, tmp_path,
 def test_interrupted_pull_leaves_no_dataset_and_resumes(dataset, tmp_path, monkeypatch):
     url = str(tmp_path / "shared")
     push(dataset, url, progress=False)
-    n = len(open_dataset(dataset).entries)
+    n = len(open_dataset(dataset).files)      # the shards and index.parquet
     real_copy = sharing.copy_file
     calls = []
 
