@@ -1092,12 +1092,52 @@ def _index_row_problems(manifest: DatasetManifest, table: pa.Table, rows_of: Map
     return problems
 
 
-def verify_dataset(path: str | os.PathLike) -> list[str]:
+def _datasets_of(f: h5py.File) -> list[h5py.Dataset]:
+    """Every dataset in a shard, at any depth, in name order."""
+    found: list[h5py.Dataset] = []
+    f.visititems(lambda _name, obj: found.append(obj) if isinstance(obj, h5py.Dataset) else None)
+    return sorted(found, key=lambda d: d.name)
+
+
+def _read_every_chunk(ds: h5py.Dataset) -> None:
+    """Read (so decompress) every chunk of ``ds``, one at a time (or all of it when contiguous)."""
+    if ds.chunks is None or ds.size == 0:
+        ds[()]
+        return
+    for sel in ds.iter_chunks():
+        ds[sel]
+
+
+def deep_problems(path: Path | str) -> list[str]:
+    """Problems only decompression can find: every chunk of every dataset of the shard at
+    ``path`` is read back; a chunk whose stored bytes do not decode is named with its dataset
+    (the sha256 in the manifest only proves the file is the one that was written)."""
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        return [f"{path}: not a readable HDF5 file ({err})"]
+    problems = []
+    with f:
+        try:
+            datasets = _datasets_of(f)
+        except (OSError, RuntimeError, KeyError) as err:
+            return [f"{path}: cannot list its datasets ({err})"]
+        for ds in datasets:
+            try:
+                _read_every_chunk(ds)
+            except (OSError, RuntimeError, ValueError) as err:
+                problems.append(f"{path}: dataset {ds.name.lstrip('/')} does not decompress ({err})")
+    return problems
+
+
+def verify_dataset(path: str | os.PathLike, *, deep: bool = False) -> list[str]:
     """Every problem of the dataset at ``path`` (empty list = good): manifest validity, each
     shard's size, sha256, schema version, attrs, shapes, dtypes, sample counts and class pixel
     counts (of label, and of truth when the dataset has it; truth must be absent when not),
     sample order, .h5 files the manifest does not list, and index.parquet (checksum, columns,
-    one row per sample agreeing with the shards)."""
+    one row per sample agreeing with the shards). ``deep`` also reads every chunk of every
+    dataset of every shard (radar included, which the counts never touch): slower, and the only
+    check that a compressed chunk still decodes."""
     try:
         manifest = open_dataset(path)
     except FormatError as err:
@@ -1117,6 +1157,8 @@ def verify_dataset(path: str | os.PathLike) -> list[str]:
                 continue
             found, rows_of[entry.file] = _check_shard_contents(entry, manifest)
             problems += found
+            if deep:
+                problems += deep_problems(entry.path)
             keys = _sample_keys(rows_of[entry.file])
             if keys:
                 if last is not None and keys[0] < last:
@@ -1135,8 +1177,10 @@ def verify_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m pipeline verify",
                                      description="Re-check a dataset's checksums, schema, shapes and counts.")
     parser.add_argument("dataset", type=Path, help="dataset folder (holding manifest.json)")
+    parser.add_argument("--deep", action="store_true",
+                        help="also read (decompress) every chunk of every dataset in every shard")
     args = parser.parse_args(argv)
-    problems = verify_dataset(args.dataset)
+    problems = verify_dataset(args.dataset, deep=args.deep)
     if problems:
         for p in problems:
             print(p)
@@ -1146,5 +1190,7 @@ def verify_main(argv: list[str]) -> int:
     counts = ", ".join(f"{s} {m.splits[s]}" for s in SPLITS)
     truth = "with truth" if m.has_truth else "no truth"
     index = f"{INDEX_FILE} {m.index.rows} rows" if m.index is not None else f"no {INDEX_FILE} (schema 1)"
-    print(f"OK {args.dataset}: {len(m.entries)} shards, {counts} samples, {truth}, {index}, fingerprint {m.fingerprint}")
+    deep = ", every chunk decompressed" if args.deep else ""
+    print(f"OK {args.dataset}: {len(m.entries)} shards, {counts} samples, {truth}, {index}, "
+          f"fingerprint {m.fingerprint}{deep}")
     return 0

@@ -164,7 +164,7 @@ def push(dataset_dir: str | os.PathLike, url: str, *, progress: bool = True) -> 
     last). The local dataset must pass ``verify`` first; a different dataset already published
     under the same fingerprint is never overwritten."""
     dataset_dir = Path(dataset_dir)
-    problems = verify_dataset(dataset_dir)
+    problems = verify_dataset(dataset_dir, deep=True)
     if problems:
         raise FormatError(dataset_dir, "refusing to push a dataset that fails verify:\n  " + "\n  ".join(problems))
     manifest = open_dataset(dataset_dir)
@@ -221,7 +221,8 @@ def pull(url: str, *, fingerprint: str | None = None, name: str | None = None,
 
     Shards land in ``.<dest name>.pull-<fingerprint>`` beside ``dest`` (so an interrupted pull
     resumes), each checked against the manifest's size and sha256 as it arrives; the whole
-    folder passes ``verify_dataset`` before it is renamed into place. Raises ``FormatError``
+    folder passes ``verify_dataset(deep=True)`` (every chunk decompressed) before it is renamed
+    into place; a refused folder is deleted. Raises ``FormatError``
     naming the file for anything that does not match.
     """
     if (fingerprint is None) == (name is None):
@@ -245,7 +246,7 @@ def pull(url: str, *, fingerprint: str | None = None, name: str | None = None,
             local = open_dataset(dest)
         except FormatError:
             local = None
-        if local is not None and local.fingerprint == manifest.fingerprint and not verify_dataset(dest):
+        if local is not None and local.fingerprint == manifest.fingerprint and not verify_dataset(dest, deep=True):
             return TransferReport(str(dest), manifest.fingerprint, manifest.name, 0, len(manifest.files),
                                   manifest.files_bytes)
     tmp = dest.with_name(f".{dest.name}.pull-{manifest.fingerprint}")
@@ -264,7 +265,7 @@ def pull(url: str, *, fingerprint: str | None = None, name: str | None = None,
             else:
                 skipped += 1
     _put_bytes(_LOCAL, str(tmp / MANIFEST), raw)
-    problems = verify_dataset(tmp)
+    problems = verify_dataset(tmp, deep=True)     # a chunk that does not decompress is refused too
     if problems:
         shutil.rmtree(tmp, ignore_errors=True)
         raise FormatError(_display(fs, rdir), "pulled dataset fails verify (nothing kept):\n  " + "\n  ".join(problems))

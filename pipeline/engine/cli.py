@@ -30,13 +30,16 @@ def run_main(argv: list[str]) -> int:
                          "every worker keeps at least 4 tasks of the stage; 1 = one task per item)")
     ap.add_argument("--no-remote", action="store_true", help="do not pull a matching dataset from remote.url")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
+    ap.add_argument("--verify", action="store_true",
+                    help="before calling the dataset up to date, check every shard's sha256 too (not only its size)")
     args = ap.parse_args(argv)
     from pipeline.engine.runner import run_pipeline
 
     cfg = load_config(args.config)
     return run_pipeline(cfg, stages=args.stages, force=tuple(s for f in args.force for s in _csv(f)),
                         dry_run=args.dry_run, scheduler=args.scheduler, workers=args.workers,
-                        remote=not args.no_remote, batch=args.batch, progress=not args.no_progress and sys.stderr.isatty())
+                        remote=not args.no_remote, batch=args.batch, verify=args.verify,
+                        progress=not args.no_progress and sys.stderr.isatty())
 
 
 def status_main(argv: list[str]) -> int:
@@ -44,11 +47,12 @@ def status_main(argv: list[str]) -> int:
                                  description="Per stage: items done, stale, failed, skipped, missing (and why).")
     ap.add_argument("--config", default="stages.yaml")
     ap.add_argument("--json", action="store_true", help="machine-readable output")
+    ap.add_argument("--verify", action="store_true", help="check the dataset's shards by sha256 too (not only size)")
     args = ap.parse_args(argv)
     from pipeline.engine.plan import build_plan
     from pipeline.engine.report import status_dict, status_lines
 
-    st = status_dict(build_plan(load_config(args.config)))
+    st = status_dict(build_plan(load_config(args.config)), verify=args.verify)
     if args.json:
         print(json.dumps(st, indent=2))
     else:

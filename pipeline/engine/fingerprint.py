@@ -14,6 +14,13 @@ hash (kept in the stage manifest so ``status``/``--dry-run`` can say *why* an it
 - ``upstream``: ``(stage, key, fingerprint)`` of every ``item.deps`` entry, in order
 - ``meta``:     ``item.meta`` as canonical JSON
 - ``seed``:     the global seed
+- ``calibration``: content hashes of the extrinsics and camera models (and LUTs) of the
+                sensors the item uses (its key's sensor and the ones its meta names), see
+                ``calibration.py``
+- ``poses``:    content hash of the pose file of the item's ``meta["pose_source"]`` (and the
+                extrinsics that chain applies); empty when the item names no pose source
+- ``param_files``: content hashes of the files named by the stage's params (a checkpoint):
+                a retrained model under the same name must not pass for the old one
 
 Paths in ``params`` and ``meta`` enter in portable form (``portable_paths``): a sequence
 directory becomes ``@seq/<name>``, a calibration directory ``@calib/<name>``, anything under
@@ -40,7 +47,7 @@ from typing import Any, Iterable
 
 from pipeline.errors import FormatError, PipelineError
 
-FINGERPRINT_VERSION = 1
+FINGERPRINT_VERSION = 2  # 2: calibration, poses and param_files parts
 REPO_PACKAGES = ("pipeline", "model")
 _CHUNK = 1 << 20
 
@@ -218,7 +225,8 @@ def portable_paths(value: Any, roots: list[tuple[str, str]]) -> Any:
 
 
 def item_parts(*, stage: str, key: str, params_json: str, code: str, input_digests: list[str],
-               upstream: list[tuple[str, str, str]], meta: Any, seed: int) -> dict[str, Any]:
+               upstream: list[tuple[str, str, str]], meta: Any, seed: int, calibration: str = "",
+               poses: str = "", param_files: str = "") -> dict[str, Any]:
     """The parts of an item's fingerprint (see the module docstring)."""
     return {
         "engine": FINGERPRINT_VERSION,
@@ -230,6 +238,9 @@ def item_parts(*, stage: str, key: str, params_json: str, code: str, input_diges
         "upstream": short_hash(canonical_json([list(u) for u in upstream])),
         "meta": short_hash(canonical_json(meta)),
         "seed": int(seed),
+        "calibration": calibration,
+        "poses": poses,
+        "param_files": param_files,
     }
 
 
@@ -252,7 +263,8 @@ def dataset_fingerprint(items: Iterable[tuple[str, str]], *, schema_version: int
 PART_REASONS = {
     "params": "params changed", "code": "code changed", "inputs": "inputs changed",
     "upstream": "upstream changed", "meta": "meta changed", "seed": "seed changed",
-    "engine": "engine version changed",
+    "engine": "engine version changed", "calibration": "calibration changed", "poses": "poses changed",
+    "param_files": "a file named in params changed",
 }
 
 

@@ -11,7 +11,8 @@ from typing import Any
 
 from pipeline.config import Config, to_plain
 from pipeline.engine.fingerprint import (FileHashCache, canonical_json, code_hash, dataset_fingerprint, portable_paths,
-                                         fingerprint_of, item_parts, why_changed)
+                                         fingerprint_of, item_parts, short_hash, why_changed)
+from pipeline.engine.calibration import CalibrationDigests, param_files
 from pipeline.engine.manifest import StageManifest
 from pipeline.errors import PipelineError
 from pipeline.stage_api import Item, PlanContext
@@ -111,13 +112,15 @@ def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
     cache = FileHashCache(config.work_dir / FILEHASHES)
     digests = cache.digests((p for items in planned.values() for it in items for p in it.inputs),
                             progress=hash_progress)
-    cache.save()
+    calib = CalibrationDigests(config.sequences, config.calibration(), cache)
 
     roots = [(str(Path(config.path).resolve().parent), "@config")]
     roots += [(str(Path(s).resolve()), f"@seq/{Path(s).name}") for s in config.sequences]
     roots += [(str(Path(c).resolve()), f"@calib/{n}") for n, c in config.calibration().items()]
     for stage in plan.stages:
-        params_json = canonical_json(portable_paths(to_plain(config.stage_params(stage)), roots))
+        plain_params = to_plain(config.stage_params(stage))
+        params_json = canonical_json(portable_paths(plain_params, roots))
+        files_part = _param_files_part(plain_params, roots, cache)
         records = StageManifest(config.work_dir, stage).load()
         out = []
         for it in planned[stage]:
@@ -126,10 +129,12 @@ def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
                 canonical_json(meta)
             except PipelineError:
                 raise PipelineError(f"stage {stage}: item {it.key}: meta is not JSON-able: {dict(it.meta)!r}") from None
+            cal_part, pose_part = calib.parts(it.key, meta)
             parts = item_parts(stage=stage, key=it.key, params_json=params_json, code=plan.code[stage],
                                input_digests=[digests[p] for p in it.inputs],
                                upstream=[(s, k, plan.index[(s, k)].fingerprint) for s, k in it.deps],
-                               meta=portable_paths(meta, roots), seed=config.seed)
+                               meta=portable_paths(meta, roots), seed=config.seed,
+                               calibration=cal_part, poses=pose_part, param_files=files_part)
             final, rel = output_path(config.work_dir, stage, it.key, plan.exts[stage])
             pi = PlannedItem(stage=stage, item=it, output=final, rel_output=rel, parts=parts,
                              fingerprint=fingerprint_of(parts), record=records.get(it.key))
@@ -137,7 +142,17 @@ def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
             plan.index[(stage, it.key)] = pi
             out.append(pi)
         plan.items[stage] = out
+    cache.save()
     return plan
+
+
+def _param_files_part(plain_params: Any, roots: list[tuple[str, str]], cache: FileHashCache) -> str:
+    """Hash of (portable path, content hash) of the files a stage's params name ('' = none)."""
+    files = param_files(plain_params)
+    if not files:
+        return ""
+    digests = cache.digests(files)
+    return short_hash(canonical_json([[portable_paths(f, roots), digests[f]] for f in files]))
 
 
 def _check_items(stage: str, items: list, upstream: tuple[str, ...], planned: dict[str, list[Item]]) -> None:

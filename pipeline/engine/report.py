@@ -6,14 +6,17 @@ from __future__ import annotations
 from collections import Counter
 from typing import Any
 
+from pipeline.engine.dataset_check import check_dataset
 from pipeline.engine.plan import Plan
 
 STATE_ORDER = ("done", "stale", "failed", "skipped", "missing")
 SHOW_REASONS = 3
 
 
-def status_dict(plan: Plan) -> dict[str, Any]:
-    """JSON-able status: {"stages": {stage: {"total", "done", ..., "failures": [...], "stale_reasons": {...}}}}."""
+def status_dict(plan: Plan, *, verify: bool = False) -> dict[str, Any]:
+    """JSON-able status: {"stages": {stage: {"total", "done", ..., "failures": [...], "stale_reasons": {...}}},
+    "dataset": "up to date" | "missing" | "stale (has X)" | "damaged: ...", "dataset_problems": [...]}.
+    The dataset's listed files are checked by size (``verify``: and sha256), not just its manifest."""
     out: dict[str, Any] = {"config": str(plan.config.path), "work": str(plan.work), "stages": {}}
     for stage in plan.stages:
         items = plan.items[stage]
@@ -27,18 +30,10 @@ def status_dict(plan: Plan) -> dict[str, Any]:
         }
     out["dataset_fingerprint"] = fp = plan.dataset_fingerprint()
     out["dataset_dir"] = str(plan.config.dataset_dir)
-    out["dataset"] = _dataset_state(plan.config.dataset_dir, fp)
+    state = check_dataset(plan.config.dataset_dir, fp, hashes=verify)
+    out["dataset"] = state.describe(fp)
+    out["dataset_problems"] = list(state.problems)
     return out
-
-
-def _dataset_state(path, fp: str) -> str:
-    import json
-
-    try:
-        have = json.loads((path / "manifest.json").read_text()).get("fingerprint")
-    except (OSError, ValueError, AttributeError):
-        return "missing"
-    return "up to date" if have == fp else f"stale (has {have})"
 
 
 def status_lines(st: dict[str, Any]) -> list[str]:
@@ -54,6 +49,8 @@ def status_lines(st: dict[str, Any]) -> list[str]:
         if len(d["failures"]) > SHOW_REASONS:
             lines.append(f"  {stage}: ... and {len(d['failures']) - SHOW_REASONS} more failed")
     lines.append(f"dataset {st['dataset_fingerprint']} at {st['dataset_dir']}: {st['dataset']}")
+    for problem in st.get("dataset_problems", [])[1:SHOW_REASONS + 1]:
+        lines.append(f"  {problem}")
     return lines
 
 

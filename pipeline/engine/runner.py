@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import importlib
-import json
 import time
 from collections import Counter
 from pathlib import Path
@@ -15,6 +14,7 @@ from types import ModuleType
 from typing import Any, Callable
 
 from pipeline.config import Config
+from pipeline.engine.dataset_check import check_dataset
 from pipeline.engine.manifest import StageManifest, utc_now
 from pipeline.engine.plan import Plan, PlannedItem, build_plan, select_runs
 from pipeline.engine.tasks import ItemTask, StageSpec, clean_stale_tmp, run_batch
@@ -159,11 +159,15 @@ def _shards_module(name: str | ModuleType) -> ModuleType:
         raise PipelineError(f"cannot write the dataset: {name} is not available ({err})") from None
 
 
-def _existing_fingerprint(dataset_dir: Path) -> str | None:
-    try:
-        return json.loads((dataset_dir / "manifest.json").read_text()).get("fingerprint")
-    except (OSError, ValueError, AttributeError):
-        return None
+def _dataset_up_to_date(dataset_dir: Path, fp: str, verify: bool, out: Callable[[str], None]) -> bool:
+    """True when ``dataset_dir`` holds dataset ``fp`` with every listed file at its size (and
+    sha256 with ``verify``); a damaged one is reported (and then rewritten by the caller)."""
+    state = check_dataset(dataset_dir, fp, hashes=verify)
+    if state.fingerprint == fp and state.problems:
+        out(f"dataset {fp} at {dataset_dir} is damaged ({len(state.problems)} problem(s)); rewriting it:")
+        for p in state.problems[:MAX_FAILURES_SHOWN]:
+            out(f"  {p}")
+    return state.up_to_date(fp)
 
 
 def describe_runs(plan: Plan, runs: list[PlannedItem], blocked: list[PlannedItem],
@@ -190,8 +194,11 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
                  dry_run: bool = False, scheduler: str = "local", workers: int | None = None,
                  remote: bool = True, progress: bool = True, batch: int | None = None,
                  shards: str | ModuleType = "pipeline.shards",
-                 out: Callable[[str], None] = print, timings: dict[str, float] | None = None) -> int:
+                 out: Callable[[str], None] = print, timings: dict[str, float] | None = None,
+                 verify: bool = False) -> int:
     """Run the pipeline of ``config``; returns the exit code (0 = dataset written and verified).
+    An existing dataset counts as up to date when its fingerprint matches and every file its
+    manifest lists is there with its size (``verify``: and its sha256); otherwise it is rewritten.
     ``timings`` (optional) receives seconds spent in plan / startup / graph / dataset.
     ``batch`` = items per Dask task (None: chosen per stage by ``auto_batch``)."""
     timings = {} if timings is None else timings
@@ -200,7 +207,7 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         if s not in config.stage_names:
             raise PipelineError(f"unknown stage {s!r} (stages in {config.path.name}: {', '.join(config.stage_names)})")
     if dry_run:
-        return _dry_run(config, stages=stages, force=force, remote=remote, out=out)
+        return _dry_run(config, stages=stages, force=force, remote=remote, out=out, verify=verify)
     with work_lock(config.work_dir):
         n_tmp = clean_stale_tmp(config.work_dir)
         if n_tmp:
@@ -212,7 +219,7 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         whole = not stages or plan.last_stage in stages
         dataset_dir = config.dataset_dir
         if whole and not force:
-            if _existing_fingerprint(dataset_dir) == fp:
+            if _dataset_up_to_date(dataset_dir, fp, verify, out):
                 out(f"dataset {fp} is up to date at {dataset_dir}; nothing to do")
                 return 0
             if remote and config.remote.url and config.remote.reuse:
@@ -261,12 +268,12 @@ def _finish(plan: Plan, fp: str, results: dict, blocked: list[PlannedItem], whol
     return rc
 
 
-def _dry_run(config: Config, *, stages, force, remote, out) -> int:
+def _dry_run(config: Config, *, stages, force, remote, out, verify: bool = False) -> int:
     plan = build_plan(config)
     fp = plan.dataset_fingerprint()
     whole = not stages or plan.last_stage in stages
     if whole and not force:
-        if _existing_fingerprint(config.dataset_dir) == fp:
+        if _dataset_up_to_date(config.dataset_dir, fp, verify, out):
             out(f"dataset {fp} is up to date at {config.dataset_dir}; nothing would run")
             return 0
         if remote and config.remote.url and config.remote.reuse:
