@@ -147,6 +147,60 @@ def _screen_polys(faces_c: np.ndarray, cam: Pinhole):
 def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: int = 0):
     """(label (H,W) uint8 trainIds, rgb (H,W,3) uint8) for a camera at pose T_wc (camera frame
     x fwd, y right, z down) at time t_us."""
+    code = render_code(world, T_wc, t_us, cam, obj_seed)
+    return label_from_code(code), cv2.LUT(cv2.merge([code, code, code]), _CODE_RGB)
+
+
+def label_from_code(code: np.ndarray) -> np.ndarray:
+    """trainId image (H, W) uint8 from a render code image."""
+    return cv2.LUT(code, _CODE_LABEL)
+
+
+_BAYER_LUT = {c: np.ascontiguousarray(_CODE_RGB[:, 0, i]) for i, c in enumerate("rgb")}
+
+
+def bayer_from_code(code: np.ndarray, pattern: str) -> np.ndarray:
+    """The Bayer mosaic (`pattern` names the top-left 2x2 block row by row, e.g. gbrg) of the
+    colour image of `code`, looked up only at the pixels each channel keeps: equal to
+    pipeline.robotcar.mosaic(render's rgb, pattern) without building the 3-channel image."""
+    out = np.empty(code.shape, dtype=np.uint8)
+    for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+        out[dy::2, dx::2] = _BAYER_LUT[pattern[k].lower()][code[dy::2, dx::2]]
+    return out
+
+
+def _draw_faces(zbuf: np.ndarray, code: np.ndarray, box: tuple, cmax: np.ndarray, coeffs: tuple,
+                polys: list, fcode: np.ndarray, ok: np.ndarray) -> None:
+    """Z-buffered drawing of faces (near to far) into zbuf (inverse depth, float32) and code, in
+    place: face q covers its polygon polys[q] (fixed point) inside its pixel box (X0, X1, Y0,
+    Y1)[q], with inverse depth A u + B v + C, and is skipped when its nearest corner cmax[q] is
+    not nearer than the nearest pixel drawn in its box. Same arithmetic as a per-face numpy
+    loop, with less overhead per face (python ints and floats, cv2.minMaxLoc, np.copyto)."""
+    A, B, C = coeffs
+    X0, X1, Y0, Y1 = (v.tolist() for v in box)
+    cm = cmax.tolist()                                   # float64, compared exactly with the float32 min
+    W, H = zbuf.shape[1], zbuf.shape[0]
+    uu = np.arange(W, dtype=np.float32)
+    vv = np.arange(H, dtype=np.float32)[:, None]
+    for q in np.nonzero(ok)[0].tolist():
+        x0, x1, y0, y1 = X0[q], X1[q], Y0[q], Y1[q]
+        sub = zbuf[y0:y1, x0:x1]
+        if cm[q] <= cv2.minMaxLoc(sub)[0]:
+            continue                                   # fully behind what is drawn already
+        inv = A[q] * uu[x0:x1] + B[q] * vv[y0:y1]
+        inv += C[q]
+        m = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.fillPoly(m, [polys[q] - np.array([x0 << SHIFT, y0 << SHIFT], np.int32)], 1,
+                     lineType=cv2.LINE_8, shift=SHIFT)
+        upd = m.view(bool)
+        upd &= inv > sub
+        np.copyto(sub, inv, where=upd)
+        np.copyto(code[y0:y1, x0:x1], fcode[q], where=upd)
+
+
+def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: int = 0) -> np.ndarray:
+    """The render's code image (H, W) uint8: trainId * LEVELS + shade level per pixel (see
+    label_from_code, bayer_from_code, render)."""
     H, W = cam.height, cam.width
     R_cw = T_wc[:3, :3].T
     o_w = T_wc[:3, 3]
@@ -212,20 +266,5 @@ def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: in
         cmax = np.maximum.reduce([A * X0 + B * Y0, A * (X1 - 1) + B * Y0, A * X0 + B * (Y1 - 1),
                                   A * (X1 - 1) + B * (Y1 - 1)]) + C
         ok = (X1 > X0) & (Y1 > Y0)
-        fcode = face_code[order]
-        for q in np.nonzero(ok)[0]:
-            x0, x1, y0, y1 = X0[q], X1[q], Y0[q], Y1[q]
-            sub = zbuf[y0:y1, x0:x1]
-            if cmax[q] <= sub.min():
-                continue                                   # fully behind what is drawn already
-            inv = A[q] * uu[x0:x1][None, :] + B[q] * vv[y0:y1][:, None]
-            inv += C[q]
-            m = np.zeros((y1 - y0, x1 - x0), np.uint8)
-            fill(m, polys[q] - np.array([x0 << SHIFT, y0 << SHIFT], np.int32), 1)
-            upd = m.view(bool)
-            upd &= inv > sub
-            sub[upd] = inv[upd]
-            code[y0:y1, x0:x1][upd] = fcode[q]
-    label = cv2.LUT(code, _CODE_LABEL)
-    rgb = cv2.LUT(cv2.merge([code, code, code]), _CODE_RGB)
-    return label, rgb
+        _draw_faces(zbuf, code, (X0, X1, Y0, Y1), cmax, (A, B, C), polys, face_code[order], ok)
+    return code

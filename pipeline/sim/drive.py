@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from pipeline.errors import PipelineError
-from pipeline.robotcar import (CameraModel, RadarScan, VelodyneRaw, save_bayer_image, save_camera_model,
+from pipeline.robotcar import (CameraModel, RadarScan, VelodyneRaw, save_camera_model,
                                save_extrinsics, save_radar, save_velodyne_bin, save_velodyne_raw,
                                write_ins, write_radar_odometry, write_timestamps, write_vo)
 from pipeline.seeding import rng_for
@@ -82,7 +82,9 @@ def schedule(seconds: float) -> dict[str, np.ndarray]:
 
 
 # truth label maps are read back once per image by the oracle segmenter: without row filters
-# they decode in 0.75 ms instead of 1.9 (files 16 kB instead of 12; same pixels)
+# they decode in 0.75 ms instead of 1.9 (files 16 kB instead of 12; same pixels). The Bayer
+# camera PNGs use the same settings: the adaptive filter heuristic cost ~15 ms of the ~18 ms
+# encode of a 1280x960 frame and gave no smaller files (18 kB vs 20; same decoded pixels)
 _PNG_TRUTH = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 
 
@@ -137,9 +139,9 @@ def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
             w, h = _camera_size(sensor, _CTX["scale"])
             fx, fy, cx, cy = calib.camera_intrinsics(model, _CTX["scale"])
             T_wc = route.poses(np.array([t]))[0] @ calib.T_vehicle_sensor(stem)
-            label, rgb = camera.render(world, T_wc, t, camera.Pinhole(fx, fy, cx, cy, w, h), obj_seed=seed)
-            save_bayer_image(out / sensor / f"{t}.png", rgb, pattern)
-            _write_png(out / "sim" / sensor / f"{t}.png", label)
+            code = camera.render_code(world, T_wc, t, camera.Pinhole(fx, fy, cx, cy, w, h), obj_seed=seed)
+            _write_png(out / sensor / f"{t}.png", camera.bayer_from_code(code, pattern))
+            _write_png(out / "sim" / sensor / f"{t}.png", camera.label_from_code(code))
             names.append(int(t))
     return sensor, names
 

@@ -20,7 +20,7 @@ def run() -> list[Row]:
     from pipeline.robotcar import RadarScan, save_bayer_image, save_radar, save_velodyne_bin
     from pipeline.seeding import rng_for
     from pipeline.sim import calib, camera, lidar, radar, simulate
-    from pipeline.sim.drive import T0_US, build_scene
+    from pipeline.sim.drive import T0_US, _write_png, build_scene
 
     rows: list[Row] = []
     tmp = Path(tempfile.mkdtemp(prefix="bench_sim_"))
@@ -60,6 +60,21 @@ def run() -> list[Row]:
                 lambda: camera.render(world, T_wc, t, pin), repeat=5), "ms/frame",
                 "save_bayer_image of the frame", 1e3 * median_time(lambda: save_bayer_image(tmp / "c.png", rgb, pattern), repeat=5)))
 
+            def drive_frame() -> None:                  # what drive.py does per camera frame
+                code = camera.render_code(world, T_wc, t, pin)
+                _write_png(tmp / "b.png", camera.bayer_from_code(code, pattern))
+                _write_png(tmp / "l.png", camera.label_from_code(code))
+
+            def head_frame() -> None:                   # the same before render_code / unfiltered PNGs
+                label, rgb = camera.render(world, T_wc, t, pin)
+                save_bayer_image(tmp / "b.png", rgb, pattern)
+                _write_png(tmp / "l.png", label)
+
+            t_head = median_time(head_frame, repeat=5)
+            rows.append(Row("sim", f"{cam_dir} frame as the drive writes it (code image, Bayer + label PNGs)",
+                            1e3 * median_time(drive_frame, repeat=5), "ms/frame",
+                            "render + save_bayer_image + label PNG", 1e3 * t_head))
+
         if os.environ.get("RSS_BENCH_FULL") == "1":
             t0 = time.perf_counter()
             c0 = os.times()
@@ -71,6 +86,8 @@ def run() -> list[Row]:
             load = os.getloadavg()[0]
             rows.append(Row("sim", f"default preset, 40 s drive, 2 processes ({size:.0f} MB, load {load:.1f})",
                             wall, "s/drive", "CPU seconds of the same run", cpu, "<= 180 s"))
+            rows.append(Row("sim", f"default preset, drive-seconds per CPU second ({size / 40.0 * 60:.0f} MB per drive-minute)",
+                            40.0 / cpu, "drive-s/CPU-s", None, None, ">= 1.5"))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return rows
