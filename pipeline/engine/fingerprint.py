@@ -272,5 +272,6 @@ def why_changed(old: dict[str, Any] | None, new: dict[str, Any]) -> str:
     """'params changed, code changed' from two parts dicts."""
     if not old:
         return "fingerprint changed"
-    diff = [PART_REASONS[k] for k in PART_REASONS if old.get(k) != new.get(k)]
+    # a part the old recipe did not have is no news: "engine version changed" says it
+    diff = [PART_REASONS[k] for k in PART_REASONS if k in old and old.get(k) != new.get(k)]
     return ", ".join(diff) or "fingerprint changed"
