@@ -10,6 +10,14 @@ T_world_vehicle(t_scan) @ T_vehicle_lidar``, are projected, z-buffered (``projec
 read their pixel's label. A point seen by several cameras takes one label (random: the paper;
 or vote), seeded by (seed, "fuse", key).
 
+Doubt (``boundary_px``, ``depth_doubt_px``; 0 = off, today's labels exactly): a camera gives no
+label where it is likely wrong rather than a guess, and the point keeps whatever the other
+cameras say. Thin classes suffer most: the segmentation bloats them and edges blur, so a wall
+point just beside a pole reads "pole". Near a class boundary (``boundary_px``) the pixel is
+not trusted; and a point behind a nearer point of the same pixel label a few pixels away
+(``depth_doubt_px``, across the gap between LiDAR rings that the z-buffer's splat does not
+span) has borrowed that nearer surface's label.
+
 Point times (``point_times``): the ``.bin`` files carry no per-point time, but the HDL-32E
 fires in azimuth order over one revolution and the files keep that order, so ``firing`` gives
 each point the time of its azimuth: t = t_scan + (frac - 1/2) * period, frac = the azimuth
@@ -33,7 +41,8 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq, segment
 from ._io import FileCache, peak_rss_mb, read_label_png, write_npz
-from .projection import NO_LABEL, choose_labels, pixel_indices, zbuffer_visible
+from .projection import (NO_LABEL, borrowed_label, choose_labels, near_other_class, pixel_indices,
+                         zbuffer_visible)
 
 NAME = "fuse"
 OUTPUT_EXT = ".npz"
@@ -45,6 +54,9 @@ class Params:
     zbuffer: bool = True
     zbuffer_tolerance_m: float = 0.5
     zbuffer_splat_px: int = 2
+    boundary_px: int = 0              # no label from a camera within this of another class (px)
+    depth_doubt_px: int = 0           # ...nor behind a nearer point of its label this close (px)
+    depth_doubt_rel: float = 0.0      # "behind": by > max(zbuffer_tolerance_m, this * depth)
     multi_view: Literal["random", "vote"] = "random"
     point_times: Literal["firing", "scan"] = "firing"
 
@@ -137,7 +149,15 @@ def points_to_world(chain, T_vl: np.ndarray, points: np.ndarray, t_scan: int, pe
 
 def label_points(points_world: np.ndarray, label_map: np.ndarray, model, T_cam_world: np.ndarray,
                  params: Params) -> np.ndarray:
-    """The label (uint8, 255 = none) one camera gives each world point."""
+    """The label (uint8, 255 = none) one camera gives each world point.
+
+    Doubt (a point takes no label from this camera rather than a guess): ``boundary_px``: its
+    pixel lies within that many pixels of another class, where a segmentation errs most
+    (bloat, blur, a moving object's offset); ``depth_doubt_px``: a point of the same pixel
+    label within about that many pixels is nearer (``projection.borrowed_label``), so the
+    label belongs to that nearer surface. Both look only at the points' own pixels and
+    neighbourhoods: no pass over the image.
+    """
     H, W = label_map.shape
     p_cam = transform_points(T_cam_world, points_world)
     uv, depth, valid = model.project(p_cam)
@@ -146,11 +166,19 @@ def label_points(points_world: np.ndarray, label_map: np.ndarray, model, T_cam_w
     if idx.size == 0:
         return out
     row, col = pixel_indices(uv[idx], (H, W))
+    depth = depth[idx]
     if params.zbuffer:
-        keep = zbuffer_visible(row, col, depth[idx], (H, W), int(params.zbuffer_splat_px),
+        keep = zbuffer_visible(row, col, depth, (H, W), int(params.zbuffer_splat_px),
                                float(params.zbuffer_tolerance_m))
-        idx, row, col = idx[keep], row[keep], col[keep]
-    out[idx] = label_map[row, col]
+        idx, row, col, depth = idx[keep], row[keep], col[keep], depth[keep]
+    labels = label_map[row, col]
+    keep = np.ones(idx.size, dtype=bool)
+    if params.depth_doubt_px > 0:
+        keep &= ~borrowed_label(row, col, depth, labels, (H, W), int(params.depth_doubt_px),
+                                float(params.zbuffer_tolerance_m), float(params.depth_doubt_rel))
+    if params.boundary_px > 0:
+        keep &= ~near_other_class(label_map, row, col, int(params.boundary_px))
+    out[idx[keep]] = labels[keep]
     return out
 
 
