@@ -34,6 +34,9 @@ stages:                              # run in this order; each item writes one f
     zbuffer: true                    # a point behind the nearest surface in its pixel takes no label
     zbuffer_tolerance_m: 0.5
     zbuffer_splat_px: 2              # points cover this many pixels around their projection
+    boundary_px: 1                   # doubt: no label from a camera within this many px of another class (0 = off)
+    depth_doubt_px: 8                # doubt: nor behind a nearer point of the same label about this close (px; 0 = off)
+    depth_doubt_rel: 0.1             # "behind" = by more than max(zbuffer_tolerance_m, this x depth)
     multi_view: random               # random (the paper: equal probability) | vote
     point_times: firing              # firing: each point at its own firing time (file time = middle firing) | scan
   accumulate:                        # radar scan -> polar label grid
