@@ -34,7 +34,7 @@ What counts, against either truth:
 
 Ablations (each switches one design choice off, same drive, same seed, through the engine
 in one shared work dir so only what changed reruns): nearest Cartesian sampling; unobserved
-cells Empty / ignore instead of LiDAR free space; no boundary doubt in fuse; no per-azimuth
+cells Empty / ignore instead of LiDAR free space; no class-boundary doubt, no depth doubt in fuse; no per-azimuth
 motion compensation; no accumulation (only the nearest LiDAR scan of each LiDAR); moving
 classes from the whole window; no z-buffer.
 """
@@ -69,7 +69,8 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     "no per-azimuth motion comp.": {"accumulate": {"motion_compensation": False}},
     "no accumulation (nearest scan)": {"accumulate": {"single_scan": True}},
     "moving classes, whole window": {"accumulate": {"moving_window_s": None}},
-    "no boundary doubt": {"fuse": {"boundary_px": 0}},
+    "no class-boundary doubt": {"fuse": {"boundary_px": 0}},
+    "no depth doubt": {"fuse": {"depth_doubt_px": 0}},
     "no z-buffer": {"fuse": {"zbuffer": False}},
 }
 
