@@ -9,36 +9,56 @@ band around the radar plane are binned; a cell's label is drawn from its points 
 equal probability per point, the paper; or vote), trainIds mapped to the 7 radar classes by
 ``class_map``. Moving classes can be limited to scans within ``moving_window_s``.
 
+Cells without labelled points (``unlabelled``): ``free_space`` (default) makes a cell Empty only
+where a LiDAR ray of a scan within ``free_window_s`` crossed the height band above it without a
+return there (``freespace.py``: observed free space), and ignore where nothing was observed or an
+unlabelled return of those scans lies in it; ``empty`` / ``ignore`` (ablations, today's grids
+exactly) give every such cell one label. Labelled points always win over free space (a car seen
+in the moving window stays a car however many earlier or later rays crossed its place); rays of
+every return carve, labelled or not, and moving-class returns outside the moving window carve
+without being labels.
+
 Per LiDAR scan work (loading the fuse output, class mapping, bucketing its points by height
 above its own radar plane: ``PointGroup``) is done once per process and kept in an LRU shared
-by consecutive radar scans; per radar scan, each LiDAR scan contributes one height slice.
+by consecutive radar scans; per radar scan, each LiDAR scan contributes one height slice. With
+free space the cache also keeps the scan's rays (``freespace.RayScan``). The per-point passes
+run as numba kernels that give the numpy path's grids bit for bit (``binning.py``); of the radar
+PNG only the azimuth rows' header bytes are decoded (``read_radar_header``).
 The output is sparse (``write_polar_labels`` / ``read_polar_labels``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import struct
+import zlib
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
-from pipeline.classes import IGNORE, MOVING_CLASSES, trainid_lut
+from pipeline.classes import EMPTY, IGNORE, MOVING_CLASSES, trainid_lut
 from pipeline.errors import ConfigError, FormatError, PoseCoverageError
-from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
+from pipeline.geometry.polar import ENCODER_SIZE, N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
 from pipeline.geometry.se3 import se3_inverse
 from pipeline.seeding import rng_for
 from pipeline.stage_api import Item, PlanContext, RunContext
 
-from . import _seq
+from . import _seq, freespace
 from ._io import peak_rss_mb, read_npz, write_npz
-from .binning import azimuth_index, range_bin, resolve_cells
+from .binning import (azimuth_index, azimuth_move_kernel, band_keep_kernel, fast_azimuth_index,
+                      fast_cells, jit, range_bin, range_keep_kernel, resolve_cells,
+                      resolve_cells_fast, use_kernels)
+from .fuse import firing_fraction
 
 NAME = "accumulate"
 OUTPUT_EXT = ".npz"
 UPSTREAM: tuple[str, ...] = ("fuse",)
+RADAR_HEADER_BYTES = 11                        # per azimuth row: int64 time, uint16 encoder, flag
+RADAR_PNG_SHAPE = (N_AZIMUTHS, RADAR_HEADER_BYTES + N_BINS)
 
 
 @dataclass(frozen=True)
@@ -51,7 +71,12 @@ class Params:
     height_band_m: tuple[float, float] = (-1.0, 2.5)
     motion_compensation: bool = True
     resolve: Literal["random", "vote"] = "random"
-    unlabelled: Literal["empty", "ignore"] = "empty"
+    unlabelled: Literal["free_space", "empty", "ignore"] = "free_space"
+    free_window_s: float = 0.5     # free space from the LiDAR scans this close in time
+    free_margin_m: float = 0.2     # a ray stops carving this far (in the plane) short of its return
+    free_min_range_m: float = 2.0  # rays carve from this range on (nearer: ego vehicle, radar clutter)
+    free_rays: Literal["column", "all"] = "column"   # column: per firing column the ray reaching furthest
+    free_band_m: tuple[float, float] | None = None   # heights where a ray's crossing carves (None: height_band_m)
     class_map: dict[str, str] | None = None   # None = the paper grouping (classes.DEFAULT_GROUPING)
     single_scan: bool = False      # ablation: only the LiDAR scan nearest in time (per LiDAR)
 
@@ -70,8 +95,19 @@ def _path_distance(chain, t: np.ndarray) -> np.ndarray:
 def _validate(params: Params) -> None:
     if params.resolve not in ("random", "vote"):
         raise ConfigError(f"stages.accumulate.resolve: {params.resolve!r} is not random | vote")
-    if params.unlabelled not in ("empty", "ignore"):
-        raise ConfigError(f"stages.accumulate.unlabelled: {params.unlabelled!r} is not empty | ignore")
+    if params.unlabelled not in ("free_space", "empty", "ignore"):
+        raise ConfigError(f"stages.accumulate.unlabelled: {params.unlabelled!r} is not "
+                          f"free_space | empty | ignore")
+    if not float(params.free_window_s) >= 0:
+        raise ConfigError("stages.accumulate.free_window_s: must be >= 0")
+    if not float(params.free_margin_m) >= 0:
+        raise ConfigError("stages.accumulate.free_margin_m: must be >= 0")
+    if params.free_rays not in ("column", "all"):
+        raise ConfigError(f"stages.accumulate.free_rays: {params.free_rays!r} is not column | all")
+    if not float(params.free_min_range_m) >= 0:
+        raise ConfigError("stages.accumulate.free_min_range_m: must be >= 0")
+    if params.free_band_m is not None and not float(params.free_band_m[0]) < float(params.free_band_m[1]):
+        raise ConfigError("stages.accumulate.free_band_m: must be [low, high] with low < high")
     if int(params.lidar_stride) < 1:
         raise ConfigError("stages.accumulate.lidar_stride: must be >= 1")
     try:
@@ -83,9 +119,13 @@ def _validate(params: Params) -> None:
 def plan(ctx: PlanContext, params: Params) -> list[Item]:
     _validate(params)
     by_seq: dict[str, dict[str, list[tuple[int, str]]]] = {}
+    periods: dict[str, dict[str, int]] = {}      # per sequence and LiDAR: one revolution (µs)
+    firing = str(_seq.stage_cfg(ctx.config, "fuse").get("point_times", "firing")) == "firing"
     for it in ctx.upstream.get("fuse", []):
         by_seq.setdefault(it.sequence, {}).setdefault(it.meta["lidar"], []).append(
             (int(it.meta["timestamp"]), it.key))
+        periods.setdefault(it.sequence, {})[it.meta["lidar"]] = (
+            int(it.meta.get("period_us", 0)) if firing else 0)
     items: list[Item] = []
     for root in _seq.sequences_of(ctx):
         cal = _seq.calibration_dir(ctx.calibration, root)
@@ -124,6 +164,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
                 meta={"sequence": str(root), "calibration": cal, "timestamp": int(tr),
                       "scan_timestamps": [t for t, _ in deps],
                       "scan_lidars": [key.split("/")[-2] for _, key in deps],
+                      "lidar_periods_us": dict(sorted(periods.get(root.name, {}).items())),
                       "pose_source": _seq.pose_source(ctx.config)}))
     return items
 
@@ -204,14 +245,15 @@ def band_slices(groups: list[PointGroup], T: np.ndarray, lo: float, hi: float) -
 class CachedScan:
     """One fused LiDAR scan reduced to what accumulation needs, computed once per process:
     its static-class and moving-class points as two PointGroups (the moving-class window
-    takes or leaves the second whole)."""
+    takes or leaves the second whole), and with free space all its returns as rays."""
 
     static: PointGroup
     moving: PointGroup
+    rays: freespace.RayScan | None = None
 
     @property
     def nbytes(self) -> int:
-        return self.static.nbytes + self.moving.nbytes
+        return self.static.nbytes + self.moving.nbytes + (self.rays.nbytes if self.rays else 0)
 
 
 class _ScanCache:
@@ -250,22 +292,51 @@ def _moving_table() -> np.ndarray:
 _MOVING = _moving_table()
 
 
-def _load_scan(path: Path, lut: np.ndarray, origin: np.ndarray, T_radar_world: np.ndarray) -> CachedScan:
+@dataclass(frozen=True)
+class RaySetup:
+    """What caching a scan's rays needs: its origin knots (``_origin_knots``) and the
+    selection's settings (band, margin, one ray per column or all)."""
+
+    knots: np.ndarray | None
+    band: tuple[float, float]
+    margin: float
+    columns: bool
+
+
+def _load_scan(path: Path, lut: np.ndarray, origin: np.ndarray, T_radar_world: np.ndarray,
+               rays: RaySetup | None = None) -> CachedScan:
     """Read a fuse output; keep its points that carry a radar class, split static / moving,
     each sorted by height above the scan's own radar plane (``T_radar_world``, relative to
-    ``origin``).
+    ``origin``); with ``rays``, also its returns as rays (``freespace.ray_scan``).
 
     No height filter here: the band is a slab around the *target* radar's plane, which is
     pitched (0.05 rad on the RobotCar rig), so over a window of scans 80 m apart its height at
     a given place differs by metres; a margin in the scan's own frame dropped 8 % of the
     points that belong in the band. The exact band is applied per radar scan instead."""
-    z = read_npz(path, ("points_world", "label"))
-    cls = lut[z["label"]]
-    keep = np.flatnonzero(cls != 255)
+    z = read_npz(path, ("points_world", "label") + (("points",) if rays is not None else ()))
+    if not np.isfinite(z["points_world"]).all():          # the kernels index by computed cells
+        raise FormatError(path, "non-finite point coordinates in points_world")
+    cls_all = lut[z["label"]]
+    unl = cls_all == 255
+    keep = np.flatnonzero(~unl)
     p = z["points_world"][keep] - origin
-    cls = cls[keep]
+    cls = cls_all[keep]
     moving = _MOVING[cls]
-    return CachedScan(*(PointGroup.of_points(p[sel], cls[sel], T_radar_world) for sel in (~moving, moving)))
+    groups = [PointGroup.of_points(p[sel], cls[sel], T_radar_world) for sel in (~moving, moving)]
+    if rays is None:
+        return CachedScan(*groups)
+    end = (z["points_world"] - origin).T.astype(np.float32)
+    return CachedScan(*groups, freespace.ray_scan(
+        end, firing_fraction(z["points"]), unl, rays.knots, T_radar_world, rays.band, rays.margin,
+        freespace.COLUMNS if rays.columns else None))
+
+
+def _origin_knots(chain, T_vl: np.ndarray, t_scan: int, period_us: int, origin: np.ndarray) -> np.ndarray:
+    """(3, 3) the LiDAR's origin at its revolution's start, middle and end (rows, world minus
+    ``origin``): fuse's firing-time model (file time = middle firing; period <= 0: the scan
+    time for every point), so ray origins blend like the points do."""
+    knots = int(t_scan) + np.rint(np.array([-0.5, 0.0, 0.5]) * max(int(period_us), 0)).astype(np.int64)
+    return (chain.at(knots) @ T_vl)[:, :3, 3] - origin
 
 
 def _radar_poses(chain, T_vr: np.ndarray, ts: np.ndarray, where: Path) -> np.ndarray:
@@ -309,22 +380,23 @@ def band_slack(K: np.ndarray, height_band: tuple[float, float]) -> float:
     return float(np.max(tilt * q + np.abs(K[:, 2, 3]))) + 1e-3      # + float32 rounding
 
 
-def _near_band(parts, T: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+def _near_band(parts, T: np.ndarray, lo: float, hi: float, fast: bool = False
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Frame-T coordinates (3, n) float32 and classes of the points whose height in T
     (4x4: F -> frame) lies in [lo, hi], part by part (a matmul per part into cache-sized
     pieces is 3x faster than one over their concatenation, and only the survivors are ever
-    concatenated). A PointGroup part is first cut to its height slice."""
+    concatenated). A PointGroup part is first cut to its height slice. ``fast``: the add, test
+    and compress after each matmul in one kernel pass (``binning.band_keep_kernel``)."""
     M = np.asarray(T, np.float32)
     R, t = M[:3, :3], M[:3, 3:4]
     groups = [p for p in parts if isinstance(p, PointGroup)]
     cuts = dict(zip(map(id, groups), band_slices(groups, T, lo, hi)))
+    pieces = [(part.xyz[:, cuts[id(part)]], part.cls[cuts[id(part)]]) if isinstance(part, PointGroup)
+              else part for part in parts]
+    if fast:
+        return _near_band_fast(pieces, R, t, lo, hi)
     qs, cs = [], []
-    for part in parts:
-        if isinstance(part, PointGroup):
-            cut = cuts[id(part)]
-            xyz, cls = part.xyz[:, cut], part.cls[cut]
-        else:
-            xyz, cls = part
+    for xyz, cls in pieces:
         q = R @ np.asarray(xyz, np.float32)
         q += t
         keep = np.flatnonzero((q[2] <= -lo) & (q[2] >= -hi))      # height = -z
@@ -335,10 +407,25 @@ def _near_band(parts, T: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, 
     return np.concatenate(qs, axis=1), np.concatenate(cs)
 
 
+def _near_band_fast(pieces, R: np.ndarray, t: np.ndarray, lo: float, hi: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """``_near_band``'s loop with the kernel: the same float32 add and comparisons (a Python
+    float compared with float32 is rounded to float32 first)."""
+    n = sum(int(np.shape(cls)[0]) for _, cls in pieces)
+    out, out_cls = np.empty((3, n), np.float32), np.empty(n, np.uint8)
+    tt = np.ascontiguousarray(t.ravel())
+    zmax, zmin = np.float32(-lo), np.float32(-hi)
+    k = 0
+    for xyz, cls in pieces:
+        q = R @ np.asarray(xyz, np.float32)
+        k = band_keep_kernel(q, tt, np.ascontiguousarray(cls, np.uint8), zmax, zmin, out, out_cls, k)
+    return out[:, :k], out_cls[:k]
+
+
 def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
                       az_poses: np.ndarray | None, height_band: tuple[float, float],
-                      rng: np.random.Generator, resolve: str, unlabelled: str
-                      ) -> tuple[np.ndarray, np.ndarray]:
+                      rng: np.random.Generator, resolve: str, unlabelled: str,
+                      kernel: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Bin points into the polar grid of one radar scan.
 
     parts: PointGroups or (xyz (3, n) float32 in any frame F, cls (n,) uint8 radar class)
@@ -346,6 +433,7 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     at the scan's mid time. az_poses (A, 4, 4): F -> radar at each azimuth's own time, or
     None (one pose for the whole scan). With az_poses, a point's azimuth under T_mid picks
     the pose that moves it; its cell is then recomputed in that azimuth's frame.
+    kernel: numba kernels for the per-point passes (same grids; None = RSS_NUMBA, default on).
     """
     A = azimuths.size
     lo, hi = float(height_band[0]), float(height_band[1])
@@ -354,7 +442,10 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     # (``band_slack``), then made exact in the point's own azimuth frame
     K = None if az_poses is None else mid_to_azimuth(T_mid, az_poses)
     slack = 0.0 if K is None else band_slack(K, height_band)
-    q, cls = _near_band(parts, np.asarray(T_mid, np.float64), lo - slack, hi + slack)
+    fast = use_kernels(kernel)
+    q, cls = _near_band(parts, np.asarray(T_mid, np.float64), lo - slack, hi + slack, fast)
+    if fast:
+        return _bin_fast(q, cls, azimuths, K, lo, hi, slack, rng, resolve, unlabelled)
     x, y, z = q
     in_band = None                      # all of them, unless the azimuth poses say otherwise
     if K is not None and x.size:
@@ -381,22 +472,93 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     return label.reshape(A, N_BINS), count.reshape(A, N_BINS)
 
 
+def _bin_fast(q: np.ndarray, cls: np.ndarray, azimuths: np.ndarray, K: np.ndarray | None,
+              lo: float, hi: float, slack: float, rng: np.random.Generator, resolve: str,
+              unlabelled: str) -> tuple[np.ndarray, np.ndarray]:
+    """The rest of ``accumulate_points`` with kernels for the per-point passes (azimuth pose,
+    exact band, range bin and compress, resolve); arctan2 and hypot stay numpy's."""
+    A = azimuths.size
+    x, y, z = q
+    n = x.size
+    cls = np.array(cls, np.uint8)                 # compressed in place below
+    if K is not None and n:
+        a = fast_azimuth_index(x, y, azimuths)
+        x2, y2, in_band = np.empty_like(x), np.empty_like(y), np.empty(n, bool)
+        # the same float32 thresholds as the reference's comparisons with Python floats
+        azimuth_move_kernel(x, y, z, a, K.astype(np.float32), np.float32(-lo - slack),
+                            np.float32(-hi + slack), np.float32(-lo), np.float32(-hi), x2, y2, in_band)
+    else:
+        x2, y2, in_band = np.array(x), np.array(y), np.ones(n, bool)
+    r = np.empty(n, np.int32)
+    k = range_keep_kernel(np.hypot(x2, y2), np.float32(1.0 / RADAR_RESOLUTION_M), in_band, N_BINS,
+                          x2, y2, cls, r)
+    cell = fast_cells(x2[:k], y2[:k], r[:k], azimuths, N_BINS)
+    label, count = resolve_cells_fast(cell, cls[:k], A * N_BINS, resolve, rng, unlabelled)
+    return label.reshape(A, N_BINS), count.reshape(A, N_BINS)
+
+
 def write_polar_labels(path: str | os.PathLike, label: np.ndarray, count: np.ndarray) -> None:
-    """The polar grid as the stage's output: the cells that points reached (about 3 % of the
-    1.5M; any other cell whose label differs too) plus the one label of all others. The dense
-    grids were 4.5 MB per scan, and writing and hashing them cost more than 10 % of the stage."""
+    """The polar grid as the stage's output, sparse: the cells that points reached (a few % of
+    the 1.5M) with their label and count, and the labels of all other cells as runs along the
+    flattened grid (start, label): free space makes long runs of Empty and of ignore, a cell
+    with points does not break a run. Exact for any grid. The dense grids were 4.5 MB per
+    scan, and writing and hashing them cost more than 10 % of the stage."""
     flat_l, flat_c = np.ascontiguousarray(label, np.uint8).ravel(), np.ascontiguousarray(count, np.uint16).ravel()
-    empty = np.flatnonzero(flat_c == 0)
-    fill = np.uint8(flat_l[empty[0]] if empty.size else IGNORE)
-    cells = np.flatnonzero((flat_c > 0) | (flat_l != fill)).astype(np.int32)    # exact for any grid
-    write_npz(path, shape=np.array(label.shape, np.int64), fill=fill, cells=cells,
-              cell_label=flat_l[cells], cell_count=flat_c[cells])
+    cells, run_start, run_label = sparse_layout(flat_l, flat_c)
+    write_npz(path, shape=np.array(label.shape, np.int64), run_start=run_start, run_label=run_label,
+              cells=cells, cell_label=flat_l[cells], cell_count=flat_c[cells])
+
+
+def sparse_layout(flat_label: np.ndarray, flat_count: np.ndarray, kernel: bool | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cells int32: the cells with points; run_start int32, run_label uint8: the runs of the
+    labels of all other cells, a cell with points continuing the run before it, leading ones
+    the first run). The kernel does it in one pass (numpy's nonzero on uint16 alone took 5 ms)."""
+    if use_kernels(kernel):
+        n = flat_label.size
+        cells, start, lab = np.empty(n, np.int32), np.empty(n, np.int32), np.empty(n, np.uint8)
+        n_cells, n_runs = _sparse_kernel(np.ascontiguousarray(flat_label), np.ascontiguousarray(flat_count),
+                                         cells, start, lab)
+        if n_runs == 0:
+            return cells[:n_cells].copy(), np.zeros(1, np.int32), np.full(1, IGNORE, np.uint8)
+        return cells[:n_cells].copy(), start[:n_runs].copy(), lab[:n_runs].copy()
+    cells = np.flatnonzero(flat_count).astype(np.int32)
+    bg = flat_count == 0
+    if not bg.any():
+        return cells, np.zeros(1, np.int32), np.full(1, IGNORE, np.uint8)
+    last = np.where(bg, np.arange(bg.size), 0)
+    np.maximum.accumulate(last, out=last)                       # the last cell without points
+    filled = flat_label[last]
+    if not bg[0]:
+        filled[:np.argmax(bg)] = flat_label[np.argmax(bg)]
+    start = np.flatnonzero(filled[1:] != filled[:-1]) + 1
+    start = np.concatenate([[0], start]).astype(np.int32)
+    return cells, start, filled[start]
+
+
+@jit
+def _sparse_kernel(flat_label, flat_count, cells, start, lab) -> tuple[int, int]:
+    """Kernel twin of ``sparse_layout``: one pass."""
+    n_cells, n_runs = 0, 0
+    for i in range(flat_label.size):
+        if flat_count[i] != 0:
+            cells[n_cells] = i
+            n_cells += 1
+        else:
+            v = flat_label[i]
+            if n_runs == 0:
+                start[0], lab[0], n_runs = 0, v, 1
+            elif v != lab[n_runs - 1]:
+                start[n_runs], lab[n_runs] = i, v
+                n_runs += 1
+    return n_cells, n_runs
 
 
 def read_polar_labels(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """(label (400, 3768) uint8, count (400, 3768) uint16) of an accumulate output;
-    FormatError naming the file when it is not one."""
-    z = read_npz(path, ("shape", "fill", "cells", "cell_label", "cell_count"))
+    FormatError naming the file when it is not one. Also reads the earlier layout (one
+    ``fill`` label for all cells without points)."""
+    z = read_npz(path, ("shape", "cells", "cell_label", "cell_count") + _background_keys(path))
     shape = tuple(int(v) for v in np.asarray(z["shape"]).ravel())
     cells, lab, cnt = z["cells"], z["cell_label"], z["cell_count"]
     if shape != (N_AZIMUTHS, N_BINS):
@@ -404,13 +566,117 @@ def read_polar_labels(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     if not (cells.ndim == lab.ndim == cnt.ndim == 1 and cells.size == lab.size == cnt.size):
         raise FormatError(path, f"cells / cell_label / cell_count differ in shape: "
                                 f"{cells.shape}, {lab.shape}, {cnt.shape}")
-    if cells.size and (cells.min() < 0 or cells.max() >= N_AZIMUTHS * N_BINS):
+    n = N_AZIMUTHS * N_BINS
+    if cells.size and (cells.min() < 0 or cells.max() >= n):
         raise FormatError(path, "cell index outside the polar grid")
-    label = np.full(N_AZIMUTHS * N_BINS, np.asarray(z["fill"], np.uint8), np.uint8)
-    count = np.zeros(N_AZIMUTHS * N_BINS, np.uint16)
+    if "fill" in z:
+        label = np.full(n, np.asarray(z["fill"], np.uint8), np.uint8)
+    else:
+        start, rl = np.asarray(z["run_start"]).astype(np.int64), np.asarray(z["run_label"], np.uint8)
+        if not (start.ndim == rl.ndim == 1 and start.size == rl.size and start.size >= 1
+                and start[0] == 0 and (np.diff(start) > 0).all() and start[-1] < n):
+            raise FormatError(path, "run_start must rise from 0 inside the polar grid, one run_label each")
+        label = np.repeat(rl, np.diff(np.append(start, n)))
+    count = np.zeros(n, np.uint16)
     label[cells] = lab
     count[cells] = cnt
     return label.reshape(shape), count.reshape(shape)
+
+
+def _background_keys(path: str | os.PathLike) -> tuple[str, ...]:
+    """The arrays holding the cells without points: runs, or (earlier layout) one fill."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            names = set(z.files)
+    except (OSError, ValueError, EOFError):
+        return ("run_start", "run_label")            # read_npz then names the file and the error
+    return ("fill",) if "fill" in names and "run_start" not in names else ("run_start", "run_label")
+
+
+class RadarHeader(NamedTuple):
+    """A radar scan's per-azimuth timestamps (int64 µs) and angles (float64 rad), as
+    ``RadarScan.timestamps`` / ``.azimuths``."""
+
+    timestamps: np.ndarray
+    azimuths: np.ndarray
+
+
+def read_radar_header(path: str | os.PathLike) -> RadarHeader:
+    """The azimuth rows' 11 header bytes of a radar PNG without decoding the 3768 power bins:
+    inflate the image data and undo the row filters on those bytes only (a PNG filter looks at
+    the bytes to the left and above, never to the right). 13 ms instead of cv2's 23 (17 % of the
+    stage). Anything but an 8-bit greyscale, non-interlaced PNG of the radar's size is read by
+    ``load_radar`` (whose errors name the file)."""
+    from pipeline.robotcar import load_radar
+
+    head = _png_row_heads(path, RADAR_PNG_SHAPE, RADAR_HEADER_BYTES)
+    if head is None:
+        scan = load_radar(path)
+        return RadarHeader(scan.timestamps.astype(np.int64), scan.azimuths)
+    ts = np.ascontiguousarray(head[:, 0:8]).view("<i8")[:, 0].astype(np.int64)
+    enc = np.ascontiguousarray(head[:, 8:10]).view("<u2")[:, 0]
+    return RadarHeader(ts, enc.astype(np.float64) / ENCODER_SIZE * (2 * np.pi))
+
+
+def _png_row_heads(path: str | os.PathLike, shape: tuple[int, int], n: int) -> np.ndarray | None:
+    """The first ``n`` bytes of every row (H, n) uint8 of a plain 8-bit greyscale PNG of
+    ``shape`` (H, W), or None when the file is anything else (or unreadable)."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+        if data[:8] != b"\x89PNG\r\n\x1a\n":
+            return None
+        pos, idat, ihdr = 8, [], None
+        while pos + 8 <= len(data):
+            size, kind = struct.unpack(">I4s", data[pos:pos + 8])
+            body = data[pos + 8:pos + 8 + size]
+            if kind == b"IHDR":
+                ihdr = struct.unpack(">IIBBBBB", body)
+            elif kind == b"IDAT":
+                idat.append(body)
+            elif kind == b"IEND":
+                break
+            pos += 12 + size
+        H, W = shape
+        if kind != b"IEND" or ihdr != (W, H, 8, 0, 0, 0, 0):
+            return None
+        raw = zlib.decompress(b"".join(idat))
+    except (OSError, struct.error, zlib.error):
+        return None
+    if len(raw) != H * (W + 1):
+        return None
+    rows = np.frombuffer(raw, np.uint8).reshape(H, W + 1)
+    out = np.empty((H, n), np.uint8)
+    return out if _unfilter_heads(np.ascontiguousarray(rows[:, :n + 1]), out) else None
+
+
+@jit
+def _unfilter_heads(rows, out) -> bool:
+    """PNG row filters (1 byte per pixel) undone on the first bytes of each row: rows (H, n + 1)
+    filter type then n filtered bytes, out (H, n). False on an unknown filter type."""
+    H, n = out.shape
+    for r in range(H):
+        f = rows[r, 0]
+        for i in range(n):
+            a = np.int64(out[r, i - 1]) if i > 0 else 0
+            b = np.int64(out[r - 1, i]) if r > 0 else 0
+            c = np.int64(out[r - 1, i - 1]) if r > 0 and i > 0 else 0
+            if f == 0:
+                pred = 0
+            elif f == 1:
+                pred = a
+            elif f == 2:
+                pred = b
+            elif f == 3:
+                pred = (a + b) // 2
+            elif f == 4:
+                p = a + b - c
+                pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
+                pred = a if pa <= pb and pa <= pc else (b if pb <= pc else c)
+            else:
+                return False
+            out[r, i] = (np.int64(rows[r, i + 1]) + pred) & 255
+    return True
 
 
 def _origin(chain) -> np.ndarray:
@@ -426,38 +692,95 @@ def _shift(T: np.ndarray, origin: np.ndarray) -> np.ndarray:
 
 
 def run(item: Item, params: Params, ctx: RunContext) -> dict:
-    from pipeline.robotcar import load_radar
-
     m = item.meta
     src = Path(item.inputs[0])
-    scan = load_radar(src)
+    scan = read_radar_header(src)
     chain = _seq.pose_chain(m["sequence"], m["calibration"], m["pose_source"])
     T_vr = _seq.extrinsics(m["sequence"], m["calibration"], "radar")
     origin = _origin(chain)
     az_ts = scan.timestamps.astype(np.int64)
     t_mid = int(az_ts[0] + (az_ts[-1] - az_ts[0]) // 2)
-    T_rmid_w = se3_inverse(_radar_poses(chain, T_vr, np.array([t_mid]), src)[0])
+    T_mid = _shift(se3_inverse(_radar_poses(chain, T_vr, np.array([t_mid]), src)[0]), origin)
     az_poses = None
     if params.motion_compensation:
         az_poses = _shift(se3_inverse(_radar_poses(chain, T_vr, az_ts, src)), origin)   # T_radar(t_a)_world
-
-    lut = trainid_lut(params.class_map)
-    t_radar = int(m["timestamp"])
-    mw = None if params.moving_window_s is None else int(round(float(params.moving_window_s) * 1e6))
-    scan_ts = np.asarray(m["scan_timestamps"], np.int64)
+    free = params.unlabelled == "free_space"
     band = tuple(float(b) for b in params.height_band_m)
-    lut_key = lut.tobytes()
-    T_w_rscans = _radar_poses(chain, T_vr, scan_ts, src) if scan_ts.size else np.zeros((0, 4, 4))
-    parts = []
-    for (stage, key), ts, T_w_rs in zip(item.deps, scan_ts, T_w_rscans):
-        path = ctx.upstream_output(stage, key)
-        c = _CACHE.get((str(path), os.path.getmtime(path), lut_key, tuple(origin)),
-                       lambda: _load_scan(path, lut, origin, _shift(se3_inverse(T_w_rs), origin)))
-        parts.append(c.static)
-        if mw is None or abs(int(ts) - t_radar) <= mw:
-            parts.append(c.moving)
-    label, count = accumulate_points(parts, scan.azimuths, _shift(T_rmid_w, origin), az_poses,
+    parts, rays = _gather(item, params, ctx, chain, T_vr, origin, src)
+    label, count = accumulate_points(parts, scan.azimuths, T_mid, az_poses,
                                      band, rng_for(ctx.seed, NAME, item.key), params.resolve,
-                                     params.unlabelled)
+                                     "ignore" if free else params.unlabelled)
+    if free:
+        label = free_space_labels(label, count, rays, scan.azimuths, T_mid, az_poses, band,
+                                  _free_band(params), float(params.free_margin_m),
+                                  float(params.free_min_range_m))
     write_polar_labels(ctx.output_path, label, count)
-    return {"scans": len(item.deps), "labelled_cells": int((count > 0).sum()), "peak_rss_mb": peak_rss_mb()}
+    info = {"scans": len(item.deps), "labelled_cells": int((count > 0).sum()), "peak_rss_mb": peak_rss_mb()}
+    if free:
+        info.update(ray_scans=len(rays), empty_cells=int((label == EMPTY).sum()))
+    return info
+
+
+def _free_band(params: Params) -> tuple[float, float]:
+    """The heights where rays carve: ``free_band_m``, or the height band itself."""
+    return tuple(float(b) for b in (params.height_band_m if params.free_band_m is None else params.free_band_m))
+
+
+def _gather(item: Item, params: Params, ctx: RunContext, chain, T_vr: np.ndarray,
+            origin: np.ndarray, src: Path) -> tuple[list, list]:
+    """The radar scan's sources from the cache (loading what is missing): every LiDAR scan's
+    static points, the moving-class points of the scans within ``moving_window_s``, and with
+    free space the rays of the scans within ``free_window_s``."""
+    m = item.meta
+    lut = trainid_lut(params.class_map)
+    free = params.unlabelled == "free_space"
+    scan_ts = np.asarray(m["scan_timestamps"], np.int64)
+    take_moving, take_rays = window_masks(scan_ts, int(m["timestamp"]), params.moving_window_s,
+                                          params.free_window_s if free else None)
+    setup = RaySetup(None, _free_band(params), float(params.free_margin_m), params.free_rays == "column")
+    ray_key = (setup.band, setup.margin, setup.columns) if free else None
+    T_w_rscans = _radar_poses(chain, T_vr, scan_ts, src) if scan_ts.size else np.zeros((0, 4, 4))
+    parts, rays = [], []
+    for i, ((stage, key), ts, lidar, T_w_rs) in enumerate(zip(item.deps, scan_ts, m["scan_lidars"], T_w_rscans)):
+        path = ctx.upstream_output(stage, key)
+
+        def load(path=path, ts=int(ts), lidar=lidar, T_w_rs=T_w_rs) -> CachedScan:
+            with_rays = None
+            if free:
+                T_vl = _seq.extrinsics(m["sequence"], m["calibration"], lidar)
+                knots = _origin_knots(chain, T_vl, ts, int(m["lidar_periods_us"].get(lidar, 0)), origin)
+                with_rays = dataclasses.replace(setup, knots=knots)
+            return _load_scan(path, lut, origin, _shift(se3_inverse(T_w_rs), origin), with_rays)
+
+        c = _CACHE.get((str(path), os.path.getmtime(path), lut.tobytes(), tuple(origin), ray_key), load)
+        parts.append(c.static)
+        if take_moving[i]:
+            parts.append(c.moving)
+        if take_rays[i]:
+            rays.append(c.rays)
+    return parts, rays
+
+
+def window_masks(scan_ts: np.ndarray, t_radar: int, moving_window_s: float | None,
+                 free_window_s: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Which LiDAR scans (times in µs) give moving-class labels (within ``moving_window_s`` of
+    the radar scan; None: all) and which carve free space (within ``free_window_s``; None:
+    none)."""
+    dt = np.abs(np.asarray(scan_ts, np.int64) - int(t_radar))
+    within = lambda s: dt <= int(round(float(s) * 1e6))      # noqa: E731
+    take_moving = np.ones(dt.size, bool) if moving_window_s is None else within(moving_window_s)
+    take_rays = np.zeros(dt.size, bool) if free_window_s is None else within(free_window_s)
+    return take_moving, take_rays
+
+
+def free_space_labels(label: np.ndarray, count: np.ndarray, rays: list, azimuths: np.ndarray,
+                      T_mid: np.ndarray, az_poses: np.ndarray | None, band: tuple[float, float],
+                      free_band: tuple[float, float], margin: float, min_range: float) -> np.ndarray:
+    """The grid with observed free space: cells with labelled points as they are (``label``,
+    ``count`` from ``accumulate_points`` with unlabelled="ignore"); the others Empty where a
+    ray of ``rays`` (freespace.RayScan) crossed the band, ignore elsewhere. T_mid, az_poses:
+    as for ``accumulate_points`` (frame F = world minus the sequence origin)."""
+    K = None if az_poses is None else mid_to_azimuth(T_mid, az_poses)
+    diff, blocked = freespace.carve(rays, T_mid, K, azimuths, band, free_band, margin, min_range,
+                                    label.shape[1])
+    return freespace.compose(label, count, diff, blocked)

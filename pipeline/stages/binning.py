@@ -4,16 +4,33 @@ Resolving a cell by "one of its points with equal probability" (the paper) is th
 distribution as drawing a class with probability proportional to how many of the cell's
 points carry it; we draw from the per-cell class counts (one bincount), which never sorts
 or loops over points.
+
+The numpy functions are the reference; numba kernels (``*_kernel``, used by accumulate unless
+``RSS_NUMBA=0``) do the per-point passes between numpy's vectorised transcendental functions
+(arctan2 and hypot stay numpy: its SIMD float32 versions are 10-20x faster than a scalar
+libm call, and the kernels must round exactly like the reference). The kernels use only
+float32 / float64 adds, multiplies and comparisons in the reference's order, so they give the
+same grids bit for bit (tests compare them on random inputs).
 """
 
 from __future__ import annotations
 
+import math
+import os
+
+import numba
 import numpy as np
 
 from pipeline.classes import EMPTY, IGNORE, RADAR_CLASSES
 
 N_CLASSES = len(RADAR_CLASSES)
 TWO_PI = 2.0 * np.pi
+
+KERNELS = os.environ.get("RSS_NUMBA", "1") != "0"     # numba kernels (else the numpy reference)
+# cache=True: compiled once per machine, a ~0.1 s load per process after that;
+# error_model="numpy": no zero-division checks (nothing divides by a variable here)
+jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 
 
 def uniform_azimuths(azimuths: np.ndarray) -> tuple[float, float] | None:
@@ -92,3 +109,160 @@ def resolve_cells(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: str,
     count = np.zeros(n_cells, np.uint16)
     count[occ] = np.minimum(n_pts, np.iinfo(np.uint16).max)
     return label, count
+
+
+def use_kernels(kernel: bool | None) -> bool:
+    """Whether to run the numba kernels: the argument if given, else RSS_NUMBA (default on)."""
+    return KERNELS if kernel is None else bool(kernel)
+
+
+def resolve_cells_fast(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: str,
+                       rng: np.random.Generator, unlabelled: str) -> tuple[np.ndarray, np.ndarray]:
+    """``resolve_cells`` by two kernel passes (count, then classes and the draw); the same
+    random numbers in the same cell order, so the same grid."""
+    if rule not in ("random", "vote"):
+        raise ValueError(f"resolve must be 'random' or 'vote', got {rule!r}")
+    if unlabelled not in ("empty", "ignore"):
+        raise ValueError(f"unlabelled must be 'empty' or 'ignore', got {unlabelled!r}")
+    cell = np.ascontiguousarray(cell)
+    cls = np.ascontiguousarray(cls, np.uint8)
+    index = np.zeros(n_cells, np.int32)
+    occ = np.empty(n_cells, np.int32)           # only the first n_occ entries are touched
+    n_occ = _count_kernel(cell, index, occ)
+    u = rng.random(n_occ) if rule == "random" else np.zeros(0)
+    label = np.full(n_cells, EMPTY if unlabelled == "empty" else IGNORE, np.uint8)
+    count = np.zeros(n_cells, np.uint16)
+    _resolve_kernel(cell, cls, index, occ[:n_occ], u, rule == "random", label, count)
+    return label, count
+
+
+@jit
+def _count_kernel(cell, index, occ) -> int:
+    """Marks the occupied cells in ``index`` and turns the marks into ranks + 1 (cells in
+    ascending order, the reference's order), listing them in ``occ``; returns their number."""
+    for c in cell:
+        index[c] = 1
+    n = 0
+    for c in range(index.size):
+        if index[c]:
+            occ[n] = c
+            n += 1
+            index[c] = n
+    return n
+
+
+@jit
+def _resolve_kernel(cell, cls, index, occ, u, random, label, count) -> None:
+    """Per occupied cell its class counts (column 7: any class >= 7, counted in the total as
+    the reference's bincount does), then the label: random = how many cumulative class
+    counts are <= u * n (the reference's comparison), vote = the first most frequent class."""
+    per = np.zeros((occ.size, 8), np.int32)
+    for i in range(cell.size):
+        per[index[cell[i]] - 1, min(cls[i], 7)] += 1
+    for j in range(occ.size):
+        tot = 0
+        for k in range(8):
+            tot += per[j, k]
+        if random:
+            r = u[j] * tot
+            cum, lab = 0, 0
+            for k in range(7):
+                cum += per[j, k]
+                lab += cum <= r
+        else:
+            lab = 0
+            for k in range(1, 7):
+                if per[j, k] > per[j, lab]:
+                    lab = k
+        label[occ[j]] = lab
+        count[occ[j]] = min(tot, 65535)
+
+
+@jit
+def band_keep_kernel(q, t, cls, zmax, zmin, out, out_cls, k) -> int:
+    """Points q + t (q (3, n) float32 from the BLAS transform, t (3,) float32) with
+    zmin <= z <= zmax (float32), appended to ``out`` (3, N) / ``out_cls`` from column k;
+    returns the next free column (``_near_band``'s add, test and compress in one pass)."""
+    for i in range(q.shape[1]):
+        z = q[2, i] + t[2]
+        if z <= zmax and z >= zmin:
+            out[0, k] = q[0, i] + t[0]
+            out[1, k] = q[1, i] + t[1]
+            out[2, k] = z
+            out_cls[k] = cls[i]
+            k += 1
+    return k
+
+
+@jit
+def azimuth_move_kernel(x, y, z, a, K, zmax_sure, zmin_sure, zmax, zmin, x_out, y_out, in_band) -> None:
+    """Each mid-frame point moved by its azimuth's K[a] (float32, applied as ``_apply_rows``:
+    ((k0 x + k1 y) + k2 z) + k3); in_band: inside the sure band, or else its azimuth-frame
+    height inside [zmin, zmax]."""
+    for i in range(x.size):
+        j = a[i]
+        xi, yi, zi = x[i], y[i], z[i]
+        ok = zi <= zmax_sure and zi >= zmin_sure
+        if not ok:
+            za = K[j, 2, 0] * xi + K[j, 2, 1] * yi + K[j, 2, 2] * zi + K[j, 2, 3]
+            ok = za <= zmax and za >= zmin
+        in_band[i] = ok
+        x_out[i] = K[j, 0, 0] * xi + K[j, 0, 1] * yi + K[j, 0, 2] * zi + K[j, 0, 3]
+        y_out[i] = K[j, 1, 0] * xi + K[j, 1, 1] * yi + K[j, 1, 2] * zi + K[j, 1, 3]
+
+
+@jit
+def range_keep_kernel(rng_m, inv_res, in_band, n_bins, x, y, cls, r_out) -> int:
+    """Range bins floor(range * inv_res) (float32 product, as ``range_bin``) of the points in
+    the band and the grid, compacted in place into x, y, cls and r_out; returns their count."""
+    k = 0
+    for i in range(rng_m.size):
+        r = math.floor(rng_m[i] * inv_res)
+        if 0 <= r < n_bins and in_band[i]:
+            x[k], y[k], cls[k], r_out[k] = x[i], y[i], cls[i], r
+            k += 1
+    return k
+
+
+def fast_azimuth_index(x: np.ndarray, y: np.ndarray, azimuths: np.ndarray) -> np.ndarray:
+    """``azimuth_index`` with the steps after numpy's arctan2 in one kernel pass (evenly spaced
+    azimuths; else the numpy function itself)."""
+    uni = uniform_azimuths(azimuths)
+    if uni is None:
+        return azimuth_index(x, y, azimuths)
+    ang = np.arctan2(y, x)
+    out = np.empty(ang.size, np.int32)
+    azimuth_kernel(ang, np.asarray(uni[0], ang.dtype), np.asarray(1.0 / uni[1], ang.dtype), azimuths.size, out)
+    return out
+
+
+def fast_cells(x: np.ndarray, y: np.ndarray, r: np.ndarray, azimuths: np.ndarray, n_bins: int) -> np.ndarray:
+    """Flat cells azimuth_index(x, y) * n_bins + r (int64), the azimuth as ``fast_azimuth_index``."""
+    uni = uniform_azimuths(azimuths)
+    if uni is None:
+        return azimuth_index(x, y, azimuths).astype(np.intp) * n_bins + r
+    ang = np.arctan2(y, x)
+    out = np.empty(ang.size, np.int64)
+    cells_kernel(ang, r, np.asarray(uni[0], ang.dtype), np.asarray(1.0 / uni[1], ang.dtype),
+                 azimuths.size, n_bins, out)
+    return out
+
+
+@jit_inline
+def _azimuth_of(ang, az0, inv_step, A: int) -> int:
+    """``azimuth_index``'s steps after arctan2, in the input's precision: (ang - az0) * inv_step,
+    rounded half to even, wrapped once."""
+    a = round((ang - az0) * inv_step)
+    return a + A * (a < 0) - A * (a >= A)
+
+
+@jit
+def azimuth_kernel(ang, az0, inv_step, A, out) -> None:
+    for i in range(ang.size):
+        out[i] = _azimuth_of(ang[i], az0, inv_step, A)
+
+
+@jit
+def cells_kernel(ang, r, az0, inv_step, A, n_bins, out) -> None:
+    for i in range(ang.size):
+        out[i] = _azimuth_of(ang[i], az0, inv_step, A) * n_bins + r[i]
