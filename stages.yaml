@@ -48,7 +48,13 @@ stages:                              # run in this order; each item writes one f
     height_band_m: [-1.0, 2.5]       # keep points from this far below to this far above the radar plane
     motion_compensation: true        # move points into the radar frame at their azimuth's own time
     resolve: random                  # several labels in one cell: random (the paper) | vote
-    unlabelled: empty                # cells with no labelled point: empty | ignore
+    unlabelled: free_space           # cells with no labelled point: free_space (Empty where a LiDAR ray crossed the band, else ignore) | empty | ignore
+    free_window_s: 0.5               # rays from LiDAR scans this close in time carve (cost grows with speed x window)
+    free_margin_m: 0.2               # a ray stops carving this far (in the plane) short of its return
+    free_min_range_m: 2.0            # rays carve from this range on (nearer: ego vehicle, radar near-field clutter)
+    free_rays: column                # column: per firing column the ray reaching furthest carves | all
+    free_band_m: [-3.0, 0.0]         # heights where a ray's crossing carves (null = height_band_m)...
+    free_below_beam_deg: 4.6         # ...and only this far below the beam centre: a ray passing higher may fly over an object the radar sees (4.6 deg: the simulated beam's gain 0.01)
     single_scan: false               # ablation: only the LiDAR scan nearest in time (per LiDAR)
     class_map:                       # Cityscapes trainId name -> radar class (the paper's grouping)
       road: Empty

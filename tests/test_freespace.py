@@ -175,10 +175,11 @@ def test_carve_kernel_equals_the_numpy_reference(seed):
     scans = [_random_rays(rng, 3000, spread) for spread in (0.5, 5.0, 40.0)]
     M, K = _random_motion(rng)
     for Kx in (K, None):
-        for r0, carve_band in ((0.0, BAND), (R0, (-1.0, 0.0))):
+        for r0, carve_band, cells in ((0.0, BAND, 10000), (R0, (-1.0, 0.0), 10000),
+                                      (R0, (-3.0, 1.0, 0.02), 1000)):      # sloped: fewer rays carve
             got = fs.carve(scans, M, Kx, _az(), BAND, carve_band, MARGIN, r0, kernel=True)
             want = fs.carve(scans, M, Kx, _az(), BAND, carve_band, MARGIN, r0, kernel=False)
-            assert got[1].sum() > 100 and (np.cumsum(got[0][:-1], axis=0) > 0).sum() > 10000
+            assert got[1].sum() > 100 and (np.cumsum(got[0][:-1], axis=0) > 0).sum() > cells
             assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
 
 
@@ -357,3 +358,18 @@ def test_radar_header_reader_matches_load_radar(tmp_path, png_filter):
     truncated.write_bytes(buf.tobytes()[:len(buf) // 2])
     with pytest.raises(FormatError, match="cut.png"):
         acc.read_radar_header(truncated)
+
+
+def test_a_ray_carves_only_below_the_beam_with_a_slope():
+    """With slope k a level ray 1 m below the radar carves out to where it is atan(k) below the
+    beam (1 / k metres), not beyond: a ray there may fly over an object the radar sees."""
+    o = (np.array([0.0]), np.array([0.0]), np.array([1.0]))          # z down: 1 m below
+    e = (np.array([40.0]), np.array([0.0]), np.array([1.0]))
+    keep, p0x, _, p1x, _ = fs.clip_to_band(o, e, -3.0, 0.0, 0.2, 0.0)
+    assert keep[0] and p0x[0] == 0.0 and abs(p1x[0] - 39.8) < 1e-9      # no slope: to the margin
+    keep, p0x, _, p1x, _ = fs.clip_to_band(o, e, -3.0, 0.0, 0.2, 0.1)
+    assert keep[0] and p0x[0] == 0.0 and abs(p1x[0] - 10.0) < 1e-9      # -1 + 0.1 r <= 0
+    t = fs._in_band(0.0, 0.0, -1.0, 40.0, 0.0, -1.0, -3.0, 0.0, 0.1)
+    assert abs(t[0]) < 1e-12 and abs(t[1] - 0.25) < 1e-12             # the kernel twin agrees
+    keep, *_ = fs.clip_to_band(o, e, -0.5, 0.0, 0.2, 0.1)
+    assert not keep[0]                                                 # below the band: nothing

@@ -77,6 +77,7 @@ class Params:
     free_min_range_m: float = 2.0  # rays carve from this range on (nearer: ego vehicle, radar clutter)
     free_rays: Literal["column", "all"] = "column"   # column: per firing column the ray reaching furthest
     free_band_m: tuple[float, float] | None = None   # heights where a ray's crossing carves (None: height_band_m)
+    free_below_beam_deg: float = 0.0   # a ray carves only this far below the beam centre (0: the whole band)
     class_map: dict[str, str] | None = None   # None = the paper grouping (classes.DEFAULT_GROUPING)
     single_scan: bool = False      # ablation: only the LiDAR scan nearest in time (per LiDAR)
 
@@ -108,6 +109,8 @@ def _validate(params: Params) -> None:
         raise ConfigError("stages.accumulate.free_min_range_m: must be >= 0")
     if params.free_band_m is not None and not float(params.free_band_m[0]) < float(params.free_band_m[1]):
         raise ConfigError("stages.accumulate.free_band_m: must be [low, high] with low < high")
+    if not 0.0 <= float(params.free_below_beam_deg) < 90.0:
+        raise ConfigError("stages.accumulate.free_below_beam_deg: must be in [0, 90)")
     if int(params.lidar_stride) < 1:
         raise ConfigError("stages.accumulate.lidar_stride: must be >= 1")
     try:
@@ -721,9 +724,13 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     return info
 
 
-def _free_band(params: Params) -> tuple[float, float]:
-    """The heights where rays carve: ``free_band_m``, or the height band itself."""
-    return tuple(float(b) for b in (params.height_band_m if params.free_band_m is None else params.free_band_m))
+def _free_band(params: Params) -> tuple[float, float, float]:
+    """Where rays carve: (lo, hi, slope), heights h with h >= lo and h + slope * range <= hi
+    (``freespace.clip_to_band``); lo, hi from ``free_band_m`` or the height band itself, slope
+    = tan(free_below_beam_deg): a ray passing within that angle below the beam centre, or
+    above it, may pass over an object the radar sees, so it proves nothing there."""
+    lo, hi = (float(b) for b in (params.height_band_m if params.free_band_m is None else params.free_band_m))
+    return lo, hi, float(np.tan(np.radians(float(params.free_below_beam_deg))))
 
 
 def _gather(item: Item, params: Params, ctx: RunContext, chain, T_vr: np.ndarray,

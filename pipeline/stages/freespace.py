@@ -12,6 +12,12 @@ each piece's range interval is painted into a per-azimuth difference array (+1 a
 bin, -1 after the last; the cumulative sum along range is how many rays crossed a cell):
 O(rays + pieces + cells), no per-cell loops.
 
+Below the beam. The band may also carry a slope k (``carve_slope``): a ray then carves only
+where h + k r <= hi, i.e. (with hi = 0) at least atan(k) below the radar's beam centre. Objects
+stand on the ground, so a ray passing below the lowest elevation at which the radar still
+sees an object would have hit any object the radar sees there; a ray passing higher may fly
+over a car the radar sees in its beam's lower flank, and proves nothing about it.
+
 Returns without a radar class that lie in the band mark their cell *blocked* (something was
 there, we do not know what): carving never makes such a cell Empty.
 
@@ -103,7 +109,8 @@ def select_rays_reference(end: np.ndarray, frac: np.ndarray, knots: np.ndarray, 
     only ever leaves a cell unobserved (ignore), never makes one Empty."""
     M = np.asarray(T_own, np.float64)
     o, e = _rays_in_frame(end, frac, knots_in_frame(knots, M), M, None, None)
-    keep, _, _, p1x, p1y = clip_to_band(o, e, float(band[0]), float(band[1]), float(margin))
+    keep, _, _, p1x, p1y = clip_to_band(o, e, float(band[0]), float(band[1]), float(margin),
+                                        carve_slope(band))
     rx, ry = p1x - o[0], p1y - o[1]
     reach = np.where(keep, np.sqrt(rx * rx + ry * ry), -1.0)
     key = np.rint(np.asarray(frac, np.float64) * columns).astype(np.int64) % columns
@@ -124,7 +131,8 @@ def select_rays(end: np.ndarray, frac: np.ndarray, knots: np.ndarray, T_own: np.
     M = np.ascontiguousarray(T_own, np.float64)
     best = np.full(int(columns), -1, np.int64)
     _select_kernel(np.ascontiguousarray(end, np.float32), np.ascontiguousarray(frac, np.float32), M,
-                   knots_in_frame(knots, M), float(band[0]), float(band[1]), float(margin), best,
+                   knots_in_frame(knots, M), float(band[0]), float(band[1]), carve_slope(band),
+                   float(margin), best,
                    np.zeros(int(columns)))
     return np.sort(best[best >= 0])
 
@@ -191,19 +199,41 @@ def knots_in_frame(knots: np.ndarray, M: np.ndarray) -> np.ndarray:
     return np.stack(_moved(M, k[:, 0], k[:, 1], k[:, 2]), axis=1)
 
 
-def clip_to_band(o, e, lo: float, hi: float, margin: float):
+def _side(h0, dh, bound: float, above: bool):
+    """Where a linear h0 + t dh stays >= bound (``above``) or <= bound: (t from, t to) with
+    +-inf for no limit, or an empty interval where it never does."""
+    flat = dh == 0.0
+    safe = np.where(flat, 1.0, dh)
+    t = (bound - h0) / safe
+    rising = (dh > 0.0) == above                  # the constraint holds after t
+    ok_flat = (h0 >= bound) if above else (h0 <= bound)
+    t_from = np.where(flat, np.where(ok_flat, -np.inf, np.inf), np.where(rising, t, -np.inf))
+    t_to = np.where(flat, np.inf, np.where(rising, np.inf, t))
+    return t_from, t_to
+
+
+def carve_slope(band) -> float:
+    """The slope of a carve band (lo, hi[, slope]): 0 for a plain height band."""
+    return float(band[2]) if len(band) > 2 else 0.0
+
+
+def clip_to_band(o, e, lo: float, hi: float, margin: float, slope: float = 0.0):
     """The in-band part [t0, t1] of each segment o -> e (t along the segment), stopped
-    ``margin`` (in the plane) short of e; returns (keep mask, P0 x, P0 y, P1 x, P1 y)."""
+    ``margin`` (in the plane) short of e; returns (keep mask, P0 x, P0 y, P1 x, P1 y).
+    In band: height h >= lo and h + slope * r <= hi, r the range in the plane interpolated
+    linearly between the ends (above the true range: the clip is never wider than exact).
+    ``slope`` = tan of how far below the beam a ray must pass (``carve_slope``); 0: h <= hi."""
     ox, oy, oz = o
     ex, ey, ez = e
     ho, he = -oz, -ez
-    dh = he - ho
-    flat = dh == 0.0
-    safe = np.where(flat, 1.0, dh)
-    ta, tb = (lo - ho) / safe, (hi - ho) / safe
-    t0 = np.where(flat, 0.0, np.maximum(0.0, np.minimum(ta, tb)))
-    t1 = np.where(flat, 1.0, np.minimum(1.0, np.maximum(ta, tb)))
-    inside = ~flat | ((ho >= lo) & (ho <= hi))
+    go = ho + slope * np.sqrt(ox * ox + oy * oy)
+    ge = he + slope * np.sqrt(ex * ex + ey * ey)
+    a0, a1 = _side(ho, he - ho, lo, True)
+    b0, b1 = _side(go, ge - go, hi, False)
+    t0 = np.maximum(0.0, np.maximum(a0, b0))
+    t1 = np.minimum(1.0, np.minimum(a1, b1))
+    inside = np.isfinite(t0) & np.isfinite(t1)
+    t0, t1 = np.where(inside, t0, 0.0), np.where(inside, t1, 0.0)
     dx, dy = ex - ox, ey - oy
     L = np.sqrt(dx * dx + dy * dy)
     long_enough = L > margin
@@ -292,7 +322,8 @@ def carve_reference(end: np.ndarray, frac: np.ndarray, scan: np.ndarray, O: np.n
     mark = (-bz >= lo) & (-bz <= hi) & (u < blocked.shape[1])
     blocked[azimuth_bins_reference(bx[mark], by[mark], azimuths), np.floor(u[mark]).astype(np.int64)] = 1
     o, e = _rays_in_frame(end, frac, O[scan], M, K, azimuths)
-    keep, p0x, p0y, p1x, p1y = clip_to_band(o, e, float(carve_band[0]), float(carve_band[1]), float(margin))
+    keep, p0x, p0y, p1x, p1y = clip_to_band(o, e, float(carve_band[0]), float(carve_band[1]), float(margin),
+                                            carve_slope(carve_band))
     p0x, p0y, p1x, p1y = p0x[keep], p0y[keep], p1x[keep], p1y[keep]
     keep, p0x, p0y = leave_disc(p0x, p0y, p1x, p1y, float(r0))
     paint_segments_reference(p0x[keep], p0y[keep], p1x[keep], p1y[keep], azimuths, diff)
@@ -397,7 +428,7 @@ def _block_kernel(pts, M, K, use_K, az0, inv_step, bc, bs, lo, hi, inv_res, bloc
 
 
 @_kernel
-def _carve_kernel(end, frac, scan, O, M, K, use_K, az0, inv_step, bc, bs, lo, hi, margin, r0,
+def _carve_kernel(end, frac, scan, O, M, K, use_K, az0, inv_step, bc, bs, lo, hi, slope, margin, r0,
                   inv_res, diff) -> None:
     """Kernel twin of the carving half of ``carve_reference`` (the same operations in the same
     order; K[a, i, j] indexed directly: a view K[a] costs refcounting)."""
@@ -420,15 +451,9 @@ def _carve_kernel(end, frac, scan, O, M, K, use_K, az0, inv_step, bc, bs, lo, hi
             ex, ey, ez = (K[a, 0, 0] * ex + K[a, 0, 1] * ey + K[a, 0, 2] * ez + K[a, 0, 3],
                           K[a, 1, 0] * ex + K[a, 1, 1] * ey + K[a, 1, 2] * ez + K[a, 1, 3],
                           K[a, 2, 0] * ex + K[a, 2, 1] * ey + K[a, 2, 2] * ez + K[a, 2, 3])
-        ho, he = -oz, -ez
-        dh = he - ho
-        if dh == 0.0:
-            if ho < lo or ho > hi:
-                continue
-            t0, t1 = 0.0, 1.0
-        else:
-            ta, tb = (lo - ho) / dh, (hi - ho) / dh
-            t0, t1 = max(0.0, min(ta, tb)), min(1.0, max(ta, tb))
+        t0, t1 = _in_band(ox, oy, -oz, ex, ey, -ez, lo, hi, slope)
+        if not t1 > t0:
+            continue
         dx, dy = ex - ox, ey - oy
         L = math.sqrt(dx * dx + dy * dy)
         if not L > margin:
@@ -448,8 +473,33 @@ def _carve_kernel(end, frac, scan, O, M, K, use_K, az0, inv_step, bc, bs, lo, hi
         _paint(p0x, p0y, p1x, p1y, az0, inv_step, bc, bs, inv_res, diff)
 
 
+@_inline
+def _in_band(ox, oy, ho, ex, ey, he, lo, hi, slope):
+    """Kernel twin of ``clip_to_band``'s interval (t0, t1), before the margin: h >= lo and
+    h + slope * r <= hi along the segment (empty: t1 <= t0)."""
+    t0, t1 = 0.0, 1.0
+    dh = he - ho
+    if dh == 0.0:
+        if ho < lo:
+            return 0.0, 0.0
+    elif dh > 0.0:
+        t0 = max(t0, (lo - ho) / dh)
+    else:
+        t1 = min(t1, (lo - ho) / dh)
+    go = ho + slope * math.sqrt(ox * ox + oy * oy)
+    dg = (he + slope * math.sqrt(ex * ex + ey * ey)) - go
+    if dg == 0.0:
+        if go > hi:
+            return 0.0, 0.0
+    elif dg > 0.0:
+        t1 = min(t1, (hi - go) / dg)
+    else:
+        t0 = max(t0, (hi - go) / dg)
+    return t0, t1
+
+
 @_kernel
-def _select_kernel(end, frac, M, O, lo, hi, margin, best, best_reach) -> None:
+def _select_kernel(end, frac, M, O, lo, hi, slope, margin, best, best_reach) -> None:
     """Kernel twin of ``select_rays_reference``: per column (best.size of them) the first ray
     of largest positive reach (the stable sort's pick)."""
     columns = best.size
@@ -463,15 +513,9 @@ def _select_kernel(end, frac, M, O, lo, hi, margin, best, best_reach) -> None:
         ox = O[0, 0] * w0 + O[1, 0] * wm + O[2, 0] * w1
         oy = O[0, 1] * w0 + O[1, 1] * wm + O[2, 1] * w1
         oz = O[0, 2] * w0 + O[1, 2] * wm + O[2, 2] * w1
-        ho, he = -oz, -ez
-        dh = he - ho
-        if dh == 0.0:
-            if ho < lo or ho > hi:
-                continue
-            t0, t1 = 0.0, 1.0
-        else:
-            ta, tb = (lo - ho) / dh, (hi - ho) / dh
-            t0, t1 = max(0.0, min(ta, tb)), min(1.0, max(ta, tb))
+        t0, t1 = _in_band(ox, oy, -oz, ex, ey, -ez, lo, hi, slope)
+        if not t1 > t0:
+            continue
         dx, dy = ex - ox, ey - oy
         L = math.sqrt(dx * dx + dy * dy)
         if not L > margin:
@@ -545,7 +589,7 @@ def carve(rays: list[RayScan], M: np.ndarray, K: np.ndarray | None, azimuths: np
     _block_kernel(block, M, Kk, use_K, az0, inv_step, bc, bs, float(band[0]), float(band[1]),
                   INV_RES, blocked)
     _carve_kernel(end, frac, scan, O, M, Kk, use_K, az0, inv_step, bc, bs, float(carve_band[0]),
-                  float(carve_band[1]), float(margin), float(r0), INV_RES, diff)
+                  float(carve_band[1]), carve_slope(carve_band), float(margin), float(r0), INV_RES, diff)
     return diff, blocked
 
 
