@@ -45,7 +45,7 @@ stages:                              # run in this order; each item writes one f
     window_m: null                   # or: scans whose vehicle position lies within this path distance
     lidar_stride: 4                  # use every n-th LiDAR scan in the window (4: same label quality as 2, twice the speed)
     moving_window_s: 0.5             # moving classes only from scans this close in time (null = whole window)
-    height_band_m: [-1.0, 2.5]       # keep points from this far below to this far above the radar plane
+    height_band_m: [-1.0, 1.0]       # keep points from this far below to this far above the radar plane (above 1 m: out of the beam within ~12 m; [-1, 2.5] labels Vegetation at precision 0.57 vs 0.67 against the visible truth)
     motion_compensation: true        # move points into the radar frame at their azimuth's own time
     resolve: random                  # several labels in one cell: random (the paper) | vote
     unlabelled: free_space           # cells with no labelled point: free_space (Empty where a LiDAR ray crossed the band, else ignore) | empty | ignore
