@@ -451,14 +451,7 @@ def _carve_kernel(end, frac, scan, O, M, K, use_K, az0, inv_step, bc, bs, lo, hi
             ex, ey, ez = (K[a, 0, 0] * ex + K[a, 0, 1] * ey + K[a, 0, 2] * ez + K[a, 0, 3],
                           K[a, 1, 0] * ex + K[a, 1, 1] * ey + K[a, 1, 2] * ez + K[a, 1, 3],
                           K[a, 2, 0] * ex + K[a, 2, 1] * ey + K[a, 2, 2] * ez + K[a, 2, 3])
-        t0, t1 = _in_band(ox, oy, -oz, ex, ey, -ez, lo, hi, slope)
-        if not t1 > t0:
-            continue
-        dx, dy = ex - ox, ey - oy
-        L = math.sqrt(dx * dx + dy * dy)
-        if not L > margin:
-            continue
-        t1 = min(t1, 1.0 - margin / L)
+        t0, t1, dx, dy = _clip(ox, oy, -oz, ex, ey, -ez, lo, hi, slope, margin)
         if not t1 > t0:
             continue
         p0x, p0y, p1x, p1y = ox + t0 * dx, oy + t0 * dy, ox + t1 * dx, oy + t1 * dy
@@ -471,6 +464,20 @@ def _carve_kernel(end, frac, scan, O, M, K, use_K, az0, inv_step, bc, bs, lo, hi
             sd = (-qb + math.sqrt(max(qb * qb - qa * c, 0.0))) / qa
             p0x, p0y = p0x + sd * Dx, p0y + sd * Dy
         _paint(p0x, p0y, p1x, p1y, az0, inv_step, bc, bs, inv_res, diff)
+
+
+@_inline
+def _clip(ox, oy, ho, ex, ey, he, lo, hi, slope, margin):
+    """Kernel twin of ``clip_to_band`` for one segment: (t0, t1, dx, dy), the in-band part
+    stopped ``margin`` short of the end (empty: not t1 > t0) and the segment in the plane."""
+    t0, t1 = _in_band(ox, oy, ho, ex, ey, he, lo, hi, slope)
+    dx, dy = ex - ox, ey - oy
+    if not t1 > t0:
+        return t0, t1, dx, dy
+    L = math.sqrt(dx * dx + dy * dy)
+    if not L > margin:
+        return 0.0, 0.0, dx, dy
+    return t0, min(t1, 1.0 - margin / L), dx, dy
 
 
 @_inline
@@ -513,14 +520,7 @@ def _select_kernel(end, frac, M, O, lo, hi, slope, margin, best, best_reach) -> 
         ox = O[0, 0] * w0 + O[1, 0] * wm + O[2, 0] * w1
         oy = O[0, 1] * w0 + O[1, 1] * wm + O[2, 1] * w1
         oz = O[0, 2] * w0 + O[1, 2] * wm + O[2, 2] * w1
-        t0, t1 = _in_band(ox, oy, -oz, ex, ey, -ez, lo, hi, slope)
-        if not t1 > t0:
-            continue
-        dx, dy = ex - ox, ey - oy
-        L = math.sqrt(dx * dx + dy * dy)
-        if not L > margin:
-            continue
-        t1 = min(t1, 1.0 - margin / L)
+        t0, t1, dx, dy = _clip(ox, oy, -oz, ex, ey, -ez, lo, hi, slope, margin)
         if not t1 > t0:
             continue
         rx, ry = (ox + t1 * dx) - ox, (oy + t1 * dy) - oy
