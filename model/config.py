@@ -35,6 +35,7 @@ class TrainConfig:
     # Additions beyond the first stages.yaml (all have defaults):
     amp: bool = True                         # autocast on CUDA (bf16 where supported, else fp16 + GradScaler)
     flips: bool = True                       # random horizontal/vertical flips of train samples
+    empty_weight: float = 0.1                # the loss weight of Empty (the paper: 0.1)
     eval_figures: int = 4                    # scan/target/prediction panels written by evaluate
     threads: int = 1                         # torch CPU threads (0 = torch's default, all cores); fixed
                                              # so CPU runs are reproducible and survive a shared machine
@@ -49,6 +50,7 @@ class TrainConfig:
             (self.foreshortened_radius_m > 0, "foreshortened_radius_m: must be > 0"),
             (self.eval_figures >= 0, "eval_figures: must be >= 0"),
             (self.threads >= 0, "threads: must be >= 0"),
+            (self.empty_weight > 0, "empty_weight: must be > 0"),
             (bool(self.run_name) and "/" not in self.run_name and self.run_name not in (".", ".."),
              "run_name: must be a plain folder name"),
         ]

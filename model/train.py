@@ -133,7 +133,7 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
         raise PipelineError(f"{dataset_dir}: the train split has no samples")
     size = input_size(train_ds)
     pixels = train_class_pixels(train_ds.manifest, N_CLASSES)
-    weights = class_weights(pixels)
+    weights = class_weights(pixels, empty_weight=cfg.empty_weight)
     loss_fn = weighted_cross_entropy(weights, device)
 
     model = RSSNet(width=cfg.width).to(device)

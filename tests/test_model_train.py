@@ -191,3 +191,10 @@ def test_model_command_lines_share_the_pipeline_error_policy(tmp_path, capsys):
         assert run_verb(main, ["--config", missing]) == 1
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: ") and "missing.yaml" in err[0]
+
+
+def test_empty_weight_reaches_the_loss_and_is_validated(tiny, tmp_path):
+    metrics = train_mod.train(cfg(epochs=1, empty_weight=0.4), tiny, tmp_path / "run", progress=False)
+    assert metrics["class_weights"][0] == pytest.approx(0.4)
+    with pytest.raises(ValueError, match="empty_weight"):
+        TrainConfig(empty_weight=0.0).validate()
