@@ -68,7 +68,7 @@ class Params:
     window_m: float | None = None
     lidar_stride: int = 2
     moving_window_s: float | None = 0.5
-    height_band_m: tuple[float, float] = (-1.0, 2.5)
+    height_band_m: tuple[float, float] = (-1.0, 1.0)
     motion_compensation: bool = True
     resolve: Literal["random", "vote"] = "random"
     unlabelled: Literal["free_space", "empty", "ignore"] = "free_space"
