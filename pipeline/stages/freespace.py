@@ -131,7 +131,7 @@ def select_rays(end: np.ndarray, frac: np.ndarray, knots: np.ndarray, T_own: np.
     M = np.ascontiguousarray(T_own, np.float64)
     best = np.full(int(columns), -1, np.int64)
     _select_kernel(np.ascontiguousarray(end, np.float32), np.ascontiguousarray(frac, np.float32), M,
-                   knots_in_frame(knots, M), float(band[0]), float(band[1]), carve_slope(band),
+                   knots_in_frame(knots, M)[None], float(band[0]), float(band[1]), carve_slope(band),
                    float(margin), best,
                    np.zeros(int(columns)))
     return np.sort(best[best >= 0])
@@ -427,22 +427,29 @@ def _block_kernel(pts, M, K, use_K, az0, inv_step, bc, bs, lo, hi, inv_res, bloc
             blocked[_az_bin(ex, ey, az0, inv_step, bc, bs), int(math.floor(u))] = 1
 
 
+@_inline
+def _ray_in_frame(end, frac, i, M, O, s):
+    """Ray i's return moved by M (4x4) and its origin blended from the knots O[s] (3, 3) by
+    its firing fraction (fuse's quadratic model): (ex, ey, ez, ox, oy, oz), frame M's."""
+    x, y, z = np.float64(end[0, i]), np.float64(end[1, i]), np.float64(end[2, i])
+    ex = M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3]
+    ey = M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3]
+    ez = M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3]
+    f = np.float64(frac[i])
+    w0, wm, w1 = (1.0 - f) * (1.0 - 2.0 * f), 4.0 * f * (1.0 - f), f * (2.0 * f - 1.0)
+    ox = O[s, 0, 0] * w0 + O[s, 1, 0] * wm + O[s, 2, 0] * w1
+    oy = O[s, 0, 1] * w0 + O[s, 1, 1] * wm + O[s, 2, 1] * w1
+    oz = O[s, 0, 2] * w0 + O[s, 1, 2] * wm + O[s, 2, 2] * w1
+    return ex, ey, ez, ox, oy, oz
+
+
 @_kernel
 def _carve_kernel(end, frac, scan, O, M, K, use_K, az0, inv_step, bc, bs, lo, hi, slope, margin, r0,
                   inv_res, diff) -> None:
     """Kernel twin of the carving half of ``carve_reference`` (the same operations in the same
     order; K[a, i, j] indexed directly: a view K[a] costs refcounting)."""
     for i in range(end.shape[1]):
-        x, y, z = np.float64(end[0, i]), np.float64(end[1, i]), np.float64(end[2, i])
-        ex = M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3]
-        ey = M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3]
-        ez = M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3]
-        f = np.float64(frac[i])
-        w0, wm, w1 = (1.0 - f) * (1.0 - 2.0 * f), 4.0 * f * (1.0 - f), f * (2.0 * f - 1.0)
-        s = scan[i]
-        ox = O[s, 0, 0] * w0 + O[s, 1, 0] * wm + O[s, 2, 0] * w1
-        oy = O[s, 0, 1] * w0 + O[s, 1, 1] * wm + O[s, 2, 1] * w1
-        oz = O[s, 0, 2] * w0 + O[s, 1, 2] * wm + O[s, 2, 2] * w1
+        ex, ey, ez, ox, oy, oz = _ray_in_frame(end, frac, i, M, O, scan[i])
         if use_K:
             a = _az_bin(ex, ey, az0, inv_step, bc, bs)
             ox, oy, oz = (K[a, 0, 0] * ox + K[a, 0, 1] * oy + K[a, 0, 2] * oz + K[a, 0, 3],
@@ -508,18 +515,11 @@ def _in_band(ox, oy, ho, ex, ey, he, lo, hi, slope):
 @_kernel
 def _select_kernel(end, frac, M, O, lo, hi, slope, margin, best, best_reach) -> None:
     """Kernel twin of ``select_rays_reference``: per column (best.size of them) the first ray
-    of largest positive reach (the stable sort's pick)."""
+    of largest positive reach (the stable sort's pick); O (1, 3, 3): the scan's origin knots."""
     columns = best.size
     for i in range(end.shape[1]):
-        x, y, z = np.float64(end[0, i]), np.float64(end[1, i]), np.float64(end[2, i])
-        ex = M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3]
-        ey = M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3]
-        ez = M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3]
+        ex, ey, ez, ox, oy, oz = _ray_in_frame(end, frac, i, M, O, 0)
         f = np.float64(frac[i])
-        w0, wm, w1 = (1.0 - f) * (1.0 - 2.0 * f), 4.0 * f * (1.0 - f), f * (2.0 * f - 1.0)
-        ox = O[0, 0] * w0 + O[1, 0] * wm + O[2, 0] * w1
-        oy = O[0, 1] * w0 + O[1, 1] * wm + O[2, 1] * w1
-        oz = O[0, 2] * w0 + O[1, 2] * wm + O[2, 2] * w1
         t0, t1, dx, dy = _clip(ox, oy, -oz, ex, ey, -ez, lo, hi, slope, margin)
         if not t1 > t0:
             continue
