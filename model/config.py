@@ -12,7 +12,7 @@ import dataclasses
 import typing
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Optional
 
 from pipeline.errors import ConfigError
 
@@ -20,7 +20,8 @@ from pipeline.errors import ConfigError
 @dataclass
 class TrainConfig:
     """stages.yaml ``train:``. Only plain bool/int/float/str/Optional/Literal types, so the
-    pipeline's config loader can validate the section against this class."""
+    pipeline's config loader can validate the section against this class (``Optional[X]``, not
+    ``X | None``: ``_coerce`` reads ``typing.Union``)."""
 
     run_name: str = "default"                # checkpoints/metrics under <paths.runs>/<run_name>/
     width: float = 0.25                      # channel multiplier; 1.0 = the paper's ~8M parameters
@@ -39,6 +40,15 @@ class TrainConfig:
     eval_figures: int = 4                    # scan/target/prediction panels written by evaluate
     threads: int = 1                         # torch CPU threads (0 = torch's default, all cores); fixed
                                              # so CPU runs are reproducible and survive a shared machine
+    # For measurements (issue 12; model/learning_curve.py). The defaults train as before.
+    target: Literal["labels", "truth"] = "labels"  # what the loss fits: the weak labels, or the shards'
+                                             # visible truth (255 ignored either way; needs has_truth)
+    input_scans: Optional[int] = None        # feed only the newest n channels (None = all): n = 1 is
+                                             # the input of stack.scans: 1 on the same samples
+    drives: Optional[int] = None             # train and val on the first n sequences only (sorted
+                                             # names, from index.parquet); test is always whole
+    max_steps: Optional[int] = None          # a fixed number of updates (overrides epochs; the last
+                                             # epoch is cut short; the LR schedule spans max_steps)
 
     def validate(self) -> None:
         """ValueError ``"<field>: <what is wrong>"`` for an impossible value."""
@@ -51,6 +61,9 @@ class TrainConfig:
             (self.eval_figures >= 0, "eval_figures: must be >= 0"),
             (self.threads >= 0, "threads: must be >= 0"),
             (self.empty_weight > 0, "empty_weight: must be > 0"),
+            (self.input_scans is None or self.input_scans >= 1, "input_scans: must be >= 1 (or null = all)"),
+            (self.drives is None or self.drives >= 1, "drives: must be >= 1 (or null = all)"),
+            (self.max_steps is None or self.max_steps >= 1, "max_steps: must be >= 1 (or null = epochs)"),
             (bool(self.run_name) and "/" not in self.run_name and self.run_name not in (".", ".."),
              "run_name: must be a plain folder name"),
         ]

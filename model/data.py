@@ -20,6 +20,11 @@ Yields ``(radar float32 (3, H, W) in [0, 1], label int64 (H, W), 255 = ignore)``
 drives) ``(radar, label, truth int64 (H, W))``, truth being the simulator's visible radar truth
 (255 = hidden, never scored). Call ``set_epoch(e)`` before each epoch (with non-persistent
 workers, the default, each epoch's workers see the new epoch).
+
+``rows`` restricts the split to some samples (``{shard file: [row, ...]}``, e.g. the first n
+drives: ``drive_rows``, chosen from index.parquet without opening a shard). Shards without a
+chosen row are left out; within a shard the chosen rows keep the flips and block order they
+have unrestricted, and a selection of every row gives exactly the unrestricted stream.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Mapping, Sequence
 
 import h5py
 import numpy as np
@@ -108,10 +113,12 @@ class ShardDataset(IterableDataset):
     flips:         random horizontal/vertical flips (training only).
     block_samples: samples read at once per shard (None = the whole shard).
     with_truth:    also yield the truth (``(radar, label, truth)``); the dataset must have it.
+    rows:          only these samples: ``{shard file: rows}`` (None = all; see ``drive_rows``).
     """
 
     def __init__(self, dataset_dir: str | Path, split: str, *, seed: int = 0, shuffle: bool = True,
-                 flips: bool = True, block_samples: int | None = None, with_truth: bool = False):
+                 flips: bool = True, block_samples: int | None = None, with_truth: bool = False,
+                 rows: Mapping[str, Sequence[int]] | None = None):
         super().__init__()
         self.dir = Path(dataset_dir)
         self.split = split
@@ -122,7 +129,18 @@ class ShardDataset(IterableDataset):
         self.epoch = 0
         self.manifest = read_manifest(self.dir)
         self.shards = split_shards(self.manifest, split, self.dir / MANIFEST)
-        self.num_samples = sum(s.samples for s in self.shards)
+        self.rows: dict[str, np.ndarray] | None = None
+        if rows is not None:
+            self.rows = {}
+            for shard in self.shards:
+                chosen = np.unique(np.asarray(list(rows.get(shard.file, ())), dtype=np.int64))
+                if chosen.size and (chosen[0] < 0 or chosen[-1] >= shard.samples):
+                    raise FormatError(self.dir / shard.file, f"rows {chosen.tolist()[:4]}... chosen, but the "
+                                                             f"shard holds {shard.samples} samples")
+                if chosen.size:
+                    self.rows[shard.file] = chosen
+            self.shards = [s for s in self.shards if s.file in self.rows]
+        self.num_samples = sum(s.samples if self.rows is None else len(self.rows[s.file]) for s in self.shards)
         self.with_truth = with_truth
         if with_truth and not has_truth(self.manifest):
             raise FormatError(self.dir / MANIFEST, "the dataset has no truth (has_truth is not true: a real "
@@ -187,12 +205,17 @@ class ShardDataset(IterableDataset):
             starts = np.arange(0, n, block)
             if self.shuffle:
                 starts = starts[rng_for(self.seed, "block-order", *keys).permutation(len(starts))]
+            chosen = None if self.rows is None else self.rows[shard.file]
             for start in starts:
                 stop = min(n, int(start) + block)
-                blocks = [ds[start:stop] for ds in datasets]   # one contiguous read per block
                 order = np.arange(stop - start)
+                if chosen is not None:                         # the chosen rows of this block only
+                    order = chosen[(chosen >= start) & (chosen < stop)] - int(start)
+                    if not order.size:
+                        continue
+                blocks = [ds[start:stop] for ds in datasets]   # one contiguous read per block
                 if self.shuffle:
-                    order = rng_for(self.seed, "in-shard", *keys, str(start)).permutation(len(order))
+                    order = order[rng_for(self.seed, "in-shard", *keys, str(start)).permutation(len(order))]
                 for j in order:
                     i = int(start) + int(j)
                     flipped = flip_all(tuple(b[j] for b in blocks), bool(flips[i, 0]), bool(flips[i, 1]))
@@ -218,6 +241,49 @@ def check_shard(f: h5py.File, path: Path, samples: int, with_truth: bool = False
     if radar.shape[0] != samples:
         raise FormatError(path, f"holds {radar.shape[0]} samples, manifest says {samples}")
     return tuple(f[name] for name in names)
+
+
+@dataclass(frozen=True)
+class DriveSelection:
+    """The samples of the first n drives: ``rows[split][shard file]`` = rows, and the label
+    pixels of each class over each split's chosen samples (index columns px40_* + pxfar_*)."""
+
+    sequences: tuple[str, ...]
+    rows: dict[str, dict[str, list[int]]]
+    class_pixels: dict[str, np.ndarray]
+
+    def samples(self, split: str) -> int:
+        return sum(len(r) for r in self.rows.get(split, {}).values())
+
+
+def drive_rows(dataset_dir: str | Path, drives: int) -> DriveSelection:
+    """The first ``drives`` sequences of the dataset (sorted names, over every split) and their
+    samples, from index.parquet (read checked against the manifest; no shard is opened). More
+    drives than the dataset's sequences is a FormatError naming the index."""
+    import pyarrow.compute as pc
+
+    from pipeline.sample_index import pixel_sums
+    from pipeline.shards import read_index
+
+    table = read_index(dataset_dir)
+    names = sorted(set(table.column("sequence").to_pylist()))
+    if drives > len(names):
+        raise FormatError(Path(dataset_dir) / "index.parquet",
+                          f"train.drives is {drives} but the dataset holds {len(names)} sequence(s): "
+                          f"{', '.join(names[:8])}{' ...' if len(names) > 8 else ''}")
+    chosen = table.filter(pc.is_in(table["sequence"], value_set=pa_strings(names[:drives])))
+    rows: dict[str, dict[str, list[int]]] = {}
+    for split, shard, row in zip(chosen.column("split").to_pylist(), chosen.column("shard").to_pylist(),
+                                 chosen.column("row").to_pylist()):
+        rows.setdefault(split, {}).setdefault(shard, []).append(int(row))
+    pixels = {split: pixel_sums(chosen.filter(pc.equal(chosen["split"], split))) for split in rows}
+    return DriveSelection(tuple(names[:drives]), rows, pixels)
+
+
+def pa_strings(values: Sequence[str]):
+    import pyarrow as pa
+
+    return pa.array(list(values), type=pa.string())
 
 
 def make_loader(dataset: ShardDataset, batch_size: int, num_workers: int, *,

@@ -22,7 +22,9 @@ truth. Truth 255 (hidden) is never scored. The label scores above stay as they w
 real and synthetic drives compare; the truth scores say how much of the model's error is the
 labels'. Figures add the model-vs-truth and labels-vs-truth confusions and a truth panel.
 
-The checkpoint defaults to ``best.pt`` of the run (else ``last.pt``).
+The checkpoint defaults to ``best.pt`` of the run (else ``last.pt``). The network's input
+follows the checkpoint's config: a model trained with ``input_scans: n`` sees the newest n
+channels here too (eval.json ``input_channels``), whatever the config given says.
 """
 
 from __future__ import annotations
@@ -43,7 +45,8 @@ from model.data import MANIFEST, ShardDataset, has_truth, make_loader
 from model.losses import train_class_pixels
 from model.metrics import confusion_matrix, iou_per_class, json_float, mean_iou, row_normalised
 from model.rssnet import N_CLASSES, RSSNet
-from model.train import BEST, LAST, autocast_for, load_checkpoint, pick_device, save_json
+from model.train import (BEST, LAST, autocast_for, in_channels, load_checkpoint, pick_device, save_json,
+                         select_scans)
 from pipeline.classes import EMPTY, IGNORE, RADAR_CLASSES
 from pipeline.errors import FormatError, PipelineError
 
@@ -307,9 +310,12 @@ def write_figures(result: dict[str, Any], tally: Tally, samples: list[tuple], ru
 
 @torch.no_grad()
 def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
-             checkpoint: str | Path | None = None, split: str = "test", progress: bool = True) -> dict:
+             checkpoint: str | Path | None = None, split: str = "test", progress: bool = True,
+             tau: int | None = None, figures: bool = True) -> dict:
     """Score a checkpoint on ``split`` and the two baselines (against the labels, and against the
-    truth when the dataset has it); writes eval.json and figures."""
+    truth when the dataset has it); writes eval.json and figures. ``tau``: the threshold
+    baseline's fitted tau when already known (it depends only on the dataset's train split), to
+    skip the pass over the train split that fits it. ``figures=False`` writes none."""
     dataset_dir, run_dir = Path(dataset_dir), Path(run_dir)
     ckpt_path = Path(checkpoint) if checkpoint else default_checkpoint(run_dir)
     if not ckpt_path.exists():
@@ -317,7 +323,8 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
     device = pick_device(cfg.device)
     autocast, _ = autocast_for(device, cfg.amp)
     ckpt = load_checkpoint(ckpt_path, device)
-    model = RSSNet(width=float(ckpt["config"]["width"])).to(device)
+    input_scans = ckpt["config"].get("input_scans")
+    model = RSSNet(width=float(ckpt["config"]["width"]), in_ch=in_channels(ckpt["config"])).to(device)
     model.load_state_dict(ckpt["model"])
     model.eval()
 
@@ -341,7 +348,7 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
             width_px = width_px or x.shape[-1]
             tally = Tally(radius_mask(x.shape[-1], resolution, radius))
         with autocast():
-            pred = model(x.to(device)).argmax(1).cpu()
+            pred = model(select_scans(x, input_scans).to(device)).argmax(1).cpu()
         tally.add(x, y, pred, truth)
         for i in range(min(len(x), cfg.eval_figures - len(samples))):
             samples.append((np.round(x[i, 0].numpy() * 255).astype(np.uint8), y[i].numpy(), pred[i].numpy(),
@@ -352,11 +359,13 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
     pixels = train_class_pixels(train.manifest, N_CLASSES)
     majority = int(np.argmax(pixels))
     commonest = int(np.argmax(pixels[1:]) + 1)
-    tau = fit_threshold(intensity_histograms(train, min(cfg.num_workers, len(train.shards)), progress), commonest)
+    if tau is None:
+        tau = fit_threshold(intensity_histograms(train, min(cfg.num_workers, len(train.shards)), progress), commonest)
 
     result = {
         "checkpoint": str(ckpt_path), "epoch": int(ckpt["epoch"]), "split": split, "samples": len(test),
         "resolution_m": resolution, "width_px": width_px, "class_names": list(RADAR_CLASSES),
+        **({"input_channels": in_channels(ckpt["config"])} if input_scans is not None else {}),
         **on_horizons(tally.conf, "labels", radius),
         "baselines": baselines_for(tally.hist, "labels", majority, commonest, tau, radius),
         "has_truth": with_truth,
@@ -364,10 +373,11 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
     if with_truth:
         result["truth"] = truth_section(tally, baselines_for(tally.hist, "truth", majority, commonest, tau, radius),
                                         radius)
-    result["figures"] = write_figures(result, tally, samples, run_dir, radius)
+    result["figures"] = write_figures(result, tally, samples, run_dir, radius) if figures else []
     save_json(run_dir / "eval.json", result)
     print_table(result, radius)
-    print(f"wrote {run_dir / 'eval.json'} and {len(result['figures'])} figures in {run_dir / 'figures'}")
+    print(f"wrote {run_dir / 'eval.json'}" + (f" and {len(result['figures'])} figures in {run_dir / 'figures'}"
+                                              if figures else ""))
     return result
 
 

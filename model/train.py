@@ -8,12 +8,21 @@ atomic checkpoint ``<paths.runs>/<run_name>/last.pt`` (+ ``best.pt`` by val mIoU
 (seed, epoch)); ``--fresh`` starts over. Any field of TrainConfig can be overridden, e.g.
 ``--epochs 2 --width 0.5``. Checkpoints hold only tensors and plain Python values, so they load
 with ``torch.load(path, weights_only=True)``. On CPU the same seed gives the same weights.
+
+Options for measurements (issue 12; all off by default, which trains exactly as before):
+``target: truth`` fits the shards' visible truth instead of the weak labels (255 ignored, class
+weights from the manifest's train-split ``truth_class_pixels``); ``input_scans: n`` feeds the
+newest n channels only (see ``select_scans``); ``drives: n`` trains and validates on the
+samples of the first n sequences only (class weights from their index.parquet pixel counts);
+``max_steps: n`` is a fixed number of updates whatever the data size (the cosine schedule spans
+n steps; the last epoch is cut short).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -27,7 +36,7 @@ import torch
 from tqdm import tqdm
 
 from model.config import TrainConfig, config_dict, load_train_config
-from model.data import ShardDataset, make_loader
+from model.data import DriveSelection, ShardDataset, drive_rows, has_truth, make_loader, read_manifest
 from model.losses import class_weights, train_class_pixels, weighted_cross_entropy
 from model.metrics import confusion_matrix, iou_per_class, json_float, mean_iou
 from model.rssnet import N_CLASSES, OUTPUT_STRIDE, RSSNet, count_parameters
@@ -99,13 +108,80 @@ def input_size(dataset: ShardDataset) -> int:
     return width
 
 
+def select_scans(x: torch.Tensor, input_scans: int | None) -> torch.Tensor:
+    """The newest ``input_scans`` channels of a (B, C, H, W) batch (all for None).
+
+    Channel 0 of a stacked sample is the newest scan in its own frame at its own timestamp
+    (pipeline/stages/stack.py: ``_stack_radar`` moves every scan into the frame of
+    ``timestamps[0]``, the newest, and channel 0's per-azimuth poses depend on that scan alone;
+    the label and truth are sampled with the newest scan's resampler and an rng keyed by the
+    item, i.e. the newest timestamp). So ``x[:, :1]`` is exactly the input ``stack.scans: 1``
+    makes for the same sample, with the same label and truth. A ``scans: 1`` dataset would
+    differ only in holding each drive's first two scans as well, which, as the split squares
+    are balanced by sample counts, may move squares between splits: the slice keeps the samples
+    and splits identical and needs no second dataset."""
+    if input_scans is None:
+        return x
+    if input_scans > x.shape[1]:
+        raise PipelineError(f"train.input_scans is {input_scans} but the samples hold {x.shape[1]} scans")
+    return x[:, :input_scans]
+
+
+def batch_xy(batch: Any, cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(input, target) of a loader batch: target = the label, or the truth for ``target: truth``
+    (a dataset opened with truth yields (radar, label, truth))."""
+    x, y, *rest = batch
+    if cfg.target == "truth":
+        y = rest[0]
+    return select_scans(x, cfg.input_scans), y
+
+
+def in_channels(cfg: TrainConfig | dict) -> int:
+    """The network's input channels for a config (or a checkpoint's config dict)."""
+    n = cfg.get("input_scans") if isinstance(cfg, dict) else cfg.input_scans
+    return 3 if n is None else int(n)
+
+
+def check_target(cfg: TrainConfig, dataset_dir: Path, manifest: dict) -> None:
+    if cfg.target == "truth" and not has_truth(manifest):
+        raise PipelineError(f"{dataset_dir}: train.target is truth but this dataset has no truth (its manifest's "
+                            f"has_truth is not true: a real drive, a mix, or written before schema 2); "
+                            f"train on its labels (target: labels)")
+
+
+def truth_class_pixels(manifest: dict, n_classes: int = N_CLASSES) -> np.ndarray:
+    """Σ of the manifest's per-shard ``truth_class_pixels`` over the train split (int64)."""
+    total = np.zeros(n_classes, dtype=np.int64)
+    for s in manifest.get("shards", []):
+        if s.get("split") == "train":
+            counts = np.asarray(s.get("truth_class_pixels", []), dtype=np.int64)
+            if counts.shape != (n_classes,):
+                raise PipelineError(f"manifest shard {s.get('file')!r}: truth_class_pixels must hold "
+                                    f"{n_classes} counts, got {s.get('truth_class_pixels')!r}")
+            total += counts
+    return total
+
+
+def loss_pixels(cfg: TrainConfig, manifest: dict, selection: DriveSelection | None) -> np.ndarray:
+    """The class pixel counts the loss weights come from: the train split's labels (of the
+    chosen drives, from the index, with ``drives``), or its truth (the whole train split: the
+    index counts labels only)."""
+    if cfg.target == "truth":
+        return truth_class_pixels(manifest)
+    if selection is not None:
+        return np.asarray(selection.class_pixels.get("train", np.zeros(N_CLASSES, np.int64)), np.int64)
+    return train_class_pixels(manifest, N_CLASSES)
+
+
 @torch.no_grad()
-def validate(model: torch.nn.Module, loader, loss_fn, device: torch.device, autocast) -> dict:
-    """Loss and confusion matrix over one pass of ``loader``."""
+def validate(model: torch.nn.Module, loader, loss_fn, device: torch.device, autocast,
+             cfg: TrainConfig | None = None) -> dict:
+    """Loss and confusion matrix over one pass of ``loader`` (input and target by ``cfg``)."""
     model.eval()
     conf = np.zeros((N_CLASSES, N_CLASSES), np.int64)
     loss_sum, n = 0.0, 0
-    for x, y in loader:
+    for batch in loader:
+        x, y = batch_xy(batch, cfg) if cfg is not None else batch
         x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
         with autocast():
             logits = model(x)
@@ -127,21 +203,33 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
     autocast, amp_dtype = autocast_for(device, cfg.amp)
     torch.manual_seed(cfg.seed)
 
-    train_ds = ShardDataset(dataset_dir, "train", seed=cfg.seed, shuffle=True, flips=cfg.flips)
-    val_ds = ShardDataset(dataset_dir, "val", seed=cfg.seed, shuffle=False, flips=False)
+    check_target(cfg, dataset_dir, read_manifest(dataset_dir))
+    selection = drive_rows(dataset_dir, cfg.drives) if cfg.drives is not None else None
+    truth = cfg.target == "truth"
+    train_ds = ShardDataset(dataset_dir, "train", seed=cfg.seed, shuffle=True, flips=cfg.flips, with_truth=truth,
+                            rows=None if selection is None else selection.rows.get("train", {}))
+    val_ds = ShardDataset(dataset_dir, "val", seed=cfg.seed, shuffle=False, flips=False, with_truth=truth,
+                          rows=None if selection is None else selection.rows.get("val", {}))
     if len(train_ds) == 0:
-        raise PipelineError(f"{dataset_dir}: the train split has no samples")
+        raise PipelineError(f"{dataset_dir}: the train split has no samples"
+                            + (f" of the first {cfg.drives} drive(s) ({', '.join(selection.sequences)})"
+                               if selection is not None else ""))
     size = input_size(train_ds)
-    pixels = train_class_pixels(train_ds.manifest, N_CLASSES)
+    pixels = loss_pixels(cfg, train_ds.manifest, selection)
     weights = class_weights(pixels, empty_weight=cfg.empty_weight)
     loss_fn = weighted_cross_entropy(weights, device)
 
-    model = RSSNet(width=cfg.width).to(device)
+    model = RSSNet(width=cfg.width, in_ch=in_channels(cfg)).to(device)
     n_params = count_parameters(model)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
     steps_per_epoch = math.ceil(len(train_ds) / cfg.batch_size)
-    total_steps = cfg.epochs * steps_per_epoch
+    if cfg.max_steps is not None:                       # a fixed budget: epochs follow the steps
+        total_steps = cfg.max_steps
+        n_epochs = math.ceil(total_steps / steps_per_epoch)
+    else:
+        total_steps = cfg.epochs * steps_per_epoch
+        n_epochs = cfg.epochs
 
     metrics: dict[str, Any] = {
         "run_name": cfg.run_name, "config": config_dict(cfg),
@@ -151,6 +239,10 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
         "class_pixels_train": pixels.tolist(), "class_weights": weights.tolist(),
         "class_names": list(RADAR_CLASSES), "epochs": [], "best": None,
     }
+    if cfg.drives is not None or cfg.max_steps is not None or cfg.target != "labels" or cfg.input_scans is not None:
+        metrics.update(train_samples=len(train_ds), val_samples=len(val_ds), total_steps=total_steps,
+                       target=cfg.target, input_channels=in_channels(cfg),
+                       sequences=None if selection is None else list(selection.sequences))
     start_epoch, best = 0, -math.inf
     last_path = run_dir / LAST
     if fresh and (run_dir / BEST).exists():
@@ -160,6 +252,10 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
         if ckpt["config"]["width"] != cfg.width:
             raise PipelineError(f"{last_path}: was trained with width {ckpt['config']['width']}, "
                                 f"config says {cfg.width}; use --fresh to start over")
+        for key in ("input_scans", "target", "drives"):
+            if ckpt["config"].get(key, TrainConfig.__dataclass_fields__[key].default) != getattr(cfg, key):
+                raise PipelineError(f"{last_path}: was trained with {key} {ckpt['config'].get(key)!r}, config says "
+                                    f"{getattr(cfg, key)!r}; use --fresh to start over")
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         if ckpt.get("scaler"):
@@ -177,20 +273,27 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
     print(f"RSS-Net width {cfg.width}: {n_params:,} parameters; {len(train_ds)} train / "
           f"{len(val_ds)} val samples of {size}x{size} px; device {device}"
           + (f" ({metrics['amp']} autocast)" if amp_dtype else ""))
-    if start_epoch >= cfg.epochs:
-        print(f"already trained for {start_epoch} epoch(s) (train.epochs = {cfg.epochs}); nothing to do")
+    if "total_steps" in metrics:
+        print(f"target {cfg.target}, {in_channels(cfg)} input channel(s), {total_steps} steps over {n_epochs} "
+              f"epoch(s)" + (f"; drives: {', '.join(selection.sequences)}" if selection is not None else ""))
+    if start_epoch >= n_epochs:
+        budget = f"train.max_steps = {cfg.max_steps}" if cfg.max_steps is not None else f"train.epochs = {cfg.epochs}"
+        print(f"already trained for {start_epoch} epoch(s) ({budget}); nothing to do")
         return metrics
     if len(val_ds) == 0:
         print("the val split is empty: skipping validation (best.pt is not written)")
 
     model.train()
-    for epoch in range(start_epoch, cfg.epochs):
+    for epoch in range(start_epoch, n_epochs):
         train_ds.set_epoch(epoch)
         loader = make_loader(train_ds, cfg.batch_size, cfg.num_workers, pin_memory=device.type == "cuda")
-        bar = tqdm(loader, total=steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}",
+        steps = min(steps_per_epoch, total_steps - epoch * steps_per_epoch)
+        bar = tqdm(loader, total=steps, desc=f"epoch {epoch + 1}/{n_epochs}",
                    disable=not progress, dynamic_ncols=True)
         loss_sum, seen, t0 = 0.0, 0, time.perf_counter()
-        for i, (x, y) in enumerate(bar):
+        # max_steps may end the last epoch early (islice fetches no batch beyond it).
+        for i, batch in enumerate(bar if steps == steps_per_epoch else itertools.islice(bar, steps)):
+            x, y = batch_xy(batch, cfg)
             lr = lr_at(epoch * steps_per_epoch + i, total_steps, cfg.lr)
             for group in optimizer.param_groups:
                 group["lr"] = lr
@@ -209,9 +312,11 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
         record: dict[str, Any] = {"epoch": epoch, "train_loss": loss_sum / max(1, seen),
                                   "samples_per_s": seen / train_time, "train_time_s": train_time,
                                   "lr_end": lr}
+        if cfg.max_steps is not None:
+            record["steps_end"] = epoch * steps_per_epoch + steps
         if len(val_ds):
             val = validate(model, make_loader(val_ds, cfg.batch_size, min(cfg.num_workers, len(val_ds.shards))),
-                           loss_fn, device, autocast)
+                           loss_fn, device, autocast, cfg)
             iou = iou_per_class(val["confusion"])
             record.update(val_loss=val["loss"], val_miou=json_float(mean_iou(val["confusion"])),
                           val_miou_non_empty=json_float(mean_iou(val["confusion"], skip_empty=True)),
@@ -235,7 +340,7 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
         if is_best:
             save_checkpoint(run_dir / BEST, ckpt)
         save_json(run_dir / METRICS, metrics)
-        msg = f"epoch {epoch + 1}/{cfg.epochs}: loss {record['train_loss']:.4f}, {record['samples_per_s']:.1f} samples/s"
+        msg = f"epoch {epoch + 1}/{n_epochs}: loss {record['train_loss']:.4f}, {record['samples_per_s']:.1f} samples/s"
         if val_miou is not None:
             msg += f", val mIoU {val_miou:.3f} (non-Empty {record['val_miou_non_empty'] or 0:.3f})"
         print(msg + (" *best*" if is_best else ""), flush=True)
