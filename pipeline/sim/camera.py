@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from pipeline.classes import TRAIN_ID
@@ -112,11 +113,13 @@ def _fixed(uv: np.ndarray) -> np.ndarray:
 
 def _screen_polys(faces_c: np.ndarray, cam: Pinhole):
     """Camera-frame faces (F, n, 3) -> face indices, min depths, pixel bounding boxes (lo, hi)
-    and pixel polygons, for faces in front of the near plane whose box meets the image (faces
-    crossing the near plane are clipped)."""
+    and pixel polygons (fixed point, all vertices in one (P, 2) int32 array; polygon j is
+    pts[start[j]:start[j] + count[j]]), for faces in front of the near plane whose box meets
+    the image (faces crossing the near plane are clipped)."""
     x = faces_c[..., 0]
+    n = faces_c.shape[1]
     xmin, xmax = x.min(axis=1), x.max(axis=1)
-    idx, dmin, los, his, polys = [], [], [], [], []
+    idx, dmin, los, his, pts, counts = [], [], [], [], [], []
     inside = np.nonzero(xmin >= NEAR_M)[0]
     if len(inside):
         uv = _project(faces_c[inside], cam)
@@ -127,7 +130,8 @@ def _screen_polys(faces_c: np.ndarray, cam: Pinhole):
         dmin.append(xmin[inside[k]])
         los.append(lo[k])
         his.append(hi[k])
-        polys += list(_fixed(uv[k]))
+        pts.append(_fixed(uv[k]).reshape(-1, 2))
+        counts.append(np.full(len(k), n, np.int64))
     for i in np.nonzero((xmin < NEAR_M) & (xmax > NEAR_M))[0]:
         pc = _clip_near(faces_c[i])
         if len(pc) >= 3:
@@ -136,12 +140,257 @@ def _screen_polys(faces_c: np.ndarray, cam: Pinhole):
             dmin.append(np.array([NEAR_M]))
             los.append(uv.min(axis=0)[None])
             his.append(uv.max(axis=0)[None])
-            polys.append(_fixed(uv))
-    if not polys:
-        return np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), []
-    return np.concatenate(idx), np.concatenate(dmin), np.concatenate(los), np.concatenate(his), polys
+            pts.append(_fixed(uv))
+            counts.append(np.array([len(uv)], np.int64))
+    count = np.concatenate(counts) if counts else np.zeros(0, np.int64)
+    if not len(count):
+        return (np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)),
+                np.zeros((0, 2), np.int32), count, count)
+    start = np.r_[0, np.cumsum(count)[:-1]].astype(np.int64)
+    return (np.concatenate(idx), np.concatenate(dmin), np.concatenate(los), np.concatenate(his),
+            np.concatenate(pts), start, count)
 
 
+# ------------------------------------------------------------------ numba kernels
+# The rasteriser below reproduces cv2.fillPoly(img, [pts], 1, LINE_8, shift=SHIFT) pixel for
+# pixel (OpenCV's CollectPolyEdges: the 8-connected outline through the rounded vertices, then
+# FillEdgeCollection: the scanline spans between the sorted edge crossings of each row, in
+# 16-bit fixed point) so that one kernel call draws every face of a frame without a mask image
+# per face; the per-pixel z-test update is idempotent, so a pixel met twice (outline and span)
+# is updated once.
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+_jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+_XY = 16                                      # OpenCV's XY_SHIFT
+
+
+@_jit_inline
+def _tdiv(a, b):
+    """C (truncating) integer division."""
+    q = abs(a) // abs(b)
+    return q if (a >= 0) == (b >= 0) else -q
+
+
+@_jit_inline
+def _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, uu, vv):
+    gx, gy = x + ox, y + oy
+    if mode == 0:                              # ground: paint the code where the ground is (not sky)
+        if zbuf[gy, gx] != 0.0:
+            code[gy, gx] = fc
+    else:                                      # face: z-test against the inverse depth a u + b v + c
+        inv = a * uu[gx] + b * vv[gy]
+        inv += c
+        if inv > zbuf[gy, gx]:
+            zbuf[gy, gx] = inv
+            code[gy, gx] = fc
+
+
+@_jit_inline
+def _span(zbuf, code, y, xa, xb, ox, oy, mode, a, b, c, fc, uu, vv):
+    for x in range(xa, xb + 1):
+        _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, uu, vv)
+
+
+@_jit_inline
+def _clip_line(w, h, x1, y1, x2, y2):
+    """cv::clipLine to a w x h image: (x1, y1, x2, y2, inside)."""
+    right, bottom = w - 1, h - 1
+    c1 = (x1 < 0) + (x1 > right) * 2 + (y1 < 0) * 4 + (y1 > bottom) * 8
+    c2 = (x2 < 0) + (x2 > right) * 2 + (y2 < 0) * 4 + (y2 > bottom) * 8
+    if (c1 & c2) == 0 and (c1 | c2) != 0:
+        if c1 & 12:
+            t = 0 if c1 < 8 else bottom
+            x1 += np.int64(np.float64(t - y1) * (x2 - x1) / (y2 - y1))
+            y1 = t
+            c1 = (x1 < 0) + (x1 > right) * 2
+        if c2 & 12:
+            t = 0 if c2 < 8 else bottom
+            x2 += np.int64(np.float64(t - y2) * (x2 - x1) / (y2 - y1))
+            y2 = t
+            c2 = (x2 < 0) + (x2 > right) * 2
+        if (c1 & c2) == 0 and (c1 | c2) != 0:
+            if c1:
+                t = 0 if c1 == 1 else right
+                y1 += np.int64(np.float64(t - x1) * (y2 - y1) / (x2 - x1))
+                x1 = t
+                c1 = 0
+            if c2:
+                t = 0 if c2 == 1 else right
+                y2 += np.int64(np.float64(t - x2) * (y2 - y1) / (x2 - x1))
+                x2 = t
+                c2 = 0
+    return x1, y1, x2, y2, (c1 | c2) == 0
+
+
+@_jit_inline
+def _outside(w, h, x1, y1, x2, y2):
+    return x1 < 0 or x1 >= w or x2 < 0 or x2 >= w or y1 < 0 or y1 >= h or y2 < 0 or y2 >= h
+
+
+@_jit
+def _line(zbuf, code, x1, y1, x2, y2, w, h, ox, oy, mode, a, b, c, fc, uu, vv):
+    """cv::Line (LineIterator, 8-connected, left to right, clipped to w x h)."""
+    if _outside(w, h, x1, y1, x2, y2):
+        x1, y1, x2, y2, inside = _clip_line(w, h, x1, y1, x2, y2)
+        if not inside:
+            return
+    dx, dy = x2 - x1, y2 - y1
+    if dx < 0:
+        dx, dy = -dx, -dy
+        x1, y1 = x2, y2
+    sy = 1
+    if dy < 0:
+        dy, sy = -dy, -1
+    vert = dy > dx
+    if vert:
+        dx, dy = dy, dx
+    err = dx - (dy + dy)
+    x, y = x1, y1
+    for _ in range(dx + 1):
+        _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, uu, vv)
+        minor = err < 0
+        err -= dy + dy
+        if minor:
+            err += dx + dx
+        if vert:
+            y += sy
+            if minor:
+                x += 1
+        else:
+            x += 1
+            if minor:
+                y += sy
+
+
+@_jit
+def _fill_poly(zbuf, code, pts, n, w, h, ox, oy, mode, a, b, c, fc, uu, vv, ey0, ey1, ex, edx, xs):
+    """cv::fillPoly of the polygon pts[:n] (fixed point, SHIFT bits, coordinates relative to
+    a w x h image placed at (ox, oy) of zbuf / code), each covered pixel passed to _put.
+    ey0, ey1, ex, edx, xs: scratch arrays of at least n entries."""
+    sh = _XY - SHIFT
+    half = (1 << SHIFT) >> 1
+    px = np.int64(pts[n - 1, 0]) << sh
+    py = (np.int64(pts[n - 1, 1]) + half) >> SHIFT
+    ne = 0
+    for i in range(n):
+        qx = np.int64(pts[i, 0]) << sh
+        qy = (np.int64(pts[i, 1]) + half) >> SHIFT
+        tx0, tx1 = (px + (1 << (_XY - 1))) >> _XY, (qx + (1 << (_XY - 1))) >> _XY
+        _line(zbuf, code, tx0, py, tx1, qy, w, h, ox, oy, mode, a, b, c, fc, uu, vv)
+        # OpenCV >= 4.9: the edge runs through the (clipped) rounded outline end points
+        cy0, cy1 = py, qy
+        if _outside(w, h, tx0, py, tx1, qy):
+            tx0, ty0, tx1, ty1, _ = _clip_line(w, h, tx0, py, tx1, qy)
+            if ty0 != ty1:
+                cy0, cy1 = ty0, ty1
+        if py != qy:
+            cx0, cx1 = tx0 << _XY, tx1 << _XY
+            d = _tdiv(cx1 - cx0, cy1 - cy0)
+            if py < qy:
+                ey0[ne], ey1[ne], ex[ne] = py, qy, cx0 + (py - cy0) * d
+            else:
+                ey0[ne], ey1[ne], ex[ne] = qy, py, cx1 + (qy - cy1) * d
+            edx[ne] = d
+            ne += 1
+        px, py = qx, qy
+    if ne < 2:
+        return
+    ylo, yhi = ey0[0], ey1[0]
+    for k in range(1, ne):
+        ylo = min(ylo, ey0[k])
+        yhi = max(yhi, ey1[k])
+    for y in range(max(ylo, 0), min(yhi, h)):
+        m = 0
+        for k in range(ne):
+            if ey0[k] <= y < ey1[k]:
+                v = ex[k] + (y - ey0[k]) * edx[k]
+                j = m
+                while j > 0 and xs[j - 1] > v:
+                    xs[j] = xs[j - 1]
+                    j -= 1
+                xs[j] = v
+                m += 1
+        for k in range(0, m - 1, 2):
+            x1 = (xs[k] + (1 << _XY) - 1) >> _XY
+            x2 = xs[k + 1] >> _XY
+            if x1 < w and x2 >= 0:
+                _span(zbuf, code, y, max(x1, 0), min(x2, w - 1), ox, oy, mode, a, b, c, fc, uu, vv)
+
+
+@_jit
+def _faces_kernel(zbuf, code, X0, X1, Y0, Y1, cm, A, B, C, pts, start, count, order, fcode, ok):
+    """_draw_faces' loop: face q's polygon is pts[start[order[q]]:][:count[order[q]]]."""
+    H, W = zbuf.shape
+    uu = np.arange(W).astype(np.float32)
+    vv = np.arange(H).astype(np.float32)
+    nmax = 1
+    for k in range(len(count)):
+        nmax = max(nmax, count[k])
+    loc = np.empty((nmax, 2), np.int64)
+    ey0, ey1 = np.empty(nmax, np.int64), np.empty(nmax, np.int64)
+    ex, edx, xs = np.empty(nmax, np.int64), np.empty(nmax, np.int64), np.empty(nmax, np.int64)
+    for q in range(len(order)):
+        if not ok[q]:
+            continue
+        x0, x1, y0, y1 = X0[q], X1[q], Y0[q], Y1[q]
+        c = cm[q]
+        hit = False                             # not (cm <= min of the box): some pixel is farther
+        for y in range(y0, y1):
+            for x in range(x0, x1):
+                if not c <= zbuf[y, x]:
+                    hit = True
+                    break
+            if hit:
+                break
+        if not hit:
+            continue                            # fully behind what is drawn already
+        s, n = start[order[q]], count[order[q]]
+        for i in range(n):
+            loc[i, 0] = np.int64(pts[s + i, 0]) - (x0 << SHIFT)
+            loc[i, 1] = np.int64(pts[s + i, 1]) - (y0 << SHIFT)
+        _fill_poly(zbuf, code, loc, n, x1 - x0, y1 - y0, x0, y0, 1, A[q], B[q], C[q], fcode[q], uu, vv,
+                   ey0, ey1, ex, edx, xs)
+
+
+@_jit
+def _ground_kernel(zbuf, code, ga, gb, gc, thr, road, sky, pts, start, count, order, gcode):
+    """zbuf = inverse depth of the ground (0 for sky, where it is <= thr), code = road / sky,
+    then the ground polygons order[j] painted gcode[j] where the ground is."""
+    H, W = zbuf.shape
+    uu = np.arange(W).astype(np.float32)
+    vv = np.arange(H).astype(np.float32)
+    for y in range(H):
+        bv = gb * vv[y]
+        for x in range(W):
+            z = ga * uu[x] + bv
+            z += gc
+            if z <= thr:
+                zbuf[y, x] = 0.0
+                code[y, x] = sky
+            else:
+                zbuf[y, x] = z
+                code[y, x] = road
+    nmax = 1
+    for k in range(len(count)):
+        nmax = max(nmax, count[k])
+    ey0, ey1 = np.empty(nmax, np.int64), np.empty(nmax, np.int64)
+    ex, edx, xs = np.empty(nmax, np.int64), np.empty(nmax, np.int64), np.empty(nmax, np.int64)
+    f0 = np.float32(0.0)
+    for j in range(len(order)):
+        s, n = start[order[j]], count[order[j]]
+        _fill_poly(zbuf, code, pts[s:s + n], n, W, H, 0, 0, 0, f0, f0, f0, gcode[j], uu, vv,
+                   ey0, ey1, ex, edx, xs)
+
+
+@_jit
+def _bayer_kernel(code, luts, out):
+    H, W = code.shape
+    for y in range(H):
+        la, lb = luts[2 * (y & 1)], luts[2 * (y & 1) + 1]
+        for x in range(0, W - 1, 2):
+            out[y, x] = la[code[y, x]]
+            out[y, x + 1] = lb[code[y, x + 1]]
+        if W & 1:
+            out[y, W - 1] = la[code[y, W - 1]]
 
 
 def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: int = 0):
@@ -163,39 +412,24 @@ def bayer_from_code(code: np.ndarray, pattern: str) -> np.ndarray:
     """The Bayer mosaic (`pattern` names the top-left 2x2 block row by row, e.g. gbrg) of the
     colour image of `code`, looked up only at the pixels each channel keeps: equal to
     pipeline.robotcar.mosaic(render's rgb, pattern) without building the 3-channel image."""
+    luts = np.stack([_BAYER_LUT[c] for c in pattern.lower()])
     out = np.empty(code.shape, dtype=np.uint8)
-    for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
-        out[dy::2, dx::2] = _BAYER_LUT[pattern[k].lower()][code[dy::2, dx::2]]
+    _bayer_kernel(np.ascontiguousarray(code), luts, out)
     return out
 
 
 def _draw_faces(zbuf: np.ndarray, code: np.ndarray, box: tuple, cmax: np.ndarray, coeffs: tuple,
                 polys: list, fcode: np.ndarray, ok: np.ndarray) -> None:
     """Z-buffered drawing of faces (near to far) into zbuf (inverse depth, float32) and code, in
-    place: face q covers its polygon polys[q] (fixed point) inside its pixel box (X0, X1, Y0,
-    Y1)[q], with inverse depth A u + B v + C, and is skipped when its nearest corner cmax[q] is
-    not nearer than the nearest pixel drawn in its box. Same arithmetic as a per-face numpy
-    loop, with less overhead per face (python ints and floats, cv2.minMaxLoc, np.copyto)."""
-    A, B, C = coeffs
-    X0, X1, Y0, Y1 = (v.tolist() for v in box)
-    cm = cmax.tolist()                                   # float64, compared exactly with the float32 min
-    W, H = zbuf.shape[1], zbuf.shape[0]
-    uu = np.arange(W, dtype=np.float32)
-    vv = np.arange(H, dtype=np.float32)[:, None]
-    for q in np.nonzero(ok)[0].tolist():
-        x0, x1, y0, y1 = X0[q], X1[q], Y0[q], Y1[q]
-        sub = zbuf[y0:y1, x0:x1]
-        if cm[q] <= cv2.minMaxLoc(sub)[0]:
-            continue                                   # fully behind what is drawn already
-        inv = A[q] * uu[x0:x1] + B[q] * vv[y0:y1]
-        inv += C[q]
-        m = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        cv2.fillPoly(m, [polys[q] - np.array([x0 << SHIFT, y0 << SHIFT], np.int32)], 1,
-                     lineType=cv2.LINE_8, shift=SHIFT)
-        upd = m.view(bool)
-        upd &= inv > sub
-        np.copyto(sub, inv, where=upd)
-        np.copyto(code[y0:y1, x0:x1], fcode[q], where=upd)
+    place: face q covers its polygon polys[q] (fixed point) as cv2.fillPoly draws it into a mask
+    of its pixel box (X0, X1, Y0, Y1)[q], takes the pixels where its inverse depth A u + B v + C
+    (float32) is nearer than zbuf's, and is skipped when its nearest corner cmax[q] is not
+    nearer than every pixel already in its box. render_code calls the kernel directly."""
+    count = np.array([len(p) for p in polys], np.int64)
+    start = np.r_[0, np.cumsum(count)[:-1]].astype(np.int64) if len(count) else count
+    pts = np.concatenate(polys).astype(np.int32) if len(count) else np.zeros((0, 2), np.int32)
+    _faces_kernel(zbuf, code, *box, np.asarray(cmax, np.float64), *coeffs, pts, start, count,
+                  np.arange(len(count), dtype=np.int64), fcode, ok)
 
 
 def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: int = 0) -> np.ndarray:
@@ -205,8 +439,6 @@ def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_see
     R_cw = T_wc[:3, :3].T
     o_w = T_wc[:3, 3]
     t_cw = -R_cw @ o_w
-    uu = np.arange(W, dtype=np.float32)
-    vv = np.arange(H, dtype=np.float32)
 
     def plane_coeffs(n_c: np.ndarray, c: np.ndarray):
         # inverse depth (1/x) on plane n_c . X = c along the pixel ray (1, (u-cx)/fx, (v-cy)/fy)
@@ -215,22 +447,16 @@ def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_see
         C = (n_c[..., 0] - n_c[..., 1] * cam.cx / cam.fx - n_c[..., 2] * cam.cy / cam.fy) / c
         return A, B, C
 
-    def fill(img: np.ndarray, pts: np.ndarray, value: int) -> None:
-        cv2.fillPoly(img, [pts], value, lineType=cv2.LINE_8, shift=SHIFT)
-
     # ground: inverse depth of z = 0; road below the horizon, sidewalk / terrain squares, sky above
     gA, gB, gC = (np.float32(c) for c in plane_coeffs(T_wc[2, :3], np.array(-o_w[2])))
-    zbuf = gA * uu[None, :] + gB * vv[:, None]
-    zbuf += gC
-    sky = zbuf <= 1.0 / 2000.0
-    zbuf[sky] = 0.0
-    code = np.full((H, W), TRAIN_ID["road"] * LEVELS + GROUND_LEVEL, dtype=np.uint8)
+    zbuf = np.empty((H, W), np.float32)
+    code = np.empty((H, W), np.uint8)
     gpolys, gcls = _ground_polys(o_w, FAR_M)
     gfaces = np.array(gpolys) @ R_cw.T + t_cw
-    gi, _, _, _, guv = _screen_polys(gfaces, cam)
-    for i, uv in zip(gi, guv):
-        fill(code, uv, int(gcls[i]) * LEVELS + GROUND_LEVEL)
-    code[sky] = SKY * LEVELS + GROUND_LEVEL
+    gi, _, _, _, gpts, gstart, gcount = _screen_polys(gfaces, cam)
+    gcode = (np.asarray(gcls, np.int64)[gi] * LEVELS + GROUND_LEVEL).astype(np.uint8)
+    _ground_kernel(zbuf, code, gA, gB, gC, np.float32(1.0 / 2000.0), np.uint8(TRAIN_ID["road"] * LEVELS + GROUND_LEVEL),
+                   np.uint8(SKY * LEVELS + GROUND_LEVEL), gpts, gstart, gcount, np.arange(len(gi)), gcode)
 
     # objects: back-face culled faces, near-to-far, z-buffered; label and shade written per face
     (side, caps), n_w, tid, ids = _faces(world, t_us, o_w, FAR_M)
@@ -241,21 +467,17 @@ def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_see
     n_c = n_w @ R_cw.T
     parts = []
     nside = len(side)
+    npts = 0
     for off, group in ((0, side), (nside, caps)):
         if len(group):
             gc = group @ R_cw.T + t_cw
-            fi, dm, lo, hi, polys = _screen_polys(gc, cam)
-            parts.append((fi + off, dm, lo, hi, polys, gc[fi, 0]))
+            fi, dm, lo, hi, pts, start, count = _screen_polys(gc, cam)
+            parts.append((fi + off, dm, lo, hi, pts, start + npts, count, gc[fi, 0]))
+            npts += len(pts)
     if parts and sum(len(p[0]) for p in parts):
-        order = np.concatenate([p[0] for p in parts])
-        dm = np.concatenate([p[1] for p in parts])
-        lo = np.concatenate([p[2] for p in parts])
-        hi = np.concatenate([p[3] for p in parts])
-        p0 = np.concatenate([p[5] for p in parts])
-        polys = [uv for p in parts for uv in p[4]]
+        order, dm, lo, hi, pts, start, count, p0 = (np.concatenate([p[k] for p in parts]) for k in range(8))
         srt = np.argsort(dm, kind="stable")                   # near to far
         order, lo, hi, p0 = order[srt], lo[srt], hi[srt], p0[srt]
-        polys = [polys[j] for j in srt]
         nn = n_c[order]
         A, B, C = (c.astype(np.float32) for c in plane_coeffs(nn, np.einsum("ij,ij->i", nn, p0)))
         X0 = np.maximum(np.floor(lo[:, 0]), 0).astype(np.int64)
@@ -266,5 +488,5 @@ def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_see
         cmax = np.maximum.reduce([A * X0 + B * Y0, A * (X1 - 1) + B * Y0, A * X0 + B * (Y1 - 1),
                                   A * (X1 - 1) + B * (Y1 - 1)]) + C
         ok = (X1 > X0) & (Y1 > Y0)
-        _draw_faces(zbuf, code, (X0, X1, Y0, Y1), cmax, (A, B, C), polys, face_code[order], ok)
+        _faces_kernel(zbuf, code, X0, X1, Y0, Y1, cmax, A, B, C, pts, start, count, srt, face_code[order], ok)
     return code
