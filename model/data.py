@@ -45,6 +45,41 @@ from pipeline.seeding import rng_for
 MANIFEST = "manifest.json"
 
 
+class ShardError(FormatError):
+    """A FormatError raised while reading a shard, in a form that survives a DataLoader worker:
+    torch re-raises a worker's exception as ``type(msg)`` with its whole traceback as ``msg``,
+    which a plain FormatError(path, reason) cannot take (it would become a RuntimeError); this
+    one keeps the last line, ``"<path>: <reason>"``."""
+
+    def __init__(self, path: str | Path, reason: str | None = None):
+        if reason is None:                          # rebuilt from a worker's traceback text
+            lines = [ln for ln in str(path).strip().splitlines() if ln.strip()]
+            last = lines[-1] if lines else str(path)
+            head, sep, rest = last.partition("ShardError: ")
+            path, _, reason = (rest if sep else last).partition(": ")
+        super().__init__(path, reason)
+
+
+def check_files(dataset_dir: str | Path, manifest: dict, splits: Sequence[str]) -> None:
+    """Every shard of ``splits`` exists with the manifest's size and sha256 (FormatError naming
+    the first that does not): a corrupt shard fails before training, not in a worker mid-epoch."""
+    from pipeline.shards import sha256_of
+
+    root = Path(dataset_dir)
+    for s in manifest.get("shards", []):
+        if s.get("split") not in splits:
+            continue
+        path = root / str(s.get("file"))
+        hint = "rebuild it (make labels) or pull the dataset again; `python -m pipeline verify` lists every problem"
+        if not path.is_file():
+            raise FormatError(path, f"missing (the manifest lists it); {hint}")
+        size = path.stat().st_size
+        if s.get("bytes") is not None and size != int(s["bytes"]):
+            raise FormatError(path, f"{size} bytes, the manifest says {s['bytes']} (truncated or replaced); {hint}")
+        if s.get("sha256") and sha256_of(path) != s["sha256"]:
+            raise FormatError(path, f"sha256 differs from the manifest's (corrupt or edited); {hint}")
+
+
 @dataclass(frozen=True)
 class ShardEntry:
     """One shard as the manifest lists it."""
@@ -183,9 +218,14 @@ class ShardDataset(IterableDataset):
 
     def __iter__(self) -> Iterator[tuple[torch.Tensor, ...]]:
         for shard in self.my_shards():
-            for radar, *images in self.iter_shard(shard):
-                yield (torch.from_numpy(radar.astype(np.float32) / np.float32(255.0)),
-                       *(torch.from_numpy(im.astype(np.int64)) for im in images))
+            try:
+                for radar, *images in self.iter_shard(shard):
+                    yield (torch.from_numpy(radar.astype(np.float32) / np.float32(255.0)),
+                           *(torch.from_numpy(im.astype(np.int64)) for im in images))
+            except ShardError:
+                raise
+            except FormatError as err:              # one that a DataLoader worker passes on intact
+                raise ShardError(err.path, err.reason) from None
 
     def iter_shard(self, shard: ShardEntry) -> Iterator[tuple[np.ndarray, ...]]:
         """uint8 (radar (3, H, W), label (H, W)[, truth (H, W)]) of one shard, permuted and
@@ -197,7 +237,10 @@ class ShardDataset(IterableDataset):
         except (OSError, ValueError) as e:
             raise FormatError(path, f"cannot open shard ({e})") from None
         with f:
-            datasets = check_shard(f, path, shard.samples, self.with_truth)
+            try:
+                datasets = check_shard(f, path, shard.samples, self.with_truth)
+            except (OSError, KeyError) as e:
+                raise FormatError(path, f"cannot read the shard's datasets ({e}): the shard is corrupt") from None
             n = shard.samples
             flips = (rng_for(self.seed, "flips", *keys).random((n, 2)) < 0.5) if self.flips \
                 else np.zeros((n, 2), bool)
@@ -213,7 +256,11 @@ class ShardDataset(IterableDataset):
                     order = chosen[(chosen >= start) & (chosen < stop)] - int(start)
                     if not order.size:
                         continue
-                blocks = [ds[start:stop] for ds in datasets]   # one contiguous read per block
+                try:
+                    blocks = [ds[start:stop] for ds in datasets]   # one contiguous read per block
+                except (OSError, ValueError) as e:
+                    raise FormatError(path, f"cannot read samples {start}..{stop - 1} ({e}): the shard is corrupt; "
+                                            f"`python -m pipeline verify` checks it against the manifest") from None
                 if self.shuffle:
                     order = order[rng_for(self.seed, "in-shard", *keys, str(start)).permutation(len(order))]
                 for j in order:

@@ -41,7 +41,7 @@ import torch
 from tqdm import tqdm
 
 from model.config import TrainConfig, load_train_config
-from model.data import MANIFEST, ShardDataset, has_truth, make_loader
+from model.data import MANIFEST, ShardDataset, check_files, has_truth, make_loader, read_manifest
 from model.losses import train_class_pixels
 from model.metrics import confusion_matrix, iou_per_class, json_float, mean_iou, row_normalised
 from model.rssnet import N_CLASSES, RSSNet
@@ -320,12 +320,18 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
     ckpt_path = Path(checkpoint) if checkpoint else default_checkpoint(run_dir)
     if not ckpt_path.exists():
         raise PipelineError(f"{ckpt_path}: no such checkpoint")
+    manifest = read_manifest(dataset_dir)
+    check_files(dataset_dir, manifest, ("train", split))    # a corrupt shard fails here, named
     device = pick_device(cfg.device)
     autocast, _ = autocast_for(device, cfg.amp)
     ckpt = load_checkpoint(ckpt_path, device)
     input_scans = ckpt["config"].get("input_scans")
     model = RSSNet(width=float(ckpt["config"]["width"]), in_ch=in_channels(ckpt["config"])).to(device)
-    model.load_state_dict(ckpt["model"])
+    try:
+        model.load_state_dict(ckpt["model"])
+    except (RuntimeError, KeyError, TypeError, ValueError) as e:
+        raise PipelineError(f"{ckpt_path}: its weights do not fit RSS-Net width {ckpt['config'].get('width')} with "
+                            f"{in_channels(ckpt['config'])} input channel(s) ({str(e).splitlines()[0][:160]})") from None
     model.eval()
 
     train = ShardDataset(dataset_dir, "train", shuffle=False, flips=False)

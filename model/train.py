@@ -28,6 +28,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +37,8 @@ import torch
 from tqdm import tqdm
 
 from model.config import TrainConfig, config_dict, load_train_config
-from model.data import DriveSelection, ShardDataset, drive_rows, has_truth, make_loader, read_manifest
+from model.data import (DriveSelection, ShardDataset, check_files, drive_rows, has_truth, make_loader,
+                        read_manifest)
 from model.losses import class_weights, train_class_pixels, weighted_cross_entropy
 from model.metrics import confusion_matrix, iou_per_class, json_float, mean_iou
 from model.rssnet import N_CLASSES, OUTPUT_STRIDE, RSSNet, count_parameters
@@ -94,9 +96,29 @@ def save_checkpoint(path: Path, ckpt: dict) -> None:
     atomic_write_bytes(path, lambda p: torch.save(ckpt, p))
 
 
+CHECKPOINT_KEYS = ("model", "config", "epoch")
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """A checkpoint written by this trainer (``weights_only=True``: no pickled code)."""
-    return torch.load(path, map_location=map_location, weights_only=True)
+    """A checkpoint written by this trainer (``weights_only=True``: no pickled code). Anything
+    else (random bytes, a truncated file, other pickles, a dict without the trainer's keys) is a
+    PipelineError naming the file; torch's own message is not passed on (it may advise
+    ``weights_only=False``, which would run whatever code the file holds)."""
+    path = Path(path)
+    try:
+        with warnings.catch_warnings():             # torch's unpickler warnings about foreign files
+            warnings.simplefilter("ignore", UserWarning)
+            ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise PipelineError(f"{path}: no such checkpoint") from None
+    except Exception as e:  # noqa: BLE001 - torch raises RuntimeError, UnpicklingError, EOFError, ...
+        what = ("not a zip archive: truncated, or not a torch checkpoint" if "zip" in str(e).lower()
+                else f"{type(e).__name__}: not a checkpoint of plain tensors and values, or a damaged one")
+        raise PipelineError(f"{path}: not a readable model.train checkpoint ({what})") from None
+    missing = [k for k in CHECKPOINT_KEYS if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        raise PipelineError(f"{path}: not a model.train checkpoint (no {', '.join(map(repr, missing))})")
+    return ckpt
 
 
 def input_size(dataset: ShardDataset) -> int:
@@ -203,7 +225,9 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
     autocast, amp_dtype = autocast_for(device, cfg.amp)
     torch.manual_seed(cfg.seed)
 
-    check_target(cfg, dataset_dir, read_manifest(dataset_dir))
+    manifest = read_manifest(dataset_dir)
+    check_target(cfg, dataset_dir, manifest)
+    check_files(dataset_dir, manifest, ("train", "val"))    # a corrupt shard fails here, named
     selection = drive_rows(dataset_dir, cfg.drives) if cfg.drives is not None else None
     truth = cfg.target == "truth"
     train_ds = ShardDataset(dataset_dir, "train", seed=cfg.seed, shuffle=True, flips=cfg.flips, with_truth=truth,
@@ -248,7 +272,10 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
     if fresh and (run_dir / BEST).exists():
         (run_dir / BEST).unlink()                       # a stale best.pt would outlive the new run
     if last_path.exists() and not fresh:
-        ckpt = load_checkpoint(last_path, device)
+        try:
+            ckpt = load_checkpoint(last_path, device)
+        except PipelineError as err:
+            raise PipelineError(f"{err}; cannot resume from it: use --fresh to start over") from None
         if ckpt["config"]["width"] != cfg.width:
             raise PipelineError(f"{last_path}: was trained with width {ckpt['config']['width']}, "
                                 f"config says {cfg.width}; use --fresh to start over")
@@ -256,8 +283,12 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
             if ckpt["config"].get(key, TrainConfig.__dataclass_fields__[key].default) != getattr(cfg, key):
                 raise PipelineError(f"{last_path}: was trained with {key} {ckpt['config'].get(key)!r}, config says "
                                     f"{getattr(cfg, key)!r}; use --fresh to start over")
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
+        try:
+            model.load_state_dict(ckpt["model"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+        except (RuntimeError, KeyError, TypeError, ValueError) as e:
+            raise PipelineError(f"{last_path}: its weights or optimiser state do not fit this run "
+                                f"({str(e).splitlines()[0][:160]}); use --fresh to start over") from None
         if ckpt.get("scaler"):
             scaler.load_state_dict(ckpt["scaler"])
         start_epoch = int(ckpt["epoch"])
