@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import importlib
+import os
 import sys
 import types
 import typing
@@ -29,11 +30,25 @@ REQUIRED_STAGE_ATTRS = ("OUTPUT_EXT", "UPSTREAM", "Params", "plan", "run")
 
 # --------------------------------------------------------------------------- sections
 @dataclass(frozen=True)
+class SimulateSection:
+    """``dataset.simulate``: synthetic drives the run makes first where missing; drive ``s`` is
+    ``<root>/seed-<s:03d>``, appended to ``dataset.sequences`` in seed order."""
+    root: Path
+    seeds: Any                          # [1, 2, ...] or {first: 1, count: 16}; -> tuple of ints
+    seconds: Optional[float] = None     # null = the preset's
+    preset: str = "default"
+
+    def drive(self, seed: int) -> Path:
+        return self.root / f"seed-{int(seed):03d}"
+
+
+@dataclass(frozen=True)
 class DatasetSection:
     name: str
-    sequences: list[Path]
+    sequences: list[Path] = field(default_factory=list)
     calibration: Optional[Path] = None
     poses: Literal["ins", "vo", "radar_odometry"] = "ins"
+    simulate: Any = None                # a SimulateSection or None (checked by load_config)
 
 
 @dataclass(frozen=True)
@@ -56,8 +71,9 @@ class RemoteSection:
     reuse: bool = True
 
 
-TOP_LEVEL = ("dataset", "paths", "seed", "stages", "shards", "remote", "train")
+TOP_LEVEL = ("base", "dataset", "paths", "seed", "stages", "shards", "remote", "train")
 REQUIRED_TOP = ("dataset", "stages")
+BASE_KEY = "base"                    # a config file this one extends (deep-merged; this file wins)
 
 
 # --------------------------------------------------------------------------- parsing
@@ -67,10 +83,12 @@ class _Located:
     def __init__(self, file: str):
         self.file = file
         self.lines: dict[tuple, int] = {}
+        self.files: dict[tuple, str] = {}   # key path -> the file that set it (``base`` merges)
         self._constructor = yaml.constructor.SafeConstructor()
 
     def build(self, node: yaml.Node, path: tuple) -> Any:
         self.lines.setdefault(path, node.start_mark.line + 1)
+        self.files.setdefault(path, self.file)
         if isinstance(node, yaml.MappingNode):
             out: dict = {}
             for key_node, value_node in node.value:
@@ -85,6 +103,7 @@ class _Located:
                 on = key_node if isinstance(value_node, (yaml.MappingNode, yaml.SequenceNode)) else value_node
                 self.lines[path + (key,)] = on.start_mark.line + 1
                 self.lines[("__key__",) + path + (key,)] = key_node.start_mark.line + 1
+                self.files[path + (key,)] = self.file
                 out[key] = self.build(value_node, path + (key,))
             return out
         if isinstance(node, yaml.SequenceNode):
@@ -102,8 +121,46 @@ class _Located:
             p = p[:-1]
         return self.lines.get((), 1)
 
+    def file_of(self, path: tuple) -> str:
+        """The file that set ``path`` (or its closest ancestor): this one unless a ``base`` gave it."""
+        p = tuple(path)
+        while p and p not in self.files:
+            p = p[:-1]
+        return self.files.get(p, self.file)
+
+    def dir_of(self, path: tuple) -> Path:
+        """Relative paths resolve against the directory of the file that set them."""
+        return Path(self.file_of(path)).resolve().parent
+
     def error(self, path: tuple, msg: str, *, line: int | None = None, key_line: bool = False) -> ConfigError:
-        return ConfigError(f"{self.file}:{line or self.line(path, key_line)}: {dotted(path)}: {msg}")
+        return ConfigError(f"{self.file_of(path)}:{line or self.line(path, key_line)}: {dotted(path)}: {msg}")
+
+    def merge_over(self, base: "_Located", base_doc: dict, doc: dict) -> dict:
+        """``doc`` deep-merged over ``base_doc`` (mappings merge key by key, anything else in
+        ``doc`` replaces); lines and files follow the value that won."""
+        merged = _deep_merge(base_doc, doc, (), replaced := [])
+        lines, files = dict(base.lines), dict(base.files)
+        for p in replaced:   # a base value this file replaced: forget the base's lines below it
+            n = len(p)
+            lines = {k: v for k, v in lines.items()
+                     if not (k[:n] == p or (k[:1] == ("__key__",) and k[1:n + 1] == p))}
+            files = {k: v for k, v in files.items() if k[:n] != p}
+        lines.update({k: v for k, v in self.lines.items() if k != ()})
+        files.update({k: v for k, v in self.files.items() if k != ()})
+        lines[()] = self.lines.get((), 1)
+        files[()] = self.file
+        self.lines, self.files = lines, files
+        return merged
+
+
+def _deep_merge(base: Any, over: Any, path: tuple, replaced: list) -> Any:
+    if isinstance(base, dict) and isinstance(over, dict):
+        out = dict(base)
+        for k, v in over.items():
+            out[k] = _deep_merge(base[k], v, path + (k,), replaced) if k in base else v
+        return out
+    replaced.append(path)
+    return over
 
 
 def dotted(path: tuple) -> str:
@@ -155,7 +212,7 @@ def _got(value: Any) -> str:
 class _Checker:
     def __init__(self, loc: _Located, base_dir: Path):
         self.loc = loc
-        self.base_dir = base_dir
+        self.base_dir = base_dir   # the config file's directory (defaults resolve against it)
 
     def value(self, value: Any, hint: Any, path: tuple) -> Any:
         """``value`` converted to ``hint`` (int -> float, list -> tuple, str -> resolved Path)."""
@@ -204,7 +261,7 @@ class _Checker:
         if hint is Path:
             if isinstance(value, str) and value:
                 p = Path(value).expanduser()
-                return p if p.is_absolute() else (self.base_dir / p).resolve()
+                return p if p.is_absolute() else (self.loc.dir_of(path) / p).resolve()
             raise bad()
         if origin in (list, tuple) or hint in (list, tuple):
             if not isinstance(value, list):
@@ -331,6 +388,26 @@ class Config:
     def sequences(self) -> list[Path]:
         return list(self.dataset.sequences)
 
+    @property
+    def simulated(self) -> list[tuple[int, Path]]:
+        """(seed, drive directory) of every ``dataset.simulate`` drive, in seed order (they are
+        in ``sequences`` too, after the listed ones)."""
+        sim = self.dataset.simulate
+        return [] if sim is None else [(int(s), sim.drive(s)) for s in sim.seeds]
+
+    def drives_to_simulate(self) -> list[tuple[int, Path]]:
+        """The ``simulated`` drives not there yet (a drive appears only once complete)."""
+        return [(s, d) for s, d in self.simulated if not d.is_dir()]
+
+    def without_sequences(self, drop) -> "Config":
+        """This config with the sequences ``drop`` left out (``status`` of the drives there
+        while others are still to simulate)."""
+        drop = {Path(d) for d in drop}
+        seqs = [s for s in self.dataset.sequences if s not in drop]
+        raw = dict(self.raw)
+        raw["dataset"] = dict(raw["dataset"], sequences=[str(s) for s in seqs])
+        return dataclasses.replace(self, dataset=dataclasses.replace(self.dataset, sequences=seqs), raw=raw)
+
     def calibration(self) -> dict[str, Path]:
         """Sequence name -> directory holding extrinsics/ and models/."""
         return {s.name: (self.dataset.calibration or s.parent) for s in self.dataset.sequences}
@@ -345,26 +422,10 @@ def load_config(path: str | Path, *, check_paths: bool = True) -> Config:
     sequence directories (``dag`` of a config whose drive is not simulated yet)."""
     path = Path(path)
     file = str(path)
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise ConfigError(f"{file}: cannot read config: {err.strerror or err}") from None
-    try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        line = f"{mark.line + 1}:" if mark is not None else ""
-        raise ConfigError(f"{file}:{line} invalid YAML: {getattr(err, 'problem', None) or err}") from None
-    loc = _Located(file)
-    doc = loc.build(node, ()) if node is not None else {}
-    if not isinstance(doc, dict):
-        raise ConfigError(f"{file}:1: expected a mapping of sections ({', '.join(TOP_LEVEL)}), got {_got(doc)}")
+    loc, doc = _read_doc(file, ())
     base_dir = path.resolve().parent
     chk = _Checker(loc, base_dir)
 
-    for key in doc:
-        if key not in TOP_LEVEL:
-            raise loc.error((key,), f"unknown section{did_you_mean(key, TOP_LEVEL)}", key_line=True)
     for key in REQUIRED_TOP:
         if key not in doc:
             raise ConfigError(f"{file}:1: missing section {key!r}")
@@ -372,15 +433,26 @@ def load_config(path: str | Path, *, check_paths: bool = True) -> Config:
     dataset = chk.dataclass(doc["dataset"], DatasetSection, ("dataset",))
     if not dataset.name or "/" in dataset.name or dataset.name in (".", ".."):
         raise loc.error(("dataset", "name"), f"expected a plain directory name, got {dataset.name!r}")
+    simulated: set[Path] = set()     # drives the run makes: not there yet is no error
+    n_listed = len(dataset.sequences)
+    if dataset.simulate is not None:
+        sim = chk.dataclass(dataset.simulate, SimulateSection, ("dataset", "simulate"))
+        sim = _simulate_section(loc, sim)
+        drives = [sim.drive(x) for x in sim.seeds]
+        simulated = set(drives)
+        listed = set(dataset.sequences)  # a resolved config read back lists its drives already
+        dataset = dataclasses.replace(dataset, simulate=sim,
+                                      sequences=list(dataset.sequences) + [d for d in drives if d not in listed])
     if not dataset.sequences:
-        raise loc.error(("dataset", "sequences"), "expected at least one sequence directory")
+        raise loc.error(("dataset", "sequences"), "expected at least one sequence directory "
+                                                  "(or a dataset.simulate section)")
     names = [s.name for s in dataset.sequences]
     for i, s in enumerate(dataset.sequences):
+        where = ("dataset", "sequences", i) if i < n_listed else ("dataset", "simulate", "root")
         if names.count(s.name) > 1:
-            raise loc.error(("dataset", "sequences", i), f"two sequences share the name {s.name!r}")
-        if check_paths and not s.is_dir():
-            raise loc.error(("dataset", "sequences", i),
-                            f"sequence not found: {s} (run `make simulate` or fix dataset.sequences)")
+            raise loc.error(where, f"two sequences share the name {s.name!r}")
+        if check_paths and s not in simulated and not s.is_dir():
+            raise loc.error(where, f"sequence not found: {s} (run `make simulate` or fix dataset.sequences)")
     if check_paths and dataset.calibration is not None and not dataset.calibration.is_dir():
         raise loc.error(("dataset", "calibration"), f"calibration directory not found: {dataset.calibration}")
 
@@ -396,7 +468,7 @@ def load_config(path: str | Path, *, check_paths: bool = True) -> Config:
     remote = chk.dataclass(doc.get("remote"), RemoteSection, ("remote",))
     if remote.url is not None and "://" not in remote.url:
         p = Path(remote.url).expanduser()
-        remote = dataclasses.replace(remote, url=str(p if p.is_absolute() else (base_dir / p).resolve()))
+        remote = dataclasses.replace(remote, url=str(p if p.is_absolute() else (loc.dir_of(("remote", "url")) / p).resolve()))
 
     stages_doc = doc["stages"]
     if not isinstance(stages_doc, dict) or not stages_doc:
@@ -430,8 +502,11 @@ def load_config(path: str | Path, *, check_paths: bool = True) -> Config:
 
     train, train_raw = _train(loc, chk, doc.get("train"))
 
+    raw_dataset = to_plain(dataset)
+    if dataset.simulate is None:
+        del raw_dataset["simulate"]
     raw = {
-        "dataset": to_plain(dataset),
+        "dataset": raw_dataset,
         "paths": to_plain(paths),
         "seed": seed,
         "stages": raw_stages,
@@ -443,6 +518,92 @@ def load_config(path: str | Path, *, check_paths: bool = True) -> Config:
     return Config(path=path.resolve(), raw=raw, dataset=dataset, paths=paths, seed=seed, shards=shards,
                   remote=remote, train=train, stage_names=list(params), _params=params,
                   _modules=modules, _lines=lines)
+
+
+def _read_doc(file: str, chain: tuple[str, ...]) -> tuple[_Located, dict]:
+    """Parse ``file`` (and the ``base`` files it extends, deep-merged under it) into a plain
+    mapping and a ``_Located`` that knows the file and line of every key."""
+    try:
+        text = Path(file).read_text()
+    except OSError as err:
+        raise ConfigError(f"{file}: cannot read config: {err.strerror or err}") from None
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        line = f"{mark.line + 1}:" if mark is not None else ""
+        raise ConfigError(f"{file}:{line} invalid YAML: {getattr(err, 'problem', None) or err}") from None
+    loc = _Located(file)
+    doc = loc.build(node, ()) if node is not None else {}
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{file}:1: expected a mapping of sections ({', '.join(TOP_LEVEL)}), got {_got(doc)}")
+    for key in doc:
+        if key not in TOP_LEVEL:
+            raise loc.error((key,), f"unknown section{did_you_mean(key, TOP_LEVEL)}", key_line=True)
+    if BASE_KEY not in doc:
+        return loc, doc
+    ref = doc.pop(BASE_KEY)
+    if not isinstance(ref, str) or not ref:
+        raise loc.error((BASE_KEY,), f"expected the path of a config file to extend, got {_got(ref)}")
+    base_file = ref if Path(ref).expanduser().is_absolute() else os.path.normpath(
+        os.path.join(os.path.dirname(file), ref))
+    base_file = os.path.expanduser(base_file)
+    me = str(Path(file).resolve())
+    if str(Path(base_file).resolve()) in chain + (me,):
+        raise loc.error((BASE_KEY,), f"{ref} extends itself (base chain: "
+                                     f"{' -> '.join(chain + (me, str(Path(base_file).resolve())))})")
+    if not Path(base_file).is_file():
+        raise loc.error((BASE_KEY,), f"base config not found: {base_file}")
+    base_loc, base_doc = _read_doc(base_file, chain + (me,))
+    return loc, loc.merge_over(base_loc, base_doc, doc)
+
+
+def _simulate_section(loc: _Located, sim: SimulateSection) -> SimulateSection:
+    """``dataset.simulate`` checked: seeds -> a tuple of unique non-negative ints, seconds > 0,
+    a known preset."""
+    path = ("dataset", "simulate")
+    seeds = sim.seeds
+    if isinstance(seeds, dict):
+        for k in seeds:
+            if k not in ("first", "count"):
+                raise loc.error(path + ("seeds", k), f"unknown key{did_you_mean(k, ('first', 'count'))}",
+                                key_line=True)
+        for k in ("first", "count"):
+            v = seeds.get(k)
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise loc.error(path + ("seeds", k) if k in seeds else path + ("seeds",),
+                                f"expected an integer {k}, got {_got(v)}" if k in seeds else f"missing key {k!r}",
+                                key_line=k not in seeds)
+        if seeds["first"] < 0:
+            raise loc.error(path + ("seeds", "first"), f"seeds must be non-negative, got {seeds['first']}")
+        if seeds["count"] < 1:
+            raise loc.error(path + ("seeds", "count"), f"must be at least 1, got {seeds['count']}")
+        seeds = tuple(range(seeds["first"], seeds["first"] + seeds["count"]))
+    elif isinstance(seeds, list):
+        if not seeds:
+            raise loc.error(path + ("seeds",), "expected at least one seed")
+        for i, v in enumerate(seeds):
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise loc.error(path + ("seeds", i), f"expected a non-negative integer, got {_got(v)}")
+            if v < 0:
+                raise loc.error(path + ("seeds", i), f"seeds must be non-negative, got {v}")
+            if v in seeds[:i]:
+                raise loc.error(path + ("seeds", i), f"seed {v} is listed twice")
+        seeds = tuple(sorted(seeds))
+    else:
+        raise loc.error(path + ("seeds",), f"expected a list of seeds or {{first: N, count: K}}, got {_got(seeds)}")
+    if sim.seconds is not None and not sim.seconds > 0:
+        raise loc.error(path + ("seconds",), f"must be > 0, got {sim.seconds:g}")
+    from pipeline.sim.drive import PRESETS, resolve_args   # only for configs that simulate
+    if sim.preset not in PRESETS:
+        near = difflib.get_close_matches(sim.preset, list(PRESETS), n=1)
+        raise loc.error(path + ("preset",), f"expected one of {' | '.join(PRESETS)}, got {sim.preset!r}"
+                                            + (f" (did you mean {near[0]!r}?)" if near else ""))
+    try:
+        resolve_args(sim.preset, sim.seconds, 1)
+    except ValueError as err:                      # e.g. too short for two radar scans
+        raise loc.error(path + ("seconds",), str(err)) from None
+    return dataclasses.replace(sim, seeds=seeds)
 
 
 def _import_stage(loc: _Located, spath: tuple, mod_name: str, name: str) -> types.ModuleType:
