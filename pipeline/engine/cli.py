@@ -51,12 +51,27 @@ def status_main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     from pipeline.engine.plan import build_plan
     from pipeline.engine.report import status_dict, status_lines
+    from pipeline.engine.runner import describe_drives
 
-    st = status_dict(build_plan(load_config(args.config)), verify=args.verify)
+    cfg = load_config(args.config)
+    todo = [d for _, d in cfg.drives_to_simulate()]
+    head = describe_drives(cfg)
+    if todo:  # plan the drives already there; the others are "to simulate"
+        have = cfg.without_sequences(todo)
+        if have.sequences:
+            st = status_dict(build_plan(have), verify=args.verify)
+            head.append(f"(stages and dataset below: the {len(have.sequences)} sequences there so far)")
+        else:
+            st = {"config": str(cfg.path), "work": str(cfg.work_dir), "stages": {}}
+            head.append("stages: planned once the drives exist (`python -m pipeline run` simulates them first; "
+                        f"`python -m pipeline simulate --config {args.config}` only simulates)")
+        st["to_simulate"] = [str(d) for d in todo]
+    else:
+        st = status_dict(build_plan(cfg), verify=args.verify)
     if args.json:
         print(json.dumps(st, indent=2))
     else:
-        print("\n".join(status_lines(st)))
+        print("\n".join(head + (status_lines(st) if st["stages"] else [])))
     return 0
 
 
@@ -71,6 +86,9 @@ def dag_main(argv: list[str]) -> int:
     stages = cfg.stage_names
     upstream = {s: tuple(cfg.stage_module(s).UPSTREAM) for s in stages}
     counts = None
+    todo = cfg.drives_to_simulate()
+    if todo and not args.no_counts:
+        print(f"(no item counts: {len(todo)} of {len(cfg.simulated)} drives to simulate)", file=sys.stderr)
     if not args.no_counts and all(p.is_dir() for p in cfg.sequences):
         from pipeline.engine.plan import build_plan
         try:

@@ -8,7 +8,9 @@ import contextlib
 import fcntl
 import importlib
 import time
+import traceback
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 from typing import Any, Callable
@@ -41,7 +43,7 @@ def task_key(stage: str, key: str) -> str:
 
 
 @contextlib.contextmanager
-def work_lock(work: Path):
+def work_lock(work: Path, what: str = "another run is using this work directory"):
     """One run at a time per work dir (a second would delete the first's temporary files)."""
     work.mkdir(parents=True, exist_ok=True)
     fh = open(work / ".lock", "w")
@@ -49,7 +51,7 @@ def work_lock(work: Path):
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise PipelineError(f"{work}: another run is using this work directory (.lock is held)") from None
+            raise PipelineError(f"{work}: {what} (.lock is held)") from None
         yield
     finally:
         fh.close()
@@ -91,6 +93,98 @@ def build_graph(plan: Plan, runs: list[PlannedItem], *, pin_threads: bool = True
             members[tk] = chunk
             keys.append(tk)
     return graph, keys, members
+
+
+@dataclass(frozen=True)
+class DriveJob:
+    """One ``dataset.simulate`` drive: a task of its own on the cluster."""
+    seed: int
+    out: str
+    preset: str
+    seconds: float | None
+
+
+def simulate_drive(job: DriveJob) -> dict:
+    """Write one synthetic drive in this (worker) process; a result, never an exception. The
+    simulator writes ``<out>.partial`` and renames it when complete, so a failed or killed task
+    leaves no half drive; the same seed gives the same bytes whichever worker runs it."""
+    t0 = time.perf_counter()
+    try:
+        from pipeline.sim.drive import simulate
+        simulate(job.out, preset=job.preset, seconds=job.seconds, seed=job.seed, workers=1, progress=False)
+    except Exception as err:
+        return {"status": "failed", "error": f"{type(err).__name__}: {err}", "traceback": traceback.format_exc(),
+                "duration_s": time.perf_counter() - t0}
+    return {"status": "done", "duration_s": time.perf_counter() - t0}
+
+
+def describe_drives(config: Config, verb: str = "to simulate") -> list[str]:
+    """One line on the ``dataset.simulate`` drives still missing (none: no line)."""
+    todo = config.drives_to_simulate()
+    sim = config.dataset.simulate
+    if not todo or sim is None:
+        return []
+    names = ", ".join(d.name for _, d in todo[:4]) + (", ..." if len(todo) > 4 else "")
+    seconds = f"{sim.seconds:g} s" if sim.seconds is not None else "the preset's length"
+    return [f"simulate: {len(todo)} of {len(config.simulated)} drives {verb} ({names}; preset {sim.preset}, "
+            f"{seconds}) into {sim.root}"]
+
+
+def simulate_drives(config: Config, ex: Any, *, progress: bool = True, out: Callable[[str], None] = print) -> int:
+    """Simulate every missing ``dataset.simulate`` drive of ``config`` on executor ``ex`` (one
+    task per drive, on the cluster that then runs the stages); returns how many failed (each
+    reported by name; it left only ``<drive>.partial``, which the next run starts again)."""
+    todo = config.drives_to_simulate()
+    sim = config.dataset.simulate
+    if not todo or sim is None:
+        return 0
+    for line in describe_drives(config):
+        out(line)
+    jobs = [DriveJob(seed=s, out=str(d), preset=sim.preset, seconds=sim.seconds) for s, d in todo]
+    from tqdm import tqdm
+    failed: list[tuple[DriveJob, dict]] = []
+    # two simulations of one drive would share (and delete) its <drive>.partial
+    with work_lock(sim.root, "another process is simulating drives here"):
+        todo = config.drives_to_simulate()     # what the lock holder before us left to do
+        jobs = [j for j in jobs if Path(j.out) in {d for _, d in todo}]
+        bar = tqdm(total=len(jobs), desc=f"{'simulate':<12}", unit="drive", disable=not progress,
+                   dynamic_ncols=True)
+        try:
+            _simulate_jobs(ex, jobs, failed, bar)
+        finally:
+            bar.close()
+    if failed:
+        out(f"FAILED: simulate: {len(failed)} of {len(jobs)} drives")
+        for job, res in sorted(failed, key=lambda f: f[0].seed)[:MAX_FAILURES_SHOWN]:
+            where = _last_frame(res.get("traceback", ""))
+            out(f"  {job.out} (seed {job.seed}): {res['error']}" + (f" ({where})" if where else ""))
+        if len(failed) > MAX_FAILURES_SHOWN:
+            out(f"  ... and {len(failed) - MAX_FAILURES_SHOWN} more")
+        out("a failed drive leaves only <drive>.partial; the next run simulates it again "
+            "(the stages run once every drive is there)")
+    return len(failed)
+
+
+def _simulate_jobs(ex: Any, jobs: list[DriveJob], failed: list, bar: Any) -> None:
+    for i, res in ex.each(simulate_drive, jobs, names=[f"simulate-{Path(j.out).name}" for j in jobs]):
+        if isinstance(res, BaseException):   # the task itself died (worker killed, out of memory)
+            res = {"status": "failed", "error": f"task lost: {type(res).__name__}: {res}", "traceback": ""}
+        if res["status"] != "done":
+            failed.append((jobs[i], res))
+            bar.set_postfix_str(f"{len(failed)} failed", refresh=False)
+        bar.update()
+
+
+def _last_frame(tb: str) -> str:
+    """``file:line in function`` of a traceback's innermost frame ('' if none)."""
+    frames = [ln.strip() for ln in tb.splitlines() if ln.strip().startswith('File "')]
+    if not frames:
+        return ""
+    parts = frames[-1].split('"')
+    rest = parts[2] if len(parts) > 2 else ""
+    line = rest.split("line", 1)[-1].split(",")[0].strip()
+    func = rest.split(" in ", 1)[-1].strip() if " in " in rest else ""
+    return f"at {parts[1]}:{line}" + (f" in {func}" if func else "")
 
 
 class _Recorder:
@@ -208,10 +302,27 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
             raise PipelineError(f"unknown stage {s!r} (stages in {config.path.name}: {', '.join(config.stage_names)})")
     if dry_run:
         return _dry_run(config, stages=stages, force=force, remote=remote, out=out, verify=verify)
-    with work_lock(config.work_dir):
+    from pipeline.engine.scheduler import open_executor
+    with work_lock(config.work_dir), contextlib.ExitStack() as stack:
         n_tmp = clean_stale_tmp(config.work_dir)
         if n_tmp:
             out(f"removed {n_tmp} temporary files left by an interrupted run")
+        opened: list[Any] = []
+
+        def executor() -> Any:
+            """The cluster, started on first use; drives and stages share it."""
+            if not opened:
+                t_start = clock()
+                opened.append(stack.enter_context(open_executor(scheduler, workers, out)))
+                timings["startup"] = clock() - t_start
+            return opened[0]
+
+        if config.drives_to_simulate():
+            t0 = clock()
+            n_bad = simulate_drives(config, executor(), progress=progress, out=out)
+            timings["simulate"] = clock() - t0
+            if n_bad:
+                return 1
         t0 = clock()
         plan = build_plan(config, hash_progress=progress)
         fp = plan.dataset_fingerprint()
@@ -232,24 +343,21 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
             out(line)
         if not runs:
             return _finish(plan, fp, {}, blocked, whole, stages, shards, progress, out, timings, None)
-        from pipeline.engine.scheduler import open_executor
+        ex = executor()
+        graph, keys, members = build_graph(plan, runs, pin_threads=scheduler != "synchronous",
+                                           batch=batch, n_workers=ex.n_workers)
+        rec = _Recorder(plan, members, progress)
         t0 = clock()
-        with open_executor(scheduler, workers, out) as ex:
-            timings["startup"] = clock() - t0
-            graph, keys, members = build_graph(plan, runs, pin_threads=scheduler != "synchronous",
-                                               batch=batch, n_workers=ex.n_workers)
-            rec = _Recorder(plan, members, progress)
-            t0 = clock()
-            try:
-                ex.execute(graph, keys, rec)
-            finally:
-                rec.close()
-                timings["graph"] = clock() - t0
-                timings["n_workers"] = ex.n_workers
-                timings["task_s"] = sum(r.get("duration_s", 0.0) for r in rec.results.values())
-            # the shards are written by the workers too, while they are still up
-            return _finish(plan, fp, rec.results, blocked, whole, stages, shards, progress, out, timings,
-                           ex.map if ex.n_workers > 1 else None)
+        try:
+            ex.execute(graph, keys, rec)
+        finally:
+            rec.close()
+            timings["graph"] = clock() - t0
+            timings["n_workers"] = ex.n_workers
+            timings["task_s"] = sum(r.get("duration_s", 0.0) for r in rec.results.values())
+        # the shards are written by the workers too, while they are still up
+        return _finish(plan, fp, rec.results, blocked, whole, stages, shards, progress, out, timings,
+                       ex.map if ex.n_workers > 1 else None)
 
 
 def _finish(plan: Plan, fp: str, results: dict, blocked: list[PlannedItem], whole: bool, stages,
@@ -269,6 +377,11 @@ def _finish(plan: Plan, fp: str, results: dict, blocked: list[PlannedItem], whol
 
 
 def _dry_run(config: Config, *, stages, force, remote, out, verify: bool = False) -> int:
+    if config.drives_to_simulate():
+        for line in describe_drives(config, verb="would be simulated first"):
+            out(line)
+        out("the stages are planned once those drives exist")
+        return 0
     plan = build_plan(config)
     fp = plan.dataset_fingerprint()
     whole = not stages or plan.last_stage in stages

@@ -43,6 +43,14 @@ class SyncExecutor:
         with _Record():
             get_sync(graph, keys)
 
+    def each(self, fn: Callable, jobs: list, names: list[str] | None = None) -> Iterator[tuple[int, Any]]:
+        """fn over independent jobs, in this process: (index, result or the exception raised)."""
+        for i, job in enumerate(jobs):
+            try:
+                yield i, fn(job)
+            except Exception as err:
+                yield i, err
+
 
 class DistributedExecutor:
     """Submits the whole graph at once to a distributed client and reports results as they come."""
@@ -64,6 +72,25 @@ class DistributedExecutor:
             for f in batch:
                 if f.status != "finished":
                     on_result(f.key, f.exception())
+        del futures
+
+    def each(self, fn: Callable, jobs: list, names: list[str] | None = None) -> Iterator[tuple[int, Any]]:
+        """fn over independent jobs on the workers (one task each, spread over them; ``names``
+        key the tasks), as they finish: (index, result or the exception the task ended with)."""
+        from distributed import as_completed
+
+        import uuid
+
+        token = uuid.uuid4().hex[:8]    # a cluster shared with other clients may hold older keys
+        keys = [f"{n}-{token}" for n in names] if names else None
+        futures = self.client.map(fn, jobs, pure=False, key=keys) if keys else \
+            self.client.map(fn, jobs, pure=False)
+        index = {f.key: i for i, f in enumerate(futures)}
+        for f in as_completed(futures):
+            if f.status == "finished":
+                yield index[f.key], f.result()
+            else:
+                yield index[f.key], f.exception()
         del futures
 
     def map(self, fn: Callable, jobs: list) -> list:
