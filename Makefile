@@ -5,10 +5,20 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
-CONFIG ?= stages.yaml
+# DATASET=default: stages.yaml and the one default drive; DATASET=<name>: stages.<name>.yaml,
+# whose dataset.simulate drives `pipeline run` simulates itself, on its Dask cluster
+# (e.g. `make labels DATASET=town`: 16 drives labelled as one dataset).
+DATASET ?= default
 SIM    ?= data/raw/sim-default
 SIM_SECONDS ?= 40
 SIM_SEED    ?= 0
+ifeq ($(DATASET),default)
+CONFIG ?= stages.yaml
+DRIVES := $(SIM)/radar.timestamps
+else
+CONFIG ?= stages.$(DATASET).yaml
+DRIVES :=
+endif
 
 .PHONY: setup labels simulate test bench train evaluate status dag verify push pull datasets clean
 
@@ -26,9 +36,12 @@ $(VENV)/.installed: pyproject.toml
 $(SIM)/radar.timestamps: | setup
 	$(PY) -m pipeline simulate --out $(SIM) --preset default --seconds $(SIM_SECONDS) --seed $(SIM_SEED)
 
-simulate: setup $(SIM)/radar.timestamps
+simulate: setup $(DRIVES)
+ifneq ($(DATASET),default)
+	$(PY) -m pipeline simulate --config $(CONFIG)
+endif
 
-labels: setup $(SIM)/radar.timestamps
+labels: setup $(DRIVES)
 	$(PY) -m pipeline run --config $(CONFIG)
 
 status: setup
@@ -38,7 +51,7 @@ dag: setup
 	$(PY) -m pipeline dag --config $(CONFIG)
 
 verify: setup
-	$(PY) -m pipeline verify data/shards/$$($(PY) -c "import yaml;print(yaml.safe_load(open('$(CONFIG)'))['dataset']['name'])")
+	$(PY) -m pipeline verify $$($(PY) -c "from pipeline.config import load_config;print(load_config('$(CONFIG)', check_paths=False).dataset_dir)")
 
 push: setup
 	$(PY) -m pipeline push --config $(CONFIG)
