@@ -60,7 +60,7 @@ def _setup(seed: int, seconds: float, camera_scale: float, out: str, lidar_png: 
 
 def build_scene(seed: int, seconds: float) -> tuple[Route, World]:
     """The route (already moving at T0_US: it starts 1 s earlier) and the world around it."""
-    route = build_route(seconds + 3.0, T0_US - ROUTE_LEAD_US)
+    route = build_route(seconds + 3.0, T0_US - ROUTE_LEAD_US, seed=seed)
     return route, build_world(route, seed, seconds + 3.0)
 
 
@@ -238,7 +238,8 @@ def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | N
         stem = "stereo" if sensor == "stereo/centre" else sensor
         write_timestamps(partial / f"{stem}.timestamps", np.sort(np.array(ts, dtype=np.int64)))
     t_pose = np.arange(T0_US, T0_US + SENSOR_DELAY_US + int(seconds * 1e6) + 500_000, INS_PERIOD_US, dtype=np.int64)
-    write_ins(partial / "gps" / "ins.csv", poses.ins_columns(route, t_pose, calib.T_vehicle_sensor("ins")))
+    write_ins(partial / "gps" / "ins.csv", poses.ins_columns(route, t_pose, calib.T_vehicle_sensor("ins"),
+                                                                   int(seed)))
     write_vo(partial / "vo" / "vo.csv", poses.vo_columns(route, np.sort(np.array(names["stereo/centre"])), int(seed)))
     write_radar_odometry(partial / "gt" / "radar_odometry.csv",
                          poses.radar_odometry_columns(route, np.sort(np.array(names["radar"])),
@@ -254,7 +255,7 @@ def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | N
                      **{cam: calib.CAMERA_RIG[cam][5] for cam in calib.CAMERA_RIG}, "ins": 50.0},
         "world_frame": ("NED, the frame of sim/world.json and sim/trajectory.csv; gps/ins.csv "
                         "northing/easting = utm_origin + world (x, y), down = world z"),
-        "utm_origin": list(poses.UTM_ORIGIN), "utm_zone": poses.UTM_ZONE,
+        "utm_origin": list(poses.utm_origin(int(seed))), "utm_zone": poses.UTM_ZONE,
         "camera_height_m": CAMERA_HEIGHT_M,
         "radar": {"row_time": f"row i at row-0 time + {radar.AZ_STEP_US} * i us; file name = row 0",
                   "beam_az_deg": radar.BEAM_AZ_DEG, "beam_el_half_deg": radar.BEAM_EL_HALF_DEG},

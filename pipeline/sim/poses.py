@@ -1,7 +1,11 @@
 """Pose files of a simulated drive, all from the true trajectory: gps/ins.csv (the INS sensor's
 pose, NED, with UTM northing/easting and lat/lon), vo/vo.csv (consecutive stereo frames, vehicle
 frame, small documented noise), gt/radar_odometry.csv (consecutive radar scans, radar frame,
-exact) and sim/trajectory.csv (T_world_vehicle at 100 Hz, the world.json frame)."""
+exact) and sim/trajectory.csv (T_world_vehicle at 100 Hz, the world.json frame).
+
+Every seed is its own place: the world frame is local, and gps/ins.csv adds ``utm_origin(seed)``
+(seed 0: UTM_ORIGIN, Oxford; others on a grid of towns km apart), so drives of different seeds
+never share the map squares that the dataset's split is assigned by."""
 
 from __future__ import annotations
 
@@ -14,7 +18,12 @@ from pipeline.seeding import rng_for
 from pipeline.sim.route import Route
 
 UTM_ZONE = "30U"                       # Oxford
-UTM_ORIGIN = (5735000.0, 620000.0)     # (northing, easting) of the world frame's origin
+UTM_ORIGIN = (5735000.0, 620000.0)     # (northing, easting) of seed 0's world frame origin
+TOWN_SPACING_M = (10_000.0, 6_000.0)   # (northing, easting) between neighbouring towns' origins
+# towns per row: easting UTM_ORIGIN + 6 km * c for c in -64..35 (236 km .. 830 km), nearest to
+# Oxford first (0, 1, -1, 2, -2, ...)
+TOWN_COLUMNS = tuple(sorted(range(-64, 36), key=lambda c: (abs(c), -c)))
+ZONE_NORTHING_M = (5_320_000.0, 6_200_000.0)   # inside band U (48..56 N)
 ALTITUDE_ORIGIN_M = 60.0
 VO_NOISE = (0.002, 0.002, 0.001, 1e-4, 1e-4, 2e-4)   # per-row sigma: x y z (m) roll pitch yaw (rad)
 
@@ -43,15 +52,34 @@ def utm_to_latlon(northing: np.ndarray, easting: np.ndarray, zone: int = 30) -> 
     return np.degrees(lat), (zone - 1) * 6 - 180 + 3 + np.degrees(lon)
 
 
-def ins_columns(route: Route, ts: np.ndarray, T_vehicle_ins: np.ndarray) -> dict[str, np.ndarray]:
+def utm_origin(seed: int) -> tuple[float, float]:
+    """(northing, easting) of seed's world origin, on whole kilometres (the street grid stays on
+    round UTM numbers). Seed 0: UTM_ORIGIN. Seed k != 0: m = |k| - 1 gives the column
+    TOWN_COLUMNS[m % 100] (easting UTM_ORIGIN + 6 km * column: seeds 1, 2, 3, ... at 0, +6,
+    -6, +12, ... km) and the row m // 100 (northing UTM_ORIGIN +- 10 km * (row + 1): north for
+    k > 0, south for k < 0). A seeded route stays within 2.6 km of its origin
+    (route.GRID_REACH_BLOCKS), so towns 6 km / 10 km apart never share a map square. Seeds
+    4601 and above (-4101 and below) would leave band U: ValueError."""
+    seed = int(seed)
+    if seed == 0:
+        return UTM_ORIGIN
+    row, col = divmod(abs(seed) - 1, len(TOWN_COLUMNS))
+    northing = UTM_ORIGIN[0] + np.sign(seed) * TOWN_SPACING_M[0] * (row + 1)
+    if not ZONE_NORTHING_M[0] <= northing <= ZONE_NORTHING_M[1]:
+        raise ValueError(f"seed {seed}: its town would lie outside UTM zone {UTM_ZONE}")
+    return float(northing), UTM_ORIGIN[1] + TOWN_SPACING_M[1] * TOWN_COLUMNS[col]
+
+
+def ins_columns(route: Route, ts: np.ndarray, T_vehicle_ins: np.ndarray, seed: int = 0) -> dict[str, np.ndarray]:
     """gps/ins.csv columns: pose of the INS = T_world_vehicle @ T_vehicle_ins (NED), velocities
-    by central differences of the INS position."""
+    by central differences of the INS position; northing/easting = utm_origin(seed) + world x, y."""
     T = route.poses(ts) @ T_vehicle_ins
     v = se3_to_xyzrpy(T)
     pa = (route.poses(ts - 1000) @ T_vehicle_ins)[:, :3, 3]
     pb = (route.poses(ts + 1000) @ T_vehicle_ins)[:, :3, 3]
     vel = (pb - pa) / 2e-3
-    northing, easting = UTM_ORIGIN[0] + v[:, 0], UTM_ORIGIN[1] + v[:, 1]
+    origin = utm_origin(seed)
+    northing, easting = origin[0] + v[:, 0], origin[1] + v[:, 1]
     lat, lon = utm_to_latlon(northing, easting, int(UTM_ZONE[:-1]))
     n = len(ts)
     return {"timestamp": ts.astype(np.int64), "ins_status": np.array(["INS_SOLUTION_GOOD"] * n),

@@ -1,7 +1,11 @@
 """The procedural town: every object is a vertical extrusion of a convex polygon (NED, ground at
 z = 0, z_top < z_bottom <= 0) moving at constant velocity (0 for static objects), plus an
 analytic ground (road / sidewalk / terrain from the street grid) and sky. All sensors and all
-ground truth read these same primitives."""
+ground truth read these same primitives.
+
+Seed 0 is the original town; every other seed also draws its own traffic and street-furniture
+densities (``town_params``): more or fewer moving vehicles, cyclists, walkers, people standing,
+bicycles and poles, so that a dataset of many seeds holds more of the rare classes."""
 
 from __future__ import annotations
 
@@ -125,7 +129,37 @@ def _frontages(i: int, j: int):
             (np.array([x0, y1]), np.array([1.0, 0.0]), np.array([0.0, 1.0]))]
 
 
-def _block(b: _Builder, rng: np.random.Generator, i: int, j: int) -> None:
+@dataclass(frozen=True)
+class TownParams:
+    """Densities of one town (seed 0: the original constants)."""
+
+    vehicles_mean: float = 3.0          # moving vehicles per street, direction and lane (Poisson)
+    cyclists_mean: float = 0.8          # moving cyclists per street and direction (Poisson)
+    walkers_mean: float = 4.0           # walkers per street, direction and sidewalk (Poisson)
+    standing_per_s: float = 1.0         # people standing near the route: int(rate * seconds) + 4 tries
+    leaning_bike_p: float = 0.35        # a bicycle leaning on a park wall / fence every 8 m
+    furniture_p: tuple[float, ...] = (0.35, 0.2, 0.1, 0.1, 0.25)   # kerb slot: tree, light, sign, rack, none
+
+
+def town_params(seed: int) -> TownParams:
+    """Seed 0: the defaults. Others: densities drawn from rng_for(seed, "sim", "town") within
+    ranges around them (vehicles 1.5-4.5, cyclists 0.6-2.5, walkers 2.5-8, standing 1-3 per s,
+    leaning bicycles 0.25-0.6; kerb slots tree 0.25-0.4, light 0.15-0.3, sign 0.08-0.2, rack
+    0.08-0.2, the rest empty)."""
+    if seed == 0:
+        return TownParams()
+    rng = rng_for(seed, "sim", "town")
+    veh, cyc, walk, stand, lean = (rng.uniform(1.5, 4.5), rng.uniform(0.6, 2.5), rng.uniform(2.5, 8.0),
+                                   rng.uniform(1.0, 3.0), rng.uniform(0.25, 0.6))
+    tree, light, sign, rack = (rng.uniform(0.25, 0.4), rng.uniform(0.15, 0.3), rng.uniform(0.08, 0.2),
+                               rng.uniform(0.08, 0.2))
+    furniture = (tree, light, sign, rack, 1.0 - (tree + light + sign + rack))
+    return TownParams(vehicles_mean=float(veh), cyclists_mean=float(cyc), walkers_mean=float(walk),
+                      standing_per_s=float(stand), leaning_bike_p=float(lean),
+                      furniture_p=tuple(float(x) for x in furniture))
+
+
+def _block(b: _Builder, rng: np.random.Generator, i: int, j: int, town: TownParams = TownParams()) -> None:
     L = P - 2 * FRONT
     for o, t, n in _frontages(i, j):
         at = lambda a, d: o + t * a + n * d           # noqa: E731  along a, d metres towards the road
@@ -145,7 +179,7 @@ def _block(b: _Builder, rng: np.random.Generator, i: int, j: int) -> None:
                 w = min(rng.uniform(10, 30), L - a)
                 b.add(_rect(at(a + w / 2, -th / 2), t, w / 2, th / 2), h, cls)
                 for _ in range(int(w / 8)):             # bicycles leaning on it
-                    if rng.random() < 0.35:
+                    if rng.random() < town.leaning_bike_p:
                         b.add(_rect(at(a + rng.uniform(1, w - 1), 0.3), t, 0.85, 0.2), 1.05, "bicycle")
                 a += w + rng.uniform(1.5, 4)
             for _ in range(rng.integers(4, 10)):         # park trees behind
@@ -154,7 +188,7 @@ def _block(b: _Builder, rng: np.random.Generator, i: int, j: int) -> None:
         # --- sidewalk furniture in slots along the kerb (3.0 m from the frontage)
         a = rng.uniform(2, 6)
         while a < L - 2:
-            kind = rng.choice(["tree", "light", "sign", "rack", "none"], p=[0.35, 0.2, 0.1, 0.1, 0.25])
+            kind = rng.choice(["tree", "light", "sign", "rack", "none"], p=list(town.furniture_p))
             c = at(a, 3.0)
             if kind == "tree":
                 _tree(b, rng, c)
@@ -204,7 +238,7 @@ def _tree(b: _Builder, rng: np.random.Generator, c: np.ndarray) -> None:
 
 
 def _moving(b: _Builder, rng: np.random.Generator, route: Route, t0_us: int, seconds: float,
-            lo: np.ndarray, hi: np.ndarray) -> None:
+            lo: np.ndarray, hi: np.ndarray, town: TownParams = TownParams()) -> None:
     """Traffic, cyclists and walkers on straight lines along the streets near the route; a track
     that would come within a few metres of the ego vehicle is dropped."""
     ts = t0_us + (np.arange(0, seconds + 1.0, 0.1) * 1e6).astype(np.int64)
@@ -225,7 +259,7 @@ def _moving(b: _Builder, rng: np.random.Generator, route: Route, t0_us: int, sec
         for direction in (1.0, -1.0):
             d = u * direction
             left = np.array([d[1], -d[0]])
-            for _ in range(rng.poisson(3)):              # vehicles in the left lane
+            for _ in range(rng.poisson(town.vehicles_mean)):              # vehicles in the left lane
                 r = rng.random()
                 ln, wd, h, cls = ((4.5, 1.8, 1.5, "car") if r < 0.75 else
                                   (8.0, 2.4, 3.2, "truck") if r < 0.88 else (12.0, 2.5, 3.2, "bus"))
@@ -233,20 +267,20 @@ def _moving(b: _Builder, rng: np.random.Generator, route: Route, t0_us: int, sec
                 v = d * rng.uniform(5, 13)
                 if ok(p0, v, 6.0):
                     b.add(_rect(p0, d, ln / 2, wd / 2), h, cls, vel=tuple(v))
-            for _ in range(rng.poisson(0.8)):            # cyclists near the kerb
+            for _ in range(rng.poisson(town.cyclists_mean)):            # cyclists near the kerb
                 p0 = base + u * rng.uniform(*span) + left * 4.0
                 v = d * rng.uniform(3.5, 6.5)
                 if ok(p0, v, 3.0):
                     b.add(_rect(p0, d, 0.85, 0.25), 1.0, "bicycle", vel=tuple(v))
                     b.add(_rect(p0, d, 0.3, 0.22), 0.8, "rider", bottom=1.0, vel=tuple(v))
             for side in (1.0, -1.0):                      # walkers on both sidewalks
-                for _ in range(rng.poisson(4)):
+                for _ in range(rng.poisson(town.walkers_mean)):
                     p0 = base + u * rng.uniform(*span) + left * side * (FRONT - rng.uniform(0.7, 1.4))
                     v = d * rng.uniform(1.0, 1.6)
                     if ok(p0, v, 2.5):
                         b.add(_ngon(p0, rng.uniform(0.22, 0.3), 8), rng.uniform(1.55, 1.9), "person", vel=tuple(v))
     # a few people standing still on the sidewalks near the route
-    for m in range(int(seconds) + 4):
+    for m in range(int(town.standing_per_s * seconds) + 4):
         s_idx = rng.integers(0, len(ego))
         e = ego[s_idx]
         p = e + rng.uniform(-40, 40, 2)
@@ -256,7 +290,9 @@ def _moving(b: _Builder, rng: np.random.Generator, route: Route, t0_us: int, sec
 
 
 def build_world(route: Route, seed: int, seconds: float, reach_m: float = 190.0) -> World:
-    """Blocks within `reach_m` of the route, plus moving traffic; deterministic in `seed`."""
+    """Blocks within `reach_m` of the route, plus moving traffic; deterministic in `seed`
+    (densities: ``town_params(seed)``)."""
+    town = town_params(seed)
     ts = route.t0_us + (np.arange(0, seconds + 1.0, 0.25) * 1e6).astype(np.int64)
     xy = route.xy_yaw(ts)[:, :2]
     lo, hi = xy.min(axis=0) - reach_m, xy.max(axis=0) + reach_m
@@ -266,6 +302,7 @@ def build_world(route: Route, seed: int, seconds: float, reach_m: float = 190.0)
             centre = np.array([(i + 0.5) * P, (j + 0.5) * P])
             if np.min(np.linalg.norm(xy - centre, axis=1)) - P * 0.71 > reach_m:
                 continue
-            _block(b, rng_for(seed, "sim", "block", f"{i},{j}"), i, j)
-    _moving(b, rng_for(seed, "sim", "moving"), route, route.t0_us, seconds, xy.min(axis=0) - 120, xy.max(axis=0) + 120)
+            _block(b, rng_for(seed, "sim", "block", f"{i},{j}"), i, j, town)
+    _moving(b, rng_for(seed, "sim", "moving"), route, route.t0_us, seconds, xy.min(axis=0) - 120, xy.max(axis=0) + 120,
+            town)
     return b.build(route.t0_us)
