@@ -67,11 +67,32 @@ def _project(pc: np.ndarray, cam: Pinhole) -> np.ndarray:
     return np.stack([cam.fx * pc[..., 1] / pc[..., 0] + cam.cx, cam.fy * pc[..., 2] / pc[..., 0] + cam.cy], -1)
 
 
-def _faces(world: World, t_us: int, o_w: np.ndarray, reach: float):
+def _view_planes(cam: Pinhole, margin_px: float = 4.0) -> np.ndarray:
+    """Camera-frame half-spaces n . p >= d (rows n_x, n_y, n_z, d, |n| = 1) outside which no
+    point projects into the image (or lies in front of the near plane): left, right, top and
+    bottom widened by margin_px pixels beyond the half pixel _screen_polys keeps, and the near
+    plane."""
+    W, H = cam.width, cam.height
+    n = np.array([[cam.cx + 0.5 + margin_px, cam.fx, 0.0], [W - 0.5 - cam.cx + margin_px, -cam.fx, 0.0],
+                  [cam.cy + 0.5 + margin_px, 0.0, cam.fy], [H - 0.5 - cam.cy + margin_px, 0.0, -cam.fy]])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    return np.r_[np.c_[n, np.zeros(4)], [[1.0, 0.0, 0.0, NEAR_M]]]
+
+
+def _faces(world: World, t_us: int, o_w: np.ndarray, reach: float, view: tuple | None = None):
     """World-frame faces visible from o_w (back faces culled): list of (F, M, 3) vertex arrays,
-    world normals (F, 3), trainIds (F,), object ids (F,)."""
+    world normals (F, 3), trainIds (F,), object ids (F,). view = (R_cw, t_cw, planes of
+    _view_planes) also drops the objects whose bounding sphere lies wholly outside one of the
+    planes (with 1 mm to spare): none of their faces would reach _screen_polys' output, and the
+    others keep their order."""
     c = world.centres_at(t_us)
     near = np.nonzero(np.linalg.norm(c - o_w[:2], axis=1) - world.radius < reach)[0]
+    if view is not None:
+        R_cw, t_cw, planes = view
+        m_c = np.c_[c[near], 0.5 * (world.z_top[near] + world.z_bot[near])] @ R_cw.T + t_cw
+        rho = np.hypot(world.radius[near], 0.5 * (world.z_top[near] - world.z_bot[near]))
+        out = (m_c @ planes[:, :3].T - planes[:, 3] < -(rho[:, None] + 1e-3)).any(axis=1)
+        near = near[~out]
     V = world.verts_at(t_us, near)                                # (K, M, 2)
     M = V.shape[1]
     zt, zb = world.z_top[near], world.z_bot[near]
@@ -186,8 +207,22 @@ def _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, uu, vv):
 
 @_jit_inline
 def _span(zbuf, code, y, xa, xb, ox, oy, mode, a, b, c, fc, uu, vv):
-    for x in range(xa, xb + 1):
-        _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, uu, vv)
+    """_put over the pixels xa..xb of row y, written without branches (every pixel stored, with
+    its old or new value) so that the loop vectorises."""
+    gy = y + oy
+    zr, cr = zbuf[gy], code[gy]
+    if mode == 0:
+        for gx in range(xa + ox, xb + ox + 1):
+            cr[gx] = fc if zr[gx] != 0.0 else cr[gx]
+    else:
+        bv = b * vv[gy]
+        for gx in range(xa + ox, xb + ox + 1):
+            inv = a * uu[gx] + bv
+            inv += c
+            z = zr[gx]
+            m = inv > z
+            zr[gx] = inv if m else z
+            cr[gx] = fc if m else cr[gx]
 
 
 @_jit_inline
@@ -335,10 +370,9 @@ def _faces_kernel(zbuf, code, X0, X1, Y0, Y1, cm, A, B, C, pts, start, count, or
         c = cm[q]
         hit = False                             # not (cm <= min of the box): some pixel is farther
         for y in range(y0, y1):
+            zr = zbuf[y]
             for x in range(x0, x1):
-                if not c <= zbuf[y, x]:
-                    hit = True
-                    break
+                hit |= not c <= zr[x]
             if hit:
                 break
         if not hit:
@@ -358,23 +392,21 @@ def _ground_kernel(zbuf, code, ga, gb, gc, thr, road, sky, pts, start, count, or
     H, W = zbuf.shape
     uu = np.arange(W).astype(np.float32)
     vv = np.arange(H).astype(np.float32)
+    f0 = np.float32(0.0)
     for y in range(H):
         bv = gb * vv[y]
+        zr, cr = zbuf[y], code[y]
         for x in range(W):
             z = ga * uu[x] + bv
             z += gc
-            if z <= thr:
-                zbuf[y, x] = 0.0
-                code[y, x] = sky
-            else:
-                zbuf[y, x] = z
-                code[y, x] = road
+            s = z <= thr
+            zr[x] = f0 if s else z
+            cr[x] = sky if s else road
     nmax = 1
     for k in range(len(count)):
         nmax = max(nmax, count[k])
     ey0, ey1 = np.empty(nmax, np.int64), np.empty(nmax, np.int64)
     ex, edx, xs = np.empty(nmax, np.int64), np.empty(nmax, np.int64), np.empty(nmax, np.int64)
-    f0 = np.float32(0.0)
     for j in range(len(order)):
         s, n = start[order[j]], count[order[j]]
         _fill_poly(zbuf, code, pts[s:s + n], n, W, H, 0, 0, 0, f0, f0, f0, gcode[j], uu, vv,
@@ -459,7 +491,7 @@ def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_see
                    np.uint8(SKY * LEVELS + GROUND_LEVEL), gpts, gstart, gcount, np.arange(len(gi)), gcode)
 
     # objects: back-face culled faces, near-to-far, z-buffered; label and shade written per face
-    (side, caps), n_w, tid, ids = _faces(world, t_us, o_w, FAR_M)
+    (side, caps), n_w, tid, ids = _faces(world, t_us, o_w, FAR_M, (R_cw, t_cw, _view_planes(cam)))
     shade = 0.55 + 0.45 * np.clip(n_w @ -_SUN, 0, 1)
     tint = 0.8 + 0.4 * ((ids * 2654435761 + obj_seed) % 1000 / 1000.0)
     level = np.clip(np.round((shade * tint - 0.4) / 0.8 * (LEVELS - 1)), 0, LEVELS - 1)
