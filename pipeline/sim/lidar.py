@@ -1,7 +1,13 @@
 """Velodyne HDL-32E model: a spinning sensor whose 1085 firings per revolution each have their
 own time and pose (no motion compensation, like the real .bin files), 32 lasers at the real
 elevations, first-surface returns from the world's prisms or the ground, ~2 cm range noise,
-range-dependent dropouts and material-dependent intensity (integers 0..101)."""
+range-dependent dropouts and material-dependent intensity (integers 0..101).
+
+Speed: the per-(pair, laser) search and the per-(firing, laser) returns are numba kernels
+(``_object_hits_kernel``, ``_returns_kernel``) doing the numpy reference's operations
+(``_object_hits_reference``, ``_returns_reference``; ``RSS_NUMBA=0``) in its order, in float32
+where it uses float32, with the same random draws: the same scans bit for bit (tests compare
+them). The sensor-frame ray directions and the ego-body mask are cached per sensor."""
 
 from __future__ import annotations
 
@@ -11,9 +17,9 @@ import numpy as np
 
 from pipeline.classes import TRAIN_ID
 from pipeline.sim.calib import HDL32E_ELEVATIONS, VELODYNE_Z_OFFSET
-from pipeline.sim.raycast import candidates, cast, clip
-from pipeline.sim.route import Route
-from pipeline.sim.world import World, ground_class
+from pipeline.sim.raycast import KERNELS, candidates, cast, clip_one, clip_reference, jit
+from pipeline.sim.route import BLOCK_PITCH_M, Route
+from pipeline.sim.world import FRONT, ROAD_HALF_M, World, ground_class
 
 FIRINGS = 1085
 PERIOD_US = 49_800
@@ -51,13 +57,16 @@ def points_from_raw(ranges: np.ndarray, azimuth: np.ndarray, intensity: np.ndarr
     """Points (M,3) float32 in the sensor frame, intensity (M,) float32, label (M,) for returns
     > 1 m in laser-major order (all firings of laser 0, then laser 1...): the real .bin order and
     the SDK's raw-PNG maths, so the .bin equals velodyne_raw_to_points of the raw scan."""
-    r = ranges.astype(np.float64) * 0.002                        # (32, N)
-    az = np.radians(azimuth.astype(np.float64) / 100.0)[None, :]
-    el = HDL32E_ELEVATIONS[:, None]
-    valid = r > 1.0
-    xy = np.cos(el) * r
-    pts = np.stack([np.sin(az) * xy, -np.cos(az) * xy, np.sin(el) * r - VELODYNE_Z_OFFSET], axis=-1)
-    return (pts[valid].astype(np.float32), intensity[valid].astype(np.float32), label[valid])
+    lz, col = np.nonzero(ranges > 500)          # raw range > 1 m (500 * 0.002 rounds to 1.0), laser-major
+    r = ranges[lz, col].astype(np.float64) * 0.002
+    az = np.radians(azimuth.astype(np.float64) / 100.0)
+    el = HDL32E_ELEVATIONS
+    xy = np.cos(el)[lz] * r
+    pts = np.empty((len(r), 3), np.float32)
+    pts[:, 0] = np.sin(az)[col] * xy
+    pts[:, 1] = -np.cos(az)[col] * xy
+    pts[:, 2] = np.sin(el)[lz] * r - VELODYNE_Z_OFFSET
+    return pts, intensity[lz, col].astype(np.float32), label[lz, col]
 
 
 _EGO_CACHE: dict = {}
@@ -83,34 +92,10 @@ def _ego_body_mask(T_vs: np.ndarray, dirs_s: np.ndarray) -> np.ndarray:
     return hit
 
 
-def simulate_scan(world: World, route: Route, T_vs: np.ndarray, t_start_us: int, az0: float,
-                  rng: np.random.Generator) -> LidarScan:
-    """One revolution starting at t_start_us with the first firing at azimuth az0 (rad)."""
-    N, L = FIRINGS, len(HDL32E_ELEVATIONS)
-    t = t_start_us + np.round(np.arange(N) * (PERIOD_US / N)).astype(np.int64)
-    az_q = np.round(np.degrees((az0 + np.arange(N) * 2 * np.pi / N) % (2 * np.pi)) * 100).astype(np.int64) % 36000
-    az = np.radians(az_q / 100.0)
-    T_ws = route.poses(t) @ T_vs                                  # (N,4,4) sensor pose per firing
-    R = T_ws[:, :3, :3]
-    o = T_ws[:, :3, 3] + R[:, :, 2] * (-VELODYNE_Z_OFFSET)       # laser origin
-    el = HDL32E_ELEVATIONS
-    dirs_s = np.stack([np.cos(el)[None, :] * np.sin(az)[:, None], -np.cos(el)[None, :] * np.cos(az)[:, None],
-                       np.broadcast_to(np.sin(el)[None, :], (N, L))], axis=-1)
-    dirs_w = np.matmul(dirs_s, R.transpose(0, 2, 1))              # (N, L, 3)
-    hor = np.linalg.norm(dirs_w[..., :2], axis=-1)               # (N, L) horizontal part per unit range
-    slope = dirs_w[..., 2] / hor                                 # dz per horizontal metre
-    slope32 = slope.astype(np.float32)
-    col = np.einsum("nij,nj->ni", R, np.stack([np.sin(az), -np.cos(az), np.zeros(N)], axis=1))[:, :2]
-    col /= np.linalg.norm(col, axis=1, keepdims=True)
-    key = (T_vs.tobytes(), az_q.tobytes())
-    if key not in _EGO_CACHE:
-        _EGO_CACHE.clear()
-        _EGO_CACHE[key] = _ego_body_mask(T_vs, dirs_s)
-    ego = _EGO_CACHE[key]
-    mid = N // 2
-    cand = candidates(world, o[mid], int(t[mid]), MAX_RANGE_M + 2.0)
-    iv = cast(world, cand, o[:, :2], col, t, groups=2)
-
+def _object_hits_reference(world: World, iv, o, slope32, slope, dirs_w, hor, t, N: int, L: int):
+    """Per (firing, laser): horizontal distance to the first object face (inf: none) and the
+    object (-1: none). The candidate search runs in float32 on the column ray's intervals; each
+    winner is re-clipped exactly with its own laser's horizontal direction."""
     best = np.full((N, L), np.inf)
     best_obj = np.full((N, L), -1, dtype=np.int64)
     if len(iv.ray):
@@ -141,7 +126,7 @@ def simulate_scan(world: World, route: Route, T_vs: np.ndarray, t_start_us: int,
         if len(ii):
             k = best_obj[ii, ll]
             dl = dirs_w[ii, ll, :2] / hor[ii, ll, None]
-            s_in, s_out, ok = clip(world, k, o[ii, :2], dl, t[ii])
+            s_in, s_out, ok = clip_reference(world, k, o[ii, :2], dl, t[ii])
             s_in = np.maximum(s_in, 0.0)
             m, oz = slope[ii, ll], o[ii, 2]
             zt, zb = world.z_top[k], world.z_bot[k]
@@ -156,6 +141,65 @@ def simulate_scan(world: World, route: Route, T_vs: np.ndarray, t_start_us: int,
             # grazing an edge that only the column ray met: no object hit (ground or sky)
             best[ii[~good], ll[~good]] = np.inf
             best_obj[ii[~good], ll[~good]] = -1
+    return best, best_obj
+
+
+def simulate_scan(world: World, route: Route, T_vs: np.ndarray, t_start_us: int, az0: float,
+                  rng: np.random.Generator) -> LidarScan:
+    """One revolution starting at t_start_us with the first firing at azimuth az0 (rad)."""
+    N, L = FIRINGS, len(HDL32E_ELEVATIONS)
+    t = t_start_us + np.round(np.arange(N) * (PERIOD_US / N)).astype(np.int64)
+    az_q = np.round(np.degrees((az0 + np.arange(N) * 2 * np.pi / N) % (2 * np.pi)) * 100).astype(np.int64) % 36000
+    T_ws = route.poses(t) @ T_vs                                  # (N,4,4) sensor pose per firing
+    R = T_ws[:, :3, :3]
+    o = T_ws[:, :3, 3] + R[:, :, 2] * (-VELODYNE_Z_OFFSET)       # laser origin
+    key = (T_vs.tobytes(), az_q.tobytes())          # every scan of a drive has the same firing azimuths
+    if key not in _EGO_CACHE:
+        az = np.radians(az_q / 100.0)
+        el = HDL32E_ELEVATIONS
+        dirs_s = np.stack([np.cos(el)[None, :] * np.sin(az)[:, None], -np.cos(el)[None, :] * np.cos(az)[:, None],
+                           np.broadcast_to(np.sin(el)[None, :], (N, L))], axis=-1)
+        col_s = np.stack([np.sin(az), -np.cos(az), np.zeros(N)], axis=1)
+        if len(_EGO_CACHE) >= 4:
+            _EGO_CACHE.clear()
+        _EGO_CACHE[key] = (dirs_s, col_s, _ego_body_mask(T_vs, dirs_s))
+    dirs_s, col_s, ego = _EGO_CACHE[key]
+    dirs_w = np.matmul(dirs_s, R.transpose(0, 2, 1))              # (N, L, 3)
+    if KERNELS:
+        hor, slope, slope32 = _slopes_kernel(dirs_w)
+    else:
+        hor = np.linalg.norm(dirs_w[..., :2], axis=-1)           # (N, L) horizontal part per unit range
+        slope = dirs_w[..., 2] / hor                             # dz per horizontal metre
+        slope32 = slope.astype(np.float32)
+    col = np.einsum("nij,nj->ni", R, col_s)[:, :2]
+    col /= np.linalg.norm(col, axis=1, keepdims=True)
+    mid = N // 2
+    cand = candidates(world, o[mid], int(t[mid]), MAX_RANGE_M + 2.0)
+    iv = cast(world, cand, o[:, :2], col, t, groups=2)
+
+    if KERNELS:
+        best, best_obj = _object_hits_kernel(iv.ray, iv.obj, iv.s_in, iv.s_out, o, slope32, slope, dirs_w, hor, t,
+                                             world.z_top, world.z_bot, world.normals, world.edge_c, world.vel,
+                                             world.t0_us)
+        # the same draws in the same order as the reference
+        noise_r = rng.normal(0.0, RANGE_NOISE_M, size=(N, L))
+        gain = rng.uniform(0.8, 1.2, size=(N, L))
+        noise_i = rng.normal(0, 3, size=(N, L))
+        u_drop = rng.random((N, L))
+        ranges, inten, label = _returns_kernel(best, best_obj, slope, hor, dirs_w, o, col, ego, world.train_id,
+                                               _INTENSITY, noise_r, gain, noise_i, u_drop, BLOCK_PITCH_M,
+                                               FRONT, ROAD_HALF_M, TRAIN_ID["road"], TRAIN_ID["sidewalk"],
+                                               TRAIN_ID["terrain"], MAX_RANGE_M)
+    else:
+        best, best_obj = _object_hits_reference(world, iv, o, slope32, slope, dirs_w, hor, t, N, L)
+        ranges, inten, label = _returns_reference(world, best, best_obj, slope, hor, dirs_w, o, col, ego, rng)
+    return LidarScan(timestamps=t, azimuth=az_q.astype(np.uint16), ranges=ranges, intensity=inten, label=label)
+
+
+def _returns_reference(world: World, best, best_obj, slope, hor, dirs_w, o, col, ego, rng):
+    """(32, N) ranges, intensity and labels from the object hits: the ground where it comes first,
+    then noise, intensity and dropouts."""
+    N, L = best.shape
     with np.errstate(divide="ignore"):
         h_ground = np.where(slope > 0, -o[:, 2:3] / slope, np.inf)
     ground = h_ground < best
@@ -179,5 +223,123 @@ def simulate_scan(world: World, route: Route, T_vs: np.ndarray, t_start_us: int,
     ranges = np.where(keep, np.clip(np.round(rng_m / 0.002), 0, 65535), 0).astype(np.uint16)
     label = np.where(keep & (ranges > 500), label, 255).astype(np.uint8)
     inten = np.where(keep, inten, 0).astype(np.uint8)
-    return LidarScan(timestamps=t, azimuth=az_q.astype(np.uint16), ranges=ranges.T.copy(),
-                     intensity=inten.T.copy(), label=label.T.copy())
+    return ranges.T.copy(), inten.T.copy(), label.T.copy()
+
+
+@jit
+def _object_hits_kernel(ray, obj, s_in64, s_out64, o, slope32, slope, dirs_w, hor, t, z_top, z_bot,
+                        normals, edge_c, vel, t0_us):
+    """``_object_hits_reference`` pair by pair: the same float32 search (the same operations on
+    the same float32 values; ties go to the last pair, as numpy's fancy assignment does), then the
+    same float64 re-clip of each winner."""
+    N, L = slope.shape
+    inf32 = np.float32(np.inf)
+    best32 = np.full((N, L), inf32, np.float32)
+    best_obj = np.full((N, L), -1, np.int64)
+    for q in range(ray.shape[0]):
+        r, k = ray[q], obj[q]
+        oz, zt, zb = np.float32(o[r, 2]), np.float32(z_top[k]), np.float32(z_bot[k])
+        si, so = np.float32(s_in64[q]), np.float32(s_out64[q])
+        for j in range(L):
+            m = slope32[r, j]
+            z_in = m * si
+            z_in = z_in + oz
+            h = si if (z_in >= zt and z_in <= zb) else inf32
+            if z_in < zt and m > 0:
+                s_top = (zt - oz) / m
+                if s_top >= si and s_top <= so:
+                    h = s_top
+            elif z_in > zb and m < 0:
+                s_bot = (zb - oz) / m
+                if s_bot >= si and s_bot <= so:
+                    h = s_bot
+            b = best32[r, j]
+            if h < b:
+                best32[r, j] = h
+                best_obj[r, j] = k
+            elif h == b and h < inf32:
+                best_obj[r, j] = k
+    best = np.full((N, L), np.inf)
+    for i in range(N):
+        for j in range(L):
+            k = best_obj[i, j]
+            if k < 0:
+                continue
+            s_in, s_out, ok = clip_one(normals, edge_c, vel, t0_us, k, o[i, 0], o[i, 1],
+                                       dirs_w[i, j, 0] / hor[i, j], dirs_w[i, j, 1] / hor[i, j], t[i])
+            s_in = s_in if s_in > 0.0 else 0.0
+            m, oz, zt, zb = slope[i, j], o[i, 2], z_top[k], z_bot[k]
+            z_in = oz + m * s_in
+            s_top, s_bot = (zt - oz) / m, (zb - oz) / m
+            if z_in >= zt and z_in <= zb:
+                h = s_in
+            elif z_in < zt and m > 0 and s_top <= s_out:
+                h = s_top
+            elif z_in > zb and m < 0 and s_bot <= s_out:
+                h = s_bot
+            else:
+                h = np.nan
+            if ok and np.isfinite(h) and h >= s_in:
+                best[i, j] = h
+            else:                       # grazing an edge that only the column ray met
+                best_obj[i, j] = -1
+    return best, best_obj
+
+
+@jit
+def _slopes_kernel(dirs_w):
+    """hor = |dirs_w[..., :2]| (as np.linalg.norm: sqrt(x x + y y)), slope = dz / hor, float32 slope."""
+    N, L = dirs_w.shape[0], dirs_w.shape[1]
+    hor = np.empty((N, L))
+    slope = np.empty((N, L))
+    slope32 = np.empty((N, L), np.float32)
+    for i in range(N):
+        for j in range(L):
+            x, y = dirs_w[i, j, 0], dirs_w[i, j, 1]
+            h = np.sqrt(x * x + y * y)
+            hor[i, j] = h
+            slope[i, j] = dirs_w[i, j, 2] / h
+            slope32[i, j] = np.float32(slope[i, j])
+    return hor, slope, slope32
+
+
+@jit
+def _returns_kernel(best, best_obj, slope, hor, dirs_w, o, col, ego, train_id, lut, noise_r, gain, noise_i,
+                    u_drop, pitch, front, road_half, road, sidewalk, terrain, max_range):
+    """``_returns_reference`` per (firing, laser), the same operations in the same order, written
+    straight into the (32, N) layout."""
+    N, L = best.shape
+    ranges = np.zeros((L, N), np.uint16)
+    inten = np.zeros((L, N), np.uint8)
+    label = np.full((L, N), 255, np.uint8)
+    for i in range(N):
+        oz = o[i, 2]
+        for j in range(L):
+            m = slope[i, j]
+            h_ground = -oz / m if m > 0 else np.inf
+            b = best[i, j]
+            ground = h_ground < b
+            h_hit = h_ground if ground else b
+            lab = 255
+            if ground:
+                if np.isfinite(h_hit):
+                    x = o[i, 0] + col[i, 0] * h_hit
+                    y = o[i, 1] + col[i, 1] * h_hit
+                    d = min(abs(x - pitch * np.rint(x / pitch)), abs(y - pitch * np.rint(y / pitch)))
+                    lab = road if d < road_half else (sidewalk if d < front else terrain)
+            elif best_obj[i, j] >= 0:
+                lab = train_id[best_obj[i, j]]
+            r = h_hit / hor[i, j] + noise_r[i, j]
+            inc = abs(abs(dirs_w[i, j, 2]) if ground else hor[i, j])
+            v = 0.6 * lut[lab] * (0.45 + 0.55 * inc) * gain[i, j]
+            v = min(max(np.rint(v + noise_i[i, j]), 0.0), 101.0)
+            c = min(max(r / max_range, 0.0), 1.0)
+            p_drop = 0.015 + 0.6 * (c * c) + (0.3 if v < 2 else 0.0)
+            p_drop = p_drop + (0.05 if lab == road else 0.0)
+            if (not ego[i, j]) and np.isfinite(r) and r < max_range and lab != 255 and u_drop[i, j] > p_drop:
+                q = min(max(np.rint(r / 0.002), 0.0), 65535.0)
+                ranges[j, i] = np.uint16(q)
+                inten[j, i] = np.uint8(v)
+                if q > 500:
+                    label[j, i] = lab
+    return ranges, inten, label
