@@ -7,6 +7,7 @@ in the camera frame x fwd, y right, z down)."""
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import cv2
@@ -414,6 +415,15 @@ def _ground_kernel(zbuf, code, ga, gb, gc, thr, road, sky, pts, start, count, or
 
 
 @_jit
+def _pair_lut_kernel(c16, tables, out16):
+    H, W2 = c16.shape
+    for y in range(H):
+        t, cr, orow = tables[y & 1], c16[y], out16[y]
+        for x in range(W2):
+            orow[x] = t[cr[x]]
+
+
+@_jit
 def _bayer_kernel(code, luts, out):
     H, W = code.shape
     for y in range(H):
@@ -434,17 +444,47 @@ def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: in
 
 def label_from_code(code: np.ndarray) -> np.ndarray:
     """trainId image (H, W) uint8 from a render code image."""
+    if _pairs_ok(code):
+        return _pair_lut(code, _PAIR_LABEL)
     return cv2.LUT(code, _CODE_LABEL)
 
 
 _BAYER_LUT = {c: np.ascontiguousarray(_CODE_RGB[:, 0, i]) for i, c in enumerate("rgb")}
+_LITTLE = sys.byteorder == "little"
+
+
+def _pair_table(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Look-up of two neighbouring pixels at once: entry lo | hi << 8 (the uint16 of the pair
+    on a little-endian machine) is left[lo] | right[hi] << 8."""
+    return (left.astype(np.uint16)[None, :] | (right.astype(np.uint16)[:, None] << 8)).ravel()
+
+
+def _pairs_ok(code: np.ndarray) -> bool:
+    return _LITTLE and code.dtype == np.uint8 and code.ndim == 2 and code.shape[1] % 2 == 0
+
+
+_PAIR_LABEL = np.stack([_pair_table(_CODE_LABEL, _CODE_LABEL)] * 2)
+_PAIR_BAYER: dict[str, np.ndarray] = {}
+
+
+def _pair_lut(code: np.ndarray, tables: np.ndarray) -> np.ndarray:
+    """(H, W) uint8, W even: row y's pixel pairs looked up in tables[y % 2] (see _pair_table)."""
+    out = np.empty(code.shape, dtype=np.uint8)
+    _pair_lut_kernel(np.ascontiguousarray(code).view(np.uint16), tables, out.view(np.uint16))
+    return out
 
 
 def bayer_from_code(code: np.ndarray, pattern: str) -> np.ndarray:
     """The Bayer mosaic (`pattern` names the top-left 2x2 block row by row, e.g. gbrg) of the
     colour image of `code`, looked up only at the pixels each channel keeps: equal to
     pipeline.robotcar.mosaic(render's rgb, pattern) without building the 3-channel image."""
-    luts = np.stack([_BAYER_LUT[c] for c in pattern.lower()])
+    pattern = pattern.lower()
+    if _pairs_ok(code):
+        if pattern not in _PAIR_BAYER:
+            _PAIR_BAYER[pattern] = np.stack([_pair_table(_BAYER_LUT[pattern[0]], _BAYER_LUT[pattern[1]]),
+                                             _pair_table(_BAYER_LUT[pattern[2]], _BAYER_LUT[pattern[3]])])
+        return _pair_lut(code, _PAIR_BAYER[pattern])
+    luts = np.stack([_BAYER_LUT[c] for c in pattern])
     out = np.empty(code.shape, dtype=np.uint8)
     _bayer_kernel(np.ascontiguousarray(code), luts, out)
     return out
