@@ -135,3 +135,17 @@ def test_lidar_equal_faces_go_to_the_later_object_as_in_the_reference(monkeypatc
     assert (scans[False].label == TRAIN_ID["fence"]).sum() > 500
     for f in ("ranges", "intensity", "label"):
         np.testing.assert_array_equal(getattr(scans[False], f), getattr(scans[True], f))
+
+
+def test_candidates_kernel_equals_reference(monkeypatch, scene):
+    route, world = scene
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        t = drive.T0_US + int(rng.integers(0, 1_200_000))
+        origin = route.poses(np.array([t]))[0][:3, 3] + np.r_[rng.uniform(-50, 50, 2), 0.0]
+        reach = float(rng.uniform(1, 200))
+        out = {}
+        for on in (False, True):
+            _use_kernels(monkeypatch, on)
+            out[on] = raycast.candidates(world, origin, t, reach)
+        np.testing.assert_array_equal(out[False], out[True])

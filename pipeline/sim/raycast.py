@@ -39,6 +39,9 @@ class Intervals:
 
 def candidates(world: World, origin: np.ndarray, t_us: int, reach_m: float) -> np.ndarray:
     """Objects whose bounding circle at time t comes within reach_m of origin (xy)."""
+    if KERNELS:
+        return _candidates_kernel(world.centre, world.vel, world.radius, (t_us - world.t0_us) / 1e6,
+                                  float(origin[0]), float(origin[1]), float(reach_m))
     d = np.linalg.norm(world.centres_at(t_us) - origin[:2], axis=1) - world.radius
     return np.nonzero(d < reach_m)[0]
 
@@ -178,6 +181,20 @@ def clip_one(normals, edge_c, vel, t0_us, k, ox, oy, dx, dy, t_us):
         elif denom == 0.0 and numer < -1e-12:
             parallel_out = True
     return s_in, s_out, (s_in <= s_out) and (s_out > 0.0) and not parallel_out
+
+
+@jit
+def _candidates_kernel(centre, vel, radius, dts, ox, oy, reach):
+    """``candidates``' numpy expression per object (centres_at, then the norm as sqrt(x x + y y))."""
+    out = np.empty(centre.shape[0], np.int64)
+    n = 0
+    for k in range(centre.shape[0]):
+        dx = (centre[k, 0] + vel[k, 0] * dts) - ox
+        dy = (centre[k, 1] + vel[k, 1] * dts) - oy
+        if np.sqrt(dx * dx + dy * dy) - radius[k] < reach:
+            out[n] = k
+            n += 1
+    return out[:n].copy()
 
 
 @jit
