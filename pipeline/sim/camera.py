@@ -1,6 +1,6 @@
 """Pinhole cameras with the real intrinsics and extrinsics: a z-buffered rasteriser of the
-world's prism faces (cv2.fillPoly with sub-pixel shift, per-face inverse depth, which is affine
-in the pixel coordinates), the analytic ground plane (road / sidewalk / terrain polygons) and
+world's prism faces (numba kernels that cover exactly the pixels of cv2.fillPoly with sub-pixel
+shift; per-face inverse depth, which is affine in the pixel coordinates), the analytic ground plane (road / sidewalk / terrain polygons) and
 sky. Gives the trainId label image a perfect segmenter would output and a shaded colour image.
 Pixel (row i, column j) shows the ray through u = j, v = i (u = fx·y/x + cx, v = fy·z/x + cy
 in the camera frame x fwd, y right, z down)."""
