@@ -17,8 +17,9 @@ import numpy as np
 
 from pipeline.errors import PipelineError
 from pipeline.robotcar import (CameraModel, RadarScan, VelodyneRaw, save_camera_model,
-                               save_extrinsics, save_radar, save_velodyne_bin, save_velodyne_raw,
+                               save_extrinsics, save_velodyne_bin, save_velodyne_raw,
                                write_ins, write_radar_odometry, write_timestamps, write_vo)
+from pipeline.robotcar.radar import encode_radar
 from pipeline.seeding import rng_for
 from pipeline.sim import calib, camera, lidar, poses, radar
 from pipeline.sim.route import CAMERA_HEIGHT_M, Route, build_route
@@ -86,10 +87,20 @@ def schedule(seconds: float) -> dict[str, np.ndarray]:
 # camera PNGs use the same settings: the adaptive filter heuristic cost ~15 ms of the ~18 ms
 # encode of a 1280x960 frame and gave no smaller files (18 kB vs 20; same decoded pixels)
 _PNG_TRUTH = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+# the radar truth maps are a few long runs of one value per row: zlib's RLE strategy (matches at
+# distance 1 only) finds the same runs without a hash search, so 12.7 kB / 3.5 kB files instead
+# of 28.6 / 10.3 (occupancy / visible), as fast to write and read
+_PNG_RADAR_TRUTH = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+                    cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+# the radar power image is speckle and noise along range: the SUB filter (a row's differences)
+# with RLE gives 717 kB in ~23 ms where libpng's per-row adaptive filter choice and zlib's
+# default match search took ~36 ms for 740 kB (the real scans are ~490 kB: noisier here)
+_PNG_RADAR_POWER = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+                    cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
 
 
-def _write_png(path: Path, img: np.ndarray) -> None:
-    ok, buf = cv2.imencode(".png", img, _PNG_TRUTH)
+def _write_png(path: Path, img: np.ndarray, params: list[int] = _PNG_TRUTH) -> None:
+    ok, buf = cv2.imencode(".png", img, params)
     if not ok:
         raise OSError(f"{path}: could not encode PNG")
     tmp = path.with_name(path.name + ".tmp")
@@ -115,11 +126,10 @@ def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
         if sensor == "radar":
             ts, enc, power, truth, visible = radar.simulate_scan(world, route, calib.T_vehicle_sensor("radar"),
                                                                  t, rng)
-            save_radar(out / "radar" / f"{t}.png",
-                       RadarScan(timestamps=ts, encoder=enc, valid=np.ones(len(ts), bool), power=power),
-                       compression=1)
-            _write_png(out / "sim" / "radar" / f"{t}.png", truth)
-            _write_png(out / "sim" / "radar_visible" / f"{t}.png", visible)
+            scan = RadarScan(timestamps=ts, encoder=enc, valid=np.ones(len(ts), bool), power=power)
+            _write_png(out / "radar" / f"{t}.png", encode_radar(scan), _PNG_RADAR_POWER)
+            _write_png(out / "sim" / "radar" / f"{t}.png", truth, _PNG_RADAR_TRUTH)
+            _write_png(out / "sim" / "radar_visible" / f"{t}.png", visible, _PNG_RADAR_TRUTH)
             names.append(int(ts[0]))
         elif sensor.startswith("velodyne"):
             scan = lidar.simulate_scan(world, route, calib.T_vehicle_sensor(sensor), t, VELODYNE_AZ0, rng)
