@@ -49,3 +49,15 @@ def test_radar_pngs_round_trip(tmp_path):
     drive._write_png(tmp_path / "t.png", truth, drive._PNG_RADAR_TRUTH)
     import cv2
     assert np.array_equal(cv2.imread(str(tmp_path / "t.png"), cv2.IMREAD_UNCHANGED), truth)
+
+
+def test_fill_truth_kernel_equals_reference():
+    rng = np.random.default_rng(4)
+    n = 5000
+    ray = rng.integers(0, radar.N_AZ, n)
+    cls = rng.integers(0, 7, n).astype(np.uint8)                  # 0: no class, skipped
+    s_in = rng.uniform(-5, radar.MAX_RANGE_M + 5, n)
+    s_out = s_in + rng.exponential(8.0, n) * (rng.random(n) > 0.05) - 0.01 * (rng.random(n) < 0.02)
+    got = radar._fill_truth(ray, cls, s_in, s_out, kernel=True)
+    ref = radar._fill_truth(ray, cls, s_in, s_out, kernel=False)
+    assert np.count_nonzero(ref) > 100_000 and np.array_equal(got, ref)

@@ -108,8 +108,10 @@ def _cast_scan(world: World, route: Route, T_vr: np.ndarray, t: np.ndarray, offs
     return iv, o_r, slope.reshape(-1)
 
 
-def _fill_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, s_out: np.ndarray) -> np.ndarray:
-    """Cells whose centre (k + 0.5) * RES_M lies in [s_in, s_out] of ray `ray` (= azimuth) take `cls`."""
+def _fill_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, s_out: np.ndarray,
+                kernel: bool | None = None) -> np.ndarray:
+    """Cells whose centre (k + 0.5) * RES_M lies in [s_in, s_out] of ray `ray` (= azimuth) take `cls`
+    (a numba loop of slice fills unless kernel=False / RSS_NUMBA=0)."""
     flat = np.zeros(N_AZ * N_BINS, dtype=np.uint8)
     k0 = np.clip(np.ceil(s_in / RES_M - 0.5), 0, N_BINS).astype(np.int64)
     k1 = np.clip(np.floor(s_out / RES_M - 0.5) + 1, 0, N_BINS).astype(np.int64)
@@ -118,10 +120,21 @@ def _fill_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, s_out: np.nd
     keep = (k1 > k0) & (cls > 0)
     order = np.argsort(rank[cls[keep]], kind="stable")      # low priority first, overwritten later
     r_, c_, a_, b_ = ray[keep][order], cls[keep][order], k0[keep][order], k1[keep][order]
+    if KERNELS if kernel is None else kernel:
+        _fill_runs(flat, r_ * N_BINS + a_, r_ * N_BINS + b_, c_)
+        return flat.reshape(N_AZ, N_BINS)
     n = b_ - a_
     idx = np.repeat(r_ * N_BINS + a_ - np.cumsum(n) + n, n) + np.arange(int(n.sum()))
     flat[idx] = np.repeat(c_, n)
     return flat.reshape(N_AZ, N_BINS)
+
+
+@jit
+def _fill_runs(flat, start, stop, value):
+    """flat[start[i]:stop[i]] = value[i] in order (later runs overwrite): np.repeat's index
+    list and one scatter, without building it (~5 ms -> well under 1 for the default drive)."""
+    for i in range(start.shape[0]):
+        flat[start[i]:stop[i]] = value[i]
 
 
 def visible_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, el_gain: np.ndarray) -> np.ndarray:
