@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import re
 import importlib
 import os
 import sys
@@ -74,6 +75,7 @@ class RemoteSection:
 TOP_LEVEL = ("base", "dataset", "paths", "seed", "stages", "shards", "remote", "train")
 REQUIRED_TOP = ("dataset", "stages")
 BASE_KEY = "base"                    # a config file this one extends (deep-merged; this file wins)
+_LOCATED = re.compile(r"^[^\n]*:\d+: ")   # "<file>:<line>: ...": a message that names its place
 
 
 # --------------------------------------------------------------------------- parsing
@@ -252,6 +254,8 @@ class _Checker:
             raise bad()
         if hint is float:
             if isinstance(value, (int, float)) and not isinstance(value, bool):
+                if value != value:                      # .nan: never a setting
+                    raise self.loc.error(path, "expected a number, got .nan")
                 return float(value)
             raise bad()
         if hint is str:
@@ -351,6 +355,7 @@ class Config:
     _params: dict[str, Any] = field(repr=False, default_factory=dict)
     _modules: dict[str, str] = field(repr=False, default_factory=dict)
     _lines: dict[tuple, int] = field(repr=False, default_factory=dict)
+    _files: dict[tuple, str] = field(repr=False, default_factory=dict)
 
     def stage_params(self, name: str) -> Any:
         """The stage's validated ``Params`` instance."""
@@ -371,6 +376,28 @@ class Config:
         while p and p not in self._lines:
             p = p[:-1]
         return self._lines.get(p, 0)
+
+    def file_of(self, *path: str | int) -> str:
+        """The config file that set ``path`` (this one unless a ``base`` gave it)."""
+        p = tuple(path)
+        while p and p not in self._files:
+            p = p[:-1]
+        return self._files.get(p, str(self.path))
+
+    def located(self, err: Exception) -> ConfigError:
+        """A stage's ``"stages.<stage>.<key>: ..."`` message (raised while planning) as a
+        ConfigError naming the file and line of that key; anything else unchanged in text."""
+        msg = str(err)
+        head, sep, rest = msg.partition(":")
+        parts = head.strip().split(".")
+        if isinstance(err, ConfigError) and _LOCATED.match(msg):
+            return err
+        if sep and len(parts) >= 2 and parts[0] in ("stages", "dataset", "paths", "shards", "remote", "train"):
+            path = tuple(parts)
+            line = self.line_of(*path)
+            if line:
+                return ConfigError(f"{self.file_of(*path)}:{line}: {dotted(path)}:{rest}")
+        return err if isinstance(err, ConfigError) else ConfigError(msg)
 
     @property
     def work_dir(self) -> Path:
@@ -517,7 +544,7 @@ def load_config(path: str | Path, *, check_paths: bool = True) -> Config:
     lines = {k: v for k, v in loc.lines.items() if k[:1] != ("__key__",)}
     return Config(path=path.resolve(), raw=raw, dataset=dataset, paths=paths, seed=seed, shards=shards,
                   remote=remote, train=train, stage_names=list(params), _params=params,
-                  _modules=modules, _lines=lines)
+                  _modules=modules, _lines=lines, _files=dict(loc.files))
 
 
 def _read_doc(file: str, chain: tuple[str, ...]) -> tuple[_Located, dict]:
@@ -627,6 +654,9 @@ def _import_stage(loc: _Located, spath: tuple, mod_name: str, name: str) -> type
 def _stage_value_error(loc: _Located, spath: tuple, msg: str, params_cls: type) -> ConfigError:
     """A stage's ``validate`` message -> ConfigError at the line of the field it names first."""
     names = {f.name for f in dataclasses.fields(params_cls)}
+    prefix = ".".join(str(p) for p in spath) + "."
+    if msg.startswith(prefix):          # "stages.<stage>.<key>: ..." (the plan-time wording)
+        msg = msg[len(prefix):]
     head = msg.split(":", 1)[0].strip().split(".")[0].split()[0] if msg.strip() else ""
     if head in names:
         rest = msg.split(":", 1)[1].strip() if ":" in msg else msg

@@ -75,6 +75,9 @@ def file_digest(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+MISSING_INPUT = "missing"   # the digest of an item input that is not on disk
+
+
 class FileHashCache:
     """Content hashes of input files, cached by (path, size, mtime_ns) in a JSON file so a
     re-run hashes only what changed."""
@@ -90,14 +93,19 @@ class FileHashCache:
         except (OSError, ValueError):
             self._entries = {}
 
-    def digests(self, paths: Iterable[str], *, threads: int = 4, progress: bool = False) -> dict[str, str]:
-        """path -> content hash for every path; a missing file raises FormatError."""
+    def digests(self, paths: Iterable[str], *, threads: int = 4, progress: bool = False,
+                missing_ok: bool = False) -> dict[str, str]:
+        """path -> content hash for every path; a missing file raises FormatError, or with
+        ``missing_ok`` gets MISSING_INPUT (the item is planned and fails alone when it runs)."""
         out: dict[str, str] = {}
         todo: list[tuple[str, int, int]] = []
         for p in dict.fromkeys(paths):
             try:
                 st = os.stat(p)
             except FileNotFoundError:
+                if missing_ok:
+                    out[p] = MISSING_INPUT
+                    continue
                 raise FormatError(p, "input file not found") from None
             if not stat.S_ISREG(st.st_mode):
                 raise FormatError(p, "input is not a regular file (list files, not directories, in Item.inputs)")

@@ -14,7 +14,7 @@ from pipeline.engine.fingerprint import (FileHashCache, canonical_json, code_has
                                          fingerprint_of, item_parts, short_hash, why_changed)
 from pipeline.engine.calibration import CalibrationDigests, param_files
 from pipeline.engine.manifest import StageManifest
-from pipeline.errors import PipelineError
+from pipeline.errors import ConfigError, PipelineError
 from pipeline.stage_api import Item, PlanContext
 
 SCHEMA_VERSION_DEFAULT = 1
@@ -93,6 +93,7 @@ def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
     modules = {s: config.stage_module_name(s) for s in config.stage_names}
     plan = Plan(config=config, stages=list(config.stage_names), modules=modules, exts={}, upstream={}, code={})
     planned: dict[str, list[Item]] = {}
+    check_pose_files(config)
     for stage in plan.stages:
         mod = config.stage_module(stage)
         plan.exts[stage] = str(mod.OUTPUT_EXT)
@@ -102,6 +103,8 @@ def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
                           seed=config.seed, upstream={u: planned[u] for u in plan.upstream[stage]})
         try:
             items = list(mod.plan(ctx, config.stage_params(stage)))
+        except ConfigError as err:        # "stages.<stage>.<key>: ...": name the file and line
+            raise config.located(err) from None
         except PipelineError:
             raise
         except Exception as err:
@@ -110,8 +113,9 @@ def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
         planned[stage] = items
 
     cache = FileHashCache(config.work_dir / FILEHASHES)
+    # a missing input fails only its item (and what depends on it) when it runs, not the plan
     digests = cache.digests((p for items in planned.values() for it in items for p in it.inputs),
-                            progress=hash_progress)
+                            progress=hash_progress, missing_ok=True)
     calib = CalibrationDigests(config.sequences, config.calibration(), cache)
 
     roots = [(str(Path(config.path).resolve().parent), "@config")]
@@ -144,6 +148,32 @@ def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
         plan.items[stage] = out
     cache.save()
     return plan
+
+
+def check_pose_files(config: Config) -> None:
+    """Read the pose file of ``dataset.poses`` of every sequence once, before anything runs: a
+    short row, a NaN or a broken chain is a FormatError naming the file and line now, not a
+    failure of every item that uses the poses after the stages before them ran. Sequences
+    without that file are left to the stages (not every project has poses)."""
+    from pipeline.engine.calibration import POSE_FILES
+
+    source = str(config.dataset.poses)
+    if source not in POSE_FILES:
+        return
+    rel = POSE_FILES[source][0]
+    cal = config.calibration()
+    for root in config.sequences:
+        root = Path(root)
+        if not (root / rel).is_file():
+            continue
+        from pipeline.robotcar import Sequence
+        try:
+            Sequence(root, cal.get(root.name)).pose_chain(source)
+        except PipelineError:
+            raise
+        except Exception as err:
+            raise PipelineError(f"{root / rel}: cannot build the {source} pose chain: "
+                                f"{type(err).__name__}: {err}") from None
 
 
 def _param_files_part(plain_params: Any, roots: list[tuple[str, str]], cache: FileHashCache) -> str:

@@ -135,6 +135,7 @@ def ins_pose_chain(columns: dict[str, np.ndarray], T_vehicle_ins: np.ndarray, *,
     from pipeline.geometry import PoseChain, se3_from_xyzrpy, se3_inverse
 
     ts = np.asarray(columns["timestamp"], dtype=np.int64)
+    _check_finite(name, columns, ("northing", "easting", "down", "roll", "pitch", "yaw"))
     v = np.stack([np.asarray(columns[c], dtype=np.float64)
                   for c in ("northing", "easting", "down", "roll", "pitch", "yaw")], axis=1)
     order = np.argsort(ts, kind="stable")
@@ -145,6 +146,32 @@ def ins_pose_chain(columns: dict[str, np.ndarray], T_vehicle_ins: np.ndarray, *,
     T_world_ins = se3_from_xyzrpy(v[keep])
     return PoseChain(ts[keep], T_world_ins @ se3_inverse(np.asarray(T_vehicle_ins)),
                      tolerance_us=tolerance_us, name=name)
+
+
+def level_frame(T_vehicle_frame: np.ndarray) -> np.ndarray:
+    """``T_vehicle_frame`` without its roll and pitch (same position and yaw): the frame in
+    which planar odometry (radar odometry: x, y, yaw; z = roll = pitch = 0) is expressed."""
+    from pipeline.geometry import se3_from_xyzrpy, se3_to_xyzrpy
+
+    v = se3_to_xyzrpy(np.asarray(T_vehicle_frame, dtype=np.float64)).copy()
+    v[3:5] = 0.0
+    return se3_from_xyzrpy(v)
+
+
+def is_planar(columns: dict[str, np.ndarray]) -> bool:
+    """True when every row's z, roll and pitch are 0 (the real ``gt/radar_odometry.csv``)."""
+    return all(np.all(np.asarray(columns[c], dtype=np.float64) == 0.0) for c in ("z", "roll", "pitch"))
+
+
+def _check_finite(name: str, columns: dict[str, np.ndarray], cols: tuple[str, ...]) -> None:
+    """A NaN or infinite pose value is an error naming its line (header = line 1)."""
+    for c in cols:
+        v = np.asarray(columns[c], dtype=np.float64)
+        bad = np.flatnonzero(~np.isfinite(v))
+        if bad.size:
+            k = int(bad[0])
+            raise FormatError(name, f"line {k + 2}, column {c!r}: {float(v[k])!r} is not a finite number "
+                                    f"({bad.size} such row(s))")
 
 
 def relative_pose_chain(columns: dict[str, np.ndarray], *, T_vehicle_frame: np.ndarray | None = None,
@@ -164,6 +191,7 @@ def relative_pose_chain(columns: dict[str, np.ndarray], *, T_vehicle_frame: np.n
     dst = np.asarray(columns["destination_timestamp"], dtype=np.int64)
     if src.size == 0:
         raise FormatError(name, "no relative pose rows")
+    _check_finite(name, columns, ("x", "y", "z", "roll", "pitch", "yaw"))
     order = np.argsort(src, kind="stable")
     src, dst = src[order], dst[order]
     v = np.stack([np.asarray(columns[c], dtype=np.float64)[order]

@@ -5,6 +5,7 @@ asked, and timestamps files are read once."""
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,8 @@ from pipeline.errors import FormatError
 from .camera import CAMERAS, CameraModel, load_camera_model
 from ._io import png_size
 from .extrinsics import load_extrinsics
-from .poses import ins_pose_chain, read_ins, read_radar_odometry, read_vo, relative_pose_chain
+from .poses import (ins_pose_chain, is_planar, level_frame, read_ins, read_radar_odometry, read_vo,
+                    relative_pose_chain)
 from .timestamps import read_timestamps
 
 # sensor directory -> timestamps file stem
@@ -26,6 +28,7 @@ KNOWN_SENSORS: dict[str, str] = {
     "lms_front": "lms_front", "lms_rear": "lms_rear", "ldmrs": "ldmrs",
 }
 POSE_SOURCES = ("ins", "vo", "radar_odometry")
+_WARNED_UNLISTED: set[tuple[str, str]] = set()   # (sequence, sensor) already warned about
 
 
 class Sequence:
@@ -71,8 +74,10 @@ class Sequence:
             tpath = self.timestamps_path(sensor)
             if tpath.exists():
                 ts = np.unique(read_timestamps(tpath))
+                on_disk = self._files_on_disk(sensor)
                 if existing:
-                    ts = np.intersect1d(ts, self._files_on_disk(sensor), assume_unique=True)
+                    ts = np.intersect1d(ts, on_disk, assume_unique=True)
+                self._warn_unlisted(sensor, tpath, np.setdiff1d(on_disk, ts, assume_unique=True))
             else:
                 ts = self._files_on_disk(sensor)
                 if ts.size == 0 and not (self.root / sensor).is_dir():
@@ -80,6 +85,19 @@ class Sequence:
             ts.setflags(write=False)
             self._timestamps[key] = ts
         return self._timestamps[key]
+
+    def _warn_unlisted(self, sensor: str, tpath: Path, unlisted: np.ndarray) -> None:
+        """Files in the sensor directory that its ``.timestamps`` does not list are not used:
+        say so once per sensor directory (per process), with the count."""
+        if unlisted.size == 0:
+            return
+        key = (str(self.root.resolve()), sensor)
+        if key in _WARNED_UNLISTED:
+            return
+        _WARNED_UNLISTED.add(key)
+        d = self.root / sensor
+        print(f"warning: {d}: {unlisted.size} file(s) not listed in {tpath.name} are ignored "
+              f"(e.g. {int(unlisted[0])})", file=sys.stderr, flush=True)
 
     def _files_on_disk(self, sensor: str) -> np.ndarray:
         d = self.root / sensor
@@ -159,7 +177,8 @@ class Sequence:
         ins: world = NED (northing, easting, down) from ``gps/ins.csv``.
         vo: ``vo/vo.csv`` chained from identity; world = the vehicle frame at the first row.
         radar_odometry: ``gt/radar_odometry.csv`` (radar frame) chained from identity and moved
-        into the vehicle frame with the radar extrinsic; world = the vehicle frame at the first row.
+        into the vehicle frame with the radar extrinsic (without its roll and pitch when the file
+        is planar, as the real one is); world = the vehicle frame at the first row.
         """
         key = (source, int(tolerance_us))
         if key in self._chains:
@@ -173,7 +192,11 @@ class Sequence:
             chain = relative_pose_chain(read_vo(p), tolerance_us=tolerance_us, name=str(p))
         elif source == "radar_odometry":
             p = self.root / "gt" / "radar_odometry.csv"
-            chain = relative_pose_chain(read_radar_odometry(p), T_vehicle_frame=self.extrinsics("radar"),
+            cols = read_radar_odometry(p)
+            T_vr = self.extrinsics("radar")
+            # the real file is planar (z = roll = pitch = 0): motion in the radar's scan plane,
+            # i.e. of a level frame at the radar; a 6-DoF file is the pitched radar frame's
+            chain = relative_pose_chain(cols, T_vehicle_frame=level_frame(T_vr) if is_planar(cols) else T_vr,
                                         tolerance_us=tolerance_us, name=str(p))
         else:
             raise ValueError(f"unknown pose source {source!r} (one of {', '.join(POSE_SOURCES)})")

@@ -40,9 +40,29 @@ def load_velodyne_bin(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         raise FormatError(path, f"velodyne .bin size {len(data)} bytes is not a multiple of 16 "
                                 f"(4 float32 per point): truncated or not a point file")
     planar = np.frombuffer(data, dtype="<f4").reshape(4, -1)
+    _check_planar_layout(path, planar)
     points = np.ascontiguousarray(planar[:3].T, dtype=np.float32)
     intensity = planar[3].astype(np.float32)  # copy: frombuffer memory is read-only
     return points, intensity
+
+
+def _check_planar_layout(path, planar: np.ndarray) -> None:
+    """The header-free planar layout's own constraints: the file has no point count, so a
+    ``.bin`` cut to a multiple of 16 bytes still reshapes to (4, M) - but then every row holds
+    the wrong coordinates, and the last row (intensity) holds x/y/z values instead of the
+    HDL-32E's whole-number intensities 0..255 (FORMATS.md: integers 0..101 in the real data).
+    So: every value finite and every intensity a whole number in [0, 255]."""
+    if planar.shape[1] == 0:
+        return
+    if not np.isfinite(planar).all():
+        raise FormatError(path, "velodyne .bin holds NaN or infinite values: corrupt or not a point file")
+    inten = planar[3]
+    bad = (inten < 0) | (inten > 255) | (inten != np.rint(inten))
+    if bad.any():
+        raise FormatError(path, f"velodyne .bin: {int(bad.sum())} of {inten.size} intensities are not whole "
+                                f"numbers in 0..255 (e.g. {float(inten[bad][0]):g}): the planar (4, N) layout "
+                                f"does not hold - truncated (a multiple of 16 bytes but fewer points than "
+                                f"written) or not an x,y,z,intensity point file")
 
 
 def encode_velodyne_bin(points: np.ndarray, intensity: np.ndarray) -> bytes:

@@ -106,9 +106,13 @@ def vo_columns(route: Route, ts: np.ndarray, seed: int) -> dict[str, np.ndarray]
 
 
 def radar_odometry_columns(route: Route, ts: np.ndarray, T_vehicle_radar: np.ndarray) -> dict[str, np.ndarray]:
-    """gt/radar_odometry.csv: exact relative radar poses between consecutive scans' row-0 times
-    (radar frame; nearly planar: z, roll, pitch are what the radar's 0.05 rad pitch gives)."""
-    v = relative_rows(route.poses(ts) @ T_vehicle_radar)
+    """gt/radar_odometry.csv: relative radar poses between consecutive scans' row-0 times,
+    planar like the real file: x, y, yaw exact (the motion of the level frame at the radar: the
+    radar extrinsic without its roll and pitch), z = roll = pitch = 0."""
+    from pipeline.robotcar.poses import level_frame
+
+    v = relative_rows(route.poses(ts) @ level_frame(T_vehicle_radar))
+    v[:, 2:5] = 0.0
     cols = _rel_dict(ts, v)
     cols["source_radar_timestamp"] = cols["source_timestamp"].copy()
     cols["destination_radar_timestamp"] = cols["destination_timestamp"].copy()

@@ -112,11 +112,31 @@ def _validate(params: Params) -> None:
     if not 0.0 <= float(params.free_below_beam_deg) < 90.0:
         raise ConfigError("stages.accumulate.free_below_beam_deg: must be in [0, 90)")
     if int(params.lidar_stride) < 1:
-        raise ConfigError("stages.accumulate.lidar_stride: must be >= 1")
+        raise ConfigError(f"stages.accumulate.lidar_stride: must be >= 1, got {params.lidar_stride}")
+    for name in ("window_before_s", "window_after_s"):
+        v = float(getattr(params, name))
+        if not v >= 0:
+            raise ConfigError(f"stages.accumulate.{name}: must be >= 0 (seconds of LiDAR before/after "
+                              f"each radar scan), got {v:g}")
+    if not float(params.window_before_s) + float(params.window_after_s) > 0:
+        raise ConfigError("stages.accumulate.window_before_s: the window is empty (window_before_s + "
+                          "window_after_s must be > 0): every cell would be unlabelled")
+    if params.window_m is not None and not float(params.window_m) > 0:
+        raise ConfigError(f"stages.accumulate.window_m: must be > 0 or null, got {params.window_m:g}")
+    if params.moving_window_s is not None and not float(params.moving_window_s) >= 0:
+        raise ConfigError(f"stages.accumulate.moving_window_s: must be >= 0 or null, got {params.moving_window_s:g}")
+    if not float(params.height_band_m[0]) < float(params.height_band_m[1]):
+        raise ConfigError("stages.accumulate.height_band_m: must be [low, high] with low < high")
     try:
         trainid_lut(params.class_map)
     except ValueError as err:
         raise ConfigError(f"stages.accumulate.class_map: {err}") from None
+
+
+def validate(params: Params) -> None:
+    """Impossible values, caught when stages.yaml is loaded (the config loader names the file
+    and line of the key each message starts with)."""
+    _validate(params)
 
 
 def plan(ctx: PlanContext, params: Params) -> list[Item]:

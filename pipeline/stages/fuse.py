@@ -61,6 +61,15 @@ class Params:
     point_times: Literal["firing", "scan"] = "firing"
 
 
+def validate(params: Params) -> None:
+    """Impossible values, caught when stages.yaml is loaded (the config loader names the file
+    and line of the key each message starts with)."""
+    for name in ("zbuffer_tolerance_m", "zbuffer_splat_px", "boundary_px", "depth_doubt_px", "depth_doubt_rel"):
+        v = float(getattr(params, name))
+        if not v >= 0:
+            raise ValueError(f"{name}: must be >= 0, got {v:g}")
+
+
 def item_key(seq_name: str, lidar: str, ts: int) -> str:
     return f"{seq_name}/{lidar}/{int(ts)}"
 

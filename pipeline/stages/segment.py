@@ -44,6 +44,33 @@ class Params:
     oracle_swap_prob: float = 0.02
 
 
+LIDARS = ("velodyne_left", "velodyne_right")
+
+
+def validate(params: Params) -> None:
+    """Impossible values, caught when stages.yaml is loaded (the config loader names the file
+    and line of the key each message starts with)."""
+    from pipeline.robotcar import CAMERAS
+
+    for name, known in (("cameras", tuple(CAMERAS)), ("lidars", LIDARS)):
+        values = tuple(getattr(params, name))
+        for i, v in enumerate(values):
+            if v not in known:
+                raise ValueError(f"{name}: unknown {name[:-1]} {v!r} (entry {i}; one of {', '.join(known)})")
+            if v in values[:i]:
+                raise ValueError(f"{name}: {v!r} is listed twice")
+    for name in ("oracle_edge_noise", "oracle_swap_prob"):
+        v = float(getattr(params, name))
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"{name}: must be a fraction in [0, 1], got {v:g}")
+    if int(params.oracle_bloat_px) < 0:
+        raise ValueError(f"oracle_bloat_px: must be >= 0, got {params.oracle_bloat_px}")
+    if int(params.batch_size) < 1:
+        raise ValueError(f"batch_size: must be at least 1, got {params.batch_size}")
+    if params.input_size is not None and min(params.input_size) < 1:
+        raise ValueError(f"input_size: must be [height, width] >= 1, got {list(params.input_size)}")
+
+
 def item_key(seq_name: str, camera: str, ts: int) -> str:
     return f"{seq_name}/{camera}/{int(ts)}"
 
