@@ -26,7 +26,10 @@ computed while the shards are written and listed in the manifest's ``index`` wit
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import errno as _errno
+import fcntl
 import hashlib
 import json
 import math
@@ -46,7 +49,7 @@ import numpy as np
 
 from pipeline import sample_index
 from pipeline.classes import IGNORE, RADAR_CLASSES
-from pipeline.errors import FormatError
+from pipeline.errors import FormatError, PipelineError
 from pipeline.sample_index import INDEX_FILE
 
 if TYPE_CHECKING:
@@ -256,6 +259,76 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+@contextlib.contextmanager
+def holding(folder: Path):
+    """Hold an exclusive flock on ``folder`` (a temporary folder this process works in) while
+    the block runs, so ``remove_leftovers`` in another process knows it is live. The lock goes
+    with the process: a killed writer's folder is free to remove."""
+    fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise PipelineError(f"{folder}: another process is writing here") from None
+        yield folder
+    finally:
+        os.close(fd)
+
+
+def remove_leftovers(dataset_dir: str | os.PathLike, *, pulls: str | Iterable[str] = (),
+                     keep: Iterable[Path] = ()) -> list[Path]:
+    """Remove what killed or refused writers of dataset folder ``dataset_dir`` left beside it:
+    ``.<name>.tmp-*`` (write_dataset) always, ``.<name>.pull-<fp>`` for the fingerprints in
+    ``pulls`` ("all": every one) - but only folders no live process holds (``holding``), and
+    never those in ``keep``. Returns the removed paths."""
+    dataset_dir = Path(dataset_dir)
+    parent, name = dataset_dir.parent, dataset_dir.name
+    keep = {Path(k).absolute() for k in keep}
+    removed: list[Path] = []
+    if not parent.is_dir():
+        return removed
+    prefix = f".{name}."
+    for entry in os.scandir(parent):
+        if not entry.name.startswith(prefix):
+            continue
+        rest = entry.name[len(prefix):]
+        if rest.startswith("tmp-"):
+            pass
+        elif rest.startswith("pull-"):
+            if pulls != "all" and rest[len("pull-"):] not in set(pulls):
+                continue
+        else:
+            continue
+        path = Path(entry.path)
+        if path.absolute() in keep:
+            continue
+        if entry.is_symlink() or not entry.is_dir():
+            path.unlink(missing_ok=True)
+            removed.append(path)
+            continue
+        try:
+            with holding(path):
+                shutil.rmtree(path, ignore_errors=True)
+        except PipelineError:          # a live writer or puller: leave it alone
+            continue
+        except FileNotFoundError:
+            continue
+        removed.append(path)
+    return removed
+
+
+def _write_failure(out_dir: Path, err: OSError) -> PipelineError:
+    """An OSError while writing the dataset -> one line naming the dataset and the cause."""
+    what = os.strerror(err.errno) if err.errno else str(err)
+    if err.errno == _errno.ENOSPC:
+        what = "no space left on the device"
+    elif "errno = 28" in str(err) or "No space left" in str(err):   # h5py words it so
+        what = "no space left on the device"
+    where = f" ({err.filename})" if getattr(err, "filename", None) else ""
+    return PipelineError(f"{out_dir}: cannot write the dataset: {what}{where}; nothing was installed "
+                         f"and the temporary folder was removed ({type(err).__name__}: {err})")
+
+
 def install_directory(tmp: Path, dest: Path) -> None:
     """Move the finished folder ``tmp`` to ``dest`` by rename; an existing ``dest`` is renamed
     away first and deleted after, so ``dest`` is never a mix of old and new files."""
@@ -429,46 +502,67 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
             raise FormatError(m.path, f"duplicate sample: {other.path} has the same sequence and timestamp (splits {other.split}, {m.split})")
     has_truth = _decide_truth(kept, warn or _print_warning)
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
-    tmp.mkdir()
     try:
-        jobs, splits = _shard_jobs(kept, samples_per_shard)
-        opts = dict(fingerprint=fingerprint, resolution_m=first.resolution_m, compression=compression,
-                    compression_level=int(compression_level), with_truth=has_truth)
-        if map_fn is None:
-            results = []
-            with tqdm(total=len(kept), desc=f"shards: {name}", unit="sample", disable=not progress) as bar:
-                for file, split, part in jobs:
-                    results.append(_write_shard(tmp / file, part, split=split, progress_bar=bar, **opts))
-        else:                                      # shards are independent: one task each
-            results = map_fn(_ShardJob(tmp, opts), jobs)
-        entries = [_manifest_entry(tmp / file, split, len(part), r.counts, r.truth_counts)
-                   for (file, split, part), r in zip(jobs, results)]
-        manifest = {
-            "schema_version": SCHEMA_VERSION,
-            "name": name,
-            "fingerprint": fingerprint,
-            "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            "config": config_json,
-            "class_names": list(RADAR_CLASSES),
-            "resolution_m": first.resolution_m,
-            "width_px": int(first.radar_shape[2]),
-            "has_truth": has_truth,
-            "splits": splits,
-            "index": _write_index(tmp / INDEX_FILE, [r.rows for r in results]),
-            "shards": entries,
-        }
-        with open(tmp / MANIFEST, "w", encoding="utf-8") as fh:
-            json.dump(manifest, fh, indent=2, allow_nan=False)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        _fsync_dir(tmp)
-        install_directory(tmp, out_dir)
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        # leftovers of killed writers, and a pull of this very dataset that it makes obsolete
+        remove_leftovers(out_dir, pulls=(fingerprint,))
+        tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
+        tmp.mkdir()
+    except OSError as err:
+        raise _write_failure(out_dir, err) from None
+    try:
+        with holding(tmp):
+            manifest = _write_into(tmp, out_dir, kept, first, name=name, fingerprint=fingerprint,
+                                   config_json=config_json, samples_per_shard=samples_per_shard,
+                                   compression=compression, compression_level=compression_level,
+                                   has_truth=has_truth, progress=progress, map_fn=map_fn)
+    except OSError as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise _write_failure(out_dir, err) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    return manifest
+
+
+def _write_into(tmp: Path, out_dir: Path, kept, first, *, name, fingerprint, config_json, samples_per_shard,
+                compression, compression_level, has_truth, progress, map_fn) -> dict:
+    """write_dataset's body: the shards, index and manifest into ``tmp``, then installed."""
+    from tqdm import tqdm
+
+    jobs, splits = _shard_jobs(kept, samples_per_shard)
+    opts = dict(fingerprint=fingerprint, resolution_m=first.resolution_m, compression=compression,
+                compression_level=int(compression_level), with_truth=has_truth)
+    if map_fn is None:
+        results = []
+        with tqdm(total=len(kept), desc=f"shards: {name}", unit="sample", disable=not progress) as bar:
+            for file, split, part in jobs:
+                results.append(_write_shard(tmp / file, part, split=split, progress_bar=bar, **opts))
+    else:                                      # shards are independent: one task each
+        results = map_fn(_ShardJob(tmp, opts), jobs)
+    entries = [_manifest_entry(tmp / file, split, len(part), r.counts, r.truth_counts)
+               for (file, split, part), r in zip(jobs, results)]
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "name": name,
+        "fingerprint": fingerprint,
+        "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "config": config_json,
+        "class_names": list(RADAR_CLASSES),
+        "resolution_m": first.resolution_m,
+        "width_px": int(first.radar_shape[2]),
+        "has_truth": has_truth,
+        "splits": splits,
+        "index": _write_index(tmp / INDEX_FILE, [r.rows for r in results]),
+        "shards": entries,
+    }
+    with open(tmp / MANIFEST, "w", encoding="utf-8") as fh:
+        json.dump(manifest, fh, indent=2, allow_nan=False)
+        fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    _fsync_dir(tmp)
+    install_directory(tmp, out_dir)
     return manifest
 
 

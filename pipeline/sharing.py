@@ -33,8 +33,8 @@ from fsspec.implementations.local import LocalFileSystem
 from pipeline import sample_index
 from pipeline.errors import ConfigError, FormatError, PipelineError
 from pipeline.shards import (
-    MANIFEST, SPLITS, DatasetManifest, IndexEntry, ShardEntry, install_directory, is_safe_component, is_safe_name,
-    open_dataset, parse_manifest_bytes, read_index, verify_dataset,
+    MANIFEST, SPLITS, DatasetManifest, IndexEntry, ShardEntry, holding, install_directory, is_safe_component,
+    is_safe_name, open_dataset, remove_leftovers, parse_manifest_bytes, read_index, verify_dataset,
 )
 
 ListedFile = ShardEntry | IndexEntry
@@ -250,9 +250,25 @@ def pull(url: str, *, fingerprint: str | None = None, name: str | None = None,
             return TransferReport(str(dest), manifest.fingerprint, manifest.name, 0, len(manifest.files),
                                   manifest.files_bytes)
     tmp = dest.with_name(f".{dest.name}.pull-{manifest.fingerprint}")
+    # what killed writers and pulls of other fingerprints left (not the ones a live process holds);
+    # this fingerprint's own folder stays: an interrupted pull resumes from it
+    remove_leftovers(dest, pulls="all", keep=(tmp,))
     if tmp.is_symlink() or (tmp.exists() and not tmp.is_dir()):
         tmp.unlink()
     tmp.mkdir(parents=True, exist_ok=True)
+    with holding(tmp):
+        try:
+            copied, skipped = _pull_into(fs, rdir, tmp, manifest, raw, progress)
+        except FormatError:                       # refused: keep nothing of it
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        install_directory(tmp, dest)
+    return TransferReport(str(dest), manifest.fingerprint, manifest.name, copied, skipped, manifest.files_bytes)
+
+
+def _pull_into(fs, rdir: str, tmp: Path, manifest: DatasetManifest, raw: bytes, progress: bool) -> tuple[int, int]:
+    """Copy (resume) the listed files into ``tmp`` and verify the whole folder deeply; returns
+    (copied, skipped). FormatError for anything that does not match."""
     wanted = {e.file for e in manifest.files}
     for p in tmp.iterdir():  # leftovers of an earlier attempt that this manifest does not list
         if p.name not in wanted:
@@ -267,10 +283,8 @@ def pull(url: str, *, fingerprint: str | None = None, name: str | None = None,
     _put_bytes(_LOCAL, str(tmp / MANIFEST), raw)
     problems = verify_dataset(tmp, deep=True)     # a chunk that does not decompress is refused too
     if problems:
-        shutil.rmtree(tmp, ignore_errors=True)
         raise FormatError(_display(fs, rdir), "pulled dataset fails verify (nothing kept):\n  " + "\n  ".join(problems))
-    install_directory(tmp, dest)
-    return TransferReport(str(dest), manifest.fingerprint, manifest.name, copied, skipped, manifest.files_bytes)
+    return copied, skipped
 
 
 def pull_if_available(url: str, fingerprint: str, dest: Path, *, progress: bool = True) -> bool:

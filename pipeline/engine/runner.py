@@ -7,6 +7,9 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import importlib
+import os
+import shutil
+import tempfile
 import time
 import traceback
 from collections import Counter
@@ -45,8 +48,12 @@ def task_key(stage: str, key: str) -> str:
 @contextlib.contextmanager
 def work_lock(work: Path, what: str = "another run is using this work directory"):
     """One run at a time per work dir (a second would delete the first's temporary files)."""
-    work.mkdir(parents=True, exist_ok=True)
-    fh = open(work / ".lock", "w")
+    try:
+        work.mkdir(parents=True, exist_ok=True)
+        fh = open(work / ".lock", "w")
+    except OSError as err:   # a file in the way, a read-only disk
+        raise PipelineError(f"{work}: cannot use as a working directory: "
+                            f"{err.strerror or err}{_in_the_way(work)}") from None
     try:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -55,6 +62,66 @@ def work_lock(work: Path, what: str = "another run is using this work directory"
         yield
     finally:
         fh.close()
+
+
+def _in_the_way(path: Path) -> str:
+    """' (<p> is a file)' for the first of ``path`` and its parents that exists and is no folder."""
+    for p in [Path(path), *Path(path).parents]:
+        if p.exists():
+            return "" if p.is_dir() else f" ({p} is a file, not a directory)"
+    return ""
+
+
+def _where(config: Config, *key: str) -> str:
+    """``<file>:<line>: <key>`` of a config key (``<file>: <key> (default)`` when not set)."""
+    line = config.line_of(*key)
+    dotted = ".".join(key)
+    return f"{config.file_of(*key)}:{line}: {dotted}" if line else f"{config.path}: {dotted} (default)"
+
+
+def check_output_dirs(config: Config) -> None:
+    """Before anything runs: ``paths.work`` and ``paths.shards`` are (or can be made) folders
+    this process can write into; otherwise a PipelineError naming the key, file and line."""
+    for key, d in (("work", config.work_dir), ("shards", config.shards_dir)):
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            fd, probe = tempfile.mkstemp(prefix=".write-probe-", dir=d)
+            os.close(fd)
+            os.unlink(probe)
+        except OSError as err:
+            raise PipelineError(f"{_where(config, 'paths', key)}: {d} is not writable: "
+                                f"{err.strerror or err}{_in_the_way(d)}") from None
+
+
+# The shards hold the stack outputs gzip-compressed: on the default drive 24 MB of shards for
+# 77 MB of (uncompressed) .npz samples. Half is a safe bound; plus room for the index and manifest.
+SHARDS_PER_SAMPLE_BYTE = 0.5
+SHARDS_SPARE_BYTES = 16 << 20
+
+
+def check_free_space(plan: Plan) -> None:
+    """The shards' disk has room for the dataset, estimated from the last stage's outputs on
+    disk (the missing ones counted at their median size; none yet: no estimate, checked again
+    before writing). A PipelineError naming the folder, the free and the needed bytes."""
+    sizes = []
+    for pi in plan.items[plan.last_stage]:
+        try:
+            sizes.append(pi.output.stat().st_size)
+        except OSError:
+            pass
+    n = len(plan.items[plan.last_stage])
+    if not sizes:
+        return
+    sizes.sort()
+    samples = sum(sizes) + sizes[len(sizes) // 2] * (n - len(sizes))
+    need = int(samples * SHARDS_PER_SAMPLE_BYTE) + SHARDS_SPARE_BYTES
+    shards_dir = plan.config.shards_dir
+    free = shutil.disk_usage(shards_dir).free
+    if free < need:
+        raise PipelineError(f"{shards_dir}: not enough free space for the dataset: {free / 1e6:.1f} MB free, "
+                            f"about {need / 1e6:.1f} MB needed (estimated from {len(sizes)} of {n} "
+                            f"{plan.last_stage} outputs, {samples / 1e6:.1f} MB); free some space or "
+                            f"set paths.shards elsewhere")
 
 
 def build_graph(plan: Plan, runs: list[PlannedItem], *, pin_threads: bool = True,
@@ -303,10 +370,16 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
     if dry_run:
         return _dry_run(config, stages=stages, force=force, remote=remote, out=out, verify=verify)
     from pipeline.engine.scheduler import open_executor
+    check_output_dirs(config)
     with work_lock(config.work_dir), contextlib.ExitStack() as stack:
         n_tmp = clean_stale_tmp(config.work_dir)
         if n_tmp:
             out(f"removed {n_tmp} temporary files left by an interrupted run")
+        from pipeline.shards import remove_leftovers
+        gone = remove_leftovers(config.dataset_dir)
+        if gone:
+            out(f"removed {len(gone)} temporary dataset folder(s) left by an interrupted write: "
+                + ", ".join(p.name for p in gone[:3]) + (" ..." if len(gone) > 3 else ""))
         opened: list[Any] = []
 
         def executor() -> Any:
@@ -333,12 +406,12 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
             if _dataset_up_to_date(dataset_dir, fp, verify, out):
                 out(f"dataset {fp} is up to date at {dataset_dir}; nothing to do")
                 return 0
-            if remote and config.remote.url and config.remote.reuse:
-                from pipeline.sharing import pull_if_available
-                if pull_if_available(config.remote.url, fp, dataset_dir):
-                    out(f"pulled dataset {fp} from {config.remote.url} instead of recomputing")
-                    return 0
+            if remote and config.remote.url and config.remote.reuse and _pull(config, fp, out):
+                out(f"pulled dataset {fp} from {config.remote.url} instead of recomputing")
+                return 0
         runs, blocked = select_runs(plan, stages=stages, force=force)
+        if whole:
+            check_free_space(plan)
         for line in describe_runs(plan, runs, blocked):
             out(line)
         if not runs:
@@ -358,6 +431,21 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         # the shards are written by the workers too, while they are still up
         return _finish(plan, fp, rec.results, blocked, whole, stages, shards, progress, out, timings,
                        ex.map if ex.n_workers > 1 else None)
+
+
+def _pull(config: Config, fp: str, out: Callable[[str], None]) -> bool:
+    """``remote.reuse``: pull dataset ``fp`` if the shared location has it. A shared copy that
+    fails its checks is reported by name and the dataset computed locally (the shared copy is
+    left as it is: ``run`` never writes to the shared location)."""
+    from pipeline.errors import FormatError
+    from pipeline.sharing import pull_if_available
+    try:
+        return pull_if_available(config.remote.url, fp, config.dataset_dir)
+    except FormatError as err:
+        first = str(err).splitlines()[0]
+        out(f"warning: the shared dataset {fp} at {config.remote.url} is damaged ({first}); computing "
+            f"it locally (the shared copy is left as it is: push a good one to replace it)")
+        return False
 
 
 def _finish(plan: Plan, fp: str, results: dict, blocked: list[PlannedItem], whole: bool, stages,
@@ -418,6 +506,7 @@ def _write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out,
     cfg = plan.config
     last = sorted(plan.items[plan.last_stage], key=lambda pi: pi.key)
     out_dir = cfg.dataset_dir
+    check_free_space(plan)                       # every output is there now: the full estimate
     s = cfg.shards
     manifest = shards.write_dataset([pi.output for pi in last], out_dir, name=cfg.dataset.name, fingerprint=fp,
                                     config=cfg.raw, samples_per_shard=s.samples_per_shard,
