@@ -6,7 +6,9 @@
   ``VelodyneRaw``, ``load_velodyne_raw`` / ``save_velodyne_raw`` (106-row PNG),
   ``velodyne_raw_to_points``, ``HDL32E_ELEVATIONS``; ``load_velodyne`` reads either form.
 - cameras: ``CAMERAS`` (directory -> model, Bayer pattern, extrinsics stem), ``CameraModel``,
-  ``load_camera_model``, ``load_image`` (demosaic), ``save_bayer_image`` (mosaic).
+  ``load_camera_model``, ``load_image`` (demosaic), ``save_bayer_image`` (mosaic),
+  ``save_camera_model`` / ``save_distortion_lut`` (the SDK's (2, H*W) float64 table),
+  ``identity_lut`` (a pinhole camera's table).
 - calibration: ``load_extrinsics`` / ``save_extrinsics`` always speak T_vehicle_sensor (the
   cameras' inverted files are resolved inside).
 - timestamps and poses: ``read_timestamps`` / ``write_timestamps``, ``read_ins`` / ``write_ins``,
@@ -18,8 +20,8 @@ Every malformed file raises ``pipeline.errors.FormatError`` naming the file and 
 Writers write to a temporary name and rename, so nothing is half-written on a crash.
 """
 
-from .camera import (CAMERAS, CameraModel, demosaic, load_camera_model, load_image, mosaic,
-                     save_bayer_image, save_camera_model)
+from .camera import (CAMERAS, CameraModel, demosaic, identity_lut, load_camera_model, load_image,
+                     mosaic, save_bayer_image, save_camera_model, save_distortion_lut)
 from .extrinsics import load_extrinsics, save_extrinsics
 from .poses import (INS_COLUMNS, RADAR_ODOMETRY_COLUMNS, VO_COLUMNS, ins_pose_chain,
                     read_ins, read_radar_odometry, read_vo, relative_pose_chain, write_ins,
@@ -35,7 +37,7 @@ __all__ = [
     "load_velodyne", "load_velodyne_bin", "save_velodyne_bin", "VelodyneRaw", "load_velodyne_raw",
     "save_velodyne_raw", "velodyne_raw_to_points", "HDL32E_ELEVATIONS",
     "CameraModel", "load_camera_model", "save_camera_model", "load_image", "save_bayer_image",
-    "mosaic", "demosaic", "CAMERAS",
+    "mosaic", "demosaic", "CAMERAS", "identity_lut", "save_distortion_lut",
     "load_extrinsics", "save_extrinsics",
     "read_timestamps", "write_timestamps",
     "read_ins", "write_ins", "read_vo", "write_vo", "read_radar_odometry", "write_radar_odometry",

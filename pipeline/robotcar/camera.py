@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, replace
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import cv2
@@ -93,11 +94,33 @@ def _native_size(name: str) -> tuple[int, int]:
     raise KeyError(name)
 
 
+def identity_lut(width: int, height: int) -> np.ndarray:
+    """The look-up table of a distortion-free (pinhole) camera, (H*W, 2) float64: undistorted
+    pixel (row i, column j) samples the distorted image at x = j, y = i. Pixel centres are at
+    integer coordinates, as in the SDK (scipy map_coordinates; its MATLAB code adds 1 for
+    interp2) and cv2.remap, so every pixel maps exactly onto itself."""
+    w, h = int(width), int(height)
+    if w < 1 or h < 1:
+        raise ValueError(f"LUT size must be positive, got {w}x{h}")
+    yy, xx = np.mgrid[0:h, 0:w]
+    return np.stack([xx.ravel(), yy.ravel()], axis=1).astype(np.float64)
+
+
+def _lut_is_identity(lut: np.ndarray, width: int, height: int) -> bool:
+    """True when ``lut`` is exactly identity_lut(width, height) (bit for bit, no tolerance)."""
+    lut = np.asarray(lut)
+    if lut.shape != (width * height, 2):
+        return False
+    return bool((lut[:, 0].reshape(height, width) == np.arange(width, dtype=np.float64)[None, :]).all()
+                and (lut[:, 1].reshape(height, width) == np.arange(height, dtype=np.float64)[:, None]).all())
+
+
 @dataclass(frozen=True)
 class CameraModel:
     """Pinhole intrinsics + G_camera_image (image frame: x right, y down, z along the optical
     axis -> camera frame: x forward, y right, z down) + optional undistortion look-up table
-    ``lut`` (H*W, 2) float64: for each undistorted pixel (row-major) the distorted (x, y)."""
+    ``lut`` (H*W, 2) float64: for each undistorted pixel (row-major) the distorted (x, y)
+    (pixel centres at integer coordinates; on disk the transpose, (2, H*W) float64)."""
 
     name: str
     fx: float
@@ -135,6 +158,12 @@ class CameraModel:
         valid = front & (u >= 0.5) & (u <= self.width) & (v >= 0.5) & (v <= self.height)
         return uv, z, valid
 
+    @cached_property
+    def lut_is_identity(self) -> bool:
+        """The table maps every pixel centre onto itself (the simulator's pinhole cameras).
+        Computed once per model object (load_camera_model hands out one answer per file)."""
+        return self.lut is not None and _lut_is_identity(self.lut, self.width, self.height)
+
     def undistort(self, image: np.ndarray, interpolation: str = "linear") -> np.ndarray:
         """Undistort with the look-up table (bilinear; ``"nearest"`` for label images).
         Without a table the image is already pinhole and is returned unchanged."""
@@ -144,6 +173,16 @@ class CameraModel:
         if (w, h) != (self.width, self.height):
             raise ValueError(f"{self.name}: image is {w}x{h} but the model is "
                              f"{self.width}x{self.height}")
+        if self.lut_is_identity:
+            # An exact identity table (what the simulator writes for its pinhole cameras):
+            # remapping at integer pixel centres returns every pixel unchanged, bilinear and
+            # nearest alike (tests/test_sim_distortion_lut.py checks the remap really is), so
+            # skip it - identical output at no cost. Any other table, however close, is remapped.
+            return image
+        return self._remap(image, interpolation)
+
+    def _remap(self, image: np.ndarray, interpolation: str) -> np.ndarray:
+        h, w = image.shape[:2]
         mx = self.lut[:, 0].reshape(h, w).astype(np.float32)
         my = self.lut[:, 1].reshape(h, w).astype(np.float32)
         flag = cv2.INTER_NEAREST if interpolation == "nearest" else cv2.INTER_LINEAR
@@ -159,7 +198,9 @@ class CameraModel:
             raise ValueError(f"scale factor must be > 0, got {factor}")
         w, h = int(round(self.width * f)), int(round(self.height * f))
         lut = None
-        if self.lut is not None:
+        if self.lut is not None and self.lut_is_identity:
+            lut = identity_lut(w, h)      # exact (resampling would bend the clamped border)
+        elif self.lut is not None:
             mx = self.lut[:, 0].reshape(self.height, self.width)
             my = self.lut[:, 1].reshape(self.height, self.width)
             mx = (cv2.resize(mx, (w, h), interpolation=cv2.INTER_LINEAR) + 0.5) * f - 0.5
@@ -201,21 +242,57 @@ def load_camera_model(models_dir: str | os.PathLike, name: str, width: int | Non
         raise FormatError(path, f"lines 2-5 must be a 4x4 matrix, got shape {G.shape}")
     w = int(width) if width is not None else native[0]
     h = int(height) if height is not None else native[1]
-    lut = None
+    lut, identity = None, False
     lut_path = models_dir / f"{name}_distortion_lut.bin"
     if lut_path.exists():
-        data = read_bytes(lut_path, "distortion look-up table")
-        if len(data) != 2 * w * h * 8:
-            raise FormatError(lut_path, f"distortion LUT has {len(data)} bytes; a {w}x{h} image "
-                                        f"needs {2 * w * h * 8} (2 x H*W float64)")
-        lut = np.frombuffer(data, dtype="<f8").reshape(2, w * h).T.copy()
-    return CameraModel(name=name, fx=intr[0], fy=intr[1], cx=intr[2], cy=intr[3],
-                       G_camera_image=G, width=w, height=h, lut=lut)
+        lut, identity = _read_lut(lut_path, w, h)
+    model = CameraModel(name=name, fx=intr[0], fy=intr[1], cx=intr[2], cy=intr[3],
+                        G_camera_image=G, width=w, height=h, lut=lut)
+    if lut is not None:
+        model.__dict__["lut_is_identity"] = identity     # seed the cached_property (checked once per file)
+    return model
+
+
+def _read_lut(path: Path, w: int, h: int) -> tuple[np.ndarray, bool]:
+    """The table of ``path`` as (H*W, 2) (read-only) and whether it is the identity; parsed and
+    checked once per process per file version (stages load a camera's model for every image)."""
+    try:
+        st = os.stat(path)
+    except OSError:                      # gone meanwhile: read_bytes names the problem
+        return _parse_lut.__wrapped__(str(path), w, h, None)
+    return _parse_lut(str(path), w, h, (st.st_size, st.st_mtime_ns, st.st_ino, st.st_dev))
+
+
+@lru_cache(maxsize=8)
+def _parse_lut(path: str, w: int, h: int, version) -> tuple[np.ndarray, bool]:
+    data = read_bytes(path, "distortion look-up table")
+    if len(data) != 2 * w * h * 8:
+        raise FormatError(path, f"distortion LUT has {len(data)} bytes; a {w}x{h} image "
+                                f"needs {2 * w * h * 8} (2 x H*W float64)")
+    # the SDK: np.fromfile(path, np.double).reshape([2, H*W]).transpose()
+    lut = np.frombuffer(data, dtype="<f8").reshape(2, w * h).T.copy()
+    lut.setflags(write=False)
+    return lut, _lut_is_identity(lut, w, h)
+
+
+def save_distortion_lut(models_dir: str | os.PathLike, name: str, lut: np.ndarray) -> Path:
+    """Write ``<name>_distortion_lut.bin`` as the dataset ships it: float64 little-endian,
+    (2, H*W) - all distorted x (row-major over the undistorted pixels), then all y - so the
+    SDK's ``np.fromfile(..., np.double).reshape([2, H*W]).transpose()`` gives ``lut`` back."""
+    from ._io import atomic_write_bytes
+
+    lut = np.asarray(lut, dtype="<f8")
+    if lut.ndim != 2 or lut.shape[1] != 2:
+        raise ValueError(f"a distortion LUT is (H*W, 2), got {lut.shape}")
+    if not np.isfinite(lut).all():
+        raise ValueError(f"{name}: distortion LUT holds non-finite values")
+    return atomic_write_bytes(Path(models_dir) / f"{name}_distortion_lut.bin",
+                              np.ascontiguousarray(lut.T).tobytes())
 
 
 def save_camera_model(models_dir: str | os.PathLike, model: CameraModel) -> Path:
     """Write ``<name>.txt`` (and the LUT when the model has one) in the dataset's format."""
-    from ._io import atomic_write_bytes, atomic_write_text
+    from ._io import atomic_write_text
 
     models_dir = Path(models_dir)
     # repr: the shortest text that reads back to the same float (exact round trips)
@@ -223,6 +300,8 @@ def save_camera_model(models_dir: str | os.PathLike, model: CameraModel) -> Path
     lines += [" ".join(repr(float(v)) for v in row) for row in np.asarray(model.G_camera_image)]
     out = atomic_write_text(models_dir / f"{model.name}.txt", "\n".join(lines) + "\n")
     if model.lut is not None:
-        lut = np.asarray(model.lut, dtype="<f8")
-        atomic_write_bytes(models_dir / f"{model.name}_distortion_lut.bin", lut.T.tobytes())
+        if np.asarray(model.lut).shape != (model.width * model.height, 2):
+            raise ValueError(f"{model.name}: LUT is {np.asarray(model.lut).shape}, the model "
+                             f"{model.width}x{model.height} needs ({model.width * model.height}, 2)")
+        save_distortion_lut(models_dir, model.name, model.lut)
     return out

@@ -1,6 +1,7 @@
 """The real rig's calibration, copied as numbers (FORMATS.md, robotcar-sample/extrinsics and
-models): extrinsics, camera intrinsics (scaled for reduced images), HDL-32E elevations. drive.py
-writes them beside a simulated drive through pipeline.robotcar's writers."""
+models): extrinsics, camera intrinsics (scaled for reduced images), distortion look-up tables
+(the identity: pinhole images), HDL-32E elevations. drive.py writes them beside a simulated drive
+through pipeline.robotcar's writers."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.geometry import se3_from_xyzrpy, se3_inverse
+from pipeline.robotcar.camera import identity_lut
 
 # extrinsics/<sensor>.txt exactly as the SDK ships them (x y z roll pitch yaw). For the
 # cameras the file is T_camera_vehicle, for every other sensor T_vehicle_sensor.
@@ -61,3 +63,14 @@ def camera_intrinsics(model: str, scale: float) -> tuple[float, float, float, fl
     if scale == 1.0:
         return fx, fy, cx, cy
     return fx * scale, fy * scale, (cx + 0.5) * scale - 0.5, (cy + 0.5) * scale - 0.5
+
+
+def distortion_lut(model: str, width: int, height: int) -> np.ndarray:
+    """models/<model>_distortion_lut.bin's table for the simulated images of width x height,
+    (H*W, 2) float64 (undistorted pixel -> distorted x, y). The simulator renders pinhole images,
+    so it is the identity: the SDK's CameraModel / load_image / project_laser_into_camera (which
+    refuse a drive without the file) accept the drive, and undistorting changes no pixel. A
+    wide-angle mono model would return its real mapping here (and render through its inverse)."""
+    if model not in INTRINSICS:
+        raise KeyError(f"no camera model {model!r} (one of {', '.join(INTRINSICS)})")
+    return identity_lut(width, height)

@@ -163,8 +163,11 @@ def _write_calibration(dest: Path, scale: float) -> None:
     for cam, (model, _, _, _, _, _) in calib.CAMERA_RIG.items():
         w, h = _camera_size(cam, scale)
         fx, fy, cx, cy = calib.camera_intrinsics(model, scale)
+        # with its <model>_distortion_lut.bin, as every real drive has (the SDK refuses a
+        # camera without one); the identity table for the simulator's pinhole images
         save_camera_model(dest / "models", CameraModel(name=model, fx=fx, fy=fy, cx=cx, cy=cy,
-                                                       G_camera_image=calib.G_CAMERA_IMAGE, width=w, height=h))
+                                                       G_camera_image=calib.G_CAMERA_IMAGE, width=w, height=h,
+                                                       lut=calib.distortion_lut(model, w, h)))
 
 
 def _install_calibration(tmp: Path, parent: Path) -> None:
