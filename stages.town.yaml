@@ -15,3 +15,5 @@ dataset:
 
 train:
   run_name: town
+  max_steps: 1500                    # a fixed budget (~0.73 s per step of 4 samples at 1 thread): ~20 min on this CPU;
+                                     # model.learning_curve gives every variant this budget too

@@ -97,7 +97,7 @@ def test_every_file_passes_the_loaders(small_drive: Path):
     for cam, (_, pattern, _) in CAMERAS.items():
         w, h = info["camera_sizes"][cam]
         model = seq.camera_model(cam, w, h)
-        assert model.lut is None
+        assert model.lut is not None and model.lut_is_identity
         for t in seq.timestamps(cam)[::9]:
             rgb = load_image(seq.path(cam, t), pattern)
             lab = cv2.imread(str(small_drive / "sim" / cam / f"{t}.png"), cv2.IMREAD_UNCHANGED)

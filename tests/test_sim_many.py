@@ -182,9 +182,11 @@ def test_town_config_reuses_every_stage_parameter_of_stages_yaml():
     default = load_config(REPO / "stages.yaml", check_paths=False)
     for key in ("stages", "paths", "seed", "shards", "remote"):
         assert town.raw[key] == default.raw[key], key
-    assert {k: v for k, v in town.raw["train"].items() if k != "run_name"} == \
-        {k: v for k, v in default.raw["train"].items() if k != "run_name"}
+    own = ("run_name", "max_steps")                  # the town's run and its fixed step budget
+    assert {k: v for k, v in town.raw["train"].items() if k not in own} == \
+        {k: v for k, v in default.raw["train"].items() if k not in own}
     assert town.raw["train"]["run_name"] == "town" and town.dataset.name == "sim-town"
+    assert town.raw["train"]["max_steps"] >= 1 and "max_steps" not in default.raw["train"]
     sim = town.dataset.simulate
     assert sim.seeds == tuple(range(1, 17)) and sim.seconds == 50.0 and sim.preset == "default"
     assert town.sequences == [REPO / "data/raw/town" / f"seed-{s:03d}" for s in range(1, 17)]

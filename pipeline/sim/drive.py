@@ -297,7 +297,7 @@ def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | N
                      "motion_compensated": False,
                      "order": "laser-major, like the real .bin files",
                      "no_return": "sky, beyond 100 m, dropouts, rays hitting the ego car's body"},
-        "cameras": {"model": "pinhole, real intrinsics (scaled by camera_scale), no distortion LUT",
+        "cameras": {"model": "pinhole, real intrinsics (scaled by camera_scale); models/<model>_distortion_lut.bin is the identity table",
                     "pixel_centres": "pixel (row i, column j) shows u = j, v = i",
                     "labels": "sim/<camera>/<ts>.png Cityscapes trainIds, 255 never used"},
         "vo": {"noise_sigma_xyz_rpy": list(poses.VO_NOISE)},
