@@ -9,6 +9,7 @@ the field's type (``true``/``false`` for booleans, ``null``/``none`` for optiona
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -37,6 +38,8 @@ class TrainConfig:
     amp: bool = True                         # autocast on CUDA (bf16 where supported, else fp16 + GradScaler)
     flips: bool = True                       # random horizontal/vertical flips of train samples
     empty_weight: float = 0.1                # the loss weight of Empty (the paper: 0.1)
+    unlabelled_weight: float = 0.0           # >0: unlabelled (255) target pixels count as Empty with this
+                                             # loss weight (0 = ignored, the paper)
     eval_figures: int = 4                    # scan/target/prediction panels written by evaluate
     threads: int = 1                         # torch CPU threads (0 = torch's default, all cores); fixed
                                              # so CPU runs are reproducible and survive a shared machine
@@ -61,6 +64,7 @@ class TrainConfig:
             (self.eval_figures >= 0, "eval_figures: must be >= 0"),
             (self.threads >= 0, "threads: must be >= 0"),
             (self.empty_weight > 0, "empty_weight: must be > 0"),
+            (self.unlabelled_weight >= 0 and math.isfinite(self.unlabelled_weight), "unlabelled_weight: must be >= 0"),
             (self.input_scans is None or self.input_scans >= 1, "input_scans: must be >= 1 (or null = all)"),
             (self.drives is None or self.drives >= 1, "drives: must be >= 1 (or null = all)"),
             (self.max_steps is None or self.max_steps >= 1, "max_steps: must be >= 1 (or null = epochs)"),

@@ -52,21 +52,47 @@ def class_weights(class_pixels: Sequence[int] | np.ndarray, empty_weight: float 
     return weights
 
 
-def train_class_pixels(manifest: dict, n_classes: int = 7) -> np.ndarray:
-    """Σ of the manifest's per-shard ``class_pixels`` over the train split (int64)."""
+def train_class_pixels(manifest: dict, n_classes: int = 7, key: str = "class_pixels") -> np.ndarray:
+    """Σ of the manifest's per-shard ``key`` counts (``class_pixels`` of the labels, or
+    ``truth_class_pixels``) over the train split (int64)."""
     total = np.zeros(n_classes, dtype=np.int64)
     for s in manifest.get("shards", []):
         if s.get("split") == "train":
-            counts = np.asarray(s.get("class_pixels", []), dtype=np.int64)
+            counts = np.asarray(s.get(key, []), dtype=np.int64)
             if counts.shape != (n_classes,):
-                raise ValueError(f"manifest shard {s.get('file')!r}: class_pixels must hold "
-                                 f"{n_classes} counts, got {s.get('class_pixels')!r}")
+                raise ValueError(f"manifest shard {s.get('file')!r}: {key} must hold "
+                                 f"{n_classes} counts, got {s.get(key)!r}")
             total += counts
     return total
 
 
-def weighted_cross_entropy(weights: Sequence[float] | np.ndarray, device: torch.device | str = "cpu"
-                           ) -> nn.CrossEntropyLoss:
-    """Cross-entropy with these class weights; label 255 is ignored."""
+def weighted_cross_entropy(weights: Sequence[float] | np.ndarray, device: torch.device | str = "cpu",
+                           unlabelled_weight: float = 0.0) -> nn.Module:
+    """Cross-entropy with these class weights; label 255 is ignored, or, with
+    ``unlabelled_weight`` > 0, counted as Empty with that weight (see UnlabelledAsEmpty)."""
     w = torch.as_tensor(np.asarray(weights, dtype=np.float32), device=device)
+    if unlabelled_weight > 0:
+        return UnlabelledAsEmpty(w, unlabelled_weight)
     return nn.CrossEntropyLoss(weight=w, ignore_index=IGNORE)
+
+
+class UnlabelledAsEmpty(nn.Module):
+    """Class-weighted cross-entropy in which a 255 (unlabelled) pixel is an Empty target of
+    weight ``unlabelled_weight``: sum(w_i * nll_i) / sum(w_i) over every pixel, like
+    nn.CrossEntropyLoss's weighted mean. Why: a network never told anything about the pixels no
+    LiDAR ray observed paints objects over them (on the town's test split, 62 % of the truly
+    Empty unlabelled pixels, against 6 % where labelled), while the simulator's truth says about
+    95 % of those pixels are Empty; a small weight states that prior without outvoting evidence."""
+
+    def __init__(self, class_weights: torch.Tensor, unlabelled_weight: float) -> None:
+        super().__init__()
+        self.register_buffer("class_weights", class_weights)
+        self.unlabelled_weight = float(unlabelled_weight)
+
+    def forward(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        unlabelled = target == IGNORE
+        target = torch.where(unlabelled, torch.full_like(target, EMPTY), target)
+        pixel_w = torch.where(unlabelled, torch.full_like(target, 0, dtype=logits.dtype) + self.unlabelled_weight,
+                              self.class_weights.to(logits.dtype)[target])
+        nll = nn.functional.cross_entropy(logits, target, reduction="none")
+        return (nll * pixel_w).sum() / pixel_w.sum().clamp_min(torch.finfo(logits.dtype).tiny)

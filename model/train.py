@@ -173,15 +173,10 @@ def check_target(cfg: TrainConfig, dataset_dir: Path, manifest: dict) -> None:
 
 def truth_class_pixels(manifest: dict, n_classes: int = N_CLASSES) -> np.ndarray:
     """Σ of the manifest's per-shard ``truth_class_pixels`` over the train split (int64)."""
-    total = np.zeros(n_classes, dtype=np.int64)
-    for s in manifest.get("shards", []):
-        if s.get("split") == "train":
-            counts = np.asarray(s.get("truth_class_pixels", []), dtype=np.int64)
-            if counts.shape != (n_classes,):
-                raise PipelineError(f"manifest shard {s.get('file')!r}: truth_class_pixels must hold "
-                                    f"{n_classes} counts, got {s.get('truth_class_pixels')!r}")
-            total += counts
-    return total
+    try:
+        return train_class_pixels(manifest, n_classes, key="truth_class_pixels")
+    except ValueError as e:
+        raise PipelineError(str(e)) from None
 
 
 def loss_pixels(cfg: TrainConfig, manifest: dict, selection: DriveSelection | None) -> np.ndarray:
@@ -241,7 +236,7 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
     size = input_size(train_ds)
     pixels = loss_pixels(cfg, train_ds.manifest, selection)
     weights = class_weights(pixels, empty_weight=cfg.empty_weight)
-    loss_fn = weighted_cross_entropy(weights, device)
+    loss_fn = weighted_cross_entropy(weights, device, unlabelled_weight=cfg.unlabelled_weight)
 
     model = RSSNet(width=cfg.width, in_ch=in_channels(cfg)).to(device)
     n_params = count_parameters(model)

@@ -76,3 +76,35 @@ def test_confusion_and_iou_by_hand():
     assert row_normalised(c)[0, :2] == pytest.approx([0.5, 0.5])
     mask = np.array([[True, True, False, False], [False, False, False, False]])
     assert confusion_matrix(target, pred, mask=mask).sum() == 2
+
+
+def test_unlabelled_as_empty_counts_255_as_a_weak_empty_target():
+    """unlabelled_weight > 0: a 255 pixel is an Empty target of that weight (in the sum and the
+    normaliser); -> 0 it tends to the ignoring loss; 0 keeps torch's own loss (same training)."""
+    import torch
+    from torch import nn
+
+    from model.losses import UnlabelledAsEmpty, weighted_cross_entropy
+    rng = np.random.default_rng(3)
+    w = rng.uniform(0.1, 2.0, 7)
+    logits = torch.from_numpy(rng.normal(size=(2, 7, 6, 5)).astype(np.float32))
+    target = torch.from_numpy(rng.integers(0, 7, (2, 6, 5)))
+    target[0, :3] = 255
+    assert isinstance(weighted_cross_entropy(w), nn.CrossEntropyLoss)
+    ignoring = weighted_cross_entropy(w)(logits, target)
+    tiny = weighted_cross_entropy(w, unlabelled_weight=1e-9)(logits, target)
+    assert isinstance(weighted_cross_entropy(w, unlabelled_weight=1e-9), UnlabelledAsEmpty)
+    assert torch.allclose(ignoring, tiny, rtol=1e-5)
+    # by hand: every pixel, 255 -> Empty with weight u
+    u = 0.3
+    t = torch.where(target == 255, 0, target)
+    pw = torch.where(target == 255, torch.tensor(u), torch.tensor(w, dtype=torch.float32)[t])
+    nll = -torch.log_softmax(logits, 1).gather(1, t[:, None])[:, 0]
+    expected = (pw * nll).sum() / pw.sum()
+    assert torch.allclose(weighted_cross_entropy(w, unlabelled_weight=u)(logits, target), expected, rtol=1e-5)
+    # predicting Empty on the unlabelled pixels lowers this loss, and leaves the ignoring one alone
+    towards_empty = logits.clone()
+    towards_empty[0, 0, :3] += 5.0
+    assert weighted_cross_entropy(w, unlabelled_weight=u)(towards_empty, target) < \
+        weighted_cross_entropy(w, unlabelled_weight=u)(logits, target)
+    assert torch.equal(weighted_cross_entropy(w)(towards_empty, target), ignoring)
