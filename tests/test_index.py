@@ -394,7 +394,7 @@ def test_pull_refuses_an_index_that_fails_its_checksum(dataset, tmp_path):
     assert err.value.path == str(_remote(url) / INDEX) and "refused" in err.value.reason
     assert not dest.exists()
     partial = dest.with_name(".ds.pull-fpIdx01")
-    assert not (partial / INDEX).exists() and not any("partial" in p.name for p in partial.iterdir())
+    assert not partial.exists()                       # a refused pull keeps nothing (issue 14 item 7)
 
 
 def test_push_refuses_a_bad_local_index_and_a_remote_with_another(dataset, samples, tmp_path):

@@ -186,7 +186,7 @@ def test_town_config_reuses_every_stage_parameter_of_stages_yaml():
     assert {k: v for k, v in town.raw["train"].items() if k not in own} == \
         {k: v for k, v in default.raw["train"].items() if k not in own}
     assert town.raw["train"]["run_name"] == "town" and town.dataset.name == "sim-town"
-    assert town.raw["train"]["max_steps"] >= 1 and "max_steps" not in default.raw["train"]
+    assert town.raw["train"]["max_steps"] >= 1 and default.raw["train"].get("max_steps") is None
     sim = town.dataset.simulate
     assert sim.seeds == tuple(range(1, 17)) and sim.seconds == 50.0 and sim.preset == "default"
     assert town.sequences == [REPO / "data/raw/town" / f"seed-{s:03d}" for s in range(1, 17)]
