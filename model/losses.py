@@ -92,7 +92,7 @@ class UnlabelledAsEmpty(nn.Module):
     def forward(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         unlabelled = target == IGNORE
         target = torch.where(unlabelled, torch.full_like(target, EMPTY), target)
-        pixel_w = torch.where(unlabelled, torch.full_like(target, 0, dtype=logits.dtype) + self.unlabelled_weight,
+        pixel_w = torch.where(unlabelled, torch.full_like(target, self.unlabelled_weight, dtype=logits.dtype),
                               self.class_weights.to(logits.dtype)[target])
         nll = nn.functional.cross_entropy(logits, target, reduction="none")
         return (nll * pixel_w).sum() / pixel_w.sum().clamp_min(torch.finfo(logits.dtype).tiny)
