@@ -114,7 +114,10 @@ def run_state(run_dir: Path, cfg: TrainConfig) -> str:
     metrics = _read_json(run_dir / METRICS)
     if not metrics or not (run_dir / LAST).exists():
         return "fresh"
-    if metrics.get("config") != json.loads(json.dumps(config_dict(cfg))):
+    # a field added to TrainConfig after the run was trained is absent from its record: at its
+    # default it changed nothing, so the record is read with the defaults filled in
+    recorded = {**json.loads(json.dumps(config_dict(TrainConfig()))), **(metrics.get("config") or {})}
+    if recorded != json.loads(json.dumps(config_dict(cfg))):
         return "fresh"
     epochs = metrics.get("epochs") or []
     if not epochs or epochs[-1].get("steps_end") != cfg.max_steps:
