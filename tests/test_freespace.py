@@ -257,6 +257,38 @@ def test_compose_and_runs_kernels_equal_the_reference():
         assert all(np.array_equal(f, r) for f, r in zip(fast, ref))
 
 
+@pytest.mark.parametrize("bins,azimuths", [(0, 0), (5, 0), (23, 1), (40, 3)])
+def test_shadow_kernel_equals_the_reference(bins: int, azimuths: int):
+    rng = np.random.default_rng(bins * 7 + azimuths)
+    label = rng.integers(0, 8, (400, N_BINS)).astype(np.uint8)
+    label[label == 7] = IGNORE
+    count = (rng.random((400, N_BINS)) < 0.003).astype(np.uint16)
+    diff, blocked = fs.new_grids(400)
+    diff[rng.integers(0, 50, 400), np.arange(400)] = 1            # every azimuth carved almost to the end
+    blocked[rng.random(blocked.shape) < 0.001] = 1
+    got = fs.compose(label, count, diff, blocked, bins, azimuths, kernel=True)
+    assert np.array_equal(got, fs.compose(label, count, diff, blocked, bins, azimuths, kernel=False))
+    plain = fs.compose(label, count, diff, blocked, kernel=False)
+    assert (got[plain != EMPTY] == plain[plain != EMPTY]).all()     # the shadow only turns Empty to ignore
+    assert ((plain == EMPTY) & (got == IGNORE)).any() == (bins > 0)
+
+
+def test_shadow_keeps_the_depth_behind_a_wall_out_of_empty():
+    """Free cells just behind a labelled wall cell (the radar's echo of the wall's depth) stay
+    ignore; beyond the shadow, and in front of the wall, the carved cells stay Empty."""
+    label = np.full((400, N_BINS), IGNORE, np.uint8)
+    count = np.zeros((400, N_BINS), np.uint16)
+    a, wall = 100, 500
+    label[a, wall], count[a, wall] = CONSTRUCTION, 3
+    diff, blocked = fs.new_grids(400)
+    diff[10, a - 3:a + 4] = 1                       # rays from elsewhere carved these azimuths
+    out = fs.compose(label, count, diff, blocked, 23, 1)
+    assert out[a, wall] == CONSTRUCTION
+    assert (out[a, 10:wall] == EMPTY).all()                       # in front: free
+    assert (out[a - 1:a + 2, wall + 1:wall + 24] == IGNORE).all()  # 1 m behind, and a neighbour azimuth
+    assert (out[a, wall + 24:] == EMPTY).all() and (out[a - 2, wall + 1:] == EMPTY).all()
+
+
 @pytest.mark.parametrize("rule", ["random", "vote"])
 @pytest.mark.parametrize("unlabelled", ["empty", "ignore"])
 def test_resolve_kernel_equals_the_numpy_reference(rule, unlabelled):

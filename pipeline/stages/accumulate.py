@@ -78,6 +78,8 @@ class Params:
     free_rays: Literal["column", "all"] = "column"   # column: per firing column the ray reaching furthest
     free_band_m: tuple[float, float] | None = None   # heights where a ray's crossing carves (None: height_band_m)
     free_below_beam_deg: float = 0.0   # a ray carves only this far below the beam centre (0: the whole band)
+    free_shadow_m: float = 0.0     # free cells this far (range) behind an object/blocked cell stay ignore
+    free_shadow_azimuths: int = 0  # ... and behind one on an azimuth this many either side
     class_map: dict[str, str] | None = None   # None = the paper grouping (classes.DEFAULT_GROUPING)
     single_scan: bool = False      # ablation: only the LiDAR scan nearest in time (per LiDAR)
 
@@ -111,6 +113,10 @@ def _validate(params: Params) -> None:
         raise ConfigError("stages.accumulate.free_band_m: must be [low, high] with low < high")
     if not 0.0 <= float(params.free_below_beam_deg) < 90.0:
         raise ConfigError("stages.accumulate.free_below_beam_deg: must be in [0, 90)")
+    if not float(params.free_shadow_m) >= 0:
+        raise ConfigError("stages.accumulate.free_shadow_m: must be >= 0 (metres)")
+    if not 0 <= int(params.free_shadow_azimuths) <= 16:
+        raise ConfigError("stages.accumulate.free_shadow_azimuths: must be in 0..16")
     if int(params.lidar_stride) < 1:
         raise ConfigError(f"stages.accumulate.lidar_stride: must be >= 1, got {params.lidar_stride}")
     for name in ("window_before_s", "window_after_s"):
@@ -736,7 +742,7 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     if free:
         label = free_space_labels(label, count, rays, scan.azimuths, T_mid, az_poses, band,
                                   _free_band(params), float(params.free_margin_m),
-                                  float(params.free_min_range_m))
+                                  float(params.free_min_range_m), _shadow(params))
     write_polar_labels(ctx.output_path, label, count)
     info = {"scans": len(item.deps), "labelled_cells": int((count > 0).sum()), "peak_rss_mb": peak_rss_mb()}
     if free:
@@ -751,6 +757,11 @@ def _free_band(params: Params) -> tuple[float, float, float]:
     above it, may pass over an object the radar sees, so it proves nothing there."""
     lo, hi = (float(b) for b in (params.height_band_m if params.free_band_m is None else params.free_band_m))
     return lo, hi, float(np.tan(np.radians(float(params.free_below_beam_deg))))
+
+
+def _shadow(params: Params) -> tuple[int, int]:
+    """(range bins, azimuths) of an object cell's shadow (``freespace.compose``)."""
+    return int(round(float(params.free_shadow_m) / RADAR_RESOLUTION_M)), int(params.free_shadow_azimuths)
 
 
 def _gather(item: Item, params: Params, ctx: RunContext, chain, T_vr: np.ndarray,
@@ -802,12 +813,14 @@ def window_masks(scan_ts: np.ndarray, t_radar: int, moving_window_s: float | Non
 
 def free_space_labels(label: np.ndarray, count: np.ndarray, rays: list, azimuths: np.ndarray,
                       T_mid: np.ndarray, az_poses: np.ndarray | None, band: tuple[float, float],
-                      free_band: tuple[float, float], margin: float, min_range: float) -> np.ndarray:
+                      free_band: tuple[float, float], margin: float, min_range: float,
+                      shadow: tuple[int, int] = (0, 0)) -> np.ndarray:
     """The grid with observed free space: cells with labelled points as they are (``label``,
     ``count`` from ``accumulate_points`` with unlabelled="ignore"); the others Empty where a
     ray of ``rays`` (freespace.RayScan) crossed the band, ignore elsewhere. T_mid, az_poses:
-    as for ``accumulate_points`` (frame F = world minus the sequence origin)."""
+    as for ``accumulate_points`` (frame F = world minus the sequence origin); shadow: (range
+    bins, azimuths) behind object cells that stay ignore (``freespace.compose``)."""
     K = None if az_poses is None else mid_to_azimuth(T_mid, az_poses)
     diff, blocked = freespace.carve(rays, T_mid, K, azimuths, band, free_band, margin, min_range,
                                     label.shape[1])
-    return freespace.compose(label, count, diff, blocked)
+    return freespace.compose(label, count, diff, blocked, *shadow)
