@@ -27,6 +27,8 @@ from typing import Literal
 
 import numpy as np
 
+from pipeline.stages.binning import jit, use_kernels
+
 EMPTY = 0
 N_OBJECT = 6                  # object classes 1..6
 IGNORE = 255
@@ -96,9 +98,10 @@ def _reach_bins(azimuth_poses: np.ndarray | None, resolution_m: float, width_px:
 
 def cell_pixels(azimuths: np.ndarray, resolution_m: float, width_px: int, *,
                 azimuth_poses: np.ndarray | None = None, range_resolution_m: float,
-                n_bins: int) -> CellPixels:
+                n_bins: int, kernels: bool | None = None) -> CellPixels:
     """The padded pixel of every cell centre (a, b) at range (b + 0.5) * range_resolution_m
-    on azimuth a, moved by ``azimuth_poses[a]`` (None: identity)."""
+    on azimuth a, moved by ``azimuth_poses[a]`` (None: identity). ``kernels``: the floor,
+    clip and count by a numba kernel after the same BLAS products (None: RSS_NUMBA)."""
     azimuths = np.asarray(azimuths, dtype=np.float64)
     W = int(width_px)
     A = azimuths.size
@@ -113,11 +116,19 @@ def cell_pixels(azimuths: np.ndarray, resolution_m: float, width_px: int, *,
     pixel = np.empty((A, nb), np.int32)
     k = _ROWS_PER_BLOCK
     coef, f, ints = np.empty((2 * k, 2)), np.empty((2 * k, nb)), np.empty((2 * k, nb), np.int32)
+    fast = use_kernels(kernels)
+    count = np.zeros((W + 2) ** 2, np.int64) if fast else None
     for a0 in range(0, A, k):
         n = min(k, A - a0)
-        _block_pixels(rows[a0:a0 + n], cols[a0:a0 + n], basis, W, safe, coef[:2 * n],
-                      f[:2 * n], ints[:2 * n], pixel[a0:a0 + n])
-    count = _run_counts(pixel.ravel(), (W + 2) ** 2)
+        if fast:
+            coef[:n], coef[n:2 * n] = rows[a0:a0 + n], cols[a0:a0 + n]
+            np.matmul(coef[:2 * n], basis, out=f[:2 * n])
+            _block_pixels_kernel(f[:2 * n], safe, W, pixel[a0:a0 + n], count)
+        else:
+            _block_pixels(rows[a0:a0 + n], cols[a0:a0 + n], basis, W, safe, coef[:2 * n],
+                          f[:2 * n], ints[:2 * n], pixel[a0:a0 + n])
+    if not fast:
+        count = _run_counts(pixel.ravel(), (W + 2) ** 2)
     fp = CellPixels(pixel=pixel, count=count, inside=_padded_inside(W),
                     uncovered=np.flatnonzero(_unpadded(count, W) == 0),
                     base=np.where(count > 0, np.uint8(EMPTY), np.uint8(IGNORE)), width_px=W)
@@ -152,6 +163,29 @@ def _block_pixels(rows: np.ndarray, cols: np.ndarray, basis: np.ndarray, W: int,
     out += ints[n:]
 
 
+@jit
+def _block_pixels_kernel(f, safe, W, out, count):
+    """``_block_pixels`` from its product ``f`` (2n, nb), and each pixel's cell count added."""
+    n = out.shape[0]
+    hi = W + 1.0
+    for r in range(n):
+        last, run = -1, 0                    # a ray stays ~10 bins in a pixel: count runs
+        for b in range(f.shape[1]):
+            x, y = f[r, b], f[n + r, b]
+            if b >= safe:
+                x = min(max(x, 0.0), hi)
+                y = min(max(y, 0.0), hi)
+            p = np.int32(x) * np.int32(W + 2) + np.int32(y)
+            out[r, b] = p
+            if p != last:
+                if run:
+                    count[last] += run
+                last, run = p, 0
+            run += 1
+        if run:
+            count[last] += run
+
+
 def _run_counts(pixel: np.ndarray, n: int) -> np.ndarray:
     """Cells per pixel (int64, n) of a flat pixel array that changes value only every ~10
     entries (a ray crosses a pixel in a run of bins): a bincount over the runs."""
@@ -168,10 +202,13 @@ def _unpadded(flat: np.ndarray, W: int) -> np.ndarray:
 
 def footprint_labels(polar: np.ndarray, cells: CellPixels, fallback: np.ndarray, *,
                      resolve: Resolve = "vote",
-                     rng: np.random.Generator | None = None) -> np.ndarray:
+                     rng: np.random.Generator | None = None,
+                     kernels: bool | None = None) -> np.ndarray:
     """(W, W) uint8 labels of ``polar`` (A, B) uint8 by the footprint rule (module docstring).
     ``fallback``: the values of the pixels without a cell centre, in the order of
-    ``cells.uncovered`` (e.g. their nearest cells' values). ``random`` needs ``rng``."""
+    ``cells.uncovered`` (e.g. their nearest cells' values). ``random`` needs ``rng``.
+    ``kernels``: the passes over the cells by numba kernels (None: RSS_NUMBA); the same
+    counts in the same pixel order, so the same draws and labels."""
     if resolve not in ("random", "vote"):
         raise ValueError(f"resolve must be 'random' or 'vote', got {resolve!r}")
     if resolve == "random" and rng is None:
@@ -188,13 +225,63 @@ def footprint_labels(polar: np.ndarray, cells: CellPixels, fallback: np.ndarray,
         raise ValueError(f"fallback must hold {cells.uncovered.size} values (the uncovered "
                          f"pixels), got shape {fallback.shape}")
     lab = polar[:, :cells.n_bins]
-    pix = cells.pixel.ravel()
-    out = _empty_or_ignore(lab, pix, cells)
-    at, cls = _object_pixels(lab, pix, cells.inside, resolve, rng)
-    out[at] = cls
+    if use_kernels(kernels):
+        out = np.full(cells.count.size, IGNORE, np.uint8)
+        slot = np.full(cells.count.size, -1, np.int32)
+        obj = np.empty(lab.size, np.int32)
+        n_obj, n_cells = _mark_cells_kernel(lab, cells.pixel, cells.inside, out, slot, obj)
+        at = np.empty(n_obj, np.intp)
+        counts = np.zeros((n_obj, N_OBJECT), np.int64)
+        _count_objects_kernel(lab, cells.pixel, obj[:n_cells], slot, at, counts)
+        if n_obj:
+            out[at] = resolve_counts(counts, resolve, rng)
+    else:
+        pix = cells.pixel.ravel()
+        out = _empty_or_ignore(lab, pix, cells)
+        at, cls = _object_pixels(lab, pix, cells.inside, resolve, rng)
+        out[at] = cls
     img = _unpadded(out, W).copy()
     img.ravel()[cells.uncovered] = fallback
     return img
+
+
+@jit
+def _mark_cells_kernel(lab, pixel, inside, out, slot, obj):
+    """Empty (in ``out``, else left 255) where a pixel holds a cell that is not ignore; slot 0
+    where a grid pixel holds an object cell, whose flat cell index goes to ``obj``. Returns
+    (how many such pixels, how many such cells)."""
+    n_obj, n_cells = 0, 0
+    nb = lab.shape[1]
+    for a in range(lab.shape[0]):
+        for b in range(nb):
+            v = lab[a, b]
+            if v <= N_OBJECT:
+                p = pixel[a, b]
+                out[p] = EMPTY
+                if v >= 1 and inside[p]:
+                    obj[n_cells] = a * nb + b
+                    n_cells += 1
+                    if slot[p] < 0:
+                        slot[p] = 0
+                        n_obj += 1
+    return n_obj, n_cells
+
+
+@jit
+def _count_objects_kernel(lab, pixel, obj, slot, at, counts):
+    """Rank the object pixels in pixel order (``at``: the padded pixel of each rank), then
+    count the object cells ``obj`` per pixel and class into ``counts`` (n, 6), as
+    ``_object_pixels``."""
+    k = 0
+    for p in range(slot.size):
+        if slot[p] == 0:
+            slot[p] = k
+            at[k] = p
+            k += 1
+    nb = lab.shape[1]
+    for c in obj:
+        a, b = c // nb, c % nb
+        counts[slot[pixel[a, b]], lab[a, b] - 1] += 1
 
 
 def _empty_or_ignore(lab: np.ndarray, pix: np.ndarray, cells: CellPixels) -> np.ndarray:

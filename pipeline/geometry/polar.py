@@ -32,6 +32,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from pipeline.stages.binning import jit, jit_inline, use_kernels
+
 from . import footprint as _footprint
 
 RADAR_RESOLUTION_M = 0.0432   # metres per range bin (the SDK's value)
@@ -41,6 +43,7 @@ ENCODER_SIZE = 5600           # encoder ticks per revolution
 TWO_PI = 2.0 * np.pi
 _FIXED_POINT_ITERATIONS = 3
 _BLOCK = 16384                # pixels per search block: its float32 buffers stay in cache
+_KERNEL_BLOCK = 1 << 17       # pixels per kernel block: fewer calls (a 320 px grid is one)
 
 
 def cartesian_grid(resolution_m: float, width_px: int) -> tuple[np.ndarray, np.ndarray]:
@@ -94,9 +97,17 @@ class _StaticGrid:
         for a in vars(self).values():
             a.setflags(write=False)
         # the motion-compensated search's inputs, in blocks of pixels that stay in cache
-        n = self.X.size
-        self.blocks = [_Pixels(self, slice(i, min(i + _BLOCK, n)), n_azimuths)
-                       for i in range(0, n, _BLOCK)]
+        self.n_azimuths = n_azimuths
+        self._blocks: dict[int, list[_Pixels]] = {}
+        self.blocks = self.blocks_of(_BLOCK)
+
+    def blocks_of(self, size: int) -> list["_Pixels"]:
+        """The search's inputs in blocks of ``size`` pixels (kept: a grid serves many scans)."""
+        if size not in self._blocks:
+            n = self.X.size
+            self._blocks[size] = [_Pixels(self, slice(i, min(i + size, n)), self.n_azimuths)
+                                  for i in range(0, n, size)]
+        return self._blocks[size]
 
 
 class _Pixels:
@@ -232,7 +243,8 @@ def _displacement(s: _Search, T: np.ndarray, pix: _Pixels, A: int, nearest: bool
 
 
 def _compensated_polar(grid: _StaticGrid, azimuths: np.ndarray, step: float,
-                       azimuth_poses: np.ndarray, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
+                       azimuth_poses: np.ndarray, nearest: bool,
+                       kernels: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Fixed-point search of each target pixel's polar source, starting from the pixel's own
     azimuth row: (range change m, angle change rad), float32 (H, W), relative to the pixel's own.
 
@@ -244,23 +256,181 @@ def _compensated_polar(grid: _StaticGrid, azimuths: np.ndarray, step: float,
     T = _pose_table(azimuth_poses, nearest)
     d_range = np.empty(grid.X.size, np.float32)
     d_angle = np.empty(grid.X.size, np.float32)
-    s = _Search(grid.blocks[0].size)
-    for pix in grid.blocks:
+    fast = use_kernels(kernels)
+    blocks = grid.blocks_of(_KERNEL_BLOCK) if fast else grid.blocks
+    s = _Search(blocks[0].size)
+    for pix in blocks:
         b = s if pix.size == s.dx.size else _Search(pix.size)
-        for it in range(_FIXED_POINT_ITERATIONS):
-            if it:
-                _search_row(b, pix, az0, step)
-            _displacement(b, T, pix, A, nearest, start=not it)
-        _polar_change(b, pix, d_range[pix.block], d_angle[pix.block])
+        if fast:
+            _search_block_kernels(b, T, pix, az0, step, nearest)
+        else:
+            for it in range(_FIXED_POINT_ITERATIONS):
+                if it:
+                    _search_row(b, pix, az0, step)
+                _displacement(b, T, pix, A, nearest, start=not it)
+        _polar_change(b, pix, d_range[pix.block], d_angle[pix.block], fast)
     return d_range.reshape(grid.X.shape), d_angle.reshape(grid.X.shape)
 
 
-def _polar_change(s: _Search, pix: _Pixels, d_range: np.ndarray, d_angle: np.ndarray) -> None:
+def _compensated_polar_at(grid: _StaticGrid, flat: np.ndarray, step: float,
+                          azimuth_poses: np.ndarray, az0: float) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest search's (range change, angle change) float32 of the pixels ``flat`` only,
+    by the kernels (flat (n,) indices into the grid)."""
+    pix = _Pixels(grid, flat, grid.n_azimuths)
+    d_range, d_angle = np.empty(pix.size, np.float32), np.empty(pix.size, np.float32)
+    if pix.size:
+        s = _Search(pix.size)
+        _search_block_kernels(s, _pose_table(azimuth_poses, True), pix, az0, step, True)
+        _polar_change(s, pix, d_range, d_angle, True)
+    return d_range, d_angle
+
+
+def _search_block_kernels(s: _Search, T: np.ndarray, pix: _Pixels, az0: float, step: float,
+                          nearest: bool) -> None:
+    """The reference's fixed-point iterations on one block by kernels (the same float32
+    operations in the same order; numpy's arctan2 between them): (s.dx, s.dy) = q - p."""
+    A = T.shape[1]
+    T = np.ascontiguousarray(T.T)          # (A, rows): one azimuth's pose rows side by side
+    row = (np.float32(1.0 / step), np.float32(-az0 / step), np.float32(TWO_PI / step))
+    if nearest:
+        _start_nearest_kernel(T, pix.start_nearest, pix.x, pix.y, s.dx, s.dy, s.qx, s.qy)
+    else:
+        _start_linear_kernel(T, pix.start_index, pix.start_frac, pix.x, pix.y, s.dx, s.dy,
+                             s.qx, s.qy)
+    for _ in range(1, _FIXED_POINT_ITERATIONS):
+        np.arctan2(s.qy, s.qx, out=s.tmp)
+        if nearest:
+            _step_nearest_kernel(s.tmp, *row, T, pix.x, pix.y, s.dx, s.dy, s.qx, s.qy)
+        else:
+            _step_linear_kernel(s.tmp, *row, np.float32(A - 1.0), T, pix.x, pix.y, s.dx, s.dy,
+                                s.qx, s.qy)
+
+
+@jit_inline
+def _wrap(j, n):
+    """j modulo n for the azimuth index (np.take's mode="wrap"), cheap for -1 and n."""
+    if j < 0:
+        j += n
+    elif j >= n:
+        j -= n
+    if j < 0 or j >= n:
+        j %= n
+    return j
+
+
+@jit_inline
+def _affine_at(T, r, j, x, y):
+    """(T[r] x + T[r + 1] y) + T[r + 2] at azimuth j (as ``_affine``; T (A, rows))."""
+    return (T[j, r] * x + T[j, r + 1] * y) + T[j, r + 2]
+
+
+@jit_inline
+def _interpolated_at(T, r, j, f, x, y):
+    """The pose rows r..r+2 stepped by f towards the next azimuth, applied to (x, y) (as
+    ``_interpolated_affine``)."""
+    c0 = T[j, r + 3] * f + T[j, r]
+    c1 = T[j, r + 4] * f + T[j, r + 1]
+    c2 = T[j, r + 5] * f + T[j, r + 2]
+    return (c0 * x + c1 * y) + c2
+
+
+@jit
+def _start_linear_kernel(T, index, frac, px, py, dx, dy, qx, qy):
+    """First step at the pixels' own rows (linear table); q = p + d for the next angle. The
+    rows are in [0, A) (clipped: no wrap)."""
+    for i in range(px.size):
+        j = index[i]
+        dx[i] = _interpolated_at(T, 0, j, frac[i], px[i], py[i])
+        dy[i] = _interpolated_at(T, 6, j, frac[i], px[i], py[i])
+        qx[i] = px[i] + dx[i]
+        qy[i] = py[i] + dy[i]
+
+
+@jit
+def _start_nearest_kernel(T, index, px, py, dx, dy, qx, qy):
+    """First step at the pixels' own nearest rows (nearest table)."""
+    A = T.shape[0]
+    for i in range(px.size):
+        j = _wrap(index[i], A)
+        dx[i] = _affine_at(T, 0, j, px[i], py[i])
+        dy[i] = _affine_at(T, 3, j, px[i], py[i])
+        qx[i] = px[i] + dx[i]
+        qy[i] = py[i] + dy[i]
+
+
+@jit_inline
+def _row_of(angle, inv_step, offset, period):
+    """Fractional azimuth row of an arctan2 angle, as ``_search_row`` (float32)."""
+    v = angle * inv_step
+    v = v + offset
+    if angle < 0:
+        v = v + period
+    return v
+
+
+@jit
+def _step_linear_kernel(angle, inv_step, offset, period, last, T, px, py, dx, dy, qx, qy):
+    """One fixed-point step from the angles of q (linear table; rows held at the ends, so
+    in [0, A): no wrap)."""
+    zero = np.float32(0.0)
+    for i in range(px.size):
+        v = _row_of(angle[i], inv_step, offset, period)
+        f = min(max(v, zero), last)
+        fl = np.floor(f)
+        j = np.intp(fl)
+        f = f - fl
+        dx[i] = _interpolated_at(T, 0, j, f, px[i], py[i])
+        dy[i] = _interpolated_at(T, 6, j, f, px[i], py[i])
+        qx[i] = px[i] + dx[i]
+        qy[i] = py[i] + dy[i]
+
+
+@jit
+def _step_nearest_kernel(angle, inv_step, offset, period, T, px, py, dx, dy, qx, qy):
+    """One fixed-point step from the angles of q (nearest table: the nearest row's pose)."""
+    for i in range(px.size):
+        v = _row_of(angle[i], inv_step, offset, period)
+        j = _wrap(np.intp(np.rint(v)), T.shape[0])
+        dx[i] = _affine_at(T, 0, j, px[i], py[i])
+        dy[i] = _affine_at(T, 3, j, px[i], py[i])
+        qx[i] = px[i] + dx[i]
+        qy[i] = py[i] + dy[i]
+
+
+@jit
+def _change_terms_kernel(px, py, dx, dy, range2, cross, pq, num):
+    """p x d, p . q and |q|^2 - |p|^2 per pixel, as ``_polar_change`` (float32)."""
+    for i in range(px.size):
+        pd = px[i] * dx[i] + py[i] * dy[i]
+        cross[i] = px[i] * dy[i] - py[i] * dx[i]
+        num[i] = ((dx[i] * dx[i] + dy[i] * dy[i]) + pd) + pd
+        pq[i] = pd + range2[i]
+
+
+@jit
+def _range_change_kernel(num, range2, rng, out):
+    """|q| - |p| = (|q|^2 - |p|^2) / (|q| + |p|) (the pixels at the sensor are redone)."""
+    for i in range(num.size):
+        out[i] = num[i] / (np.sqrt(range2[i] + num[i]) + rng[i])
+
+
+def _polar_change(s: _Search, pix: _Pixels, d_range: np.ndarray, d_angle: np.ndarray,
+                  fast: bool = False) -> None:
     """(range change m, angle change rad) from each pixel p to q = p + (s.dx, s.dy) into the
-    float32 outputs, computed from the small displacement so that float32 keeps ~1e-6 m."""
+    float32 outputs, computed from the small displacement so that float32 keeps ~1e-6 m.
+    ``fast``: the elementwise parts by kernels (the same operations)."""
     # angle p -> q: atan2(p x d, p . p + p . d); range: |q| - |p| = (2 p.d + d.d) / (|q| + |p|)
     px, py = pix.x, pix.y
     dx, dy, pd, cross, num = s.dx, s.dy, s.qx, s.qy, s.tmp
+    i = pix.at_sensor
+    if fast:
+        _change_terms_kernel(px, py, dx, dy, pix.range2, cross, pd, num)
+        np.arctan2(cross, pd, out=d_angle)
+        _range_change_kernel(num, pix.range2, pix.range, d_range)
+        if i.size:
+            d_range[i] = np.hypot(dx[i], dy[i])
+            d_angle[i] = np.arctan2(dy[i], dx[i]) - pix.angle_at_sensor
+        return
     np.multiply(px, dx, out=pd)
     np.multiply(py, dy, out=s.frac)
     pd += s.frac
@@ -277,7 +447,6 @@ def _polar_change(s: _Search, pix: _Pixels, d_range: np.ndarray, d_angle: np.nda
     np.add(pix.range2, num, out=s.frac)
     np.sqrt(s.frac, out=s.frac)
     s.frac += pix.range                                # |q| + |p|
-    i = pix.at_sensor
     s.frac[i] = 1.0                                    # (0 / 0 there: set below)
     np.divide(num, s.frac, out=d_range)
     if i.size:                                         # p = 0: q = d
@@ -297,6 +466,37 @@ def _compensated_rows(grid: _StaticGrid, d_angle: np.ndarray, az0: float,
     v[v < lo] += period
     v[v >= lo + period] -= period
     return v
+
+
+@jit_inline
+def _wrapped_row(v0, d_angle, inv_step, lo, period):
+    """``_compensated_rows`` of one pixel (float64)."""
+    v = np.float64(d_angle) * inv_step
+    v = v + v0
+    if v < lo:
+        v = v + period
+    if v >= lo + period:
+        v = v - period
+    return v
+
+
+@jit
+def _maps_kernel(g_range, g_v, d_range, d_angle, inv_step, lo, period, rres, u, v):
+    """``remap_grids``' (u, v) from the search's changes: the same float64 steps per pixel."""
+    half = rres / 2
+    for i in range(u.size):
+        r = (g_range[i] + np.float64(d_range[i]) - half) / rres
+        u[i] = np.float32(max(r, 0.0))
+        v[i] = np.float32(_wrapped_row(g_v[i], d_angle[i], inv_step, lo, period) + 1.0)
+
+
+@jit
+def _cells_kernel(g_range, g_v, d_range, d_angle, inv_step, lo, period, rres, n_az, a, b):
+    """``cells``' (azimuth index, range bin) from the nearest search's changes."""
+    for i in range(a.size):
+        row = np.intp(np.rint(_wrapped_row(g_v[i], d_angle[i], inv_step, lo, period)))
+        a[i] = row % n_az
+        b[i] = np.intp(np.floor((g_range[i] + np.float64(d_range[i])) / rres))
 
 
 def _sample_nearest(polar: np.ndarray, a: np.ndarray, b: np.ndarray, fill) -> np.ndarray:
@@ -336,8 +536,10 @@ class PolarResampler:
 
     def __init__(self, azimuths: np.ndarray, resolution_m: float, width_px: int, *,
                  azimuth_poses: np.ndarray | None = None,
-                 range_resolution_m: float = RADAR_RESOLUTION_M):
+                 range_resolution_m: float = RADAR_RESOLUTION_M,
+                 kernels: bool | None = None):
         self.azimuths = np.asarray(azimuths, dtype=np.float64)
+        self.kernels = kernels                  # numba kernels (None: RSS_NUMBA) or the reference
         self._step = _azimuth_step(self.azimuths)
         A = self.azimuths.size
         self.range_resolution_m = float(range_resolution_m)
@@ -352,18 +554,34 @@ class PolarResampler:
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
         self._cells: tuple[np.ndarray, np.ndarray] | None = None
         self._footprints: dict[int, _footprint.CellPixels] = {}
+        self._fallback_cells: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # per n_bins
+
+    def _changes(self, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(range change m, angle change rad) float32 (W, W) of the compensated sources."""
+        return _compensated_polar(self._grid, self.azimuths, self._step, self._poses, nearest,
+                                  self.kernels)
 
     def _search(self, nearest: bool) -> tuple[np.ndarray, np.ndarray]:
         """(source range m, fractional azimuth row), both float64 (W, W)."""
         g = self._grid
-        d_range, d_angle = _compensated_polar(g, self.azimuths, self._step, self._poses, nearest)
+        d_range, d_angle = self._changes(nearest)
         return g.range + d_range, _compensated_rows(g, d_angle, float(self.azimuths[0]), self._step)
+
+    def _wrap_constants(self) -> tuple[float, float, float]:
+        """(1 / step, first row, rows per turn) of ``_compensated_rows``."""
+        return 1.0 / self._step, -float(self.azimuths[0]) / self._step, TWO_PI / self._step
 
     def remap_grids(self) -> tuple[np.ndarray, np.ndarray]:
         """cv2.remap maps (u, v) float32 (W, W) into the seam-padded grid (bilinear)."""
         if self._maps is None:
             if self._poses is None:
                 self._maps = (self._grid.u32, self._grid.v32)
+            elif use_kernels(self.kernels):
+                g, (d_range, d_angle) = self._grid, self._changes(nearest=False)
+                u, v = np.empty(g.X.shape, np.float32), np.empty(g.X.shape, np.float32)
+                _maps_kernel(g.range.ravel(), g.v.ravel(), d_range.ravel(), d_angle.ravel(),
+                             *self._wrap_constants(), self.range_resolution_m, u.ravel(), v.ravel())
+                self._maps = (u, v)
             else:
                 rng, rows = self._search(nearest=False)
                 rng -= self.range_resolution_m / 2
@@ -378,11 +596,31 @@ class PolarResampler:
         if self._cells is None:
             if self._poses is None:
                 self._cells = (self._grid.azimuth_index, self._grid.range_bin)
+            elif use_kernels(self.kernels):
+                g, (d_range, d_angle) = self._grid, self._changes(nearest=True)
+                a, b = np.empty(g.X.shape, np.intp), np.empty(g.X.shape, np.intp)
+                _cells_kernel(g.range.ravel(), g.v.ravel(), d_range.ravel(), d_angle.ravel(),
+                              *self._wrap_constants(), self.range_resolution_m, self.azimuths.size,
+                              a.ravel(), b.ravel())
+                self._cells = (a, b)
             else:
                 rng, rows = self._search(nearest=True)
                 a = np.mod(np.rint(rows).astype(np.intp), self.azimuths.size)
                 self._cells = (a, np.floor(rng / self.range_resolution_m).astype(np.intp))
         return self._cells
+
+    def _cells_at(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``cells()`` of the pixels ``flat`` (flat indices) only: the kernels search just
+        those (each pixel's search is its own: the same cells)."""
+        if self._cells is not None or self._poses is None or not use_kernels(self.kernels):
+            return tuple(c.ravel()[flat] for c in self.cells())
+        g = self._grid
+        d_range, d_angle = _compensated_polar_at(g, flat, self._step, self._poses,
+                                                 float(self.azimuths[0]))
+        a, b = np.empty(flat.size, np.intp), np.empty(flat.size, np.intp)
+        _cells_kernel(g.range.ravel()[flat], g.v.ravel()[flat], d_range, d_angle,
+                      *self._wrap_constants(), self.range_resolution_m, self.azimuths.size, a, b)
+        return a, b
 
     def linear(self, polar: np.ndarray, fill: float = 0) -> np.ndarray:
         """Bilinear, float32 (W, W) in the input's units; ``fill`` beyond the last bin."""
@@ -416,11 +654,12 @@ class PolarResampler:
         if B not in self._footprints:
             self._footprints[B] = _footprint.cell_pixels(
                 self.azimuths, self.resolution_m, self.width_px, azimuth_poses=self._poses,
-                range_resolution_m=self.range_resolution_m, n_bins=B)
+                range_resolution_m=self.range_resolution_m, n_bins=B, kernels=self.kernels)
+            self._fallback_cells[B] = self._cells_at(self._footprints[B].uncovered)
         cells = self._footprints[B]
-        a, b = (c.ravel()[cells.uncovered] for c in self.cells())
+        a, b = self._fallback_cells[B]
         return _footprint.footprint_labels(polar, cells, _sample_nearest(polar, a, b, fill),
-                                           resolve=resolve, rng=rng)
+                                           resolve=resolve, rng=rng, kernels=self.kernels)
 
 
 def polar_to_cartesian(polar: np.ndarray, azimuths: np.ndarray, resolution_m: float,

@@ -24,6 +24,8 @@ resolution = 3768 * 0.0432 * 2 / 1000 = 0.3255 m/px (162.8 m radius).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import struct
+import zlib
 from pathlib import Path
 from typing import Literal
 
@@ -39,6 +41,7 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 from . import _seq
 from ._io import FileCache, peak_rss_mb, read_label_png, write_npz
 from .accumulate import _radar_poses, read_polar_labels
+from .binning import jit, use_kernels
 from .accumulate import item_key as accumulate_key
 from .splits import assign_splits
 
@@ -158,9 +161,102 @@ def _newest_positions(root: Path, cal, ctx: PlanContext, ts: np.ndarray) -> dict
 
 
 def _load_radar(path: str):
+    """The scan as ``robotcar.load_radar`` reads it; its PNG decoded by ``_decode_grey_png``
+    where that can (half of cv2's time: the simulator's and the dataset's radar PNGs), else
+    by ``load_radar`` itself (which also names the file of a malformed one)."""
     from pipeline.robotcar import load_radar
+    from pipeline.robotcar.radar import decode_radar
 
-    return load_radar(path)
+    try:
+        with open(path, "rb") as f:
+            img = _decode_grey_png(f.read())
+    except OSError:
+        img = None
+    return load_radar(path) if img is None else decode_radar(img, path)
+
+
+def _read_label(path: str) -> np.ndarray:
+    """``read_label_png``, its PNG decoded by ``_decode_grey_png`` where that can."""
+    try:
+        with open(path, "rb") as f:
+            img = _decode_grey_png(f.read())
+    except OSError:
+        img = None
+    return read_label_png(path) if img is None else img
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _decode_grey_png(data: bytes) -> np.ndarray | None:
+    """An 8-bit greyscale, non-interlaced PNG decoded as cv2.imdecode does (tested), when every
+    row is filtered None or Sub and every chunk's CRC holds; None for anything else (other
+    formats or filters, a damaged file: the caller's decoder handles or reports it)."""
+    chunks = _png_chunks(data)
+    if chunks is None or not chunks[0][0] == b"IHDR" or len(chunks[0][1]) != 13:
+        return None
+    width, height, depth, colour, method, filt, interlace = struct.unpack(">IIBBBBB", chunks[0][1])
+    if (depth, colour, method, filt, interlace) != (8, 0, 0, 0, 0) or width * height == 0:
+        return None
+    z = zlib.decompressobj()
+    try:
+        raw = z.decompress(b"".join(body for kind, body in chunks if kind == b"IDAT"))
+    except zlib.error:
+        return None
+    if not z.eof or len(raw) != height * (width + 1):
+        return None
+    rows = np.frombuffer(raw, np.uint8).reshape(height, width + 1)
+    if np.any(rows[:, 0] > 1):                      # Up, Average, Paeth: leave them to cv2
+        return None
+    return _unfilter_sub(rows)
+
+
+def _png_chunks(data: bytes) -> list[tuple[bytes, bytes]] | None:
+    """(type, body) of every chunk up to IEND, None unless the signature, lengths and CRCs
+    hold and IEND ends the file."""
+    if not data.startswith(_PNG_SIGNATURE):
+        return None
+    chunks, at = [], len(_PNG_SIGNATURE)
+    while at + 12 <= len(data):
+        (n,) = struct.unpack_from(">I", data, at)
+        end = at + 12 + n
+        if end > len(data):
+            return None
+        kind, body = data[at + 4:at + 8], data[at + 8:at + 8 + n]
+        if zlib.crc32(body, zlib.crc32(kind)) != struct.unpack_from(">I", data, end - 4)[0]:
+            return None
+        chunks.append((kind, body))
+        if kind == b"IEND":
+            return chunks if data[end:].rstrip(b"\x00") == b"" else None
+        at = end
+    return None
+
+
+def _unfilter_sub(rows: np.ndarray) -> np.ndarray:
+    """The image of PNG rows (filter byte first) filtered None (0) or Sub (1): a Sub row is the
+    running sum of its bytes modulo 256 (one byte per pixel)."""
+    if use_kernels(None):
+        out = np.empty((rows.shape[0], rows.shape[1] - 1), np.uint8)
+        _unfilter_sub_kernel(rows, out)
+        return out
+    out = rows[:, 1:].copy()
+    sub = rows[:, 0] == 1
+    out[sub] = np.cumsum(out[sub], axis=1, dtype=np.uint8)
+    return out
+
+
+@jit
+def _unfilter_sub_kernel(rows, out):
+    """``_unfilter_sub`` row by row."""
+    for r in range(rows.shape[0]):
+        acc = np.uint8(0)
+        sub = rows[r, 0] == 1
+        for c in range(out.shape[1]):
+            v = rows[r, c + 1]
+            if sub:
+                acc = np.uint8(acc + v)
+                v = acc
+            out[r, c] = v
 
 
 # Consecutive stack items share scans (each scan is in ``scans`` items).
@@ -187,9 +283,10 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     else:
         label = newest.footprint(polar_label, resolve=params.label_resolve,
                                  rng=rng_for(ctx.seed, NAME, item.key), fill=IGNORE)
-    extra = _object_pixels(newest, polar_label, label)
+    extra = _object_pixels(label, params.label_sampling == "footprint",
+                           lambda: _object_pixels_reference(newest, polar_label, label))
     if m.get("truth"):
-        visible = read_label_png(m["truth"])
+        visible = _read_label(m["truth"])
         _check_grid(visible, scans[0].power, m["truth"], "visible truth")
         extra["truth"] = newest.footprint(visible, resolve="vote", fill=IGNORE)
     split = str(m["split"])
@@ -199,7 +296,19 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     return {"split": split, "peak_rss_mb": peak_rss_mb()}
 
 
-def _object_pixels(sampler: PolarResampler, polar_label: np.ndarray, label: np.ndarray) -> dict:
+def _object_pixels(label: np.ndarray, footprint: bool, reference) -> dict:
+    """``_object_pixels_reference`` without its second footprint pass where the label was
+    sampled by footprint: a pixel holds an object cell exactly where the footprint label is an
+    object (the rule: any object cell wins; the uncovered pixels take the same nearest cell in
+    both), so ``held`` is the label's object mask and every held pixel is kept (tested)."""
+    if not footprint:
+        return reference()
+    held = np.int64(np.count_nonzero((label >= 1) & (label < len(RADAR_CLASSES))))
+    return {"object_pixels_held": held, "object_pixels_kept": held}
+
+
+def _object_pixels_reference(sampler: PolarResampler, polar_label: np.ndarray,
+                             label: np.ndarray) -> dict:
     """What the Cartesian sampling keeps of the objects, for evaluate-labels' audit:
     ``object_pixels_held``, pixels holding at least one object-labelled polar cell (by their
     footprint), and ``object_pixels_kept``, those of them that came out as an object."""
