@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import struct
+import threading
 import zlib
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -50,9 +51,9 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 from . import _seq, freespace
 from ._io import peak_rss_mb, read_npz, write_npz
 from .binning import (azimuth_index, azimuth_move_kernel, band_keep_kernel, fast_azimuth_index,
-                      fast_cells, jit, range_bin, range_keep_kernel, resolve_cells,
+                      fast_cells, height_group_kernel, jit, range_bin, range_keep_kernel, resolve_cells,
                       resolve_cells_fast, use_kernels)
-from .fuse import firing_fraction
+from .fuse import firing_fraction, read_fused, sequence_origin
 
 NAME = "accumulate"
 OUTPUT_EXT = ".npz"
@@ -230,7 +231,8 @@ class PointGroup:
 
     @classmethod
     def of_points(cls_, p: np.ndarray, cls: np.ndarray, T_radar_world: np.ndarray) -> "PointGroup":
-        """Points p (N, 3) float64 with classes, bucketed by height in the radar frame
+        """Points p (N, 3) (float32 world minus origin, as fuse stores them) with classes,
+        bucketed by height (computed in float64) in the radar frame
         ``T_radar_world``."""
         normal, offset = -np.asarray(T_radar_world[2, :3], np.float64), -float(T_radar_world[2, 3])
         centre = -T_radar_world[:3, :3].T @ T_radar_world[:3, 3]
@@ -239,6 +241,24 @@ class PointGroup:
         order = np.argsort(bucket, kind="stable")
         return cls_(np.ascontiguousarray(p[order].T, dtype=np.float32), cls[order], bucket[order],
                     normal, offset, centre, reach)
+
+    @classmethod
+    def of_scan(cls_, world: np.ndarray, cls_all: np.ndarray, moving: bool, T_radar_world: np.ndarray,
+                kernel: bool | None = None) -> "PointGroup":
+        """``of_points`` of a fused scan's points (N, 3) float32 with a radar class (cls_all (N,)
+        uint8, 255 = none) that are of a moving class or not (``moving``); ``kernel``: one
+        numba pass (``binning.height_group_kernel``; None = RSS_NUMBA, default on)."""
+        if not use_kernels(kernel):
+            keep = np.flatnonzero((cls_all != 255) & (_MOVING[cls_all] == bool(moving)))
+            return cls_.of_points(world[keep], cls_all[keep], T_radar_world)
+        normal, offset = -np.asarray(T_radar_world[2, :3], np.float64), -float(T_radar_world[2, 3])
+        centre = -T_radar_world[:3, :3].T @ T_radar_world[:3, 3]
+        xyz, cls, bucket = height_group_kernel(np.ascontiguousarray(world, np.float32),
+                                               np.ascontiguousarray(cls_all, np.uint8), _MOVING,
+                                               bool(moving), normal, offset, HEIGHT_BUCKET_M)
+        d = xyz.T - centre
+        reach = float(np.sqrt((d * d).sum(axis=1).max())) if xyz.shape[1] else 0.0
+        return cls_(xyz, cls, bucket, normal, offset, centre, reach)
 
     def near_band(self, T: np.ndarray, lo: float, hi: float) -> slice:
         """The slice of points whose height -(T p)_z in the frame T (4x4, float64) can lie in
@@ -342,21 +362,15 @@ def _load_scan(path: Path, lut: np.ndarray, origin: np.ndarray, T_radar_world: n
     pitched (0.05 rad on the RobotCar rig), so over a window of scans 80 m apart its height at
     a given place differs by metres; a margin in the scan's own frame dropped 8 % of the
     points that belong in the band. The exact band is applied per radar scan instead."""
-    z = read_npz(path, ("points_world", "label") + (("points",) if rays is not None else ()))
-    if not np.isfinite(z["points_world"]).all():          # the kernels index by computed cells
-        raise FormatError(path, "non-finite point coordinates in points_world")
-    cls_all = lut[z["label"]]
-    unl = cls_all == 255
-    keep = np.flatnonzero(~unl)
-    p = z["points_world"][keep] - origin
-    cls = cls_all[keep]
-    moving = _MOVING[cls]
-    groups = [PointGroup.of_points(p[sel], cls[sel], T_radar_world) for sel in (~moving, moving)]
+    f = read_fused(path, origin)
+    if not np.isfinite(f.world).all():                    # the kernels index by computed cells
+        raise FormatError(path, "non-finite point coordinates in world")
+    cls_all = lut[f.label]
+    groups = [PointGroup.of_scan(f.world, cls_all, moving, T_radar_world) for moving in (False, True)]
     if rays is None:
         return CachedScan(*groups)
-    end = (z["points_world"] - origin).T.astype(np.float32)
     return CachedScan(*groups, freespace.ray_scan(
-        end, firing_fraction(z["points"]), unl, rays.knots, T_radar_world, rays.band, rays.margin,
+        f.world.T, firing_fraction(f.points), cls_all == 255, rays.knots, T_radar_world, rays.band, rays.margin,
         freespace.COLUMNS if rays.columns else None))
 
 
@@ -669,14 +683,54 @@ def _png_row_heads(path: str | os.PathLike, shape: tuple[int, int], n: int) -> n
         H, W = shape
         if kind != b"IEND" or ihdr != (W, H, 8, 0, 0, 0, 0):
             return None
-        raw = zlib.decompress(b"".join(idat))
+        raw = inflate(b"".join(idat), H * (W + 1))
     except (OSError, struct.error, zlib.error):
         return None
-    if len(raw) != H * (W + 1):
+    if raw is None or len(raw) != H * (W + 1):
         return None
     rows = np.frombuffer(raw, np.uint8).reshape(H, W + 1)
     out = np.empty((H, n), np.uint8)
     return out if _unfilter_heads(np.ascontiguousarray(rows[:, :n + 1]), out) else None
+
+
+def inflate(data: bytes, size: int) -> bytes | np.ndarray | None:
+    """The zlib stream ``data`` inflated, ``size`` bytes expected: by libdeflate when the system
+    has it (3x faster than zlib on a radar scan: 4 ms instead of 11, the largest single cost of
+    the stage), else zlib; the same bytes either way. None when libdeflate finds the stream
+    corrupt or of another size (zlib.error from zlib)."""
+    dec = _libdeflate()
+    if dec is None:
+        return zlib.decompress(data)
+    lib, handle = dec
+    import ctypes
+    out = np.empty(int(size), np.uint8)
+    n = ctypes.c_size_t(0)
+    rc = lib.libdeflate_zlib_decompress(handle, data, len(data), out.ctypes.data, out.size, ctypes.byref(n))
+    return out if rc == 0 and n.value == out.size else None
+
+
+_DEFLATE = threading.local()
+
+
+def _libdeflate():
+    """(library, decompressor) of the system's libdeflate, one decompressor per thread (they
+    are not thread-safe); None when it is not installed or RSS_LIBDEFLATE=0."""
+    if not hasattr(_DEFLATE, "dec"):
+        _DEFLATE.dec = None
+        if os.environ.get("RSS_LIBDEFLATE", "1") != "0":
+            try:
+                import ctypes
+                lib = ctypes.CDLL("libdeflate.so.0")
+                lib.libdeflate_alloc_decompressor.restype = ctypes.c_void_p
+                lib.libdeflate_zlib_decompress.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_size_t,
+                                                           ctypes.c_void_p, ctypes.c_size_t,
+                                                           ctypes.POINTER(ctypes.c_size_t)]
+                lib.libdeflate_zlib_decompress.restype = ctypes.c_int
+                handle = lib.libdeflate_alloc_decompressor()
+                _DEFLATE.dec = (lib, handle) if handle else None
+            except (OSError, AttributeError):
+                _DEFLATE.dec = None
+    return _DEFLATE.dec
 
 
 @jit
@@ -709,8 +763,8 @@ def _unfilter_heads(rows, out) -> bool:
 
 
 def _origin(chain) -> np.ndarray:
-    """A per-sequence world origin (the first pose, whole metres) for float32 world points."""
-    return np.round(np.asarray(chain.poses[0][:3, 3], np.float64))
+    """The per-sequence world origin of float32 world points (fuse stores its points so)."""
+    return sequence_origin(chain)
 
 
 def _shift(T: np.ndarray, origin: np.ndarray) -> np.ndarray:

@@ -266,3 +266,57 @@ def azimuth_kernel(ang, az0, inv_step, A, out) -> None:
 def cells_kernel(ang, r, az0, inv_step, A, n_bins, out) -> None:
     for i in range(ang.size):
         out[i] = _azimuth_of(ang[i], az0, inv_step, A) * n_bins + r[i]
+
+
+@jit
+def height_group_kernel(world, cls_all, moving, want_moving, normal, offset, bucket_m):
+    """One PointGroup's arrays (``accumulate.PointGroup.of_points``) straight from a fused
+    scan's points: those with a radar class (cls_all != 255) that are moving (``moving[cls]``)
+    or not as ``want_moving``, ordered by height bucket floor((p . normal + offset) / bucket_m),
+    firing order within a bucket (a stable counting sort). world (N, 3) float32. Returns
+    (xyz (3, n) float32, cls (n,) uint8, bucket (n,) int32). The height is a float64 dot
+    product in a fixed order, so it may differ from numpy's BLAS product in the last bit: a
+    point exactly at a bucket boundary may land one bucket off, which only moves where its
+    band's slice starts looking (``band_slices`` has margin to spare), never which points bin."""
+    n_all = cls_all.size
+    b = np.empty(n_all, np.int64)
+    sel = np.empty(n_all, np.int64)
+    n = 0
+    lo, hi = np.int64(0), np.int64(0)
+    for i in range(n_all):
+        c = cls_all[i]
+        if c == 255 or moving[c] != want_moving:
+            continue
+        h = (np.float64(world[i, 0]) * normal[0] + np.float64(world[i, 1]) * normal[1]
+             + np.float64(world[i, 2]) * normal[2]) + offset
+        bi = np.int64(math.floor(h / bucket_m))
+        if n == 0:
+            lo, hi = bi, bi
+        lo, hi = min(lo, bi), max(hi, bi)
+        b[n], sel[n] = bi, i
+        n += 1
+    xyz = np.empty((3, n), np.float32)
+    cls = np.empty(n, np.uint8)
+    bucket = np.empty(n, np.int32)
+    if n == 0:
+        return xyz, cls, bucket
+    if hi - lo > 4 * n + 4096:                      # far-flung heights: a comparison sort
+        order = np.argsort(b[:n], kind="mergesort")
+    else:
+        start = np.zeros(hi - lo + 2, np.int64)
+        for j in range(n):
+            start[b[j] - lo + 1] += 1
+        for k in range(1, start.size):
+            start[k] += start[k - 1]
+        order = np.empty(n, np.int64)
+        for j in range(n):
+            k = b[j] - lo
+            order[start[k]] = j
+            start[k] += 1
+    for k in range(n):
+        j = order[k]
+        i = sel[j]
+        xyz[0, k], xyz[1, k], xyz[2, k] = world[i, 0], world[i, 1], world[i, 2]
+        cls[k] = cls_all[i]
+        bucket[k] = b[j]
+    return xyz, cls, bucket

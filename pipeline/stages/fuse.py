@@ -23,14 +23,25 @@ fires in azimuth order over one revolution and the files keep that order, so ``f
 each point the time of its azimuth: t = t_scan + (frac - 1/2) * period, frac = the azimuth
 swept since the first point / 2π, period = the median spacing of the scan timestamps, the
 file time being the middle firing (the simulator's documented convention). ``scan`` uses the
-file's timestamp for every point (the SDK's behaviour). ``points_world`` uses these times.
+file's timestamp for every point (the SDK's behaviour). The world points use these times.
+
+Output (``write_fused`` / ``read_fused``, the one reader): ``points`` (sensor frame, float32),
+``world`` (the world points minus the sequence ``origin``, float32: the float64 difference
+rounded, exactly what accumulate bins; a millimetre within 10 km), ``origin`` (float64 (3,)),
+``label`` (trainId), ``camera``, ``timestamp``: 26 bytes a point (float64 world points made it
+38). Files of the earlier layout (float64 ``points_world``) still read, to the same bits.
+
+Kernels (``RSS_NUMBA=0``: the numpy reference): after each BLAS transform, the projection,
+z-buffer, doubt and label lookup of a camera run as one numba pass (``projection.camera_labels``,
+for models that only permute axes: all in use), and the firing-time blend as another; they
+repeat the reference's float operations in order, so the labels are the same bit for bit.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -41,8 +52,9 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq, segment
 from ._io import FileCache, peak_rss_mb, read_label_png, write_npz
-from .projection import (NO_LABEL, borrowed_label, choose_labels, near_other_class, pixel_indices,
-                         zbuffer_visible)
+from .binning import jit, use_kernels
+from .projection import (NO_LABEL, borrowed_label, camera_labels, choose_labels, near_other_class,
+                         pixel_indices, signed_permutation, zbuffer_visible)
 
 NAME = "fuse"
 OUTPUT_EXT = ".npz"
@@ -136,14 +148,15 @@ def point_world_poses(chain, T_vl: np.ndarray, points: np.ndarray, t_scan: int, 
 
 
 def points_to_world(chain, T_vl: np.ndarray, points: np.ndarray, t_scan: int, period_us: int,
-                    mode: str) -> np.ndarray:
+                    mode: str, kernel: bool | None = None) -> np.ndarray:
     """World coordinates of the scan's points at their own firing times (or the scan time).
 
     Over one revolution (50 ms) a point's world position is a smooth function of its firing
     fraction f, so the points are moved with the poses at the revolution's start, middle and
     end and blended by the quadratic through them (a straight blend would be off by the
     chord, r·θ²/8: 1 cm at 90 m in a sharp turn; the quadratic is well under a millimetre):
-    three 4x4 transforms instead of one per point.
+    three 4x4 transforms instead of one per point. ``kernel``: the blend in one numba pass (the
+    same bits; None = RSS_NUMBA, default on).
     """
     p = np.asarray(points, dtype=np.float64)
     if mode == "scan" or period_us <= 0 or p.shape[0] == 0:
@@ -151,13 +164,30 @@ def points_to_world(chain, T_vl: np.ndarray, points: np.ndarray, t_scan: int, pe
     frac = firing_fraction(points)
     knots = t_scan + np.rint(np.array([-0.5, 0.0, 0.5]) * period_us).astype(np.int64)
     T0, Tm, T1 = chain.at(knots) @ T_vl
+    a, b, c = transform_points(T0, p), transform_points(Tm, p), transform_points(T1, p)
+    if use_kernels(kernel):
+        out = np.empty_like(a)
+        _blend_kernel(a, b, c, frac, out)
+        return out
     f = frac[:, None]
-    return (transform_points(T0, p) * ((1 - f) * (1 - 2 * f)) + transform_points(Tm, p) * (4 * f * (1 - f))
-            + transform_points(T1, p) * (f * (2 * f - 1)))
+    return a * ((1 - f) * (1 - 2 * f)) + b * (4 * f * (1 - f)) + c * (f * (2 * f - 1))
+
+
+@jit
+def _blend_kernel(a, b, c, frac, out) -> None:
+    """``points_to_world``'s quadratic blend of the three transformed copies (N, 3), with the
+    reference's operations in its order: (a w0 + b w1) + c w2."""
+    for i in range(frac.size):
+        f = frac[i]
+        w0 = (1.0 - f) * (1.0 - 2.0 * f)
+        w1 = 4.0 * f * (1.0 - f)
+        w2 = f * (2.0 * f - 1.0)
+        for k in range(3):
+            out[i, k] = (a[i, k] * w0 + b[i, k] * w1) + c[i, k] * w2
 
 
 def label_points(points_world: np.ndarray, label_map: np.ndarray, model, T_cam_world: np.ndarray,
-                 params: Params) -> np.ndarray:
+                 params: Params, kernel: bool | None = None) -> np.ndarray:
     """The label (uint8, 255 = none) one camera gives each world point.
 
     Doubt (a point takes no label from this camera rather than a guess): ``boundary_px``: its
@@ -165,10 +195,16 @@ def label_points(points_world: np.ndarray, label_map: np.ndarray, model, T_cam_w
     (bloat, blur, a moving object's offset); ``depth_doubt_px``: a point of the same pixel
     label within about that many pixels is nearer (``projection.borrowed_label``), so the
     label belongs to that nearer surface. Both look only at the points' own pixels and
-    neighbourhoods: no pass over the image.
+    neighbourhoods: no pass over the image. ``kernel``: after the (BLAS) world -> camera
+    transform, one numba pass (``projection.camera_labels``) when the model only permutes axes
+    (the same labels; None = RSS_NUMBA, default on).
     """
     H, W = label_map.shape
     p_cam = transform_points(T_cam_world, points_world)
+    if use_kernels(kernel):
+        out = _label_points_fast(p_cam, label_map, model, params)
+        if out is not None:
+            return out
     uv, depth, valid = model.project(p_cam)
     out = np.full(points_world.shape[0], NO_LABEL, dtype=np.uint8)
     idx = np.nonzero(valid)[0]
@@ -189,6 +225,31 @@ def label_points(points_world: np.ndarray, label_map: np.ndarray, model, T_cam_w
         keep &= ~near_other_class(label_map, row, col, int(params.boundary_px))
     out[idx[keep]] = labels[keep]
     return out
+
+
+def _label_points_fast(p_cam: np.ndarray, label_map: np.ndarray, model, params: Params) -> np.ndarray | None:
+    """``label_points``' rest by the kernel, or None where it does not apply (a model that
+    does more than permute axes, a non-finite point)."""
+    perm = _model_permutation(model)
+    if perm is None:
+        return None
+    return camera_labels(p_cam, label_map, (model.fx, model.fy, model.cx, model.cy),
+                         (model.width, model.height), *perm, params.zbuffer, params.zbuffer_splat_px,
+                         params.zbuffer_tolerance_m, params.depth_doubt_px, params.depth_doubt_rel,
+                         params.boundary_px)
+
+
+_PERMUTATIONS: dict[bytes, tuple | None] = {}
+
+
+def _model_permutation(model):
+    """``signed_permutation`` of the model's image-from-camera map (inverted as ``project``
+    does), memoised by G's bytes."""
+    G = np.asarray(model.G_camera_image, np.float64)
+    key = G.tobytes()
+    if key not in _PERMUTATIONS:
+        _PERMUTATIONS[key] = signed_permutation(np.linalg.inv(G))
+    return _PERMUTATIONS[key]
 
 
 def _read_frozen_label(path: str) -> np.ndarray:
@@ -235,6 +296,89 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     all_cams = list(m["all_cameras"])
     remap = np.array([all_cams.index(c) for c in m["cameras"]] + [-1], dtype=np.int8)
     camera = remap[cam_local.astype(np.int64)]   # -1 indexes the appended -1
-    write_npz(ctx.output_path, points=points.astype(np.float32), points_world=points_world,
-              label=label, camera=camera, timestamp=np.int64(t_scan))
+    write_fused(ctx.output_path, points, points_world, sequence_origin(chain), label, camera, t_scan)
     return {"points": int(points.shape[0]), "labelled": int((label != NO_LABEL).sum()), "peak_rss_mb": peak_rss_mb()}
+
+
+# ------------------------------------------------------------------ the output file
+class FusedScan(NamedTuple):
+    """A fuse output: ``points`` (N, 3) float32 in the LiDAR frame, ``world`` (N, 3) float32
+    world coordinates minus ``origin`` ((3,) float64, the sequence's ``sequence_origin``),
+    ``label`` (N,) uint8 trainId (255 = none), ``camera`` (N,) int8 (index into segment's
+    camera list, -1 = none), ``timestamp`` (the scan's, µs)."""
+
+    points: np.ndarray
+    world: np.ndarray
+    origin: np.ndarray
+    label: np.ndarray
+    camera: np.ndarray
+    timestamp: int
+
+
+def sequence_origin(chain) -> np.ndarray:
+    """A per-sequence world origin (the first pose's position, whole metres): world points
+    relative to it fit float32 to a millimetre within 10 km."""
+    return np.round(np.asarray(chain.poses[0][:3, 3], np.float64))
+
+
+def world_offsets(points_world: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """float32 (N, 3) world points minus ``origin``: the float64 difference, then rounded (what
+    fuse stores and accumulate bins)."""
+    return (np.asarray(points_world, np.float64) - np.asarray(origin, np.float64)).astype(np.float32)
+
+
+def write_fused(path, points: np.ndarray, points_world: np.ndarray, origin: np.ndarray,
+                label: np.ndarray, camera: np.ndarray, t_scan: int) -> None:
+    """The stage's output: world points as float32 offsets from the sequence origin (26 bytes a
+    point instead of 38 with float64 world points)."""
+    write_npz(path, points=np.asarray(points, np.float32), world=world_offsets(points_world, origin),
+              origin=np.asarray(origin, np.float64).reshape(3), label=label, camera=camera,
+              timestamp=np.int64(t_scan))
+
+
+FUSED_KEYS = ("points", "world", "origin", "label", "camera", "timestamp")
+_OLD_KEYS = ("points", "points_world", "label", "camera", "timestamp")
+
+
+def read_fused(path, origin: np.ndarray | None = None) -> FusedScan:
+    """Read a fuse output; FormatError naming the file when it is not one. ``origin``: the
+    frame the caller wants ``world`` in (None: the file's). The file's own origin returns the
+    stored offsets as they are; a file of the earlier layout (float64 ``points_world``) is
+    converted exactly as ``write_fused`` would have stored it (the same bits); a new file with
+    another origin is re-based in float64 (within float32 rounding)."""
+    z = _load_arrays(path)
+    if "world" in z:
+        world, org = z["world"], np.asarray(z["origin"], np.float64).reshape(-1)
+        if org.shape != (3,):
+            raise FormatError(path, f"origin must hold 3 values, got {org.size}")
+        if origin is not None and not np.array_equal(org, origin):
+            world, org = world_offsets(world.astype(np.float64) + org, origin), np.asarray(origin, np.float64)
+    else:
+        pw = np.asarray(z["points_world"], np.float64)
+        if origin is None:
+            origin = np.round(pw[0]) if pw.ndim == 2 and len(pw) else np.zeros(3)
+        world, org = world_offsets(pw, origin), np.asarray(origin, np.float64)
+    n = z["label"].shape[0]
+    for name, arr in (("points", z["points"]), ("world", world)):
+        if arr.shape != (n, 3):
+            raise FormatError(path, f"{name} has shape {arr.shape}, expected ({n}, 3) (one per label)")
+    if z["camera"].shape != (n,):
+        raise FormatError(path, f"camera has shape {z['camera'].shape}, expected ({n},)")
+    return FusedScan(z["points"], world, org, z["label"], z["camera"], int(z["timestamp"]))
+
+
+def _load_arrays(path) -> dict[str, np.ndarray]:
+    """The arrays of a fuse output, this layout's or the earlier one's (float64
+    ``points_world``, no origin), opened once; FormatError naming the file otherwise."""
+    import zipfile
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            keys = _OLD_KEYS if "points_world" in z.files and "world" not in z.files else FUSED_KEYS
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise FormatError(path, f"not a fuse output: missing arrays {missing} (has {z.files})")
+            return {k: z[k] for k in keys}
+    except FormatError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        raise FormatError(path, f"unreadable npz: {err}") from err

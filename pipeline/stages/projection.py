@@ -8,7 +8,11 @@ the image (``project`` accepts u up to W).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from .binning import jit, jit_inline
 
 NO_LABEL = 255
 
@@ -171,3 +175,184 @@ def _choose_random(candidates: np.ndarray, has: np.ndarray, rng: np.random.Gener
         label[sel] = candidates[sel, c]
         seen += h
     return label, cam
+
+
+# ------------------------------------------------------------------ kernel
+def signed_permutation(Ginv: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(axes int64 (3,), signs float64 (3,)) when the image-from-camera map ``Ginv`` (4x4) only
+    permutes and negates axes (every camera model in use: G_camera_image swaps axes), so that
+    row k of ``Ginv @ p`` is exactly signs[k] * p[axes[k]] (products with 0 and ±1 and sums with
+    0 are exact in any order); else None (``label_points`` then projects with the model)."""
+    G = np.asarray(Ginv, np.float64)
+    R = G[:3, :3]
+    if G.shape != (4, 4) or G[:3, 3].any() or not np.array_equal(G[3], [0.0, 0.0, 0.0, 1.0]):
+        return None
+    if not (np.isin(R, (-1.0, 0.0, 1.0)).all() and (np.abs(R).sum(axis=0) == 1).all()
+            and (np.abs(R).sum(axis=1) == 1).all()):
+        return None
+    axes = np.abs(R).argmax(axis=1)
+    return axes.astype(np.int64), R[np.arange(3), axes].astype(np.float64)
+
+
+@jit
+def camera_labels_kernel(p, axes, signs, intr, size, image, zbuffer, splat, tol, doubt_px, rel, boundary,
+                         label_map, zbuf, block_buf, out) -> int:
+    """``label_points`` after the world -> camera transform, for a signed-permutation model:
+    project (``CameraModel.project``'s arithmetic: (f * x) / z + c), pixel (``pixel_indices``),
+    z-buffer (``zbuffer_visible``), doubt (``borrowed_label``, ``near_other_class``) and the
+    labels into ``out`` (N,) uint8, prefilled with NO_LABEL. intr: (fx, fy, cx, cy); size: the
+    model's (W, H); image: the label map's (H, W); tol, rel float32. zbuf (H*W) and block_buf:
+    all-inf float32 scratch, left all-inf. Returns 0; -1 (nothing written) on a non-finite point
+    (the numpy path then decides what NaN does); or, nothing written, the size block_buf must
+    have (call again with one that large)."""
+    n = p.shape[0]
+    for i in range(n):
+        if not (np.isfinite(p[i, 0]) and np.isfinite(p[i, 1]) and np.isfinite(p[i, 2])):
+            return -1
+    fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
+    Wm, Hm = size[0], size[1]
+    H, W = image[0], image[1]
+    idx = np.empty(n, np.int64)
+    row = np.empty(n, np.int64)
+    col = np.empty(n, np.int64)
+    depth = np.empty(n, np.float64)
+    m = 0
+    for i in range(n):
+        x = signs[0] * p[i, axes[0]]
+        y = signs[1] * p[i, axes[1]]
+        z = signs[2] * p[i, axes[2]]
+        if not z > 0:
+            continue
+        u = fx * x / z + cx
+        v = fy * y / z + cy
+        if u >= 0.5 and u <= Wm and v >= 0.5 and v <= Hm:
+            idx[m] = i
+            col[m] = min(max(np.int64(math.floor(u + 0.5)), 0), W - 1)
+            row[m] = min(max(np.int64(math.floor(v + 0.5)), 0), H - 1)
+            depth[m] = z
+            m += 1
+    keep = np.ones(m, np.bool_)
+    if zbuffer:
+        _zbuffer_pass(row[:m], col[:m], depth[:m], H, W, splat, tol, zbuf, keep)
+    k = 0
+    for j in range(m):
+        if keep[j]:
+            idx[k], row[k], col[k], depth[k] = idx[j], row[j], col[j], depth[j]
+            k += 1
+    labels = np.empty(k, np.uint8)
+    for j in range(k):
+        labels[j] = label_map[row[j], col[j]]
+    ok = np.ones(k, np.bool_)
+    if doubt_px > 0 and k > 0:
+        need = _borrowed_pass(row[:k], col[:k], depth[:k], labels, H, W, doubt_px, tol, rel, block_buf, ok)
+        if need > 0:
+            return need
+    if boundary > 0:
+        _boundary_pass(label_map, row[:k], col[:k], H, W, boundary, ok)
+    for j in range(k):
+        if ok[j]:
+            out[idx[j]] = labels[j]
+    return 0
+
+
+@jit_inline
+def _zbuffer_pass(row, col, depth, H, W, splat, tol, zbuf, keep) -> None:
+    """``zbuffer_visible``: float32 nearest depth per pixel, its (2s+1)^2 minimum at each point,
+    visible = depth <= nearest + tol (float32 sum, float64 comparison)."""
+    m = row.size
+    for j in range(m):
+        f = row[j] * W + col[j]
+        d = np.float32(depth[j])
+        if d < zbuf[f]:
+            zbuf[f] = d
+    for j in range(m):
+        nearest = zbuf[row[j] * W + col[j]]
+        for dr in range(-splat, splat + 1):
+            r = min(max(row[j] + dr, 0), H - 1) * W
+            for dc in range(-splat, splat + 1):
+                c = min(max(col[j] + dc, 0), W - 1)
+                if zbuf[r + c] < nearest:
+                    nearest = zbuf[r + c]
+        keep[j] = depth[j] <= np.float64(nearest + tol)
+    for j in range(m):
+        zbuf[row[j] * W + col[j]] = np.inf
+
+
+@jit_inline
+def _borrowed_pass(row, col, depth, labels, H, W, B, tol, rel, near, ok) -> int:
+    """``borrowed_label`` (the same per-(label, block) nearest depth and float32 test); clears
+    ``ok`` where the point borrowed its label. Returns 0, or (nothing done) the size ``near``
+    must have."""
+    B = max(B, 1)
+    hb, wb = -(-H // B) + 2, -(-W // B) + 2
+    plane = np.full(256, -1, np.int64)
+    n_planes = 0
+    for j in range(labels.size):
+        plane[labels[j]] = 0
+    for lab in range(256):
+        if plane[lab] == 0:
+            plane[lab] = n_planes
+            n_planes += 1
+    if n_planes * hb * wb > near.size:
+        return n_planes * hb * wb
+    key = np.empty(labels.size, np.int64)
+    for j in range(labels.size):
+        key[j] = (plane[labels[j]] * hb + row[j] // B + 1) * wb + col[j] // B + 1
+        d = np.float32(depth[j])
+        if d < near[key[j]]:
+            near[key[j]] = d
+    for j in range(labels.size):
+        kj = key[j]
+        nearest = near[kj]
+        for off in (-wb - 1, -wb, -wb + 1, -1, 1, wb - 1, wb, wb + 1):
+            if near[kj + off] < nearest:
+                nearest = near[kj + off]
+        d = np.float32(depth[j])
+        if d > nearest + max(tol, rel * d):
+            ok[j] = False
+    for j in range(labels.size):
+        near[key[j]] = np.inf
+    return 0
+
+
+@jit_inline
+def _boundary_pass(label_map, row, col, H, W, r, ok) -> None:
+    """``near_other_class``: clears ``ok`` where a pixel of another label lies within r."""
+    for j in range(row.size):
+        if not ok[j]:
+            continue
+        own = label_map[row[j], col[j]]
+        for dr in range(-r, r + 1):
+            rr = min(max(row[j] + dr, 0), H - 1)
+            for dc in range(-r, r + 1):
+                if label_map[rr, min(max(col[j] + dc, 0), W - 1)] != own:
+                    ok[j] = False
+                    break
+            if not ok[j]:
+                break
+
+
+def camera_labels(p_cam: np.ndarray, label_map: np.ndarray, intrinsics: tuple[float, float, float, float],
+                  model_size: tuple[int, int], axes: np.ndarray, signs: np.ndarray, zbuffer: bool,
+                  splat_px: int, tolerance_m: float, doubt_px: int, doubt_rel: float,
+                  boundary_px: int) -> np.ndarray | None:
+    """The label (uint8, 255 = none) one camera gives each point p_cam (N, 3) float64 in its
+    camera frame, by ``camera_labels_kernel``; None where a point is not finite."""
+    H, W = label_map.shape
+    out = np.full(p_cam.shape[0], NO_LABEL, np.uint8)
+    need = 0
+    while True:
+        status = camera_labels_kernel(
+            np.ascontiguousarray(p_cam, np.float64), axes, signs, np.array(intrinsics, np.float64),
+            np.array(model_size, np.int64), np.array((H, W), np.int64), bool(zbuffer), int(splat_px),
+            np.float32(tolerance_m), int(doubt_px), np.float32(doubt_rel), int(boundary_px),
+            label_map, _depth_buffer(H * W), _whole_block_buffer(need), out)
+        if status <= 0:
+            return out if status == 0 else None
+        need = int(status)
+
+
+def _whole_block_buffer(n: int) -> np.ndarray:
+    """The whole per-process block buffer, at least n entries (the kernel finds its size)."""
+    _block_buffer(n)
+    return _BLOCK_BUFFER[0]
