@@ -4,6 +4,7 @@ temporary output path, read back with errors that name the file."""
 from __future__ import annotations
 
 import os
+import zlib
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Callable
@@ -42,16 +43,52 @@ class FileCache:
 _PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 
 
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return len(data).to_bytes(4, "big") + kind + data + zlib.crc32(kind + data).to_bytes(4, "big")
+
+
+def _fast_png_ok(shape: tuple[int, int]) -> bool:
+    """Whether the deflate kernel may write this map: libpng shrinks zlib's window (other
+    bytes) for images of at most 16 KiB, the kernel must be on (RSS_NUMBA) and must give this
+    zlib's bytes (checked once per process)."""
+    if (shape[1] + 1) * shape[0] <= 16384:
+        return False
+    from . import _deflate
+    from .binning import use_kernels
+    return use_kernels(None) and _deflate.matches_zlib()
+
+
+def encode_label_png(label: np.ndarray) -> bytes | None:
+    """The PNG bytes cv2.imencode gives for a 2-D uint8 map with _PNG_FAST (libpng: rows with
+    filter byte 0, one zlib level-1 stream cut into 8192-byte IDAT chunks); None if encoding
+    failed. Maps over 16 KiB are deflated by the numba kernel (same bytes, ~3x faster: it
+    never slides a window), smaller ones by cv2."""
+    h, w = label.shape
+    if not _fast_png_ok((h, w)):
+        ok, buf = cv2.imencode(".png", label, _PNG_FAST)
+        return buf.tobytes() if ok else None
+    from ._deflate import compress1
+    rows = np.empty((h, w + 1), np.uint8)
+    rows[:, 0] = 0                               # filter type None
+    rows[:, 1:] = label
+    z = compress1(rows)
+    ihdr = w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes((8, 0, 0, 0, 0))
+    parts = [b"\x89PNG\r\n\x1a\n", _png_chunk(b"IHDR", ihdr)]
+    parts += [_png_chunk(b"IDAT", z[i:i + 8192]) for i in range(0, len(z), 8192)]
+    parts.append(_png_chunk(b"IEND", b""))
+    return b"".join(parts)
+
+
 def write_label_png(path: str | os.PathLike, label: np.ndarray) -> None:
     """Write a 2-D uint8 map as PNG at ``path`` (any file name: encoded in memory first)."""
     label = np.ascontiguousarray(label, dtype=np.uint8)
     if label.ndim != 2:
         raise ValueError(f"label map must be 2-D, got shape {label.shape}")
-    ok, buf = cv2.imencode(".png", label, _PNG_FAST)
-    if not ok:
+    data = encode_label_png(label)
+    if data is None:
         raise FormatError(path, "PNG encoding failed")
     with open(path, "wb") as f:
-        f.write(buf.tobytes())
+        f.write(data)
 
 
 def read_label_png(path: str | os.PathLike) -> np.ndarray:

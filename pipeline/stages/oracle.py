@@ -14,6 +14,9 @@ import numpy as np
 
 from pipeline.classes import TRAIN_ID
 
+from .binning import jit, use_kernels
+from ._deflate import _load8
+
 # Thin structures that a network's coarse output stride tends to fatten.
 THIN_CLASSES: tuple[int, ...] = tuple(TRAIN_ID[n] for n in (
     "pole", "traffic light", "traffic sign", "person", "rider", "bicycle", "motorcycle"))
@@ -72,8 +75,7 @@ def bloat_thin(label: np.ndarray, px: int, *, inplace: bool = False) -> np.ndarr
     grown = cv2.dilate(sub, kernel)
     take = (sub == 0) & (grown != 0)              # non-thin pixels a thin class reaches
     out = label if inplace else label.copy()
-    box = out[rows, cols]
-    box[take] = cv2.LUT(grown, _THIN_FROM_CODE_LUT)[take]
+    np.copyto(out[rows, cols], cv2.LUT(grown, _THIN_FROM_CODE_LUT), where=take)
     return out
 
 
@@ -81,15 +83,67 @@ _NEIGHBOURS = np.array([(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1,
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
-def boundary_points(label: np.ndarray) -> np.ndarray:
+def boundary_points(label: np.ndarray, *, kernel: bool | None = None) -> np.ndarray:
     """(N, 2) int32 (row, col) of the pixels with a 4-neighbour of another label, in row-major
     order (that of np.nonzero). A 4-neighbour differs <=> max != min over the cross, i.e. the
-    morphological gradient is non-zero; cv2.findNonZero lists those ~8x faster than numpy."""
+    morphological gradient is non-zero; cv2.findNonZero lists those ~8x faster than numpy.
+    ``kernel`` (default RSS_NUMBA): one numba pass instead, 8 pixels per step where a row and
+    its neighbours are uniform (same points)."""
+    if use_kernels(kernel) and label.ndim == 2 and label.shape[1] >= 10:
+        lab = np.ascontiguousarray(label, dtype=np.uint8)
+        out = np.empty((lab.size if lab.size < 1 << 16 else max(1 << 16, lab.size // 8), 2), np.int32)
+        n = _boundary_kernel(lab.ravel(), lab.shape[0], lab.shape[1], out)
+        while n < 0:                                  # more points than room: grow and redo
+            out = np.empty((out.shape[0] * 4 if out.shape[0] * 4 < lab.size else lab.size, 2), np.int32)
+            n = _boundary_kernel(lab.ravel(), lab.shape[0], lab.shape[1], out)
+        return out[:n]
     grad = cv2.morphologyEx(label, cv2.MORPH_GRADIENT, _CROSS, borderType=cv2.BORDER_REPLICATE)
     pts = cv2.findNonZero(grad)                   # (N, 1, 2) as (x, y), rows in order; None if N = 0
     if pts is None:
         return np.zeros((0, 2), np.int32)
     return pts.reshape(-1, 2)[:, ::-1]
+
+
+@jit
+def _is_boundary(flat, H, W, i, j) -> bool:
+    p = i * W + j
+    v = flat[p]
+    return ((j > 0 and flat[p - 1] != v) or (j < W - 1 and flat[p + 1] != v)
+            or (i > 0 and flat[p - W] != v) or (i < H - 1 and flat[p + W] != v))
+
+
+@jit
+def _boundary_kernel(flat, H, W, out) -> int:
+    """Row-major (row, col) of the boundary pixels of the H x W map ``flat`` into ``out``;
+    their number, or -1 if ``out`` is too short. Columns 1 .. W-9 go 8 at a time: the 8 pixels,
+    their left / right shifts and the rows above / below compared as 8-byte words (replicated
+    border: a missing row compares with itself)."""
+    n = 0
+    cap = out.shape[0]
+    for i in range(H):
+        r = i * W
+        up = r - W if i > 0 else r
+        dn = r + W if i < H - 1 else r
+        j = 0
+        while j < W:
+            if 1 <= j and j + 9 <= W:
+                x = _load8(flat, r + j)
+                if (x == _load8(flat, r + j - 1) and x == _load8(flat, r + j + 1)
+                        and x == _load8(flat, up + j) and x == _load8(flat, dn + j)):
+                    j += 8
+                    continue
+                stop = j + 8
+            else:
+                stop = j + 1
+            while j < stop:
+                if _is_boundary(flat, H, W, i, j):
+                    if n == cap:
+                        return -1
+                    out[n, 0] = i
+                    out[n, 1] = j
+                    n += 1
+                j += 1
+    return n
 
 
 def edge_noise(label: np.ndarray, fraction: float, rng: np.random.Generator, *,
@@ -119,35 +173,124 @@ def _nearest_maps(small_shape: tuple[int, int], shape: tuple[int, int]) -> tuple
     return rows.reshape(H), cols.reshape(W)
 
 
-def _swap_box(code_small: np.ndarray, rmap: np.ndarray, cmap: np.ndarray, pad: int,
+def _swap_box(rect: tuple[int, int, int, int], rmap: np.ndarray, cmap: np.ndarray, pad: int,
               shape: tuple[int, int]) -> tuple[slice, slice]:
-    """Full-resolution rows/cols holding every upsampled non-zero cell of ``code_small``,
-    grown by ``pad`` (more than the dilation's reach) and clipped."""
-    x, y, w, h = cv2.boundingRect(code_small)
+    """Full-resolution rows/cols holding every upsampled cell of the grid box ``rect``
+    (x, y, w, h), grown by ``pad`` (more than the dilation's reach) and clipped."""
+    x, y, w, h = rect
     r0, r1 = np.searchsorted(rmap, [y, y + h])    # maps are non-decreasing
     c0, c1 = np.searchsorted(cmap, [x, x + w])
     return _padded_box(int(c0), int(r0), int(c1 - c0), int(r1 - r0), pad, *shape)
 
 
-def swap_objects(label: np.ndarray, prob: float, rng: np.random.Generator) -> np.ndarray:
+def _swap_code(small: np.ndarray, c: int, swap: np.ndarray, partner: np.ndarray, maps,
+               pad: int, shape: tuple[int, int]) -> tuple[slice, slice, np.ndarray]:
+    """The box and the upsampled code (partner + 1 where a swapped component of class c lies,
+    else 0) of the swapped components: cv2 labels them with their boxes (stats), and only the
+    grid cells that reach the full-resolution box are looked up and upsampled."""
+    n, comp, stats, _ = cv2.connectedComponentsWithStats(cv2.compare(small, c, cv2.CMP_EQ),
+                                                         connectivity=8)
+    if n != swap.size:
+        raise AssertionError(f"component count {swap.size - 1} != cv2's {n - 1} (class {c})")
+    st = stats[np.flatnonzero(swap)]
+    x0, y0 = st[:, cv2.CC_STAT_LEFT].min(), st[:, cv2.CC_STAT_TOP].min()
+    x1 = (st[:, cv2.CC_STAT_LEFT] + st[:, cv2.CC_STAT_WIDTH]).max()
+    y1 = (st[:, cv2.CC_STAT_TOP] + st[:, cv2.CC_STAT_HEIGHT]).max()
+    rows, cols = _swap_box((int(x0), int(y0), int(x1 - x0), int(y1 - y0)), *maps, pad, shape)
+    rsrc, csrc = maps[0][rows], maps[1][cols]
+    sr, sc = int(rsrc[0]), int(csrc[0])
+    lut = np.where(swap, partner + 1, 0).astype(np.uint8)          # 0 = keep
+    sub = lut[comp[sr:int(rsrc[-1]) + 1, sc:int(csrc[-1]) + 1]]
+    return rows, cols, sub[np.ix_(rsrc - sr, csrc - sc)]             # = the full resize, cropped
+
+
+@jit
+def _find(parent, p):
+    while parent[p] != p:
+        parent[p] = parent[parent[p]]          # path halving
+        p = parent[p]
+    return p
+
+
+@jit
+def _component_counts(small, counts) -> None:
+    """counts[c] += the number of 8-connected components of the pixels of class c. Rows are
+    cut into runs of one class; a run joins (union-find) the same-class runs of the row above
+    that touch it, diagonals included."""
+    H, W = small.shape
+    start = np.empty(H * W, np.int32)
+    end = np.empty(H * W, np.int32)
+    cls = np.empty(H * W, np.uint8)
+    parent = np.empty(H * W, np.int32)
+    first = np.empty(H + 1, np.int64)
+    n = 0
+    for i in range(H):
+        first[i] = n
+        j = 0
+        while j < W:
+            v = small[i, j]
+            k = j + 1
+            while k < W and small[i, k] == v:
+                k += 1
+            start[n], end[n], cls[n], parent[n] = j, k, v, n
+            n += 1
+            j = k
+    first[H] = n
+    for i in range(1, H):
+        a = first[i - 1]
+        for r in range(first[i], first[i + 1]):
+            while a < first[i] and end[a] < start[r]:    # ends left of column start - 1
+                a += 1
+            b = a
+            while b < first[i] and start[b] <= end[r]:   # starts by column end (the diagonal)
+                if cls[b] == cls[r]:
+                    x, y = _find(parent, b), _find(parent, r)
+                    if x != y:
+                        parent[max(x, y)] = min(x, y)
+                b += 1
+    for r in range(n):
+        if parent[r] == r:
+            counts[cls[r]] += 1
+
+
+def _labels_of(small: np.ndarray, c: int) -> tuple[int, np.ndarray]:
+    """cv2's 8-connected components of class c on the grid (the numbering the draws follow)."""
+    return cv2.connectedComponents(cv2.compare(small, c, cv2.CMP_EQ), connectivity=8)
+
+
+def swap_objects(label: np.ndarray, prob: float, rng: np.random.Generator, *,
+                 kernel: bool | None = None) -> np.ndarray:
     """Each connected object of a swappable class takes a partner class with chance ``prob``.
 
     Objects are the 8-connected components of each class on a 1/4-resolution grid; a swapped
     component's full-resolution pixels of that class change (its upsampled footprint, grown by
     the grid step so the object's edges go with it). The upsampling and growth run only in the
     swapped components' box (plus a margin beyond the growth's reach): the same pixels change
-    as with a full-image pass."""
+    as with a full-image pass.
+
+    The draws need only each class's number of components; ``kernel`` (default RSS_NUMBA)
+    counts them for all classes in one numba pass, and cv2 labels a class's components only
+    when one of them swaps (the same draws, the same labels)."""
     if prob <= 0:
         return label
     g = _SWAP_GRID
     small = np.ascontiguousarray(label[g // 2::g, g // 2::g])
     out = label.copy()
-    present = np.bincount(small.ravel(), minlength=256) > 0
+    counts = None
+    if use_kernels(kernel):
+        counts = np.zeros(256, np.int64)
+        _component_counts(small, counts)
+        present = counts > 0
+    else:
+        present = np.bincount(small.ravel(), minlength=256) > 0
     maps = None
     for c, partners in _SWAP_ORDER:
         if not present[c]:
             continue
-        n, comp = cv2.connectedComponents(cv2.compare(small, c, cv2.CMP_EQ), connectivity=8)
+        if counts is None:
+            n, comp = _labels_of(small, c)
+        else:
+            n, comp = int(counts[c]) + 1, None         # + the background label 0
         if n <= 1:
             continue
         swap = rng.random(n) < prob
@@ -155,14 +298,17 @@ def swap_objects(label: np.ndarray, prob: float, rng: np.random.Generator) -> np
         swap[0] = False  # component 0 is the background
         if not swap.any():
             continue
-        code_small = np.where(swap, partner + 1, 0).astype(np.uint8)[comp]   # 0 = keep
         if maps is None:
             maps = _nearest_maps(small.shape, label.shape)
-        rows, cols = _swap_box(code_small, *maps, 2 * g, label.shape)
-        code = code_small[np.ix_(maps[0][rows], maps[1][cols])]      # = the full resize, cropped
+        if comp is None:
+            rows, cols, code = _swap_code(small, c, swap, partner, maps, 2 * g, label.shape)
+        else:
+            code_small = np.where(swap, partner + 1, 0).astype(np.uint8)[comp]   # 0 = keep
+            rows, cols = _swap_box(cv2.boundingRect(code_small), *maps, 2 * g, label.shape)
+            code = code_small[np.ix_(maps[0][rows], maps[1][cols])]  # = the full resize, cropped
         code = cv2.dilate(code, np.ones((g + 1, g + 1), np.uint8))   # reach the object's edges
         sel = (code > 0) & (label[rows, cols] == c)
-        out[rows, cols][sel] = code[sel] - 1
+        np.copyto(out[rows, cols], code - 1, where=sel)
     return out
 
 
