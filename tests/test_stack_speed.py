@@ -75,7 +75,12 @@ def test_cells_of_some_pixels_equal_all_cells():
 
 @pytest.mark.parametrize("grid", sorted(GRIDS))
 @pytest.mark.parametrize("moving", [False, True])
-def test_cell_pixels_kernel_equals_the_reference(grid, moving):
+@pytest.mark.parametrize("fused", [True, False])
+def test_cell_pixels_kernel_equals_the_reference(grid, moving, fused, monkeypatch):
+    """Both kernel paths: products by FMA in the kernel (where BLAS rounds as FMA), by BLAS."""
+    if fused and not fp.blas_is_fused():
+        pytest.skip("this BLAS does not round as one FMA: cell_pixels keeps its products")
+    monkeypatch.setattr(fp, "blas_is_fused", lambda: fused)
     rng = np.random.default_rng(4)
     res, W = GRIDS[grid]
     az = _azimuths(rng)
@@ -140,8 +145,20 @@ def _cv2(data: bytes) -> np.ndarray:
     return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
 
 
+@pytest.fixture(params=["libdeflate", "zlib"])
+def inflater(request, monkeypatch):
+    """The decoder's inflate by libdeflate (where the system has it) and by zlib."""
+    from pipeline.stages import fuse
+
+    if request.param == "zlib":
+        monkeypatch.setattr(fuse._DEFLATE, "dec", None, raising=False)
+    elif fuse._libdeflate() is None:
+        pytest.skip("no libdeflate on this system")
+    return request.param
+
+
 @pytest.mark.parametrize("kernels", [False, True])
-def test_png_decoder_equals_cv2_on_none_and_sub_rows(kernels, monkeypatch):
+def test_png_decoder_equals_cv2_on_none_and_sub_rows(kernels, inflater, monkeypatch):
     monkeypatch.setattr(binning, "KERNELS", kernels)
     rng = np.random.default_rng(5)
     img = rng.integers(0, 256, (37, 501), dtype=np.uint8)
@@ -162,14 +179,20 @@ def test_png_decoder_equals_cv2_or_declines_on_cv2_files():
             assert got is None or np.array_equal(got, img)
 
 
-def test_png_decoder_declines_what_it_does_not_handle():
+def test_png_decoder_declines_what_it_does_not_handle(inflater):
     img = np.random.default_rng(7).integers(0, 256, (20, 30), dtype=np.uint8)
     good = _png(img, np.ones(20, np.int64))
     assert stack._decode_grey_png(good) is not None
     bad_crc = bytearray(good)
     bad_crc[40] ^= 0xFF                                  # inside IDAT: its CRC fails
+    rows = np.concatenate([np.ones((20, 1), np.uint8), img], axis=1).tobytes()
+    z = zlib.compress(rows, 6)
+    head = good[:8 + 25]                                 # signature and IHDR
+    broken = [head + _chunk(b"IDAT", z[:len(z) // 2]) + _chunk(b"IEND", b""),   # cut stream
+              head + _chunk(b"IDAT", z[:-4] + bytes(4)) + _chunk(b"IEND", b""),  # bad Adler-32
+              head + _chunk(b"IDAT", zlib.compress(rows[:-30], 6)) + _chunk(b"IEND", b"")]  # short
     up = _png(img, np.full(20, 2))                       # Up filter: left to cv2
-    for data in (bytes(bad_crc), good[:-12], good[:60], b"GIF89a" + good[6:], up,
+    for data in (*broken, bytes(bad_crc), good[:-12], good[:60], b"GIF89a" + good[6:], up,
                  _png(img, np.ones(20, np.int64), colour=2), _png(img, np.ones(20, np.int64), depth=16)):
         assert stack._decode_grey_png(data) is None
 

@@ -23,9 +23,12 @@ as one BLAS product each) and ``footprint_labels`` serves every label grid of th
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
+from numba import types
+from numba.extending import intrinsic
 
 from pipeline.stages.binning import jit, use_kernels
 
@@ -100,8 +103,9 @@ def cell_pixels(azimuths: np.ndarray, resolution_m: float, width_px: int, *,
                 azimuth_poses: np.ndarray | None = None, range_resolution_m: float,
                 n_bins: int, kernels: bool | None = None) -> CellPixels:
     """The padded pixel of every cell centre (a, b) at range (b + 0.5) * range_resolution_m
-    on azimuth a, moved by ``azimuth_poses[a]`` (None: identity). ``kernels``: the floor,
-    clip and count by a numba kernel after the same BLAS products (None: RSS_NUMBA)."""
+    on azimuth a, moved by ``azimuth_poses[a]`` (None: identity). ``kernels``: the products,
+    floor, clip and count by a numba kernel (the products with FMA where this BLAS rounds
+    them so, ``blas_is_fused``, else by the same BLAS calls; None: RSS_NUMBA)."""
     azimuths = np.asarray(azimuths, dtype=np.float64)
     W = int(width_px)
     A = azimuths.size
@@ -118,15 +122,18 @@ def cell_pixels(azimuths: np.ndarray, resolution_m: float, width_px: int, *,
     coef, f, ints = np.empty((2 * k, 2)), np.empty((2 * k, nb)), np.empty((2 * k, nb), np.int32)
     fast = use_kernels(kernels)
     count = np.zeros((W + 2) ** 2, np.int64) if fast else None
-    for a0 in range(0, A, k):
-        n = min(k, A - a0)
-        if fast:
-            coef[:n], coef[n:2 * n] = rows[a0:a0 + n], cols[a0:a0 + n]
-            np.matmul(coef[:2 * n], basis, out=f[:2 * n])
-            _block_pixels_kernel(f[:2 * n], safe, W, pixel[a0:a0 + n], count)
-        else:
-            _block_pixels(rows[a0:a0 + n], cols[a0:a0 + n], basis, W, safe, coef[:2 * n],
-                          f[:2 * n], ints[:2 * n], pixel[a0:a0 + n])
+    if fast and blas_is_fused():             # the products in the kernel, as BLAS rounds them
+        _ray_pixels_kernel(rows, cols, basis[1], safe, W, pixel, count)
+    else:
+        for a0 in range(0, A, k):
+            n = min(k, A - a0)
+            if fast:
+                coef[:n], coef[n:2 * n] = rows[a0:a0 + n], cols[a0:a0 + n]
+                np.matmul(coef[:2 * n], basis, out=f[:2 * n])
+                _block_pixels_kernel(f[:2 * n], safe, W, pixel[a0:a0 + n], count)
+            else:
+                _block_pixels(rows[a0:a0 + n], cols[a0:a0 + n], basis, W, safe, coef[:2 * n],
+                              f[:2 * n], ints[:2 * n], pixel[a0:a0 + n])
     if not fast:
         count = _run_counts(pixel.ravel(), (W + 2) ** 2)
     fp = CellPixels(pixel=pixel, count=count, inside=_padded_inside(W),
@@ -161,6 +168,66 @@ def _block_pixels(rows: np.ndarray, cols: np.ndarray, basis: np.ndarray, W: int,
     np.copyto(ints, f, casting="unsafe")
     np.multiply(ints[:n], W + 2, out=out)
     out += ints[n:]
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a * b + c rounded once (LLVM's fma: the instruction where the CPU has it)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+    return sig, codegen
+
+
+@jit
+def _fused_products(coef, r, out):
+    """out[i, b] = fma(coef[i, 1], r[b], coef[i, 0]): ``coef @ [1; r]`` as a BLAS with FMA
+    computes it (the first term, times 1, is exact)."""
+    for i in range(coef.shape[0]):
+        for b in range(r.size):
+            out[i, b] = _fma(coef[i, 1], r[b], coef[i, 0])
+
+
+@jit
+def _ray_pixels_kernel(rows, cols, r, safe, W, out, count):
+    """``_block_pixels_kernel`` of all azimuth rows with the products computed in place
+    (``_fused_products``), no (2n, nb) buffer: where ``blas_is_fused``."""
+    hi = W + 1.0
+    for a in range(out.shape[0]):
+        r0, r1, c0, c1 = rows[a, 0], rows[a, 1], cols[a, 0], cols[a, 1]
+        last, run = -1, 0
+        for b in range(out.shape[1]):
+            x = _fma(r1, r[b], r0)
+            y = _fma(c1, r[b], c0)
+            if b >= safe:
+                x = min(max(x, 0.0), hi)
+                y = min(max(y, 0.0), hi)
+            p = np.int32(x) * np.int32(W + 2) + np.int32(y)
+            out[a, b] = p
+            if p != last:
+                if run:
+                    count[last] += run
+                last, run = p, 0
+            run += 1
+        if run:
+            count[last] += run
+
+
+@lru_cache(maxsize=1)
+def blas_is_fused() -> bool:
+    """Whether this process's BLAS gives ``coef @ [1; r]`` as one FMA per entry (OpenBLAS and
+    MKL on x86-64 with FMA), checked once on probes shaped as ``cell_pixels``' products,
+    half of whose entries round differently without FMA. If not, ``cell_pixels`` keeps BLAS."""
+    rng = np.random.default_rng(0)
+    for n_rows, nb in ((2 * _ROWS_PER_BLOCK, 2690), (2 * _ROWS_PER_BLOCK, 3768), (8, 1001)):
+        coef = np.stack([rng.uniform(-800, 800, n_rows), rng.uniform(-3, 3, n_rows)], axis=1)
+        basis = np.stack([np.ones(nb), (np.arange(nb) + 0.5) * rng.uniform(0.01, 0.1)])
+        fused = np.empty((n_rows, nb))
+        _fused_products(coef, basis[1], fused)
+        if not np.array_equal(coef @ basis, fused):
+            return False
+    return True
 
 
 @jit

@@ -26,6 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 import struct
 import zlib
+from collections import OrderedDict
 from pathlib import Path
 from typing import Literal
 
@@ -42,6 +43,7 @@ from . import _seq
 from ._io import FileCache, peak_rss_mb, read_label_png, write_npz
 from .accumulate import _radar_poses, read_polar_labels
 from .binning import jit, use_kernels
+from .fuse import inflate
 from .accumulate import item_key as accumulate_key
 from .splits import assign_splits
 
@@ -162,7 +164,7 @@ def _newest_positions(root: Path, cal, ctx: PlanContext, ts: np.ndarray) -> dict
 
 def _load_radar(path: str):
     """The scan as ``robotcar.load_radar`` reads it; its PNG decoded by ``_decode_grey_png``
-    where that can (half of cv2's time: the simulator's and the dataset's radar PNGs), else
+    where that can (a third of cv2's time with libdeflate, two thirds with zlib), else
     by ``load_radar`` itself (which also names the file of a malformed one)."""
     from pipeline.robotcar import load_radar
     from pipeline.robotcar.radar import decode_radar
@@ -198,12 +200,12 @@ def _decode_grey_png(data: bytes) -> np.ndarray | None:
     width, height, depth, colour, method, filt, interlace = struct.unpack(">IIBBBBB", chunks[0][1])
     if (depth, colour, method, filt, interlace) != (8, 0, 0, 0, 0) or width * height == 0:
         return None
-    z = zlib.decompressobj()
-    try:
-        raw = z.decompress(b"".join(body for kind, body in chunks if kind == b"IDAT"))
+    size = height * (width + 1)
+    try:                                            # libdeflate where present: 3x zlib
+        raw = inflate(b"".join(body for kind, body in chunks if kind == b"IDAT"), size)
     except zlib.error:
         return None
-    if not z.eof or len(raw) != height * (width + 1):
+    if raw is None or len(raw) != size:
         return None
     rows = np.frombuffer(raw, np.uint8).reshape(height, width + 1)
     if np.any(rows[:, 0] > 1):                      # Up, Average, Paeth: leave them to cv2
@@ -332,7 +334,7 @@ def _stack_radar(m: dict, scans: list, paths: tuple[str, ...], res: float, width
     for c, (scan, path) in enumerate(zip(scans, paths)):
         az_ts = scan.timestamps.astype(np.int64)
         if motion_compensation:
-            T = T_ref_w @ _radar_poses(chain, T_vr, az_ts, Path(path))
+            T = T_ref_w @ _azimuth_poses(chain, T_vr, scan, path)
         else:
             t_mid = int(az_ts[0] + (az_ts[-1] - az_ts[0]) // 2)
             T_one = T_ref_w @ _radar_poses(chain, T_vr, np.array([t_mid]), Path(path))[0]
@@ -342,6 +344,25 @@ def _stack_radar(m: dict, scans: list, paths: tuple[str, ...], res: float, width
         if c == 0:
             newest = sampler
     return radar, newest, T_w_ref
+
+
+# T_world_radar per azimuth of the last scans (each serves ``scans`` items): path -> (chain,
+# extrinsics, scan, poses), used only while all three are the same objects
+_POSES: "OrderedDict[str, tuple]" = OrderedDict()
+
+
+def _azimuth_poses(chain, T_vr: np.ndarray, scan, path: str) -> np.ndarray:
+    """``_radar_poses`` at the scan's azimuth times, kept for the scan's other items."""
+    hit = _POSES.get(path)
+    if hit is not None and hit[0] is chain and hit[1] is T_vr and hit[2] is scan:
+        _POSES.move_to_end(path)
+        return hit[3]
+    T = _radar_poses(chain, T_vr, scan.timestamps.astype(np.int64), Path(path))
+    T.setflags(write=False)
+    _POSES[path] = (chain, T_vr, scan, T)
+    while len(_POSES) > _RADAR_CACHE.size:
+        _POSES.popitem(last=False)
+    return T
 
 
 def _check_grid(grid: np.ndarray, power: np.ndarray, path, what: str) -> None:
