@@ -119,3 +119,29 @@ def test_swap_kernel_path_equals_the_reference_path(prob):
         want = oracle.swap_objects(lab, prob, r2, kernel=False)
         assert np.array_equal(got, want)
         assert r1.random() == r2.random()                   # the same draws were made
+
+
+def test_thin_box_kernel_matches_cv2():
+    rng = np.random.default_rng(0)
+    for v in range(256):                                  # every value, word and byte paths
+        for shape, at in (((2, 17), (1, 9)), ((3, 8), (0, 7)), ((1, 5), (0, 0))):
+            lab = np.zeros(shape, np.uint8)
+            lab[at] = v
+            want = cv2.boundingRect(cv2.LUT(lab, oracle._THIN_CODE))
+            assert oracle._thin_rect(lab) == want, (v, shape)
+    values = np.array([0, 1, 4, 5, 7, 8, 10, 11, 12, 13, 16, 17, 18, 19, 127, 128, 133, 255], np.uint8)
+    for t in range(300):
+        shape = (int(rng.integers(1, 40)), int(rng.integers(1, 70)))
+        lab = np.where(rng.random(shape) < rng.choice([0.0, 0.002, 0.3]),
+                       rng.choice(values, shape), 2).astype(np.uint8)
+        assert oracle._thin_rect(lab) == cv2.boundingRect(cv2.LUT(lab, oracle._THIN_CODE))
+
+
+@pytest.mark.parametrize("px", [1, 2, 3])
+def test_bloat_kernel_path_equals_the_reference_path(px):
+    for seed, shape in enumerate([(240, 320), (50, 37), (9, 9), (1, 30)]):
+        lab = _blocky(shape, seed, n_rect=80)
+        assert np.array_equal(oracle.bloat_thin(lab, px, kernel=True),
+                              oracle.bloat_thin(lab, px, kernel=False))
+    car = np.full((20, 30), 13, np.uint8)
+    assert oracle.bloat_thin(car, 2, kernel=True) is car

@@ -18,6 +18,8 @@ block the smallest of stored, fixed and dynamic Huffman coding, with zlib's tree
 
 from __future__ import annotations
 
+import ctypes
+import os
 import zlib
 
 import numpy as np
@@ -530,12 +532,36 @@ def _deflate_fast(data, T_length_code, T_base_length, T_dist_code, T_base_dist, 
     return out[:bw[2]]
 
 
+_ADLER = []
+
+
+def adler32(data: np.ndarray) -> int:
+    """zlib.adler32 of a contiguous uint8 array: by the system's libdeflate when present (its
+    SIMD sum is ~10x zlib's on a 1 MB map), else zlib; a checksum, the same value either way.
+    RSS_LIBDEFLATE=0 keeps zlib."""
+    if not _ADLER:
+        fn = None
+        if os.environ.get("RSS_LIBDEFLATE", "1") != "0":
+            try:
+                lib = ctypes.CDLL("libdeflate.so.0")
+                fn = lib.libdeflate_adler32
+                fn.argtypes = [ctypes.c_uint32, ctypes.c_void_p, ctypes.c_size_t]
+                fn.restype = ctypes.c_uint32
+            except (OSError, AttributeError):
+                fn = None
+        _ADLER.append(fn)
+    fn = _ADLER[0]
+    if fn is None or data.size == 0:
+        return zlib.adler32(data)
+    return int(fn(1, data.ctypes.data, data.size))
+
+
 def compress1(data: np.ndarray) -> bytes:
     """``zlib.compress(data, 1)`` (zlib header, level-1 deflate stream, Adler-32), by the kernel."""
     data = np.ascontiguousarray(data, dtype=np.uint8).ravel()
     body = _deflate_fast(data, _T["length_code"], _T["base_length"], _T["dist_code"],
                          _T["base_dist"], _T["slen"], _T["scode"], _T["dlen"], _T["dcode"])
-    return b"\x78\x01" + body.tobytes() + zlib.adler32(data).to_bytes(4, "big")
+    return b"\x78\x01" + body.tobytes() + adler32(data).to_bytes(4, "big")
 
 
 _CHECKED: bool | None = None

@@ -55,28 +55,100 @@ def _padded_box(x: int, y: int, w: int, h: int, pad: int, H: int, W: int) -> tup
     return slice(max(y - pad, 0), min(y + h + pad, H)), slice(max(x - pad, 0), min(x + w + pad, W))
 
 
-def bloat_thin(label: np.ndarray, px: int, *, inplace: bool = False) -> np.ndarray:
+def bloat_thin(label: np.ndarray, px: int, *, inplace: bool = False,
+               kernel: bool | None = None) -> np.ndarray:
     """Grow each thin class by ``px`` pixels into the surrounding (non-thin) pixels (one
     grey-level dilation of the thin classes' codes: where two thin classes compete, the one
     listed later in THIN_CLASSES wins).
 
     Only the bounding box of the thin pixels, grown by ``px``, can change: the dilation runs
     there (outside it every code is 0, so cropping changes no maximum). ``inplace`` writes
-    into ``label`` (the codes are read before any write) instead of a copy."""
+    into ``label`` (the codes are read before any write) instead of a copy. ``kernel``
+    (default RSS_NUMBA) finds the box by one vectorised numba pass and codes only the box
+    (instead of cv2.LUT and boundingRect over the whole image)."""
     if px <= 0:
         return label
-    code = cv2.LUT(label, _THIN_CODE)             # 0 = not thin, i + 1 = THIN_CLASSES[i]
-    x, y, w, h = cv2.boundingRect(code)           # box of the non-zero codes
-    if w == 0 or h == 0:
-        return label
-    rows, cols = _padded_box(x, y, w, h, px, *label.shape)
-    sub = code[rows, cols]
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
-    grown = cv2.dilate(sub, kernel)
+    if use_kernels(kernel) and label.ndim == 2 and label.flags.c_contiguous and label.size:
+        x, y, w, h = _thin_rect(label)
+        if w == 0 or h == 0:
+            return label
+        rows, cols = _padded_box(x, y, w, h, px, *label.shape)
+        sub = cv2.LUT(label[rows, cols], _THIN_CODE)
+    else:
+        code = cv2.LUT(label, _THIN_CODE)         # 0 = not thin, i + 1 = THIN_CLASSES[i]
+        x, y, w, h = cv2.boundingRect(code)       # box of the non-zero codes
+        if w == 0 or h == 0:
+            return label
+        rows, cols = _padded_box(x, y, w, h, px, *label.shape)
+        sub = code[rows, cols]
+    kernel_ = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    grown = cv2.dilate(sub, kernel_)
     take = (sub == 0) & (grown != 0)              # non-thin pixels a thin class reaches
     out = label if inplace else label.copy()
     np.copyto(out[rows, cols], cv2.LUT(grown, _THIN_FROM_CODE_LUT), where=take)
     return out
+
+
+_THIN_RANGES = tuple(sorted(THIN_CLASSES))
+assert _THIN_RANGES == (5, 6, 7, 11, 12, 17, 18), "update _is_thin for the new THIN_CLASSES"
+
+
+@jit
+def _is_thin(v) -> int:
+    """1 if v (0..255) is in THIN_CLASSES (5-7, 11-12, 17-18), else 0: wrapped differences
+    and comparisons only, so the compiler vectorises the row scans."""
+    return (((v - 5) & 0xFF) <= 2) | (((v - 11) & 0xFF) <= 1) | (((v - 17) & 0xFF) <= 1)
+
+
+_ONES = np.uint64(0x0101010101010101)
+_LOW7 = np.uint64(0x7F7F7F7F7F7F7F7F)
+_HIGH = np.uint64(0x8080808080808080)
+
+
+@jit
+def _has_between(x, m, n):
+    """Non-zero if a byte of the word x is in (m, n) (0 <= m <= 127, n <= 128; exact, from
+    the bit-twiddling "hasbetween")."""
+    low = x & _LOW7
+    return ((_ONES * np.uint64(127 + n) - low) & ~x & (low + _ONES * np.uint64(127 - m))) & _HIGH
+
+
+@jit
+def _maybe_thin(x):
+    return _has_between(x, 4, 8) | _has_between(x, 10, 13) | _has_between(x, 16, 19)
+
+
+@jit
+def _thin_rect(label):
+    """cv2.boundingRect of the thin pixels: (x, y, w, h), zeros when there are none. Rows go
+    8 bytes at a time (a word with no byte in 5-7, 11-12, 17-18 is skipped), bytes of the
+    other words one by one."""
+    H, W = label.shape
+    flat = label.ravel()
+    x0, y0, x1, y1 = W, H, -1, -1
+    for i in range(H):
+        r = i * W
+        first, last = -1, -1
+        j = 0
+        while j < W:
+            if j + 8 <= W and _maybe_thin(_load8(flat, r + j)) == 0:
+                j += 8
+                continue
+            stop = min(j + 8, W)
+            while j < stop:
+                if _is_thin(np.int32(flat[r + j])):
+                    if first < 0:
+                        first = j
+                    last = j
+                j += 1
+        if first >= 0:
+            y0 = min(y0, i)
+            y1 = i
+            x0 = min(x0, first)
+            x1 = max(x1, last)
+    if y1 < 0:
+        return 0, 0, 0, 0
+    return x0, y0, x1 - x0 + 1, y1 - y0 + 1
 
 
 _NEIGHBOURS = np.array([(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)])
@@ -183,20 +255,28 @@ def _swap_box(rect: tuple[int, int, int, int], rmap: np.ndarray, cmap: np.ndarra
     return _padded_box(int(c0), int(r0), int(c1 - c0), int(r1 - r0), pad, *shape)
 
 
+@jit
+def _swapped_rect(comp, swap):
+    """(x, y, w, h) of the grid cells whose component swaps (cv2.boundingRect of them)."""
+    H, W = comp.shape
+    x0, y0, x1, y1 = W, H, -1, -1
+    for i in range(H):
+        for j in range(W):
+            if swap[comp[i, j]]:
+                x0, x1 = min(x0, j), max(x1, j)
+                y0, y1 = min(y0, i), max(y1, i)
+    return x0, y0, x1 - x0 + 1, y1 - y0 + 1
+
+
 def _swap_code(small: np.ndarray, c: int, swap: np.ndarray, partner: np.ndarray, maps,
                pad: int, shape: tuple[int, int]) -> tuple[slice, slice, np.ndarray]:
     """The box and the upsampled code (partner + 1 where a swapped component of class c lies,
-    else 0) of the swapped components: cv2 labels them with their boxes (stats), and only the
-    grid cells that reach the full-resolution box are looked up and upsampled."""
-    n, comp, stats, _ = cv2.connectedComponentsWithStats(cv2.compare(small, c, cv2.CMP_EQ),
-                                                         connectivity=8)
+    else 0) of the swapped components: cv2 labels the class, a kernel finds the swapped cells'
+    box, and only the grid cells that reach the full-resolution box are looked up."""
+    n, comp = _labels_of(small, c)
     if n != swap.size:
         raise AssertionError(f"component count {swap.size - 1} != cv2's {n - 1} (class {c})")
-    st = stats[np.flatnonzero(swap)]
-    x0, y0 = st[:, cv2.CC_STAT_LEFT].min(), st[:, cv2.CC_STAT_TOP].min()
-    x1 = (st[:, cv2.CC_STAT_LEFT] + st[:, cv2.CC_STAT_WIDTH]).max()
-    y1 = (st[:, cv2.CC_STAT_TOP] + st[:, cv2.CC_STAT_HEIGHT]).max()
-    rows, cols = _swap_box((int(x0), int(y0), int(x1 - x0), int(y1 - y0)), *maps, pad, shape)
+    rows, cols = _swap_box(_swapped_rect(comp, swap), *maps, pad, shape)
     rsrc, csrc = maps[0][rows], maps[1][cols]
     sr, sc = int(rsrc[0]), int(csrc[0])
     lut = np.where(swap, partner + 1, 0).astype(np.uint8)          # 0 = keep

@@ -137,9 +137,18 @@ def load_rgb(path: Path, meta) -> np.ndarray:
     return model.undistort(rgb)
 
 
+def read_truth(path: Path) -> np.ndarray:
+    """The simulator's label image: unfiltered 8-bit PNGs (all it writes) inflated directly
+    (libdeflate where the system has it: ~0.3 ms instead of cv2's ~1.3 for 1024 x 1024), any
+    other PNG, or an unreadable file, by read_label_png (same pixels, its errors)."""
+    from .fuse import read_plain_png
+    truth = read_plain_png(path)
+    return read_label_png(path) if truth is None else truth
+
+
 def oracle_label(path: Path, params: Params, rng: np.random.Generator) -> np.ndarray:
     """The simulator's truth with the configured corruption."""
-    truth = read_label_png(path)
+    truth = read_truth(path)
     return oracle.corrupt(truth, bloat_px=int(params.oracle_bloat_px),
                           edge_fraction=float(params.oracle_edge_noise),
                           swap_prob=float(params.oracle_swap_prob), rng=rng)
