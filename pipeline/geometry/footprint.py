@@ -18,6 +18,12 @@ floor((y + R)/res + 0.5) with R = (W - 1)/2 * res, the convention of ``polar.car
 The geometry (the pixel of every cell centre within the grid's reach) depends only on the
 scan's azimuths and poses: ``cell_pixels`` computes it once (float64, blocks of azimuth rows
 as one BLAS product each) and ``footprint_labels`` serves every label grid of that scan.
+
+Kernels (unless ``RSS_NUMBA=0`` or ``kernels=False``; the numpy code is the reference, the
+same bits, tested): ``cell_pixels`` floors, clips and counts in one pass, its products by FMA
+in the kernel where this BLAS rounds them so (``blas_is_fused``, else BLAS as before);
+``footprint_labels`` marks Empty / ignore and collects the object cells in one pass, then
+counts them per pixel in pixel order, so ``random`` draws the same numbers.
 """
 
 from __future__ import annotations

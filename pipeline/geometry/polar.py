@@ -23,6 +23,12 @@ the float64 search). ``PolarResampler`` keeps one scan's searches for several of
 
 Label grids can also be sampled by footprint (``PolarResampler.footprint``, ``footprint.py``):
 every cell whose moved centre lies in a pixel counts, not only the cell under its centre.
+
+Kernels: unless ``RSS_NUMBA=0`` (or ``kernels=False``), numba kernels run the search's
+gathers and float32 arithmetic per pixel in the numpy code's order, with numpy's arctan2
+between them (its SIMD float32 results are not libm's), and turn the changes into the remap
+maps and cells in one pass; the footprint's nearest fallback is searched only at the pixels
+that hold no cell centre. The numpy code is the reference: the same bits (tested).
 """
 
 from __future__ import annotations

@@ -19,6 +19,11 @@ The split is assigned by location at plan time, jointly over every sequence of t
 that a street grid on round coordinates (the simulator's streets every 100 m) does not run
 along their edges, where every sample would fall in the padding. Preset ``paper``: 1000 px across the full sensing horizon in both directions,
 resolution = 3768 * 0.0432 * 2 / 1000 = 0.3255 m/px (162.8 m radius).
+
+Speed (same outputs): each worker keeps its last six decoded scans and their azimuth poses
+(a scan serves ``scans`` items); radar and truth PNGs with None / Sub rows are inflated here
+(libdeflate where present) instead of by cv2; ``object_pixels_held`` / ``_kept`` are read off
+the footprint label (one footprint pass instead of two); the geometry's numba kernels.
 """
 
 from __future__ import annotations
