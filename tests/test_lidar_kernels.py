@@ -155,7 +155,50 @@ def test_height_group_kernel_gives_the_reference_group():
 def test_inflate_gives_zlib_bytes_and_none_on_a_wrong_size():
     data = np.random.default_rng(5).integers(0, 40, 300_000).astype(np.uint8).tobytes()
     comp = zlib.compress(data, 6)
-    assert bytes(acc.inflate(comp, len(data))) == data
-    if acc._libdeflate() is not None:
-        assert acc.inflate(comp, len(data) - 1) is None
-        assert acc.inflate(comp[:-20], len(data)) is None
+    assert bytes(fuse.inflate(comp, len(data))) == data
+    if fuse._libdeflate() is not None:
+        assert fuse.inflate(comp, len(data) - 1) is None
+        assert fuse.inflate(comp[:-20], len(data)) is None
+
+
+def test_plain_png_reader_gives_the_label_maps_cv2_decodes(tmp_path):
+    import cv2
+    from pipeline.stages._io import read_label_png, write_label_png
+    rng = np.random.default_rng(6)
+    lab = np.repeat(np.repeat(rng.integers(0, 19, (30, 40)), 9, 0), 7, 1).astype(np.uint8)
+    write_label_png(tmp_path / "a.png", lab)
+    got = fuse.read_plain_png(tmp_path / "a.png")
+    assert got is not None and got.flags.c_contiguous and np.array_equal(got, read_label_png(tmp_path / "a.png"))
+    # filtered rows (cv2's default), colour, or not a PNG: left to libpng
+    cv2.imwrite(str(tmp_path / "f.png"), lab)
+    got = fuse.read_plain_png(tmp_path / "f.png")
+    assert got is None or np.array_equal(got, lab)
+    cv2.imwrite(str(tmp_path / "c.png"), np.dstack([lab] * 3))
+    assert fuse.read_plain_png(tmp_path / "c.png") is None
+    (tmp_path / "x.png").write_bytes(b"\x89PNG\r\n\x1a\nshort")
+    assert fuse.read_plain_png(tmp_path / "x.png") is None
+    assert fuse.read_plain_png(tmp_path / "missing.png") is None
+
+
+def test_resolve_cells_fast_reuses_its_buffers_cleanly():
+    from pipeline.stages import binning
+    rng = np.random.default_rng(7)
+    for n_cells in (1003, 1003, 64, 1003):                # reused, and a tail past the last word
+        cell = rng.integers(0, n_cells, rng.integers(1, 3000))
+        cls = rng.integers(0, 7, cell.size).astype(np.uint8)
+        for rule in ("random", "vote"):
+            got = binning.resolve_cells_fast(cell, cls, n_cells, rule, np.random.default_rng(1), "ignore")
+            want = binning.resolve_cells(cell, cls, n_cells, rule, np.random.default_rng(1), "ignore")
+            assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+
+
+def test_choose_labels_kernel_draws_the_reference_labels():
+    from pipeline.stages.projection import choose_labels
+    rng = np.random.default_rng(8)
+    for C in (1, 2, 4):
+        cand = rng.integers(0, 19, (5000, C)).astype(np.uint8)
+        cand[rng.random(cand.shape) < 0.5] = 255
+        want = choose_labels(cand, "random", np.random.default_rng(3), kernel=False)
+        got = choose_labels(cand, "random", np.random.default_rng(3), kernel=True)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+        assert (want[1] == -1).any() and (want[1] >= 0).any()

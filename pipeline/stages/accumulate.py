@@ -32,7 +32,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import struct
-import threading
 import zlib
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -53,7 +52,7 @@ from ._io import peak_rss_mb, read_npz, write_npz
 from .binning import (azimuth_index, azimuth_move_kernel, band_keep_kernel, fast_azimuth_index,
                       fast_cells, height_group_kernel, jit, range_bin, range_keep_kernel, resolve_cells,
                       resolve_cells_fast, use_kernels)
-from .fuse import firing_fraction, read_fused, sequence_origin
+from .fuse import firing_fraction, inflate, read_fused, sequence_origin
 
 NAME = "accumulate"
 OUTPUT_EXT = ".npz"
@@ -284,6 +283,11 @@ def band_slices(groups: list[PointGroup], T: np.ndarray, lo: float, hi: float) -
     b0 = np.floor((lo - shift - spread) / HEIGHT_BUCKET_M)
     b1 = np.floor((hi - shift + spread) / HEIGHT_BUCKET_M)
     out = []
+    # whole bucket numbers as int32 (clipped: a bound past every bucket finds the same end),
+    # so searchsorted compares in the buckets' own dtype instead of converting them to float64
+    lim = np.iinfo(np.int32)
+    b0 = np.clip(b0, lim.min, lim.max).astype(np.int32)
+    b1 = np.clip(b1, lim.min, lim.max).astype(np.int32)
     for g, x0, x1 in zip(groups, b0, b1):
         i0 = int(g.bucket.searchsorted(x0, "left"))
         out.append(slice(i0, max(i0, int(g.bucket.searchsorted(x1, "right")))))
@@ -647,8 +651,8 @@ class RadarHeader(NamedTuple):
 def read_radar_header(path: str | os.PathLike) -> RadarHeader:
     """The azimuth rows' 11 header bytes of a radar PNG without decoding the 3768 power bins:
     inflate the image data and undo the row filters on those bytes only (a PNG filter looks at
-    the bytes to the left and above, never to the right). 13 ms instead of cv2's 23 (17 % of the
-    stage). Anything but an 8-bit greyscale, non-interlaced PNG of the radar's size is read by
+    the bytes to the left and above, never to the right). 13 ms instead of cv2's 23 with zlib's
+    inflate, 4 with libdeflate's (``fuse.inflate``, where the system has it). Anything but an 8-bit greyscale, non-interlaced PNG of the radar's size is read by
     ``load_radar`` (whose errors name the file)."""
     from pipeline.robotcar import load_radar
 
@@ -691,46 +695,6 @@ def _png_row_heads(path: str | os.PathLike, shape: tuple[int, int], n: int) -> n
     rows = np.frombuffer(raw, np.uint8).reshape(H, W + 1)
     out = np.empty((H, n), np.uint8)
     return out if _unfilter_heads(np.ascontiguousarray(rows[:, :n + 1]), out) else None
-
-
-def inflate(data: bytes, size: int) -> bytes | np.ndarray | None:
-    """The zlib stream ``data`` inflated, ``size`` bytes expected: by libdeflate when the system
-    has it (3x faster than zlib on a radar scan: 4 ms instead of 11, the largest single cost of
-    the stage), else zlib; the same bytes either way. None when libdeflate finds the stream
-    corrupt or of another size (zlib.error from zlib)."""
-    dec = _libdeflate()
-    if dec is None:
-        return zlib.decompress(data)
-    lib, handle = dec
-    import ctypes
-    out = np.empty(int(size), np.uint8)
-    n = ctypes.c_size_t(0)
-    rc = lib.libdeflate_zlib_decompress(handle, data, len(data), out.ctypes.data, out.size, ctypes.byref(n))
-    return out if rc == 0 and n.value == out.size else None
-
-
-_DEFLATE = threading.local()
-
-
-def _libdeflate():
-    """(library, decompressor) of the system's libdeflate, one decompressor per thread (they
-    are not thread-safe); None when it is not installed or RSS_LIBDEFLATE=0."""
-    if not hasattr(_DEFLATE, "dec"):
-        _DEFLATE.dec = None
-        if os.environ.get("RSS_LIBDEFLATE", "1") != "0":
-            try:
-                import ctypes
-                lib = ctypes.CDLL("libdeflate.so.0")
-                lib.libdeflate_alloc_decompressor.restype = ctypes.c_void_p
-                lib.libdeflate_zlib_decompress.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_size_t,
-                                                           ctypes.c_void_p, ctypes.c_size_t,
-                                                           ctypes.POINTER(ctypes.c_size_t)]
-                lib.libdeflate_zlib_decompress.restype = ctypes.c_int
-                handle = lib.libdeflate_alloc_decompressor()
-                _DEFLATE.dec = (lib, handle) if handle else None
-            except (OSError, AttributeError):
-                _DEFLATE.dec = None
-    return _DEFLATE.dec
 
 
 @jit
@@ -833,6 +797,7 @@ def _gather(item: Item, params: Params, ctx: RunContext, chain, T_vr: np.ndarray
     ray_key = (setup.band, setup.margin, setup.columns) if free else None
     T_w_rscans = _radar_poses(chain, T_vr, scan_ts, src) if scan_ts.size else np.zeros((0, 4, 4))
     parts, rays = [], []
+    lut_key, origin_key = lut.tobytes(), tuple(origin)
     for i, ((stage, key), ts, lidar, T_w_rs) in enumerate(zip(item.deps, scan_ts, m["scan_lidars"], T_w_rscans)):
         path = ctx.upstream_output(stage, key)
 
@@ -844,7 +809,7 @@ def _gather(item: Item, params: Params, ctx: RunContext, chain, T_vr: np.ndarray
                 with_rays = dataclasses.replace(setup, knots=knots)
             return _load_scan(path, lut, origin, _shift(se3_inverse(T_w_rs), origin), with_rays)
 
-        c = _CACHE.get((str(path), os.path.getmtime(path), lut.tobytes(), tuple(origin), ray_key), load)
+        c = _CACHE.get((str(path), os.path.getmtime(path), lut_key, origin_key, ray_key), load)
         parts.append(c.static)
         if take_moving[i]:
             parts.append(c.moving)

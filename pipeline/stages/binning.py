@@ -126,9 +126,8 @@ def resolve_cells_fast(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: st
         raise ValueError(f"unlabelled must be 'empty' or 'ignore', got {unlabelled!r}")
     cell = np.ascontiguousarray(cell)
     cls = np.ascontiguousarray(cls, np.uint8)
-    index = np.zeros(n_cells, np.int32)
-    occ = np.empty(n_cells, np.int32)           # only the first n_occ entries are touched
-    n_occ = _count_kernel(cell, index, occ)
+    words, index, occ = _count_buffers(n_cells)
+    n_occ = _rank_kernel(cell, words, words.view(np.uint8), index, occ)
     u = rng.random(n_occ) if rule == "random" else np.zeros(0)
     label = np.full(n_cells, EMPTY if unlabelled == "empty" else IGNORE, np.uint8)
     count = np.zeros(n_cells, np.uint16)
@@ -136,18 +135,39 @@ def resolve_cells_fast(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: st
     return label, count
 
 
+_COUNT_BUFFERS: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _count_buffers(n_cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-process scratch for ``_rank_kernel``: occupancy flags as uint64 words (all zero
+    between calls), the rank of each cell and the occupied cells (int32; only entries the
+    kernel writes are read). Allocating and zeroing 6 MB per radar scan cost more than the
+    ranking."""
+    buf = _COUNT_BUFFERS.get(n_cells)
+    if buf is None:
+        buf = _COUNT_BUFFERS[n_cells] = (np.zeros(-(-n_cells // 8), np.uint64),
+                                         np.empty(n_cells, np.int32), np.empty(n_cells, np.int32))
+    return buf
+
+
 @jit
-def _count_kernel(cell, index, occ) -> int:
-    """Marks the occupied cells in ``index`` and turns the marks into ranks + 1 (cells in
-    ascending order, the reference's order), listing them in ``occ``; returns their number."""
+def _rank_kernel(cell, words, flags, index, occ) -> int:
+    """Marks the occupied cells (byte flags) and lists them in ascending order (the reference's
+    order) in ``occ``, index[c] = rank + 1 at each; returns their number. The flags are read a
+    word (8 cells) at a time, most of the grid being empty, and cleared again."""
     for c in cell:
-        index[c] = 1
+        flags[c] = 1
     n = 0
-    for c in range(index.size):
-        if index[c]:
-            occ[n] = c
-            n += 1
-            index[c] = n
+    n_cells = index.size
+    for w in range(words.size):
+        if words[w] == 0:
+            continue
+        for c in range(8 * w, min(8 * w + 8, n_cells)):
+            if flags[c]:
+                flags[c] = 0
+                occ[n] = c
+                n += 1
+                index[c] = n
     return n
 
 

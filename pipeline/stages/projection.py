@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from .binning import jit, jit_inline
+from .binning import jit, jit_inline, use_kernels
 
 NO_LABEL = 255
 
@@ -131,16 +131,21 @@ def _depth_buffer(n: int) -> np.ndarray:
     return buf
 
 
-def choose_labels(candidates: np.ndarray, rule: str, rng: np.random.Generator
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def choose_labels(candidates: np.ndarray, rule: str, rng: np.random.Generator,
+                  kernel: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
     """One label per point from its cameras' labels.
 
     ``candidates`` (N, C) uint8: the label camera c gives point n (255 = none). ``random``
     picks one of the labelling cameras with equal probability (the paper); ``vote`` takes the
     label most cameras agree on (ties: the lowest camera index). Returns (label uint8 (N,),
-    camera int8 (N,), -1 where no camera labels the point).
+    camera int8 (N,), -1 where no camera labels the point). ``kernel``: ``random`` in one numba
+    pass over the same draws (None = RSS_NUMBA, default on).
     """
     N, C = candidates.shape
+    if rule == "random" and use_kernels(kernel):
+        label, cam = np.empty(N, np.uint8), np.empty(N, np.int8)
+        _choose_random_kernel(np.ascontiguousarray(candidates, np.uint8), rng.random(N), label, cam)
+        return label, cam
     has = candidates != NO_LABEL
     if rule == "random":
         return _choose_random(candidates, has, rng)
@@ -154,6 +159,25 @@ def choose_labels(candidates: np.ndarray, rule: str, rng: np.random.Generator
     ok = cam >= 0
     label[ok] = candidates[np.nonzero(ok)[0], cam[ok]]
     return label, cam.astype(np.int8)
+
+
+@jit
+def _choose_random_kernel(candidates, u, label, cam) -> None:
+    """``_choose_random`` per point in one pass, from the same draws u (N,): the k-th labelling
+    camera, k = floor(u * how many label it)."""
+    N, C = candidates.shape
+    for i in range(N):
+        n = 0
+        for c in range(C):
+            n += candidates[i, c] != NO_LABEL
+        k = np.int64(math.floor(u[i] * np.float64(n)))
+        label[i], cam[i] = NO_LABEL, -1
+        seen = 0
+        for c in range(C):
+            if candidates[i, c] != NO_LABEL:
+                if seen == k:
+                    label[i], cam[i] = candidates[i, c], c
+                seen += 1
 
 
 def _choose_random(candidates: np.ndarray, has: np.ndarray, rng: np.random.Generator
