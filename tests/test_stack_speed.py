@@ -118,10 +118,10 @@ def test_object_pixels_from_the_label_equal_a_second_footprint(mix):
     s = PolarResampler(_azimuths(rng), 0.5, 320, azimuth_poses=_random_poses(rng, 15.0, 0.8))
     lab = _labels(rng, MIXES[mix])
     label = s.footprint(lab, resolve="random", rng=np.random.default_rng(1), fill=255)
-    want = stack._object_pixels_reference(s, lab, label)
-    assert stack._object_pixels(label, True, lambda: pytest.fail("reference called")) == want
+    want = stack._object_pixels(s, lab, label)
+    assert stack._object_pixel_counts(label, True, lambda: pytest.fail("reference called")) == want
     nearest = s.nearest(lab, fill=255)
-    assert stack._object_pixels(nearest, False, lambda: "ref") == "ref"
+    assert stack._object_pixel_counts(nearest, False, lambda: "ref") == "ref"
 
 
 # --- the radar PNG decoder --------------------------------------------------------------

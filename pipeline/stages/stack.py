@@ -290,8 +290,8 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     else:
         label = newest.footprint(polar_label, resolve=params.label_resolve,
                                  rng=rng_for(ctx.seed, NAME, item.key), fill=IGNORE)
-    extra = _object_pixels(label, params.label_sampling == "footprint",
-                           lambda: _object_pixels_reference(newest, polar_label, label))
+    extra = _object_pixel_counts(label, params.label_sampling == "footprint",
+                                 lambda: _object_pixels(newest, polar_label, label))
     if m.get("truth"):
         visible = _read_label(m["truth"])
         _check_grid(visible, scans[0].power, m["truth"], "visible truth")
@@ -303,19 +303,19 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     return {"split": split, "peak_rss_mb": peak_rss_mb()}
 
 
-def _object_pixels(label: np.ndarray, footprint: bool, reference) -> dict:
-    """``_object_pixels_reference`` without its second footprint pass where the label was
-    sampled by footprint: a pixel holds an object cell exactly where the footprint label is an
-    object (the rule: any object cell wins; the uncovered pixels take the same nearest cell in
-    both), so ``held`` is the label's object mask and every held pixel is kept (tested)."""
+def _object_pixel_counts(label: np.ndarray, footprint: bool, reference) -> dict:
+    """``_object_pixels`` (``reference()``) without its second footprint pass where the label
+    was sampled by footprint: a pixel holds an object cell exactly where the footprint label
+    is an object (the rule: any object cell wins; the uncovered pixels take the same nearest
+    cell in both), so ``held`` is the label's object mask and every held pixel is kept
+    (tested)."""
     if not footprint:
         return reference()
     held = np.int64(np.count_nonzero((label >= 1) & (label < len(RADAR_CLASSES))))
     return {"object_pixels_held": held, "object_pixels_kept": held}
 
 
-def _object_pixels_reference(sampler: PolarResampler, polar_label: np.ndarray,
-                             label: np.ndarray) -> dict:
+def _object_pixels(sampler: PolarResampler, polar_label: np.ndarray, label: np.ndarray) -> dict:
     """What the Cartesian sampling keeps of the objects, for evaluate-labels' audit:
     ``object_pixels_held``, pixels holding at least one object-labelled polar cell (by their
     footprint), and ``object_pixels_kept``, those of them that came out as an object."""
