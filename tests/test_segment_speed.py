@@ -145,3 +145,17 @@ def test_bloat_kernel_path_equals_the_reference_path(px):
                               oracle.bloat_thin(lab, px, kernel=False))
     car = np.full((20, 30), 13, np.uint8)
     assert oracle.bloat_thin(car, 2, kernel=True) is car
+
+
+@pytest.mark.parametrize("fraction", [0.05, 0.3, 1.0])
+def test_edge_noise_kernel_path_equals_the_reference_path(fraction):
+    for seed, shape in enumerate([(240, 320), (50, 37), (9, 9), (1, 30), (30, 1)]):
+        lab = _blocky(shape, seed, n_rect=80)
+        r1, r2 = np.random.default_rng(seed), np.random.default_rng(seed)
+        got = oracle.edge_noise(lab, fraction, r1, kernel=True)
+        want = oracle.edge_noise(lab, fraction, r2, kernel=False)
+        assert np.array_equal(got, want)
+        assert r1.random() == r2.random()
+        work = lab.copy()
+        assert oracle.edge_noise(work, fraction, np.random.default_rng(seed), inplace=True,
+                                 kernel=True) is work and np.array_equal(work, got)

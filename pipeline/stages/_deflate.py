@@ -441,8 +441,8 @@ def _deflate_fast(data, T_length_code, T_base_length, T_dist_code, T_base_dist, 
     bw = np.zeros(3, np.int64)
     head = np.zeros(HASH_MASK + 1, np.int32)      # absolute positions; 0 = NIL at base 0
     prev = np.empty(WSIZE, np.int32)           # zlib's: prev[p & (WSIZE-1)], read only where set
-    sym_d = np.zeros(SYM_LIMIT, np.int64)
-    sym_l = np.zeros(SYM_LIMIT, np.int64)
+    sym_d = np.empty(SYM_LIMIT, np.int32)
+    sym_l = np.empty(SYM_LIMIT, np.int32)
     lfreq = np.zeros(L_CODES, np.int64)
     dfreq = np.zeros(D_CODES, np.int64)
     lfreq[256] = 1

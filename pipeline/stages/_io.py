@@ -4,6 +4,7 @@ temporary output path, read back with errors that name the file."""
 from __future__ import annotations
 
 import os
+import threading
 import zlib
 from collections import OrderedDict
 from pathlib import Path
@@ -58,6 +59,23 @@ def _fast_png_ok(shape: tuple[int, int]) -> bool:
     return use_kernels(None) and _deflate.matches_zlib()
 
 
+_ROWS = threading.local()
+
+
+def _row_buffer(h: int, w: int) -> np.ndarray:
+    """A zeroed (h, w + 1) uint8 buffer per thread and size, reused by the next map of that
+    size (cameras differ in size; a fresh 1 MB buffer per item costs page faults)."""
+    bufs = getattr(_ROWS, "bufs", None)
+    if bufs is None:
+        bufs = _ROWS.bufs = {}
+    buf = bufs.get((h, w))
+    if buf is None:
+        if len(bufs) >= 8:
+            bufs.clear()
+        buf = bufs[(h, w)] = np.zeros((h, w + 1), np.uint8)
+    return buf
+
+
 def encode_label_png(label: np.ndarray) -> bytes | None:
     """The PNG bytes cv2.imencode gives for a 2-D uint8 map with _PNG_FAST (libpng: rows with
     filter byte 0, one zlib level-1 stream cut into 8192-byte IDAT chunks); None if encoding
@@ -68,8 +86,7 @@ def encode_label_png(label: np.ndarray) -> bytes | None:
         ok, buf = cv2.imencode(".png", label, _PNG_FAST)
         return buf.tobytes() if ok else None
     from ._deflate import compress1
-    rows = np.empty((h, w + 1), np.uint8)
-    rows[:, 0] = 0                               # filter type None
+    rows = _row_buffer(h, w)                     # column 0: filter type None (stays 0)
     rows[:, 1:] = label
     z = compress1(rows)
     ihdr = w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes((8, 0, 0, 0, 0))

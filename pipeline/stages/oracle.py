@@ -219,21 +219,49 @@ def _boundary_kernel(flat, H, W, out) -> int:
 
 
 def edge_noise(label: np.ndarray, fraction: float, rng: np.random.Generator, *,
-               inplace: bool = False) -> np.ndarray:
+               inplace: bool = False, kernel: bool | None = None) -> np.ndarray:
     """A ``fraction`` of boundary pixels (a 4-neighbour with another label) take the label of
     a random 8-neighbour (which may differ or not, as blur would). ``inplace`` writes into
-    ``label`` (all neighbour labels are gathered before the first write) instead of a copy."""
+    ``label`` (all neighbour labels are gathered before the first write) instead of a copy.
+    ``kernel`` (default RSS_NUMBA): boundary pixels, the gather and the writes by numba
+    (the same draws: rng.random per boundary pixel, then one neighbour per flipped pixel)."""
     if fraction <= 0:
         return label
     H, W = label.shape
-    rc = boundary_points(label)
+    fast = use_kernels(kernel) and label.flags.c_contiguous
+    rc = boundary_points(label, kernel=kernel)
     flip = rng.random(len(rc)) < fraction
+    if fast:
+        nb = rng.integers(0, len(_NEIGHBOURS), int(np.count_nonzero(flip)))
+        out = label if inplace else label.copy()
+        _flip_to_neighbours(out, rc, flip, nb, _NEIGHBOURS)
+        return out
     r, c = rc[flip, 0], rc[flip, 1]
     d = _NEIGHBOURS[rng.integers(0, len(_NEIGHBOURS), r.size)]
     new = label[np.clip(r + d[:, 0], 0, H - 1), np.clip(c + d[:, 1], 0, W - 1)]
     out = label if inplace else label.copy()
     out[r, c] = new
     return out
+
+
+@jit
+def _flip_to_neighbours(label, rc, flip, nb, offsets) -> None:
+    """label[r, c] = label[r + dr, c + dc] (clipped) for the flipped points, in order, with
+    every neighbour read before the first write (as the numpy gather-then-scatter does)."""
+    H, W = label.shape
+    k = 0
+    new = np.empty(nb.size, np.uint8)
+    for i in range(flip.size):
+        if flip[i]:
+            r = min(max(rc[i, 0] + offsets[nb[k], 0], 0), H - 1)
+            c = min(max(rc[i, 1] + offsets[nb[k], 1], 0), W - 1)
+            new[k] = label[r, c]
+            k += 1
+    k = 0
+    for i in range(flip.size):
+        if flip[i]:
+            label[rc[i, 0], rc[i, 1]] = new[k]
+            k += 1
 
 
 def _nearest_maps(small_shape: tuple[int, int], shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
