@@ -382,3 +382,29 @@ def test_auto_batch_packs_short_stages_but_leaves_every_worker_several_tasks():
         assert tasks >= min(int(n), AUTO_TASKS_PER_WORKER * int(w)), (n, w, b)
         if n >= AUTO_BATCH_MAX * AUTO_TASKS_PER_WORKER * w:
             assert b == AUTO_BATCH_MAX
+
+
+def test_chunk_sizes_cover_every_item_once_and_taper_off_at_the_end():
+    from pipeline.engine.runner import chunk_sizes
+    rng = np.random.default_rng(5)
+    for n, size, w in zip(rng.integers(0, 400, 200), rng.integers(1, 9, 200), rng.integers(1, 9, 200)):
+        n, size, w = int(n), int(size), int(w)
+        plain = chunk_sizes(n, size, w)
+        assert sum(plain) == n and all(s == size for s in plain[:-1]) and (not plain or plain[-1] <= size)
+        tapered = chunk_sizes(n, size, w, taper=True)
+        assert sum(tapered) == n and all(1 <= s <= size for s in tapered)
+        assert tapered == sorted(tapered, reverse=True)     # never a bigger task after a smaller one
+        if n >= 2 * w:
+            assert tapered[-1] == 1                         # the very last tasks are single items
+        assert len(tapered) <= len(plain) + 2 * w * size     # a few more tasks, not one per item
+
+
+def test_the_cluster_starts_early_only_where_the_run_will_use_it(tmp_path):
+    from pipeline.engine.runner import start_cluster_early
+    make_project(tmp_path, n_items=2)
+    cfg = load_config(tmp_path / "stages.yaml")
+    assert not start_cluster_early(cfg, "synchronous", True, ())
+    assert start_cluster_early(cfg, "local", True, ())             # no dataset yet
+    cfg.dataset_dir.mkdir(parents=True)
+    assert not start_cluster_early(cfg, "local", True, ())         # a re-run may find nothing to do
+    assert start_cluster_early(cfg, "local", True, ("source",))    # forced: it runs

@@ -201,3 +201,22 @@ def test_cli_run_exit_codes(tmp_path):
     assert r.returncode == 1 and "FAILED" in r.stdout and "1000.txt" in r.stdout
     r = subprocess.run(cmd + ["--stages", "nope"], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and "unknown stage 'nope'" in r.stderr
+
+
+def test_rerun_with_nothing_to_do_starts_no_cluster_and_a_bad_worker_count_is_reported(tmp_path):
+    """The cluster opens in the background while the client plans only when the run will use
+    it: a re-run of a finished dataset prints no dashboard line, and opening's errors (here
+    --workers -1) still reach the caller as a PipelineError."""
+    from pipeline.errors import PipelineError
+    make_project(tmp_path, n_items=2)
+    cfg = load_config(tmp_path / "stages.yaml")
+    with pytest.raises(PipelineError, match="--workers"):
+        run_pipeline(cfg, scheduler="local", workers=-1, progress=False, shards=fake_shards, out=lambda s: None)
+    lines: list[str] = []
+    assert run_pipeline(cfg, scheduler="local", workers=1, progress=False, shards=fake_shards,
+                        out=lines.append) == 0
+    assert sum(line.startswith("dask dashboard:") for line in lines) == 1
+    again: list[str] = []
+    assert run_pipeline(cfg, scheduler="local", workers=1, progress=False, shards=fake_shards,
+                        out=again.append) == 0
+    assert not any(line.startswith("dask dashboard:") for line in again) and "up to date" in again[-1]

@@ -10,6 +10,7 @@ import importlib
 import os
 import shutil
 import tempfile
+import threading
 import time
 import traceback
 from collections import Counter
@@ -39,6 +40,19 @@ AUTO_TASKS_PER_WORKER = 4
 def auto_batch(n_items: int, n_workers: int) -> int:
     """Items per task for a stage of ``n_items`` items on ``n_workers`` workers."""
     return max(1, min(AUTO_BATCH_MAX, int(n_items) // (AUTO_TASKS_PER_WORKER * max(1, int(n_workers)))))
+
+
+def chunk_sizes(n_items: int, size: int, n_workers: int, taper: bool = False) -> list[int]:
+    """Items per task for ``n_items`` consecutive items: ``size`` each; with ``taper`` the last
+    tasks shrink (each at most 1/(2 * n_workers) of what is left, down to one item), so that
+    at the end of the graph no worker idles while the other finishes a full-size task (on
+    the default drive a stack task of 8 items is ~0.9 s)."""
+    sizes, left = [], int(n_items)
+    while left > 0:
+        s = min(size, max(1, left // (2 * max(1, int(n_workers))))) if taper else size
+        sizes.append(min(s, left))
+        left -= sizes[-1]
+    return sizes
 
 
 def task_key(stage: str, key: str) -> str:
@@ -127,8 +141,9 @@ def check_free_space(plan: Plan) -> None:
 def build_graph(plan: Plan, runs: list[PlannedItem], *, pin_threads: bool = True,
                 batch: int | None = 1, n_workers: int = 1) -> tuple[dict, list[str], dict[str, list[PlannedItem]]]:
     """The Dask graph: one task per ``batch`` consecutive items of a stage (None: per stage,
-    ``auto_batch`` for ``n_workers``); a task's arguments are its stage's spec (small, embedded in every task) and the
-    results of the tasks holding the upstream items that also run. Returns (graph, task keys,
+    ``auto_batch`` for ``n_workers``, the graph's last stage tapering off, see ``chunk_sizes``);
+    a task's arguments are its stage's spec (small, embedded in every task) and the results of
+    the tasks holding the upstream items that also run. Returns (graph, task keys,
     task key -> its items).
 
     The spec is embedded rather than a graph node of its own: a node that every task of a
@@ -148,10 +163,13 @@ def build_graph(plan: Plan, runs: list[PlannedItem], *, pin_threads: bool = True
     by_stage: dict[str, list[PlannedItem]] = {}
     for pi in runs:
         by_stage.setdefault(pi.stage, []).append(pi)
+    last = list(by_stage)[-1] if by_stage else None
     for stage, items in by_stage.items():
         size = max(1, int(batch)) if batch else auto_batch(len(items), n_workers)
-        for i in range(0, len(items), size):
-            chunk = items[i:i + size]
+        i = 0
+        for n in chunk_sizes(len(items), size, n_workers, taper=not batch and stage == last):
+            chunk = items[i:i + n]
+            i += n
             tk = task_key(stage, chunk[0].key)
             deps = list(dict.fromkeys(task_of[d] for pi in chunk for d in pi.item.deps if d in task_of))
             graph[tk] = (run_batch, specs[stage], [ItemTask(pi.item, pi.rel_output) for pi in chunk], deps)
@@ -253,6 +271,98 @@ def _last_frame(tb: str) -> str:
     func = rest.split(" in ", 1)[-1].strip() if " in " in rest else ""
     return f"at {parts[1]}:{line}" + (f" in {func}" if func else "")
 
+class _Cluster:
+    """The executor, opened on first use (``get``) or ahead of it in a background thread
+    (``start``: the cluster starts while the client plans, and the workers import the stage
+    modules meanwhile). ``release`` closes it in the background once no task is left (while the
+    client verifies the dataset); ``close`` waits for that. The lines opening prints are held
+    back and printed by ``get``, so the output's order does not depend on the thread."""
+
+    def __init__(self, scheduler: str, workers: int | None, out: Callable[[str], None],
+                 modules: list[str], timings: dict[str, float]):
+        self.scheduler, self.workers, self.out = scheduler, workers, out
+        self.modules, self.timings = modules, timings
+        self._lines: list[str] = []
+        self._cm: Any = None
+        self._ex: Any = None
+        self._error: BaseException | None = None
+        self._opening: threading.Thread | None = None
+        self._closing: threading.Thread | None = None
+
+    def start(self) -> None:
+        """Open the executor in a background thread (``get`` waits for it)."""
+        self._opening = threading.Thread(target=self._open, name="rss-open-executor", daemon=True)
+        self._opening.start()
+
+    def _open(self) -> None:
+        from pipeline.engine.scheduler import open_executor
+        t0 = time.perf_counter()
+        try:
+            cm = open_executor(self.scheduler, self.workers, self._lines.append)
+            ex = cm.__enter__()
+        except BaseException as err:   # raised again by get, in the caller's thread
+            self._error = err
+            return
+        self._cm, self._ex = cm, ex
+        self.timings["startup"] = time.perf_counter() - t0
+        with contextlib.suppress(Exception):
+            ex.warm(self.modules)
+
+    def _wait_open(self) -> None:
+        if self._opening is not None:
+            self._opening.join()
+        elif self._ex is None and self._error is None:
+            self._open()
+
+    def get(self) -> Any:
+        """The executor (opened now if ``start`` was not called); raises what opening raised."""
+        t0 = time.perf_counter()
+        self._wait_open()
+        self.timings["startup_wait"] = self.timings.get("startup_wait", 0.0) + time.perf_counter() - t0
+        for line in self._lines:
+            self.out(line)
+        self._lines.clear()
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+        return self._ex
+
+    @property
+    def started(self) -> bool:
+        """Whether ``start`` or ``get`` was called (the executor is or is being opened)."""
+        return self._opening is not None or self._ex is not None
+
+    def release(self) -> None:
+        """No more tasks: close the executor in a background thread."""
+        if self._ex is not None and self._closing is None:
+            self._closing = threading.Thread(target=self._exit, name="rss-close-executor", daemon=True)
+            self._closing.start()
+
+    def _exit(self) -> None:
+        cm, self._cm = self._cm, None
+        if cm is not None:
+            cm.__exit__(None, None, None)
+
+    def close(self) -> None:
+        """Close the executor (or wait for ``release`` to have closed it)."""
+        if self._opening is not None:
+            self._opening.join()
+        if self._closing is not None:
+            self._closing.join()
+        else:
+            self._exit()
+
+
+def start_cluster_early(config: Config, scheduler: str, remote: bool, force: tuple[str, ...]) -> bool:
+    """Whether to open the cluster before planning: only where the run will almost surely use
+    it (a distributed scheduler; no dataset at ``paths.shards/<name>`` yet, or stages forced;
+    no shared copy to pull instead), so a re-run with nothing to do starts no cluster."""
+    if scheduler == "synchronous":
+        return False
+    if remote and config.remote.url and config.remote.reuse:
+        return False
+    return bool(force) or not config.dataset_dir.exists()
+
 
 class _Recorder:
     """Client side: turns task results into manifest records and progress."""
@@ -302,13 +412,40 @@ class _Recorder:
                 bar.set_postfix_str(f"{self.n_bad[pi.stage]} failed", refresh=False)
 
     def close(self) -> None:
+        """Close the bars and manifests and compact the manifests this run appended to."""
+        self.close_later().join()
+
+    def close_later(self) -> "_Background":
+        """``close``, compacting in a background thread (join it before the run returns): the
+        client has nothing else to do while the workers write the shards."""
         for bar in self.bars.values():
             bar.close()
-        touched = {s for s, _ in self.results}
-        for s, m in self.manifests.items():
+        stages = {s for s, _ in self.results}
+        touched = [m for s, m in self.manifests.items() if s in stages]
+        for m in self.manifests.values():
             m.close()
-            if s in touched:
-                m.compact()
+        return _Background(lambda: [m.compact() for m in touched], "rss-compact-manifests")
+
+
+class _Background:
+    """``fn`` in a daemon thread; ``join`` waits and raises what ``fn`` raised."""
+
+    def __init__(self, fn: Callable[[], Any], name: str):
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, args=(fn,), name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self, fn: Callable[[], Any]) -> None:
+        try:
+            fn()
+        except BaseException as err:
+            self._error = err
+
+    def join(self) -> None:
+        self._thread.join()
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
 
 
 def _shards_module(name: str | ModuleType) -> ModuleType:
@@ -369,9 +506,13 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
             raise PipelineError(f"unknown stage {s!r} (stages in {config.path.name}: {', '.join(config.stage_names)})")
     if dry_run:
         return _dry_run(config, stages=stages, force=force, remote=remote, out=out, verify=verify)
-    from pipeline.engine.scheduler import open_executor
     check_output_dirs(config)
     with work_lock(config.work_dir), contextlib.ExitStack() as stack:
+        cluster = _Cluster(scheduler, workers, out, [config.stage_module_name(s) for s in config.stage_names],
+                           timings)
+        stack.callback(cluster.close)
+        if start_cluster_early(config, scheduler, remote, force):
+            cluster.start()
         n_tmp = clean_stale_tmp(config.work_dir)
         if n_tmp:
             out(f"removed {n_tmp} temporary files left by an interrupted run")
@@ -380,19 +521,9 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         if gone:
             out(f"removed {len(gone)} temporary dataset folder(s) left by an interrupted write: "
                 + ", ".join(p.name for p in gone[:3]) + (" ..." if len(gone) > 3 else ""))
-        opened: list[Any] = []
-
-        def executor() -> Any:
-            """The cluster, started on first use; drives and stages share it."""
-            if not opened:
-                t_start = clock()
-                opened.append(stack.enter_context(open_executor(scheduler, workers, out)))
-                timings["startup"] = clock() - t_start
-            return opened[0]
-
         if config.drives_to_simulate():
             t0 = clock()
-            n_bad = simulate_drives(config, executor(), progress=progress, out=out)
+            n_bad = simulate_drives(config, cluster.get(), progress=progress, out=out)
             timings["simulate"] = clock() - t0
             if n_bad:
                 return 1
@@ -415,8 +546,13 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         for line in describe_runs(plan, runs, blocked):
             out(line)
         if not runs:
-            return _finish(plan, fp, {}, blocked, whole, stages, shards, progress, out, timings, None)
-        ex = executor()
+            ex = None
+            if cluster.started:                         # started early: write the shards there
+                with contextlib.suppress(PipelineError):   # (a bad --workers: in this process)
+                    ex = cluster.get()
+            return _finish(plan, fp, {}, blocked, whole, stages, shards, progress, out, timings,
+                           _map_of(ex), cluster.release)
+        ex = cluster.get()
         graph, keys, members = build_graph(plan, runs, pin_threads=scheduler != "synchronous",
                                            batch=batch, n_workers=ex.n_workers)
         rec = _Recorder(plan, members, progress)
@@ -424,13 +560,18 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         try:
             ex.execute(graph, keys, rec)
         finally:
-            rec.close()
+            stack.callback(rec.close_later().join)
             timings["graph"] = clock() - t0
             timings["n_workers"] = ex.n_workers
             timings["task_s"] = sum(r.get("duration_s", 0.0) for r in rec.results.values())
         # the shards are written by the workers too, while they are still up
         return _finish(plan, fp, rec.results, blocked, whole, stages, shards, progress, out, timings,
-                       ex.map if ex.n_workers > 1 else None)
+                       _map_of(ex), cluster.release)
+
+
+def _map_of(ex: Any) -> Callable[[Callable, list], list] | None:
+    """The executor's parallel map for writing shards (None: write them in this process)."""
+    return ex.map if ex is not None and ex.n_workers > 1 else None
 
 
 def _pull(config: Config, fp: str, out: Callable[[str], None]) -> bool:
@@ -449,8 +590,10 @@ def _pull(config: Config, fp: str, out: Callable[[str], None]) -> bool:
 
 
 def _finish(plan: Plan, fp: str, results: dict, blocked: list[PlannedItem], whole: bool, stages,
-            shards: str | ModuleType, progress: bool, out, timings: dict, map_fn) -> int:
-    """After the graph: report failures, or write and verify the dataset."""
+            shards: str | ModuleType, progress: bool, out, timings: dict, map_fn,
+            release: Callable[[], None] = lambda: None) -> int:
+    """After the graph: report failures, or write and verify the dataset (``release`` is called
+    once the executor has no more work: after the shards are written)."""
     failures = [r for r in results.values() if r["status"] != "done"]
     if failures or blocked:
         _print_failures(plan, failures, blocked, out)
@@ -459,7 +602,7 @@ def _finish(plan: Plan, fp: str, results: dict, blocked: list[PlannedItem], whol
         out(f"stages {', '.join(stages)} done; the dataset is written when {plan.last_stage} runs")
         return 0
     t0 = time.perf_counter()
-    rc = _write_dataset(plan, fp, _shards_module(shards), progress, out, map_fn)
+    rc = _write_dataset(plan, fp, _shards_module(shards), progress, out, map_fn, release)
     timings["dataset"] = time.perf_counter() - t0
     return rc
 
@@ -502,7 +645,8 @@ def _print_failures(plan: Plan, failures: list[dict], blocked: list[PlannedItem]
         "the next run retries only the failed and skipped items")
 
 
-def _write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out, map_fn=None) -> int:
+def _write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out, map_fn=None,
+                   release: Callable[[], None] = lambda: None) -> int:
     cfg = plan.config
     last = sorted(plan.items[plan.last_stage], key=lambda pi: pi.key)
     out_dir = cfg.dataset_dir
@@ -512,6 +656,7 @@ def _write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out,
                                     config=cfg.raw, samples_per_shard=s.samples_per_shard,
                                     compression=s.compression, compression_level=s.compression_level,
                                     progress=progress, map_fn=map_fn, warn=out)
+    release()                                    # the cluster closes while this process verifies
     problems = shards.verify_dataset(out_dir)
     if problems:
         out(f"dataset at {out_dir} FAILED verification:")

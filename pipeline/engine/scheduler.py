@@ -7,9 +7,10 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import sys
 from typing import Any, Callable, Iterator
 
-from pipeline.engine.tasks import THREAD_ENV, pin_threads
+from pipeline.engine.tasks import THREAD_ENV, pin_threads, warm_imports
 from pipeline.errors import PipelineError
 
 OnResult = Callable[[str, Any], None]
@@ -43,6 +44,9 @@ class SyncExecutor:
         with _Record():
             get_sync(graph, keys)
 
+    def warm(self, modules: list[str]) -> None:
+        """Nothing to warm: this process imports the modules when it plans."""
+
     def each(self, fn: Callable, jobs: list, names: list[str] | None = None) -> Iterator[tuple[int, Any]]:
         """fn over independent jobs, in this process: (index, result or the exception raised)."""
         for i, job in enumerate(jobs):
@@ -59,6 +63,10 @@ class DistributedExecutor:
         self.client = client
         self.name = name
         self.n_workers = len(client.scheduler_info().get("workers", {})) or 1
+
+    def warm(self, modules: list[str]) -> None:
+        """Start importing ``modules`` on every worker and return at once (see ``warm_imports``)."""
+        self.client.run(warm_imports, list(modules), wait=False)
 
     def execute(self, graph: dict, keys: list[str], on_result: OnResult) -> None:
         from distributed import as_completed
@@ -112,6 +120,25 @@ def _make_plugin() -> Any:
     return PinThreads()
 
 
+def _make_fast_exit_plugin() -> Any:
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class FastExit(WorkerPlugin):
+        """Our own local worker processes hold nothing once they close: end the process at
+        once instead of tearing down the interpreter (numpy, scipy, OpenCV, tornado), which
+        took 1.3-1.8 s of every run's tail on a loaded 2-core machine (0.1 s with this)."""
+
+        name = "rss-fast-exit"
+
+        def teardown(self, worker: Any) -> None:
+            for stream in (sys.stdout, sys.stderr):
+                with contextlib.suppress(Exception):
+                    stream.flush()
+            os._exit(0)
+
+    return FastExit()
+
+
 def quiet_distributed_logs() -> None:
     """Run on each worker before shutdown: the scheduler closing first makes heartbeats fail."""
     logging.getLogger("distributed").setLevel(logging.CRITICAL)
@@ -162,6 +189,8 @@ def open_executor(scheduler: str = "local", workers: int | None = None,
                                 f"the cluster (install the same versions everywhere): {err}") from None
     try:
         client.register_plugin(_make_plugin())
+        if cluster is not None:
+            client.register_plugin(_make_fast_exit_plugin())
         out(dashboard_line(client))
         yield DistributedExecutor(client, scheduler if cluster is None else f"local ({len(cluster.workers)} workers)")
     finally:

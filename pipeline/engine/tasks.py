@@ -3,6 +3,7 @@ keys and return small dicts (never arrays); they never raise for a failing item.
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import importlib
 import json
@@ -64,6 +65,24 @@ def pin_threads() -> None:
     except Exception:
         pass
     _pinned = True
+
+
+def import_quietly(modules: list[str]) -> None:
+    """Import ``modules`` (threads pinned first); an import that fails is left for the first
+    task that needs the module, which then reports the error as an item failure."""
+    pin_threads()
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except Exception:
+            pass
+
+
+async def warm_imports(modules: list[str]) -> None:
+    """On a worker (``client.run(..., wait=False)``): import the stage modules while the client
+    still plans, in a thread so the worker takes tasks meanwhile, instead of in each stage's
+    first task (up to ~0.9 s a worker on the default drive, on the critical path)."""
+    await asyncio.get_running_loop().run_in_executor(None, import_quietly, list(modules))
 
 
 def blake2b_file(path: Path) -> str:
