@@ -83,10 +83,25 @@ def bloat_thin(label: np.ndarray, px: int, *, inplace: bool = False,
         sub = code[rows, cols]
     kernel_ = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
     grown = cv2.dilate(sub, kernel_)
-    take = (sub == 0) & (grown != 0)              # non-thin pixels a thin class reaches
     out = label if inplace else label.copy()
+    if use_kernels(kernel):
+        _take_grown(out[rows, cols], sub, grown, _THIN_FROM_CODE_LUT)
+        return out
+    take = (sub == 0) & (grown != 0)              # non-thin pixels a thin class reaches
     np.copyto(out[rows, cols], cv2.LUT(grown, _THIN_FROM_CODE_LUT), where=take)
     return out
+
+
+@jit
+def _take_grown(box, sub, grown, from_code) -> None:
+    """box = from_code[grown] where sub == 0 and grown != 0 (the non-thin pixels a thin class
+    reaches), in one pass."""
+    H, W = sub.shape
+    for i in range(H):
+        for j in range(W):
+            g = grown[i, j]
+            if g != 0 and sub[i, j] == 0:
+                box[i, j] = from_code[g]
 
 
 _THIN_RANGES = tuple(sorted(THIN_CLASSES))
