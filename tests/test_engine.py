@@ -408,3 +408,34 @@ def test_the_cluster_starts_early_only_where_the_run_will_use_it(tmp_path):
     cfg.dataset_dir.mkdir(parents=True)
     assert not start_cluster_early(cfg, "local", True, ())         # a re-run may find nothing to do
     assert start_cluster_early(cfg, "local", True, ("source",))    # forced: it runs
+
+
+def test_dask_names_a_graph_without_walking_each_task_spec():
+    """``client.get`` tokenizes the whole graph; every task embeds its stage's spec (the whole
+    config), and hashing those took 1.5-2.3 s before the first task ran. The spec and item
+    wrappers give dask a short token of their own instead."""
+    from collections.abc import Mapping
+
+    from dask.tokenize import normalize_token
+
+    from pipeline.engine.tasks import ItemTask, StageSpec
+    from pipeline.stage_api import Item
+
+    class Untouchable(Mapping):
+        def __getitem__(self, k):
+            raise AssertionError("the config was walked")
+
+        def __iter__(self):
+            raise AssertionError("the config was walked")
+
+        def __len__(self):
+            raise AssertionError("the config was walked")
+
+    def spec() -> StageSpec:
+        return StageSpec(stage="s", module="m", params=None, work="/w", exts={}, seed=0, config=Untouchable(),
+                         calibration={})
+
+    a, b = spec(), spec()
+    assert normalize_token(a) == a.token and a.token != b.token   # two specs never share a token
+    item = Item(key="seq/1", inputs=("/x",), deps=(), meta={"big": list(range(10))})
+    assert normalize_token(ItemTask(item, "seq/s/1.npz")) == ("seq/1", "seq/s/1.npz")

@@ -12,7 +12,7 @@ import sys
 import time
 import traceback
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -37,6 +37,13 @@ class StageSpec:
     config: Mapping[str, Any]
     calibration: Mapping[str, str]
     pin_threads: bool = True
+    token: str = field(default_factory=lambda: uuid.uuid4().hex, compare=False)
+
+    def __dask_tokenize__(self) -> str:
+        """What dask hashes for this spec when it names the graph: a token of its own. Hashing
+        the fields (the whole config) in each of the ~220 tasks that embed the spec took
+        ``client.get`` 1.5-2.3 s before the first task could start."""
+        return self.token
 
 
 @dataclass(frozen=True)
@@ -45,6 +52,10 @@ class ItemTask:
 
     item: Item
     rel_output: str
+
+    def __dask_tokenize__(self) -> tuple[str, str]:
+        """The item's key and output (unique in a graph) instead of its inputs and meta."""
+        return self.item.key, self.rel_output
 
 
 def pin_threads() -> None:
