@@ -79,8 +79,8 @@ def _row_buffer(h: int, w: int) -> np.ndarray:
 def encode_label_png(label: np.ndarray) -> bytes | None:
     """The PNG bytes cv2.imencode gives for a 2-D uint8 map with _PNG_FAST (libpng: rows with
     filter byte 0, one zlib level-1 stream cut into 8192-byte IDAT chunks); None if encoding
-    failed. Maps over 16 KiB are deflated by the numba kernel (same bytes, ~3x faster: it
-    never slides a window), smaller ones by cv2."""
+    failed. Maps over 16 KiB are deflated by the numba kernel (same bytes, ~3x faster, see
+    _deflate), smaller ones by cv2."""
     h, w = label.shape
     if not _fast_png_ok((h, w)):
         ok, buf = cv2.imencode(".png", label, _PNG_FAST)
