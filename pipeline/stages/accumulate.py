@@ -78,6 +78,7 @@ class Params:
     free_rays: Literal["column", "all"] = "column"   # column: per firing column the ray reaching furthest
     free_band_m: tuple[float, float] | None = None   # heights where a ray's crossing carves (None: height_band_m)
     free_below_beam_deg: float = 0.0   # a ray carves only this far below the beam centre (0: the whole band)
+    beam_elevation_deg: float | None = None   # points further above/below the beam centre take no label
     free_shadow_m: float = 0.0     # free cells this far (range) behind an object/blocked cell stay ignore
     free_shadow_azimuths: int = 0  # ... and behind one on an azimuth this many either side
     class_map: dict[str, str] | None = None   # None = the paper grouping (classes.DEFAULT_GROUPING)
@@ -113,6 +114,8 @@ def _validate(params: Params) -> None:
         raise ConfigError("stages.accumulate.free_band_m: must be [low, high] with low < high")
     if not 0.0 <= float(params.free_below_beam_deg) < 90.0:
         raise ConfigError("stages.accumulate.free_below_beam_deg: must be in [0, 90)")
+    if params.beam_elevation_deg is not None and not 0.0 < float(params.beam_elevation_deg) < 90.0:
+        raise ConfigError("stages.accumulate.beam_elevation_deg: must be in (0, 90) degrees or null")
     if not float(params.free_shadow_m) >= 0:
         raise ConfigError("stages.accumulate.free_shadow_m: must be >= 0 (metres)")
     if not 0 <= int(params.free_shadow_azimuths) <= 16:
@@ -472,7 +475,8 @@ def _near_band_fast(pieces, R: np.ndarray, t: np.ndarray, lo: float, hi: float
 def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
                       az_poses: np.ndarray | None, height_band: tuple[float, float],
                       rng: np.random.Generator, resolve: str, unlabelled: str,
-                      kernel: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      kernel: bool | None = None, beam_elevation_deg: float | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Bin points into the polar grid of one radar scan.
 
     parts: PointGroups or (xyz (3, n) float32 in any frame F, cls (n,) uint8 radar class)
@@ -491,6 +495,8 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     slack = 0.0 if K is None else band_slack(K, height_band)
     fast = use_kernels(kernel)
     q, cls = _near_band(parts, np.asarray(T_mid, np.float64), lo - slack, hi + slack, fast)
+    if beam_elevation_deg is not None:
+        q, cls = in_beam(q, cls, float(beam_elevation_deg))
     if fast:
         return _bin_fast(q, cls, azimuths, K, lo, hi, slack, rng, resolve, unlabelled)
     x, y, z = q
@@ -517,6 +523,12 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     cell = a * N_BINS + r[ok]
     label, count = resolve_cells(cell, cls[ok], A * N_BINS, resolve, rng, unlabelled)
     return label.reshape(A, N_BINS), count.reshape(A, N_BINS)
+
+
+def in_beam(q: np.ndarray, cls: np.ndarray, max_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """The points (3, n) of a radar frame within ``max_deg`` of its beam centre (the x-y plane)."""
+    keep = np.abs(q[2]) <= np.hypot(q[0], q[1]) * np.float32(np.tan(np.radians(max_deg)))
+    return np.ascontiguousarray(q[:, keep]), cls[keep]
 
 
 def _bin_fast(q: np.ndarray, cls: np.ndarray, azimuths: np.ndarray, K: np.ndarray | None,
@@ -756,7 +768,8 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     parts, rays = _gather(item, params, ctx, chain, T_vr, origin, src)
     label, count = accumulate_points(parts, scan.azimuths, T_mid, az_poses,
                                      band, rng_for(ctx.seed, NAME, item.key), params.resolve,
-                                     "ignore" if free else params.unlabelled)
+                                     "ignore" if free else params.unlabelled,
+                                     beam_elevation_deg=params.beam_elevation_deg)
     if free:
         label = free_space_labels(label, count, rays, scan.azimuths, T_mid, az_poses, band,
                                   _free_band(params), float(params.free_margin_m),
