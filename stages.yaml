@@ -45,7 +45,8 @@ stages:                              # run in this order; each item writes one f
     window_m: null                   # or: scans whose vehicle position lies within this path distance
     lidar_stride: 4                  # use every n-th LiDAR scan in the window (4: same label quality as 2, twice the speed)
     moving_window_s: 0.5             # moving classes only from scans this close in time (null = whole window)
-    height_band_m: [-1.0, 1.0]       # keep points from this far below to this far above the radar plane (above 1 m: out of the beam within ~12 m; [-1, 2.5] labels Vegetation at precision 0.57 vs 0.67 against the visible truth)
+    height_band_m: [-2.0, 2.0]       # keep points from this far below to this far above the radar plane (with the beam gate: [-1, 1] labels 34 % fewer object cells at 40-80 m)
+    beam_elevation_deg: 4.6          # ...and within this angle of the beam centre (the radar's x-y plane; 4.6 deg: the simulated beam's gain 0.01): nearer, a roof or canopy in the band is out of the beam (null = no gate)
     motion_compensation: true        # move points into the radar frame at their azimuth's own time
     resolve: random                  # several labels in one cell: random (the paper) | vote
     unlabelled: free_space           # cells with no labelled point: free_space (Empty where a LiDAR ray crossed the band, else ignore) | empty | ignore
@@ -55,6 +56,8 @@ stages:                              # run in this order; each item writes one f
     free_rays: column                # column: per firing column the ray reaching furthest carves | all
     free_band_m: [-3.0, 0.0]         # heights where a ray's crossing carves (null = height_band_m)...
     free_below_beam_deg: 4.6         # ...and only this far below the beam centre: a ray passing higher may fly over an object the radar sees (4.6 deg: the simulated beam's gain 0.01)
+    free_shadow_m: 1.0               # free cells this far behind an object (or unlabelled return) on its azimuth stay ignore: the radar's echo spans the object's depth
+    free_shadow_azimuths: 0          # ...also behind one this many azimuths either side
     single_scan: false               # ablation: only the LiDAR scan nearest in time (per LiDAR)
     class_map:                       # Cityscapes trainId name -> radar class (the paper's grouping)
       road: Empty

@@ -41,7 +41,7 @@ def test_default_config_loads_with_typed_params(tmp_path):
     assert cfg.stage_names == ["segment", "fuse", "accumulate", "stack"]
     acc = cfg.stage_params("accumulate")
     assert acc.window_before_s == 8.0 and isinstance(acc.window_before_s, float)
-    assert tuple(acc.height_band_m) == (-1.0, 1.0)
+    assert tuple(acc.height_band_m) == (-2.0, 2.0) and acc.beam_elevation_deg == 4.6
     assert cfg.stage_module("fuse").__name__ == "pipeline.stages.fuse"
     # relative paths resolve against the config's directory, not the cwd
     assert cfg.work_dir == (tmp_path / "data" / "work").resolve()
@@ -96,7 +96,7 @@ def test_missing_sequence_says_how_to_fix(tmp_path):
     ((r"epochs: \d+", "epochs: eight"), "train.epochs", "expected an integer, got 'eight'"),
     ((re.escape("half: false"), "half: 1"), "stages.segment.half", "expected true or false, got 1"),
     ((r"lidar_stride: \d+", "lidar_stride: 2.5"), "stages.accumulate.lidar_stride", "expected an integer"),
-    ((re.escape("height_band_m: [-1.0, 1.0]"), "height_band_m: [-1.0]"), "stages.accumulate.height_band_m", "got 1 values"),
+    ((re.escape("height_band_m: [-2.0, 2.0]"), "height_band_m: [-1.0]"), "stages.accumulate.height_band_m", "got 1 values"),
 ])
 def test_impossible_or_mistyped_values(tmp_path, edit, key, fragment):
     pattern, new = edit   # a regex, so the test does not depend on the default's value

@@ -34,7 +34,8 @@ What counts, against either truth:
 
 Ablations (each switches one design choice off, same drive, same seed, through the engine
 in one shared work dir so only what changed reruns): nearest Cartesian sampling; unobserved
-cells Empty / ignore instead of LiDAR free space; no class-boundary doubt, no depth doubt in fuse; no per-azimuth
+cells Empty / ignore instead of LiDAR free space; no beam gate; no shadow behind objects; the
+height band [-1, 1] m; no class-boundary doubt, no depth doubt in fuse; no per-azimuth
 motion compensation; no accumulation (only the nearest LiDAR scan of each LiDAR); moving
 classes from the whole window; no z-buffer.
 """
@@ -66,6 +67,9 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     "nearest Cartesian sampling": {"stack": {"label_sampling": "nearest"}},
     "unobserved = Empty": {"accumulate": {"unlabelled": "empty"}},
     "unobserved = ignore (no free space)": {"accumulate": {"unlabelled": "ignore"}},
+    "no beam gate": {"accumulate": {"beam_elevation_deg": None}},
+    "no shadow behind objects": {"accumulate": {"free_shadow_m": 0.0}},
+    "height band [-1, 1] m": {"accumulate": {"height_band_m": [-1.0, 1.0]}},
     "no per-azimuth motion comp.": {"accumulate": {"motion_compensation": False}},
     "no accumulation (nearest scan)": {"accumulate": {"single_scan": True}},
     "moving classes, whole window": {"accumulate": {"moving_window_s": None}},
