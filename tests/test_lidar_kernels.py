@@ -13,7 +13,7 @@ import pytest
 from pipeline.errors import FormatError
 from pipeline.robotcar import CameraModel
 from pipeline.stages import accumulate as acc
-from pipeline.stages import fuse
+from pipeline.stages import _inflate, fuse
 from pipeline.stages.projection import signed_permutation
 
 # camera frame x forward -> image frame (x right, y down, z forward)
@@ -155,10 +155,10 @@ def test_height_group_kernel_gives_the_reference_group():
 def test_inflate_gives_zlib_bytes_and_none_on_a_wrong_size():
     data = np.random.default_rng(5).integers(0, 40, 300_000).astype(np.uint8).tobytes()
     comp = zlib.compress(data, 6)
-    assert bytes(fuse.inflate(comp, len(data))) == data
-    if fuse._libdeflate() is not None:
-        assert fuse.inflate(comp, len(data) - 1) is None
-        assert fuse.inflate(comp[:-20], len(data)) is None
+    assert bytes(_inflate.inflate(comp, len(data))) == data
+    if _inflate._libdeflate() is not None:
+        assert _inflate.inflate(comp, len(data) - 1) is None
+        assert _inflate.inflate(comp[:-20], len(data)) is None
 
 
 def test_plain_png_reader_gives_the_label_maps_cv2_decodes(tmp_path):
@@ -167,17 +167,17 @@ def test_plain_png_reader_gives_the_label_maps_cv2_decodes(tmp_path):
     rng = np.random.default_rng(6)
     lab = np.repeat(np.repeat(rng.integers(0, 19, (30, 40)), 9, 0), 7, 1).astype(np.uint8)
     write_label_png(tmp_path / "a.png", lab)
-    got = fuse.read_plain_png(tmp_path / "a.png")
+    got = _inflate.read_plain_png(tmp_path / "a.png")
     assert got is not None and got.flags.c_contiguous and np.array_equal(got, read_label_png(tmp_path / "a.png"))
     # filtered rows (cv2's default), colour, or not a PNG: left to libpng
     cv2.imwrite(str(tmp_path / "f.png"), lab)
-    got = fuse.read_plain_png(tmp_path / "f.png")
+    got = _inflate.read_plain_png(tmp_path / "f.png")
     assert got is None or np.array_equal(got, lab)
     cv2.imwrite(str(tmp_path / "c.png"), np.dstack([lab] * 3))
-    assert fuse.read_plain_png(tmp_path / "c.png") is None
+    assert _inflate.read_plain_png(tmp_path / "c.png") is None
     (tmp_path / "x.png").write_bytes(b"\x89PNG\r\n\x1a\nshort")
-    assert fuse.read_plain_png(tmp_path / "x.png") is None
-    assert fuse.read_plain_png(tmp_path / "missing.png") is None
+    assert _inflate.read_plain_png(tmp_path / "x.png") is None
+    assert _inflate.read_plain_png(tmp_path / "missing.png") is None
 
 
 def test_resolve_cells_fast_reuses_its_buffers_cleanly():

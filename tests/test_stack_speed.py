@@ -148,11 +148,11 @@ def _cv2(data: bytes) -> np.ndarray:
 @pytest.fixture(params=["libdeflate", "zlib"])
 def inflater(request, monkeypatch):
     """The decoder's inflate by libdeflate (where the system has it) and by zlib."""
-    from pipeline.stages import fuse
+    from pipeline.stages import _inflate
 
     if request.param == "zlib":
-        monkeypatch.setattr(fuse._DEFLATE, "dec", None, raising=False)
-    elif fuse._libdeflate() is None:
+        monkeypatch.setattr(_inflate._DEFLATE, "dec", None, raising=False)
+    elif _inflate._libdeflate() is None:
         pytest.skip("no libdeflate on this system")
     return request.param
 

@@ -20,7 +20,6 @@ block the smallest of stored, fixed and dynamic Huffman coding, with zlib's tree
 from __future__ import annotations
 
 import ctypes
-import os
 import zlib
 
 import numpy as np
@@ -28,6 +27,7 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
+from ._inflate import library
 from .binning import jit
 
 WSIZE = 1 << 15
@@ -541,14 +541,13 @@ def adler32(data: np.ndarray) -> int:
     SIMD sum is ~10x zlib's on a 1 MB map), else zlib; a checksum, the same value either way.
     RSS_LIBDEFLATE=0 keeps zlib."""
     if not _ADLER:
-        fn = None
-        if os.environ.get("RSS_LIBDEFLATE", "1") != "0":
+        fn, lib = None, library()
+        if lib is not None:
             try:
-                lib = ctypes.CDLL("libdeflate.so.0")
                 fn = lib.libdeflate_adler32
                 fn.argtypes = [ctypes.c_uint32, ctypes.c_void_p, ctypes.c_size_t]
                 fn.restype = ctypes.c_uint32
-            except (OSError, AttributeError):
+            except AttributeError:
                 fn = None
         _ADLER.append(fn)
     fn = _ADLER[0]

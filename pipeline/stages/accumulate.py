@@ -52,7 +52,8 @@ from ._io import peak_rss_mb, read_npz, write_npz
 from .binning import (azimuth_index, azimuth_move_kernel, band_keep_kernel, fast_azimuth_index,
                       fast_cells, height_group_kernel, jit, range_bin, range_keep_kernel, resolve_cells,
                       resolve_cells_fast, use_kernels)
-from .fuse import firing_fraction, inflate, read_fused, sequence_origin
+from ._inflate import inflate
+from .fuse import firing_fraction, read_fused, sequence_origin
 
 NAME = "accumulate"
 OUTPUT_EXT = ".npz"
@@ -664,7 +665,7 @@ def read_radar_header(path: str | os.PathLike) -> RadarHeader:
     """The azimuth rows' 11 header bytes of a radar PNG without decoding the 3768 power bins:
     inflate the image data and undo the row filters on those bytes only (a PNG filter looks at
     the bytes to the left and above, never to the right). 13 ms instead of cv2's 23 with zlib's
-    inflate, 4 with libdeflate's (``fuse.inflate``, where the system has it). Anything but an 8-bit greyscale, non-interlaced PNG of the radar's size is read by
+    inflate, 4 with libdeflate's (``_inflate.inflate``, where the system has it). Anything but an 8-bit greyscale, non-interlaced PNG of the radar's size is read by
     ``load_radar`` (whose errors name the file)."""
     from pipeline.robotcar import load_radar
 

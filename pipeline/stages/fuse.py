@@ -39,10 +39,7 @@ repeat the reference's float operations in order, so the labels are the same bit
 
 from __future__ import annotations
 
-import os
 import re
-import struct
-import threading
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +53,7 @@ from pipeline.seeding import rng_for
 from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq, segment
+from ._inflate import read_plain_png
 from ._io import FileCache, peak_rss_mb, read_label_png, write_npz
 from .binning import jit, use_kernels
 from .projection import (NO_LABEL, borrowed_label, camera_labels, choose_labels, near_other_class,
@@ -437,87 +435,3 @@ def _stored_npz(path) -> dict[str, np.ndarray] | None:
         arr = np.frombuffer(data, dtype, count, offset=start + body + hlen).reshape(shape)
         out[info.filename[:-4]] = arr
     return out
-
-
-# ------------------------------------------------------------------ PNG reading
-def read_plain_png(path) -> np.ndarray | None:
-    """(H, W) uint8 of an 8-bit greyscale, non-interlaced PNG whose rows are all unfiltered
-    (what ``_io.write_label_png`` writes), by ``inflate`` (libdeflate: 0.4 ms instead of cv2's
-    1.3 for a 1280 x 960 label map); None for anything else or an unreadable file (the
-    caller's reader then decodes it, or names the file in its error)."""
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except OSError:
-        return None
-    if data[:8] != b"\x89PNG\r\n\x1a\n":
-        return None
-    pos, idat, ihdr, kind = 8, [], None, b""
-    try:
-        while pos + 8 <= len(data):
-            size, kind = struct.unpack(">I4s", data[pos:pos + 8])
-            body = data[pos + 8:pos + 8 + size]
-            if kind == b"IHDR":
-                ihdr = struct.unpack(">IIBBBBB", body)
-            elif kind == b"IDAT":
-                idat.append(body)
-            elif kind == b"IEND":
-                break
-            pos += 12 + size
-    except struct.error:
-        return None
-    if kind != b"IEND" or ihdr is None or ihdr[2:] != (8, 0, 0, 0, 0):
-        return None
-    W, H = int(ihdr[0]), int(ihdr[1])
-    try:
-        raw = inflate(b"".join(idat), H * (W + 1))
-    except zlib.error:
-        return None
-    if raw is None or len(raw) != H * (W + 1):
-        return None
-    rows = np.frombuffer(raw, np.uint8).reshape(H, W + 1)
-    if rows[:, 0].any():                          # a filtered row: leave it to libpng
-        return None
-    return np.ascontiguousarray(rows[:, 1:])
-
-
-def inflate(data: bytes, size: int) -> bytes | np.ndarray | None:
-    """The zlib stream ``data`` inflated, ``size`` bytes expected: by libdeflate when the system
-    has it (3x faster than zlib on a radar scan: 4 ms instead of 11, the largest single cost of
-    the stage), else zlib; the same bytes either way. None when libdeflate finds the stream
-    corrupt or of another size (zlib.error from zlib)."""
-    dec = _libdeflate()
-    if dec is None:
-        return zlib.decompress(data)
-    lib, handle = dec
-    import ctypes
-    out = np.empty(int(size), np.uint8)
-    n = ctypes.c_size_t(0)
-    rc = lib.libdeflate_zlib_decompress(handle, data, len(data), out.ctypes.data, out.size, ctypes.byref(n))
-    return out if rc == 0 and n.value == out.size else None
-
-
-_DEFLATE = threading.local()
-
-
-def _libdeflate():
-    """(library, decompressor) of the system's libdeflate, one decompressor per thread (they
-    are not thread-safe); None when it is not installed or RSS_LIBDEFLATE=0."""
-    if not hasattr(_DEFLATE, "dec"):
-        _DEFLATE.dec = None
-        if os.environ.get("RSS_LIBDEFLATE", "1") != "0":
-            try:
-                import ctypes
-                lib = ctypes.CDLL("libdeflate.so.0")
-                lib.libdeflate_alloc_decompressor.restype = ctypes.c_void_p
-                lib.libdeflate_zlib_decompress.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_size_t,
-                                                           ctypes.c_void_p, ctypes.c_size_t,
-                                                           ctypes.POINTER(ctypes.c_size_t)]
-                lib.libdeflate_zlib_decompress.restype = ctypes.c_int
-                handle = lib.libdeflate_alloc_decompressor()
-                _DEFLATE.dec = (lib, handle) if handle else None
-            except (OSError, AttributeError):
-                _DEFLATE.dec = None
-    return _DEFLATE.dec
-
-

@@ -141,7 +141,7 @@ def read_truth(path: Path) -> np.ndarray:
     """The simulator's label image: unfiltered 8-bit PNGs (all it writes) inflated directly
     (libdeflate where the system has it: ~0.3 ms instead of cv2's ~1.3 for 1024 x 1024), any
     other PNG, or an unreadable file, by read_label_png (same pixels, its errors)."""
-    from .fuse import read_plain_png
+    from ._inflate import read_plain_png
     truth = read_plain_png(path)
     return read_label_png(path) if truth is None else truth
 
