@@ -48,3 +48,16 @@ def test_gate_is_symmetric_and_matches_the_angle():
     q, cls = acc.in_beam(np.asarray(p, np.float32).T, np.arange(len(p)).astype(np.uint8), 3.0)
     assert q.shape[1] == int((elev <= 3.0).sum())
     assert np.allclose(np.sort(q[0]), np.sort(p[elev <= 3.0, 0].astype(np.float32)))
+
+
+def test_in_beam_kernel_equals_the_reference():
+    rng = np.random.default_rng(7)
+    q = np.asarray(rng.uniform(-80, 80, (3, 50_000)), np.float32)
+    q[2] *= 0.05
+    q = q[:, ::2]                                           # a strided view, as the band cut gives
+    cls = rng.integers(0, 7, q.shape[1]).astype(np.uint8)
+    for deg in (1.0, 4.6, 20.0):
+        got, got_cls = acc.in_beam(q, cls, deg, kernel=True)
+        want, want_cls = acc.in_beam(q, cls, deg, kernel=False)
+        assert np.array_equal(got, want) and np.array_equal(got_cls, want_cls)
+        assert 0 < got.shape[1] < q.shape[1]

@@ -497,7 +497,7 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     fast = use_kernels(kernel)
     q, cls = _near_band(parts, np.asarray(T_mid, np.float64), lo - slack, hi + slack, fast)
     if beam_elevation_deg is not None:
-        q, cls = in_beam(q, cls, float(beam_elevation_deg))
+        q, cls = in_beam(q, cls, float(beam_elevation_deg), fast)
     if fast:
         return _bin_fast(q, cls, azimuths, K, lo, hi, slack, rng, resolve, unlabelled)
     x, y, z = q
@@ -526,10 +526,32 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     return label.reshape(A, N_BINS), count.reshape(A, N_BINS)
 
 
-def in_beam(q: np.ndarray, cls: np.ndarray, max_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """The points (3, n) of a radar frame within ``max_deg`` of its beam centre (the x-y plane)."""
-    keep = np.abs(q[2]) <= np.hypot(q[0], q[1]) * np.float32(np.tan(np.radians(max_deg)))
+def in_beam(q: np.ndarray, cls: np.ndarray, max_deg: float, kernel: bool | None = None
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """The points (3, n) float32 of a radar frame within ``max_deg`` of its beam centre (the
+    x-y plane), with their classes: z^2 <= (x^2 + y^2) tan^2, in float64 (kernel and reference
+    alike)."""
+    t2 = float(np.tan(np.radians(float(max_deg)))) ** 2
+    if use_kernels(kernel):
+        out, out_cls = np.empty_like(q), np.empty_like(cls)
+        k = _in_beam_kernel(q, cls, t2, out, out_cls)
+        return out[:, :k], out_cls[:k]
+    x, y, z = (np.asarray(c, np.float64) for c in q)
+    keep = z * z <= (x * x + y * y) * t2
     return np.ascontiguousarray(q[:, keep]), cls[keep]
+
+
+@jit
+def _in_beam_kernel(q, cls, t2, out, out_cls) -> int:
+    """``in_beam``'s test and compress in one pass; returns the number kept."""
+    k = 0
+    for i in range(q.shape[1]):
+        x, y, z = np.float64(q[0, i]), np.float64(q[1, i]), np.float64(q[2, i])
+        if z * z <= (x * x + y * y) * t2:
+            out[0, k], out[1, k], out[2, k] = q[0, i], q[1, i], q[2, i]
+            out_cls[k] = cls[i]
+            k += 1
+    return k
 
 
 def _bin_fast(q: np.ndarray, cls: np.ndarray, azimuths: np.ndarray, K: np.ndarray | None,

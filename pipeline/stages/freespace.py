@@ -562,12 +562,17 @@ def _compose_kernel(label, count, diff, blocked, shadow_bins, shadow_azimuths, o
         for b in range(B):
             run += diff[b, a]
             if shadow_bins > 0:
-                for d in range(-shadow_azimuths, shadow_azimuths + 1):
-                    r = (a + d) % A
-                    if blocked[r, b] > 0 or (count[r, b] > 0 and label[r, b] != EMPTY
-                                             and label[r, b] != IGNORE):
+                if shadow_azimuths == 0:
+                    if blocked[a, b] > 0 or (count[a, b] > 0 and label[a, b] != EMPTY
+                                             and label[a, b] != IGNORE):
                         last = b
-                        break
+                else:
+                    for d in range(-shadow_azimuths, shadow_azimuths + 1):
+                        r = (a + d) % A
+                        if blocked[r, b] > 0 or (count[r, b] > 0 and label[r, b] != EMPTY
+                                                 and label[r, b] != IGNORE):
+                            last = b
+                            break
             if count[a, b] > 0:
                 out[a, b] = label[a, b]
             elif run > 0 and blocked[a, b] == 0 and b - last > shadow_bins:
