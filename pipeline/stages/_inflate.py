@@ -19,6 +19,16 @@ def read_plain_png(path) -> np.ndarray | None:
     (what ``_io.write_label_png`` writes), by ``inflate`` (libdeflate: 0.4 ms instead of cv2's
     1.3 for a 1280 x 960 label map); None for anything else or an unreadable file (the
     caller's reader then decodes it, or names the file in its error)."""
+    rows = png_rows(path)
+    if rows is None or rows[:, 0].any():          # a filtered row: leave it to libpng
+        return None
+    return np.ascontiguousarray(rows[:, 1:])
+
+
+def png_rows(path, shape: tuple[int, int] | None = None) -> np.ndarray | None:
+    """(H, W + 1) uint8 of an 8-bit greyscale, non-interlaced PNG (of ``shape`` (H, W) if
+    given): each row's filter byte, then its (still filtered) bytes; None for any other PNG or
+    an unreadable file."""
     try:
         with open(path, "rb") as f:
             data = f.read()
@@ -43,16 +53,15 @@ def read_plain_png(path) -> np.ndarray | None:
     if kind != b"IEND" or ihdr is None or ihdr[2:] != (8, 0, 0, 0, 0):
         return None
     W, H = int(ihdr[0]), int(ihdr[1])
+    if shape is not None and (H, W) != tuple(shape):
+        return None
     try:
         raw = inflate(b"".join(idat), H * (W + 1))
     except zlib.error:
         return None
     if raw is None or len(raw) != H * (W + 1):
         return None
-    rows = np.frombuffer(raw, np.uint8).reshape(H, W + 1)
-    if rows[:, 0].any():                          # a filtered row: leave it to libpng
-        return None
-    return np.ascontiguousarray(rows[:, 1:])
+    return np.frombuffer(raw, np.uint8).reshape(H, W + 1)
 
 
 def inflate(data: bytes, size: int) -> bytes | np.ndarray | None:

@@ -31,8 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import struct
-import zlib
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,7 +50,7 @@ from ._io import peak_rss_mb, read_npz, write_npz
 from .binning import (azimuth_index, azimuth_move_kernel, band_keep_kernel, fast_azimuth_index,
                       fast_cells, height_group_kernel, jit, range_bin, range_keep_kernel, resolve_cells,
                       resolve_cells_fast, use_kernels)
-from ._inflate import inflate
+from ._inflate import png_rows
 from .fuse import firing_fraction, read_fused, sequence_origin
 
 NAME = "accumulate"
@@ -703,32 +701,10 @@ def read_radar_header(path: str | os.PathLike) -> RadarHeader:
 def _png_row_heads(path: str | os.PathLike, shape: tuple[int, int], n: int) -> np.ndarray | None:
     """The first ``n`` bytes of every row (H, n) uint8 of a plain 8-bit greyscale PNG of
     ``shape`` (H, W), or None when the file is anything else (or unreadable)."""
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-        if data[:8] != b"\x89PNG\r\n\x1a\n":
-            return None
-        pos, idat, ihdr = 8, [], None
-        while pos + 8 <= len(data):
-            size, kind = struct.unpack(">I4s", data[pos:pos + 8])
-            body = data[pos + 8:pos + 8 + size]
-            if kind == b"IHDR":
-                ihdr = struct.unpack(">IIBBBBB", body)
-            elif kind == b"IDAT":
-                idat.append(body)
-            elif kind == b"IEND":
-                break
-            pos += 12 + size
-        H, W = shape
-        if kind != b"IEND" or ihdr != (W, H, 8, 0, 0, 0, 0):
-            return None
-        raw = inflate(b"".join(idat), H * (W + 1))
-    except (OSError, struct.error, zlib.error):
+    rows = png_rows(path, shape)
+    if rows is None:
         return None
-    if raw is None or len(raw) != H * (W + 1):
-        return None
-    rows = np.frombuffer(raw, np.uint8).reshape(H, W + 1)
-    out = np.empty((H, n), np.uint8)
+    out = np.empty((shape[0], n), np.uint8)
     return out if _unfilter_heads(np.ascontiguousarray(rows[:, :n + 1]), out) else None
 
 
