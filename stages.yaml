@@ -116,3 +116,4 @@ train:
   flips: true                        # random horizontal/vertical flips of train samples
   eval_figures: 4                    # scan/target/prediction panels written by make evaluate
   threads: 1                         # torch CPU threads (0 = all cores); 1 = reproducible, fast on a shared CPU
+  unlabelled_weight: 0.05            # unlabelled (255) pixels count as Empty with this weight (0 = ignored, the paper): town test split vs visible truth 0.084 -> 0.175
