@@ -175,20 +175,27 @@ def test_learning_curve_writes_its_table_and_resumes(town, tmp_path, capsys):
     assert capsys.readouterr().out.count("not retrained") == 4
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert list(csv.DictReader((out / "learning_curve.csv").open())) == rows
-    # A run recorded before a TrainConfig field existed (absent, now at its default) is the same
-    # run; one recorded with another value of it is not.
+    # A run recorded before a TrainConfig field existed is read with that field's default: the
+    # same run where the config asks for the default (target: labels), another run where it
+    # asks for something else (stages.yaml's unlabelled_weight 0.05 against the default 0).
     metrics = tmp_path / "runs" / "default-lc-d1" / "metrics.json"
     record = json.loads(metrics.read_text())
-    record["config"].pop("unlabelled_weight")
+    assert record["config"]["target"] == TrainConfig().target
+    record["config"].pop("target")
     metrics.write_text(json.dumps(record))
     assert lc.main(argv) == 0
     assert capsys.readouterr().out.count("not retrained") == 4
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert record["config"]["unlabelled_weight"] != TrainConfig().unlabelled_weight
+    record["config"].pop("unlabelled_weight")
+    metrics.write_text(json.dumps(record))
+    assert lc.main(argv) == 0
+    assert capsys.readouterr().out.count("not retrained") == 3
+    record = json.loads(metrics.read_text())                  # d1 retrained: recorded afresh
     record["config"]["unlabelled_weight"] = 0.5
     metrics.write_text(json.dumps(record))
     assert lc.main(argv) == 0
     assert capsys.readouterr().out.count("not retrained") == 3
-
 
 def test_learning_curve_refuses_impossible_drive_counts(town):
     with pytest.raises(PipelineError, match="1..2"):
