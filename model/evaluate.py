@@ -402,5 +402,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from pipeline.__main__ import run_verb
+    from pipeline.errors import run_verb
     sys.exit(run_verb(main, sys.argv[1:]))

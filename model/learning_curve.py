@@ -45,7 +45,7 @@ from typing import Any
 
 from model.config import TrainConfig, config_dict, load_train_config
 from model.data import drive_rows, has_truth, read_manifest
-from model.train import LAST, METRICS, atomic_write_bytes, save_json
+from model.train import LAST, METRICS, write_atomically, save_json
 from pipeline.classes import PEDESTRIAN, POLE, RADAR_CLASSES
 from pipeline.errors import PipelineError
 
@@ -279,8 +279,8 @@ def learning_curve(base: TrainConfig, dataset_dir: str | Path, runs_dir: str | P
             f"IoU columns: against the truth, full horizon. Baselines are fitted on the whole train split."]
     out_dir.mkdir(parents=True, exist_ok=True)
     table = [{k: v for k, v in r.items() if k != "details"} for r in rows]
-    atomic_write_bytes(out_dir / TABLE, lambda p: p.write_text(markdown(table, head), encoding="utf-8"))
-    atomic_write_bytes(out_dir / CSV_FILE, lambda p: p.write_text(csv_text(table), encoding="utf-8"))
+    write_atomically(out_dir / TABLE, lambda p: p.write_text(markdown(table, head), encoding="utf-8"))
+    write_atomically(out_dir / CSV_FILE, lambda p: p.write_text(csv_text(table), encoding="utf-8"))
     save_json(out_dir / JSON_FILE, {"dataset": str(dataset_dir), "fingerprint": manifest.get("fingerprint"),
                                     "steps": steps, "radius_m": radius, "columns": COLUMNS, "rows": rows})
     print(markdown(table, []).strip())
@@ -326,5 +326,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from pipeline.__main__ import run_verb
+    from pipeline.errors import run_verb
     sys.exit(run_verb(main, sys.argv[1:]))

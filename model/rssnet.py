@@ -61,7 +61,7 @@ class SeparableConv(nn.Sequential):
 
 
 @dataclass(frozen=True)
-class StageSpec:
+class EncoderStage:
     """One encoder stage: ``len(dilations)`` separable convs to ``channels`` channels."""
 
     channels: int
@@ -69,13 +69,13 @@ class StageSpec:
 
 
 # At width 1.0. Stages 1-2 (full and 1/2 resolution) are dilated; the later ones are not.
-ENCODER_STAGES: tuple[StageSpec, ...] = (
-    StageSpec(32, (1, 2)),            # 1/1
-    StageSpec(64, (1, 2)),            # 1/2
-    StageSpec(128, (1, 1)),           # 1/4  -> decoder's low-level features
-    StageSpec(256, (1, 1, 1)),        # 1/8
-    StageSpec(728, (1,) * 8 + (1,)),  # 1/16 -> ASPP (Xception-style middle flow)
-    StageSpec(1024, (1, 1)),          # 1/16 exit
+ENCODER_STAGES: tuple[EncoderStage, ...] = (
+    EncoderStage(32, (1, 2)),            # 1/1
+    EncoderStage(64, (1, 2)),            # 1/2
+    EncoderStage(128, (1, 1)),           # 1/4  -> decoder's low-level features
+    EncoderStage(256, (1, 1, 1)),        # 1/8
+    EncoderStage(728, (1,) * 8 + (1,)),  # 1/16 -> ASPP (Xception-style middle flow)
+    EncoderStage(1024, (1, 1)),          # 1/16 exit
 )
 POOL_AFTER = (0, 1, 2, 3)              # a 2x2 max-pool after these stages: 4 in all
 LOW_LEVEL_STAGE = 2                    # its output (1/4) feeds the decoder
@@ -85,7 +85,7 @@ class Encoder(nn.Module):
     """Separable-conv stages with four max-pools; returns (features at 1/4, features at 1/16)."""
 
     def __init__(self, in_ch: int = 3, width: float = 1.0,
-                 stages: tuple[StageSpec, ...] = ENCODER_STAGES):
+                 stages: tuple[EncoderStage, ...] = ENCODER_STAGES):
         super().__init__()
         self.stages = nn.ModuleList()
         ch = in_ch

@@ -76,7 +76,7 @@ def lr_at(step: int, total: int, base: float) -> float:
     return base * (FINAL_LR_FRACTION + (1 - FINAL_LR_FRACTION) * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
-def atomic_write_bytes(path: Path, write) -> None:
+def write_atomically(path: Path, write) -> None:
     """Call ``write(tmp_path)``, then rename into place: never a half-written file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
@@ -89,11 +89,11 @@ def atomic_write_bytes(path: Path, write) -> None:
 
 
 def save_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, lambda p: p.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8"))
+    write_atomically(path, lambda p: p.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8"))
 
 
 def save_checkpoint(path: Path, ckpt: dict) -> None:
-    atomic_write_bytes(path, lambda p: torch.save(ckpt, p))
+    write_atomically(path, lambda p: torch.save(ckpt, p))
 
 
 CHECKPOINT_KEYS = ("model", "config", "epoch")
@@ -191,7 +191,7 @@ def loss_pixels(cfg: TrainConfig, manifest: dict, selection: DriveSelection | No
 
 
 @torch.no_grad()
-def validate(model: torch.nn.Module, loader, loss_fn, device: torch.device, autocast,
+def validation_loss(model: torch.nn.Module, loader, loss_fn, device: torch.device, autocast,
              cfg: TrainConfig | None = None) -> dict:
     """Loss and confusion matrix over one pass of ``loader`` (input and target by ``cfg``)."""
     model.eval()
@@ -341,7 +341,7 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
         if cfg.max_steps is not None:
             record["steps_end"] = epoch * steps_per_epoch + steps
         if len(val_ds):
-            val = validate(model, make_loader(val_ds, cfg.batch_size, min(cfg.num_workers, len(val_ds.shards))),
+            val = validation_loss(model, make_loader(val_ds, cfg.batch_size, min(cfg.num_workers, len(val_ds.shards))),
                            loss_fn, device, autocast, cfg)
             iou = iou_per_class(val["confusion"])
             record.update(val_loss=val["loss"], val_miou=json_float(mean_iou(val["confusion"])),
@@ -387,5 +387,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from pipeline.__main__ import run_verb
+    from pipeline.errors import run_verb
     sys.exit(run_verb(main, sys.argv[1:]))

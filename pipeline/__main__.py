@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import importlib
 import sys
-from typing import Callable
 
-from pipeline.errors import PipelineError
+from pipeline.errors import run_verb
 
 VERBS: dict[str, tuple[str, str, str]] = {
     # verb: (module, function, one-line help)
@@ -41,19 +40,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     module, func, _ = VERBS[verb]
     return run_verb(lambda argv: getattr(importlib.import_module(module), func)(argv), rest)
-
-
-def run_verb(fn: Callable[[list[str]], int | None], argv: list[str]) -> int:
-    """Every command line's one error policy: a PipelineError is one line and exit code 1,
-    Ctrl-C is 130 (also used by ``python -m model.train`` / ``model.evaluate``)."""
-    try:
-        return int(fn(argv) or 0)
-    except PipelineError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
 
 
 if __name__ == "__main__":

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import sys
 from os import PathLike
+from typing import Callable
 
 
 class PipelineError(Exception):
@@ -27,3 +29,16 @@ class PoseCoverageError(PipelineError, ValueError):
 
 class ConfigError(PipelineError, ValueError):
     """stages.yaml is invalid; the message names the file, the line and the key."""
+
+
+def run_verb(fn: Callable[[list[str]], int | None], argv: list[str]) -> int:
+    """Every command line's one error policy: a PipelineError is one line and exit code 1,
+    Ctrl-C is 130 (also used by ``python -m model.train`` / ``model.evaluate``)."""
+    try:
+        return int(fn(argv) or 0)
+    except PipelineError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

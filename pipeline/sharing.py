@@ -387,7 +387,7 @@ def _size(n: int) -> str:
     return str(n)
 
 
-def format_table(found: list[tuple[str, DatasetManifest | FormatError]]) -> str:
+def format_datasets_table(found: list[tuple[str, DatasetManifest | FormatError]]) -> str:
     head = ("fingerprint", "name", "created", "train", "val", "test", "size", "config")
     rows = [head]
     for where, m in found:
@@ -519,7 +519,7 @@ def datasets_main(argv: list[str]) -> int:
     elif not found:
         print("no datasets")
     else:
-        print(format_table(found))
+        print(format_datasets_table(found))
     return 0
 
 

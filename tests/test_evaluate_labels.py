@@ -64,7 +64,7 @@ def test_score_outputs_reads_files_and_ignores_255(tmp_path):
     r = ev.score_outputs([(tmp_path / "p.npz", tmp_path / "t.png")])
     assert r["classes"]["Empty"]["true_cells"] == 400 * 300     # only non-ignored cells scored
     assert r["classes"]["Empty"]["precision"] == 1.0 and r["coverage"] == 0.0
-    table = label_report.format_table(r)
+    table = label_report.format_label_table(r)
     assert "Construction" in table and "80m+" in table
     label_report.plot_summary(r, tmp_path / "fig.png", {"a": r, "b": r})
     assert (tmp_path / "fig.png").stat().st_size > 1000

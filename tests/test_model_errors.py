@@ -77,7 +77,7 @@ def test_a_corrupt_shard_read_in_a_worker_is_named(tiny, tmp_path, workers):
 def test_command_line_names_the_corrupt_shard_in_one_line(tiny, tmp_path, capsys):
     import yaml
 
-    from pipeline.__main__ import run_verb
+    from pipeline.errors import run_verb
     from test_learning_curve import REPO
     bad = corrupt_copy(tiny, tmp_path / "shards" / "bad", fix_manifest=True)
     doc = yaml.safe_load((REPO / "stages.yaml").read_text())

@@ -185,7 +185,7 @@ def test_config_overrides_and_errors(tmp_path, monkeypatch):
 def test_model_command_lines_share_the_pipeline_error_policy(tmp_path, capsys):
     """A bad config is one 'error:' line and exit code 1, as for every python -m pipeline verb."""
     from model import evaluate as evaluate_mod, train as train_mod
-    from pipeline.__main__ import run_verb
+    from pipeline.errors import run_verb
     missing = str(tmp_path / "missing.yaml")
     for main in (train_mod.main, evaluate_mod.main):
         assert run_verb(main, ["--config", missing]) == 1

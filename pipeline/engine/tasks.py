@@ -4,7 +4,6 @@ keys and return small dicts (never arrays); they never raise for a failing item.
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import importlib
 import json
 import os
@@ -16,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from pipeline.engine.fingerprint import file_digest
 from pipeline.errors import PipelineError
 from pipeline.stage_api import Item, RunContext
 
@@ -96,14 +96,6 @@ async def warm_imports(modules: list[str]) -> None:
     await asyncio.get_running_loop().run_in_executor(None, import_quietly, list(modules))
 
 
-def blake2b_file(path: Path) -> str:
-    h = hashlib.blake2b(digest_size=32)
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def tmp_output_path(final: Path) -> Path:
     """``<dir>/.tmp-<uuid>-<name><ext>``: same directory (so os.replace is atomic), same ext."""
     return final.with_name(f"{TMP_PREFIX}{uuid.uuid4().hex}-{final.name}")
@@ -160,7 +152,7 @@ def run_item(spec: StageSpec, task: ItemTask, upstream: list[dict]) -> dict:
         info = json.loads(json.dumps(info, default=_json_default))
         if not tmp.is_file():
             raise RuntimeError(f"{spec.module}.run wrote no output at ctx.output_path ({tmp.name})")
-        digest = blake2b_file(tmp)
+        digest = file_digest(tmp)
         size = tmp.stat().st_size
         os.replace(tmp, final)
     except Exception as err:

@@ -11,7 +11,7 @@ import numpy as np
 from pipeline.classes import RADAR_CLASSES
 
 
-def format_table(summary: Mapping[str, Any]) -> str:
+def format_label_table(summary: Mapping[str, Any]) -> str:
     rows = [f"{'class':<14}{'prec':>8}{'recall':>8}{'IoU':>8}  |{'prec~':>8}{'recall~':>9}{'F1~':>8}"
             f"{'true cells':>12}{'boundary':>10}"]
     f = lambda v: "   -" if v is None else f"{v:.3f}"  # noqa: E731
@@ -67,12 +67,12 @@ def format_report(doc: Mapping[str, Any]) -> str:
     then the occupancy truth, then the stacked samples."""
     parts = []
     if doc.get("visible"):
-        parts += ["== weak labels vs VISIBLE truth (what the radar can see) ==", format_table(doc["visible"]),
+        parts += ["== weak labels vs VISIBLE truth (what the radar can see) ==", format_label_table(doc["visible"]),
                   format_audit(doc["visible"]["audit"])]
     else:
         parts.append("(no visible truth under <drive>/sim/radar_visible: simulate the drive again to get it)")
     parts += ["", "== weak labels vs OCCUPANCY truth (object footprints, interiors included) ==",
-              format_table(doc["occupancy"]), "", format_cartesian(doc.get("cartesian"))]
+              format_label_table(doc["occupancy"]), "", format_cartesian(doc.get("cartesian"))]
     return "\n".join(parts)
 
 
