@@ -525,6 +525,20 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
     return manifest
 
 
+def created_time() -> str:
+    """The manifest's ``created`` (UTC, to the second): now, or ``SOURCE_DATE_EPOCH`` where set
+    (the reproducible-builds convention), so two runs of the same config can give the same bytes."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    if epoch:
+        try:
+            when = datetime.fromtimestamp(int(epoch), timezone.utc)
+        except (ValueError, OverflowError, OSError):
+            raise PipelineError(f"SOURCE_DATE_EPOCH={epoch!r}: not a whole number of seconds since 1970") from None
+    else:
+        when = datetime.now(timezone.utc)
+    return when.strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
 def _write_into(tmp: Path, out_dir: Path, kept, first, *, name, fingerprint, config_json, samples_per_shard,
                 compression, compression_level, has_truth, progress, map_fn) -> dict:
     """write_dataset's body: the shards, index and manifest into ``tmp``, then installed."""
@@ -546,7 +560,7 @@ def _write_into(tmp: Path, out_dir: Path, kept, first, *, name, fingerprint, con
         "schema_version": SCHEMA_VERSION,
         "name": name,
         "fingerprint": fingerprint,
-        "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "created": created_time(),
         "config": config_json,
         "class_names": list(RADAR_CLASSES),
         "resolution_m": first.resolution_m,

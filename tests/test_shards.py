@@ -15,7 +15,7 @@ import pytest
 
 from pipeline.__main__ import main as cli_main
 from pipeline.classes import RADAR_CLASSES
-from pipeline.errors import FormatError
+from pipeline.errors import FormatError, PipelineError
 from pipeline.shards import (
     MANIFEST, ShardReader, open_dataset, read_shard, read_shard_attrs, verify_dataset, write_dataset,
 )
@@ -136,6 +136,23 @@ def test_same_samples_give_byte_identical_shards(samples, tmp_path):
     for e in a["shards"]:
         assert e["sha256"] == hashlib.sha256((tmp_path / "a" / e["file"]).read_bytes()).hexdigest()
         assert e["bytes"] == (tmp_path / "a" / e["file"]).stat().st_size
+
+
+def test_source_date_epoch_makes_the_manifest_byte_identical(samples, tmp_path, monkeypatch):
+    """``created`` is the one field of a manifest that depends on when it was written; with
+    SOURCE_DATE_EPOCH set two writes of the same samples give the same manifest bytes."""
+    epoch = int(np.random.default_rng().integers(0, 2**31))
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", str(epoch))
+    write(samples, tmp_path / "a")
+    write(samples, tmp_path / "b")
+    raw = (tmp_path / "a" / MANIFEST).read_bytes()
+    assert raw == (tmp_path / "b" / MANIFEST).read_bytes()
+    from datetime import datetime, timezone
+    assert json.loads(raw)["created"] == datetime.fromtimestamp(epoch, timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "yesterday")
+    with pytest.raises(PipelineError, match="SOURCE_DATE_EPOCH"):
+        write(samples, tmp_path / "c")
+    assert not (tmp_path / "c").exists()
 
 
 def test_parallel_shard_writing_gives_the_same_dataset(samples, tmp_path):
