@@ -44,23 +44,13 @@ endif
 labels: setup $(DRIVES)
 	$(PY) -m pipeline run --config $(CONFIG)
 
-status: setup
-	$(PY) -m pipeline status --config $(CONFIG)
-
-dag: setup
-	$(PY) -m pipeline dag --config $(CONFIG)
+# verbs that take only the config: `make status` is `python -m pipeline status --config $(CONFIG)`
+CONFIG_VERBS := status dag push pull datasets
+$(CONFIG_VERBS): setup
+	$(PY) -m pipeline $@ --config $(CONFIG)
 
 verify: setup
 	$(PY) -m pipeline verify $$($(PY) -c "from pipeline.config import load_config;print(load_config('$(CONFIG)', check_paths=False).dataset_dir)")
-
-push: setup
-	$(PY) -m pipeline push --config $(CONFIG)
-
-pull: setup
-	$(PY) -m pipeline pull --config $(CONFIG)
-
-datasets: setup
-	$(PY) -m pipeline datasets --config $(CONFIG)
 
 test: setup
 	$(PY) -m pytest
