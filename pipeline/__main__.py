@@ -18,7 +18,7 @@ VERBS: dict[str, tuple[str, str, str]] = {
     "push": ("pipeline.sharing", "push_main", "copy a dataset to the shared location"),
     "pull": ("pipeline.sharing", "pull_main", "copy a dataset from the shared location"),
     "datasets": ("pipeline.sharing", "datasets_main", "list local (or --remote) datasets"),
-    "evaluate-labels": ("pipeline.stages.evaluate_labels", "main",
+    "evaluate-labels": ("pipeline.label_eval.cli", "main",
                         "score the accumulated labels against the simulator's truth"),
 }
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.classes import CONSTRUCTION, EMPTY, POLE, VEHICLE
-from pipeline.stages import evaluate_labels as ev
-from pipeline.stages import label_report
+from pipeline.label_eval import evaluate as ev
+from pipeline.label_eval import report as label_report
 from pipeline.stages._io import write_label_png
 from pipeline.stages.accumulate import write_polar_labels
 
@@ -120,7 +120,7 @@ def test_strong_return_audit_counts_object_echoes_labelled_empty():
 
 
 def test_cartesian_score_counts_ignore_as_empty_and_where_labelled():
-    from pipeline.stages.label_audit import CartesianScore
+    from pipeline.label_eval.audit import CartesianScore
 
     truth = np.zeros((8, 8), np.uint8)
     truth[2:4, 2:4] = VEHICLE

@@ -12,8 +12,8 @@ import pytest
 import yaml
 
 from pipeline.stages import local_runner
-from pipeline.stages.evaluate_labels import ScanFiles, score_outputs
-from pipeline.stages.label_audit import score_stacked
+from pipeline.label_eval.evaluate import ScanFiles, score_outputs
+from pipeline.label_eval.audit import score_stacked
 
 REPO = Path(__file__).resolve().parents[1]
 OLD = {"accumulate": {"unlabelled": "empty"}, "fuse": {"boundary_px": 0, "depth_doubt_px": 0},

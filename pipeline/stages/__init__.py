@@ -6,7 +6,6 @@
 - ``stack``      3 radar scans -> one Cartesian training sample (.npz) with its split
 
 Pure array algorithms live beside them (``projection``, ``binning``, ``oracle``, ``splits``)
-so they can be tested on synthetic arrays; ``evaluate_labels`` scores the weak labels against
-the simulator's truth and runs the ablations; ``local_runner`` runs stages in order in one
-process (tests, ablations) without the engine.
+so they can be tested on synthetic arrays. The engine (``pipeline.engine``) runs them;
+``pipeline.label_eval`` scores their labels against the simulator's truth.
 """

@@ -11,10 +11,25 @@ import numpy as np
 from pipeline.classes import RADAR_CLASSES
 
 
+def _ratio(v: float | None) -> str:
+    """A ratio to three decimals; ``   -`` where there is none."""
+    return "   -" if v is None else f"{v:.3f}"
+
+
+def band_table(bands: Mapping[str, Mapping[str, Any]], columns: tuple[tuple[str, str, int, bool], ...]) -> list[str]:
+    """A header and one row per range band; ``columns``: (title, key, width, is a ratio) each,
+    ratios to three decimals, counts as they are."""
+    rows = [f"{'range band':<14}" + "".join(f"{title:>{width}}" for title, _, width, _ in columns)]
+    for band, m in bands.items():
+        rows.append(f"{band:<14}" + "".join(f"{_ratio(m[key]) if ratio else m[key]:>{width}}"
+                                            for _, key, width, ratio in columns))
+    return rows
+
+
 def format_label_table(summary: Mapping[str, Any]) -> str:
     rows = [f"{'class':<14}{'prec':>8}{'recall':>8}{'IoU':>8}  |{'prec~':>8}{'recall~':>9}{'F1~':>8}"
             f"{'true cells':>12}{'boundary':>10}"]
-    f = lambda v: "   -" if v is None else f"{v:.3f}"  # noqa: E731
+    f = _ratio
     for name, m in summary["classes"].items():
         rows.append(f"{name:<14}{f(m['precision']):>8}{f(m['recall']):>8}{f(m['iou']):>8}  |"
                     f"{f(m['precision_tol']):>8}{f(m['recall_tol']):>9}{f(m['f1_tol']):>8}"
@@ -25,33 +40,33 @@ def format_label_table(summary: Mapping[str, Any]) -> str:
     rows.append("(~ = within ±1 azimuth, ±3 bins; recall~ over object boundary cells)")
     rows.append(f"Empty: precision {f(summary['empty_precision'])}, recall {f(summary['empty_recall'])} "
                 "(cells labelled Empty that are / truly Empty cells that are labelled so)")
-    rows.append(f"{'range band':<14}{'coverage':>10}{'accuracy':>10}{'labelled':>12}{'obj. cells':>12}"
-                f"{'Empty prec':>12}{'Empty rec':>11}")
-    for b, m in summary["bands"].items():
-        rows.append(f"{b:<14}{f(m['coverage']):>10}{f(m['accuracy_labelled']):>10}{m['labelled_cells']:>12}"
-                    f"{m['object_labelled_cells']:>12}{f(m['empty_precision']):>12}{f(m['empty_recall']):>11}")
+    rows += band_table(summary["bands"], (("coverage", "coverage", 10, True),
+                                          ("accuracy", "accuracy_labelled", 10, True),
+                                          ("labelled", "labelled_cells", 12, False),
+                                          ("obj. cells", "object_labelled_cells", 12, False),
+                                          ("Empty prec", "empty_precision", 12, True),
+                                          ("Empty rec", "empty_recall", 11, True)))
     return "\n".join(rows)
 
 
 def format_audit(audit: Mapping[str, Any] | None) -> str:
-    """The strong-return audit table (``label_audit``)."""
+    """The strong-return audit table (``audit``)."""
     if not audit:
         return "(no strong-return audit: no radar scans beside the truth)"
-    f = lambda v: "   -" if v is None else f"{v:.3f}"  # noqa: E731
+    f = _ratio
     rows = [f"strong returns (power > {audit['strong_power']}): objects labelled Empty "
             f"{f(audit['object_as_empty'])}, Empty precision {f(audit['empty_precision'])}, "
-            f"labelled Empty {f(audit['strong_labelled_empty'])}",
-            f"{'range band':<14}{'obj->Empty':>11}{'Empty prec':>11}{'strong obj cells':>18}"]
-    for b, m in audit["bands"].items():
-        rows.append(f"{b:<14}{f(m['object_as_empty']):>11}{f(m['empty_precision']):>11}"
-                    f"{m['strong_object_cells']:>18}")
+            f"labelled Empty {f(audit['strong_labelled_empty'])}"]
+    rows += band_table(audit["bands"], (("obj->Empty", "object_as_empty", 11, True),
+                                        ("Empty prec", "empty_precision", 11, True),
+                                        ("strong obj cells", "strong_object_cells", 18, False)))
     return "\n".join(rows)
 
 
 def format_cartesian(cart: Mapping[str, Any] | None) -> str:
     if not cart:
         return "(no stacked samples with a visible truth: Cartesian scores skipped)"
-    f = lambda v: "   -" if v is None else f"{v:.3f}"  # noqa: E731
+    f = _ratio
     head = f"{'stacked labels vs truth':<26}{'mIoU':>7}{'mIoU*':>7}" + "".join(f"{n[:6]:>8}" for n in RADAR_CLASSES)
     rows = [f"Cartesian, {cart['samples']} samples, labelled pixels {f(cart['labelled_fraction'])}, "
             f"object pixels kept {f(cart.get('object_pixels_kept'))} (of the pixels holding an "

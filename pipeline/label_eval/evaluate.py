@@ -25,7 +25,7 @@ What counts, against either truth:
 - accuracy = judged labelled cells whose label is right (Empty: strict; objects: tolerant).
 - Empty precision = cells labelled Empty that are truly Empty / cells labelled Empty (truth
   seen); Empty recall = truly Empty cells labelled Empty / truly Empty cells.
-- the strong-return audit (``label_audit``): strong object returns labelled Empty, and the
+- the strong-return audit (``audit``): strong object returns labelled Empty, and the
   precision of Empty on strong returns.
 - all of it also by range band: 0-20, 20-40, 40-80, 80+ m (bin centre range).
 - Cartesian (the stacked samples, where stack wrote a ``truth``): the samples' labels
@@ -42,11 +42,8 @@ classes from the whole window; no z-buffer.
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 from pathlib import Path
-from typing import Any, Iterable, Mapping, NamedTuple
+from typing import Any, Iterable, NamedTuple
 
 import numpy as np
 
@@ -54,30 +51,11 @@ from pipeline.classes import EMPTY, IGNORE, RADAR_CLASSES
 from pipeline.errors import FormatError, PipelineError
 from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
 
-from ._io import read_label_png
-from .accumulate import read_polar_labels
-from .label_audit import BAND_NAMES, BANDS_M, StrongReturnAudit, score_stacked
-from .label_report import format_ablations, format_report, plot_summary
+from pipeline.label_eval.audit import BAND_NAMES, BANDS_M, StrongReturnAudit, score_stacked
+from pipeline.stages._io import read_label_png
+from pipeline.stages.accumulate import read_polar_labels
 
 K = len(RADAR_CLASSES)
-
-# Ordered so that one shared work dir reruns as little as possible: the fuse variant last.
-ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
-    "full method": {},
-    "nearest Cartesian sampling": {"stack": {"label_sampling": "nearest"}},
-    "unobserved = Empty": {"accumulate": {"unlabelled": "empty"}},
-    "unobserved = ignore (no free space)": {"accumulate": {"unlabelled": "ignore"}},
-    "no beam gate": {"accumulate": {"beam_elevation_deg": None}},
-    "no shadow behind objects": {"accumulate": {"free_shadow_m": 0.0}},
-    "height band [-1, 1] m": {"accumulate": {"height_band_m": [-1.0, 1.0]}},
-    "no per-azimuth motion comp.": {"accumulate": {"motion_compensation": False}},
-    "no accumulation (nearest scan)": {"accumulate": {"single_scan": True}},
-    "moving classes, whole window": {"accumulate": {"moving_window_s": None}},
-    "no class-boundary doubt": {"fuse": {"boundary_px": 0}},
-    "no depth doubt": {"fuse": {"depth_doubt_px": 0}},
-    "no z-buffer": {"fuse": {"zbuffer": False}},
-}
-
 
 def _band_of_bins() -> np.ndarray:
     centre = (np.arange(N_BINS) + 0.5) * RADAR_RESOLUTION_M
@@ -276,65 +254,3 @@ def score_all(work: Path, sequences: list[Path]) -> dict[str, Any]:
     doc = score_work(work, sequences)
     doc["cartesian"] = score_stacked(stacked_in(work, sequences))
     return doc
-
-
-def run_ablations_engine(config, out: Path, *, variants: Mapping[str, Any] = ABLATIONS,
-                         workers: int | None = None, progress: bool = True) -> dict[str, dict[str, Any]]:
-    """Each variant through the engine (one Dask graph, its caching) in ONE ablation work dir,
-    ``out/ablation-work`` (shards to ``out/ablation-shards``): variants run one after the
-    other, so a variant that only changes stack reruns only stack; each is scored right after
-    its run (``score_all``)."""
-    import copy
-
-    import yaml
-
-    from pipeline.config import load_config, to_plain
-    from pipeline.engine.runner import run_pipeline as engine_run
-
-    results = {}
-    for name, over in variants.items():
-        raw = copy.deepcopy(config.raw)
-        raw["paths"]["work"] = str(out / "ablation-work")
-        raw["paths"]["shards"] = str(out / "ablation-shards")
-        for stage, kv in over.items():
-            raw["stages"][stage].update(kv)
-        cfg_path = out / "ablation.yaml"
-        cfg_path.write_text(yaml.safe_dump(to_plain(raw), sort_keys=False))
-        cfg = load_config(cfg_path)
-        rc = engine_run(cfg, workers=workers, progress=progress, remote=False,
-                        out=lambda s: print(s, file=sys.stderr))
-        if rc != 0:
-            print(f"{name}: some items failed (see python -m pipeline status --config {cfg_path})",
-                  file=sys.stderr)
-        results[name] = score_all(cfg.work_dir, [Path(s) for s in cfg.sequences])
-        print(f"{name}: done", file=sys.stderr)
-    return results
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m pipeline evaluate-labels", description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default="stages.yaml")
-    ap.add_argument("--out", default=None, help="where label_eval.json/.png go (default <runs>/label-eval)")
-    ap.add_argument("--ablations", action="store_true",
-                    help="also run the stages with each design choice switched off and compare")
-    ap.add_argument("--workers", type=int, default=None, help="engine worker processes for the ablations")
-    args = ap.parse_args(argv)
-
-    from pipeline.config import load_config
-    config = load_config(args.config)
-    out = Path(args.out) if args.out else Path(config.paths.runs) / "label-eval"
-    out.mkdir(parents=True, exist_ok=True)
-    doc: dict[str, Any] = score_all(Path(config.work_dir), [Path(s) for s in config.sequences])
-    print(format_report(doc))
-    abl = None
-    if args.ablations:
-        abl = run_ablations_engine(config, out, workers=args.workers, progress=sys.stderr.isatty())
-        print()
-        print(format_ablations(abl))
-        doc["ablations"] = abl
-    (out / "label_eval.json").write_text(json.dumps(doc, indent=2))
-    main_table = doc["visible"] or doc["occupancy"]
-    plot_summary(main_table, out / "label_eval.png",
-                 {k: v["visible"] or v["occupancy"] for k, v in abl.items()} if abl else None)
-    print(f"\nwrote {out / 'label_eval.json'} and {out / 'label_eval.png'}")
-    return 0
