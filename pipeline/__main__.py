@@ -10,7 +10,7 @@ from pipeline.errors import run_verb
 
 VERBS: dict[str, tuple[str, str, str]] = {
     # verb: (module, function, one-line help)
-    "simulate": ("pipeline.sim.cli", "main", "write a synthetic drive in the RobotCar layout"),
+    "simulate": ("pipeline.engine.cli", "simulate_main", "write a synthetic drive in the RobotCar layout"),
     "run": ("pipeline.engine.cli", "run_main", "run the stages of stages.yaml and write shards"),
     "status": ("pipeline.engine.cli", "status_main", "per stage: items done, stale, failed, missing"),
     "dag": ("pipeline.engine.cli", "dag_main", "print the stage graph (mermaid)"),

@@ -373,7 +373,7 @@ def test_portable_paths_rewrite_roots_and_keep_other_strings():
 
 
 def test_auto_batch_packs_short_stages_but_leaves_every_worker_several_tasks():
-    from pipeline.engine.runner import AUTO_BATCH_MAX, AUTO_TASKS_PER_WORKER, auto_batch
+    from pipeline.engine.graph import AUTO_BATCH_MAX, AUTO_TASKS_PER_WORKER, auto_batch
     rng = np.random.default_rng(3)
     for n, w in zip(rng.integers(0, 5000, 300), rng.integers(1, 33, 300)):
         b = auto_batch(int(n), int(w))
@@ -385,7 +385,7 @@ def test_auto_batch_packs_short_stages_but_leaves_every_worker_several_tasks():
 
 
 def test_chunk_sizes_cover_every_item_once_and_taper_off_at_the_end():
-    from pipeline.engine.runner import chunk_sizes
+    from pipeline.engine.graph import chunk_sizes
     rng = np.random.default_rng(5)
     for n, size, w in zip(rng.integers(0, 400, 200), rng.integers(1, 9, 200), rng.integers(1, 9, 200)):
         n, size, w = int(n), int(size), int(w)
@@ -400,7 +400,7 @@ def test_chunk_sizes_cover_every_item_once_and_taper_off_at_the_end():
 
 
 def test_the_cluster_starts_early_only_where_the_run_will_use_it(tmp_path):
-    from pipeline.engine.runner import start_cluster_early
+    from pipeline.engine.cluster import start_cluster_early
     make_project(tmp_path, n_items=2)
     cfg = load_config(tmp_path / "stages.yaml")
     assert not start_cluster_early(cfg, "synchronous", True, ())

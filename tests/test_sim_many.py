@@ -19,7 +19,8 @@ import pytest
 import yaml
 
 from pipeline.config import load_config
-from pipeline.engine.runner import run_pipeline, simulate_drives
+from pipeline.engine.runner import run_pipeline
+from pipeline.engine.simulate import simulate_drives
 from pipeline.engine.scheduler import SyncExecutor, open_executor
 from pipeline.errors import ConfigError
 from tests.toy_stages import fake_shards

@@ -18,7 +18,7 @@ import pytest
 
 from pipeline.__main__ import main as pipeline_main
 from pipeline.config import load_config
-from pipeline.engine import runner
+from pipeline.engine import preflight
 from pipeline.engine.plan import build_plan
 from pipeline.errors import ConfigError, FormatError, PipelineError
 from pipeline.robotcar import Sequence, load_velodyne_bin, read_radar_odometry, save_velodyne_bin
@@ -113,7 +113,7 @@ def test_a_work_path_that_is_a_file_is_named(tmp_path):
     with pytest.raises(PipelineError, match=r"paths\.work: .*work-file is not writable.*is a file"):
         run(cfg)
     with pytest.raises(PipelineError, match="work-file: cannot use as a working directory.*is a file"):
-        with runner.work_lock(tmp_path / "work-file"):
+        with preflight.work_lock(tmp_path / "work-file"):
             pass
 
 
@@ -124,7 +124,7 @@ def test_too_little_free_space_stops_before_the_graph(built, monkeypatch):
     gone.unlink()                                            # one item to recompute
     before = {p: p.stat().st_mtime_ns for p in (built.parent / "work").glob("*/*/**/*.npz")}
     real = shutil.disk_usage
-    monkeypatch.setattr(runner.shutil, "disk_usage",
+    monkeypatch.setattr(preflight.shutil, "disk_usage",
                         lambda p: real(p)._replace(free=1000))
     with pytest.raises(PipelineError, match=r"shards: not enough free space for the dataset: 0\.0 MB free"):
         run(built)

@@ -4,9 +4,17 @@ caching (fingerprints), atomic writes, resume and clear failures.
 - ``plan``:        plan all stages, fingerprint and classify each item (no dask, no torch)
 - ``fingerprint``: what enters an item's fingerprint; file-hash cache; code hashing
 - ``manifest``:    the per-stage JSON-lines manifests
+- ``item_filter``: run only some items (and what they need)
 - ``tasks``:       what runs on a worker (tmp output, checksum, rename)
 - ``scheduler``:   synchronous / LocalCluster / tcp:// executors
-- ``runner``:      ``run_pipeline``: the graph, the records, the dataset of shards
-- ``report``:      ``status`` and ``dag`` (mermaid)
-- ``cli``:         ``python -m pipeline run | status | dag``
+- ``runner``:      ``run_pipeline``: one run, from the plan to the verified dataset
+- ``preflight``:   checks before a run (work dir lock, writable outputs, free space)
+- ``cluster``:     the executor, opened and closed in the background
+- ``simulate``:    the ``dataset.simulate`` drives, one task each on the cluster
+- ``graph``:       items -> Dask tasks (batching)
+- ``recorder``:    task results -> manifest records and progress
+- ``dataset_output``: the dataset: up to date, pulled, or written and verified
+- ``variants``:    a config with some stage params overridden, in its own work dir
+- ``report``:      ``status``, ``dag`` (mermaid) and what ``run`` prints
+- ``cli``:         ``python -m pipeline run | status | dag | simulate``
 """

@@ -1,5 +1,5 @@
-"""``python -m pipeline run | status | dag``: argument parsing only; the work is in runner,
-plan and report."""
+"""``python -m pipeline run | status | dag | simulate``: argument parsing only; the work is in
+runner, plan, report and simulate (``simulate``'s flags are pipeline.sim.cli's)."""
 
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def status_main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     from pipeline.engine.plan import build_plan
     from pipeline.engine.report import status_dict, status_lines
-    from pipeline.engine.runner import describe_drives
+    from pipeline.engine.simulate import describe_drives
 
     cfg = load_config(args.config)
     todo = [d for _, d in cfg.drives_to_simulate()]
@@ -98,3 +98,13 @@ def dag_main(argv: list[str]) -> int:
             print(f"(no item counts: {err})", file=sys.stderr)
     print(mermaid(stages, upstream, counts))
     return 0
+
+
+def simulate_main(argv: list[str]) -> int:
+    """``python -m pipeline simulate``: one drive (``--out``, pipeline.sim.cli), or the missing
+    drives of a config (``--config``) on the engine's cluster."""
+    from pipeline.engine.simulate import simulate_config
+    from pipeline.sim.cli import main
+
+    return main(argv, from_config=lambda a: simulate_config(a.config, scheduler=a.scheduler, workers=a.workers,
+                                                            progress=not a.quiet and sys.stderr.isatty()))

@@ -13,6 +13,7 @@ from pipeline.config import Config, to_plain
 from pipeline.engine.fingerprint import (FileHashCache, canonical_json, code_hash, dataset_fingerprint, portable_paths,
                                          fingerprint_of, item_parts, short_hash, why_changed)
 from pipeline.engine.calibration import CalibrationDigests, param_files
+from pipeline.engine.item_filter import ItemFilter, needed_only
 from pipeline.engine.manifest import StageManifest
 from pipeline.errors import ConfigError, PipelineError
 from pipeline.stage_api import Item, PlanContext
@@ -88,8 +89,9 @@ def output_path(work: Path, stage: str, key: str, ext: str) -> tuple[Path, str]:
     return Path(work) / rel, rel
 
 
-def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
-    """Plan all stages in order and classify each item against its stage manifest."""
+def build_plan(config: Config, *, hash_progress: bool = False, item_filter: ItemFilter | None = None) -> Plan:
+    """Plan all stages in order and classify each item against its stage manifest
+    (``item_filter``: only some items, see ``item_filter.needed_only``)."""
     modules = {s: config.stage_module_name(s) for s in config.stage_names}
     plan = Plan(config=config, stages=list(config.stage_names), modules=modules, exts={}, upstream={}, code={})
     planned: dict[str, list[Item]] = {}
@@ -109,8 +111,12 @@ def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
             raise
         except Exception as err:
             raise PipelineError(f"stage {stage}: plan failed: {type(err).__name__}: {err}") from err
+        if item_filter is not None:
+            items = list(item_filter(stage, items))
         _check_items(stage, items, plan.upstream[stage], planned)
         planned[stage] = items
+    if item_filter is not None:
+        planned = needed_only(planned, plan.stages)
 
     cache = FileHashCache(config.work_dir / FILEHASHES)
     # a missing input fails only its item (and what depends on it) when it runs, not the plan

@@ -1,16 +1,18 @@
-"""``status`` (per stage: done / stale / failed / skipped / missing, and why) and ``dag``
-(the stage graph as mermaid). Neither imports dask nor torch."""
+"""``status`` (per stage: done / stale / failed / skipped / missing, and why), ``dag`` (the
+stage graph as mermaid) and what ``run`` says about its plan (``describe_runs``) and its
+failures (``print_failures``). None of it imports dask nor torch."""
 
 from __future__ import annotations
 
 from collections import Counter
-from typing import Any
+from typing import Any, Callable
 
 from pipeline.engine.dataset_check import check_dataset
-from pipeline.engine.plan import Plan
+from pipeline.engine.plan import Plan, PlannedItem
 
 STATE_ORDER = ("done", "stale", "failed", "skipped", "missing")
 SHOW_REASONS = 3
+MAX_FAILURES_SHOWN = 5
 
 
 def status_dict(plan: Plan, *, verify: bool = False) -> dict[str, Any]:
@@ -73,3 +75,40 @@ def mermaid(stages: list[str], upstream: dict[str, tuple[str, ...]],
 
 def _node(stage: str) -> str:
     return "st_" + "".join(ch if ch.isalnum() else "_" for ch in stage)
+
+
+def describe_runs(plan: Plan, runs: list[PlannedItem], blocked: list[PlannedItem],
+                  verb: str = "to run") -> list[str]:
+    """Per stage: how many items would run, and why."""
+    lines = []
+    for stage in plan.stages:
+        mine = [pi for pi in runs if pi.stage == stage]
+        total = len(plan.items[stage])
+        why = Counter(_reason_head(pi.reason) for pi in mine)
+        detail = ", ".join(f"{n} {r}" for r, n in why.most_common())
+        lines.append(f"{stage}: {len(mine)} of {total} items {verb}" + (f" ({detail})" if detail else ""))
+        nb = sum(1 for pi in blocked if pi.stage == stage)
+        if nb:
+            lines.append(f"{stage}: {nb} items blocked: upstream not done and its stage not selected")
+    return lines
+
+
+def _reason_head(reason: str) -> str:
+    return reason.split(":", 1)[0] if reason.startswith(("failed before", "skipped before")) else reason
+
+
+def print_failures(plan: Plan, failures: list[dict], blocked: list[PlannedItem], out: Callable[[str], None]) -> None:
+    """The failed and skipped items of a run by stage, the first few errors, and where the
+    tracebacks are."""
+    by_stage = Counter((r["stage"], r["status"]) for r in failures)
+    out("FAILED: " + ", ".join(f"{s}: {n} {st}" for (s, st), n in sorted(by_stage.items())) if failures else
+        "not finished:")
+    for r in [r for r in failures if r["status"] == "failed"][:MAX_FAILURES_SHOWN]:
+        out(f"  {r['stage']} {r['key']}: {r['error']}")
+    n_failed = sum(1 for r in failures if r["status"] == "failed")
+    if n_failed > MAX_FAILURES_SHOWN:
+        out(f"  ... and {n_failed - MAX_FAILURES_SHOWN} more (python -m pipeline status)")
+    if blocked:
+        out(f"  {len(blocked)} items blocked: their upstream is not done and its stage was not selected")
+    out("tracebacks are in the stage manifests (<work>/<stage>.manifest.jsonl); "
+        "the next run retries only the failed and skipped items")

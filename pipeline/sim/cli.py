@@ -1,16 +1,19 @@
-"""``python -m pipeline simulate --out DIR [--seconds S] [--seed N] [--preset P] [--lidar-png]``,
-or ``python -m pipeline simulate --config stages.town.yaml``: the config's ``dataset.simulate``
-drives that are missing, one task per drive on a Dask cluster (what ``run`` does first)."""
+"""``python -m pipeline simulate --out DIR [--seconds S] [--seed N] [--preset P] [--lidar-png]``:
+one synthetic drive. The flags of ``python -m pipeline simulate --config stages.town.yaml``
+are parsed here too; the engine (``pipeline.engine.simulate``) simulates a config's missing
+``dataset.simulate`` drives, one task per drive on a Dask cluster (what ``run`` does first)."""
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
+from typing import Callable
 
 
-def main(argv: list[str] | None = None) -> int:
-    from pipeline.sim.drive import PRESETS, resolve_args, simulate
+def build_parser() -> argparse.ArgumentParser:
+    """Every flag of ``python -m pipeline simulate`` (``--config`` and ``--scheduler`` are
+    served by the engine: see ``main``'s ``from_config``)."""
+    from pipeline.sim.drive import PRESETS
 
     ap = argparse.ArgumentParser(prog="python -m pipeline simulate",
                                  description="write a synthetic drive in the Oxford Radar RobotCar layout, "
@@ -28,11 +31,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None,
                     help="processes (default: the preset's; with --config: cluster workers, default: cores)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    return ap
+
+
+def main(argv: list[str] | None = None,
+         from_config: Callable[[argparse.Namespace], int] | None = None) -> int:
+    """One drive (``--out``); with ``--config``, ``from_config(args)`` simulates the config's
+    drives (the engine's ``simulate_main`` passes it: the cluster is the engine's)."""
+    from pipeline.sim.drive import resolve_args, simulate
+
+    ap = build_parser()
     a = ap.parse_args(argv)
     if a.config is not None:
         if a.out is not None:
             ap.error("--out and --config exclude each other (the config names its drives)")
-        return _from_config(a)
+        if from_config is None:
+            ap.error("--config: run it as `python -m pipeline simulate --config ...` (the engine simulates a config's drives)")
+        return from_config(a)
     if a.out is None:
         ap.error("one of --out or --config is required")
     try:
@@ -43,26 +58,4 @@ def main(argv: list[str] | None = None) -> int:
     seq = simulate(a.out, preset=a.preset, seconds=a.seconds, seed=a.seed, lidar_png=a.lidar_png,
                    progress=not a.quiet, workers=a.workers)
     print(f"wrote {seq} in {time.perf_counter() - t0:.1f} s")
-    return 0
-
-
-def _from_config(a: argparse.Namespace) -> int:
-    from pipeline.config import load_config
-    from pipeline.engine.runner import simulate_drives
-    from pipeline.engine.scheduler import open_executor
-    from pipeline.errors import PipelineError
-
-    cfg = load_config(a.config)
-    if cfg.dataset.simulate is None:
-        raise PipelineError(f"{a.config}: no dataset.simulate section: nothing to simulate")
-    todo = cfg.drives_to_simulate()
-    if not todo:
-        print(f"all {len(cfg.simulated)} drives of {a.config} are there ({cfg.dataset.simulate.root})")
-        return 0
-    t0 = time.perf_counter()
-    with open_executor(a.scheduler, a.workers) as ex:
-        n_bad = simulate_drives(cfg, ex, progress=not a.quiet and sys.stderr.isatty())
-    if n_bad:
-        return 1
-    print(f"wrote {len(todo)} drives into {cfg.dataset.simulate.root} in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -58,7 +58,8 @@ def engine_code_ms() -> tuple[float, float]:
     import time
 
     from pipeline.engine.plan import build_plan, select_runs
-    from pipeline.engine.runner import _Recorder, build_graph
+    from pipeline.engine.graph import build_graph
+    from pipeline.engine.recorder import Recorder
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = load_config(_project(Path(tmp), N_TRIVIAL, size=1))
@@ -66,7 +67,7 @@ def engine_code_ms() -> tuple[float, float]:
         runs, _ = select_runs(plan, stages=["source"])
         graph, keys, members = build_graph(plan, runs)
         spec = graph[keys[0]][1]
-        rec = _Recorder(plan, members, progress=False)
+        rec = Recorder(plan, members, progress=False)
         t0 = time.perf_counter()
         results = []
         for k in keys:
