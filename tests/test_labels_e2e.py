@@ -11,7 +11,11 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.stages import local_runner
+from pipeline.config import load_config
+from pipeline.engine.plan import build_plan
+from pipeline.engine.report import stage_outcomes
+from pipeline.engine.runner import run_pipeline
+from pipeline.engine.variants import config_variant
 from pipeline.label_eval.evaluate import ScanFiles, score_outputs
 from pipeline.label_eval.audit import score_stacked
 
@@ -23,13 +27,17 @@ OLD = {"accumulate": {"unlabelled": "empty"}, "fuse": {"boundary_px": 0, "depth_
 def _scores(seq: Path, work: Path, overrides: dict) -> tuple[dict, dict]:
     raw = yaml.safe_load((REPO / "stages.yaml").read_text())
     raw["dataset"]["sequences"] = [str(seq)]
-    runs = local_runner.run_pipeline([seq], work, raw, seed=0, overrides=overrides, progress=False)
+    (work / "stages.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    cfg = config_variant(load_config(work / "stages.yaml"), overrides, work=work / "work", shards=work / "shards",
+                         path=work / "variant.yaml")
+    run_pipeline(cfg, scheduler="synchronous", progress=False, remote=False, out=lambda s: None)
+    runs = stage_outcomes(build_plan(cfg))
     for name, r in runs.items():
         assert not r.errors, f"{name}: {list(r.errors.items())[:2]}"
     acc, stack = runs["accumulate"], runs["stack"]
-    scans = [ScanFiles(acc.output(it.key, ".npz"), seq / "sim" / "radar_visible" / f"{it.meta['timestamp']}.png",
+    scans = [ScanFiles(acc.output(it.key), seq / "sim" / "radar_visible" / f"{it.meta['timestamp']}.png",
                        seq / "radar" / f"{it.meta['timestamp']}.png") for it in acc.items]
-    cart = score_stacked([stack.output(it.key, ".npz") for it in stack.items])
+    cart = score_stacked([stack.output(it.key) for it in stack.items])
     assert cart is not None, "stacked samples carry no truth"
     return score_outputs(scans), cart
 

@@ -14,27 +14,44 @@ import pytest
 import yaml
 
 from pipeline.classes import TRAIN_ID
-from pipeline.stages import local_runner
+from pipeline.config import Config, load_config
+from pipeline.engine.item_filter import ItemFilter
+from pipeline.engine.plan import build_plan
+from pipeline.engine.report import StageOutcome, stage_outcomes
+from pipeline.engine.runner import run_pipeline
 from pipeline.stages._io import read_npz
 from pipeline.stages.accumulate import read_polar_labels
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _config(seq: Path, **segment) -> dict:
+def _config(seq: Path, root: Path, edit=None, **segment) -> Config:
+    """stages.yaml on ``seq`` with ``segment`` params changed (and ``edit(raw)``), its work dir
+    and shards under ``root``."""
     raw = yaml.safe_load((REPO / "stages.yaml").read_text())
     raw["dataset"]["sequences"] = [str(seq)]
+    raw["paths"] = {"work": str(root / "work"), "shards": str(root / "shards"), "runs": str(root / "runs")}
     raw["stages"]["segment"].update(segment)
-    return raw
+    if edit is not None:
+        edit(raw)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "stages.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    return load_config(root / "stages.yaml")
+
+
+def _run(cfg: Config, item_filter: ItemFilter | None = None) -> dict[str, StageOutcome]:
+    """The engine in this process; what became of each stage's items."""
+    run_pipeline(cfg, scheduler="synchronous", progress=False, remote=False, out=lambda s: None,
+                 item_filter=item_filter)
+    return stage_outcomes(build_plan(cfg, item_filter=item_filter))
 
 
 @pytest.fixture(scope="module")
 def clean_run(small_drive, tmp_path_factory):
     """All four stages with a noise-free oracle (the truth segmenter)."""
-    work = tmp_path_factory.mktemp("stages-work")
-    cfg = _config(small_drive, oracle_bloat_px=0, oracle_edge_noise=0.0, oracle_swap_prob=0.0)
-    runs = local_runner.run_pipeline([small_drive], work, cfg, seed=0)
-    return small_drive, runs
+    root = tmp_path_factory.mktemp("stages-work")
+    cfg = _config(small_drive, root, oracle_bloat_px=0, oracle_edge_noise=0.0, oracle_swap_prob=0.0)
+    return small_drive, _run(cfg)
 
 
 def _newest(item) -> int:
@@ -54,7 +71,7 @@ def test_fused_labels_agree_with_the_simulator_point_labels(clean_run):
     fuse = runs["fuse"]
     agree = total = 0
     for it in fuse.items[::5]:
-        z = read_npz(fuse.output(it.key, ".npz"), ("label", "camera", "points", "timestamp"))
+        z = read_npz(fuse.output(it.key), ("label", "camera", "points", "timestamp"))
         lidar, ts = it.meta["lidar"], it.meta["timestamp"]
         truth = np.fromfile(seq / "sim" / lidar / f"{ts}.bin", dtype=np.uint8)
         assert truth.shape == z["label"].shape
@@ -71,7 +88,7 @@ def test_accumulated_labels_reach_beyond_40m(clean_run):
     acc = runs["accumulate"]
     far = 0
     for it in acc.items:
-        label, count = read_polar_labels(acc.output(it.key, ".npz"))
+        label, count = read_polar_labels(acc.output(it.key))
         z = {"label": label, "count": count}
         assert z["label"].shape == (400, 3768) and z["count"].dtype == np.uint16
         far += int((z["count"][:, int(40 / 0.0432):] > 0).sum())
@@ -83,7 +100,7 @@ def test_stack_samples_follow_the_contract(clean_run):
     st = runs["stack"]
     assert st.items
     for it in st.items:
-        with np.load(st.output(it.key, ".npz"), allow_pickle=False) as z:
+        with np.load(st.output(it.key), allow_pickle=False) as z:
             assert z["radar"].shape == (3, 320, 320) and z["radar"].dtype == np.uint8
             assert z["label"].shape == (320, 320) and z["label"].dtype == np.uint8
             assert z["pose"].shape == (4, 4) and z["timestamp"].dtype == np.int64
@@ -91,7 +108,7 @@ def test_stack_samples_follow_the_contract(clean_run):
             assert str(z["sequence"]) == it.sequence
             assert float(z["resolution_m"]) == 0.5
             assert set(np.unique(z["label"])) <= set(range(7)) | {255}
-        assert st.results[it.key]["split"] == str(np.load(st.output(it.key, ".npz"))["split"])
+        assert st.results[it.key]["split"] == str(np.load(st.output(it.key))["split"])
 
 
 def _poles(seq: Path) -> np.ndarray:
@@ -128,7 +145,7 @@ def test_a_stationary_pole_lines_up_in_all_three_channels(clean_run):
     assert len(poles), "no isolated static pole in the small drive"
     offsets, control = [], []
     for it in st.items:
-        with np.load(st.output(it.key, ".npz")) as z:
+        with np.load(st.output(it.key)) as z:
             radar, pose, res = z["radar"], z["pose"], float(z["resolution_m"])
         W = radar.shape[-1]
         prev = load_radar(it.inputs[1])      # control: the previous scan without compensation
@@ -178,23 +195,17 @@ def test_bad_inputs_fail_only_their_items_with_a_message_naming_the_file(small_d
     _link_copy(small_drive, seq)
     for d in ("extrinsics", "models"):
         os.symlink(small_drive.parent / d, root / d)
-    cfg = _config(seq)
-    cfg["stages"]["accumulate"].update(window_before_s=0.3, window_after_s=0.3)
+    cfg = _config(seq, tmp_path, edit=lambda raw: raw["stages"]["accumulate"].update(window_before_s=0.3,
+                                                                                   window_after_s=0.3))
     # narrow the run to five radar scans around the middle (and what they need)
     radar_ts = read_timestamps(seq / "radar.timestamps")
     mid = len(radar_ts) // 2
     keep_radar = set(int(t) for t in radar_ts[mid - 2:mid + 3])
 
     # plan once to pick the victims among the items those radar scans need
-    from pipeline.stage_api import PlanContext
-    from pipeline.stages import accumulate, fuse, segment
-    ctx = PlanContext(sequences=[seq], calibration={}, config=cfg, seed=0, upstream={})
-    seg_items = segment.plan(ctx, local_runner.make_params("segment", cfg))
-    ctx.upstream = {"segment": seg_items}
-    fuse_items = fuse.plan(ctx, local_runner.make_params("fuse", cfg))
-    ctx.upstream["fuse"] = fuse_items
-    acc_items = [i for i in accumulate.plan(ctx, local_runner.make_params("accumulate", cfg))
-                 if i.meta["timestamp"] in keep_radar]
+    plan = build_plan(cfg)
+    seg_items, fuse_items = ([pi.item for pi in plan.items[s]] for s in ("segment", "fuse"))
+    acc_items = [pi.item for pi in plan.items["accumulate"] if pi.item.meta["timestamp"] in keep_radar]
     acc_items.sort(key=lambda i: i.meta["timestamp"])
     deps = [{k for _, k in i.deps} for i in acc_items]
     by_key = {i.key: i for i in fuse_items}
@@ -221,10 +232,8 @@ def test_bad_inputs_fail_only_their_items_with_a_message_naming_the_file(small_d
     save_radar(seq / "radar" / f"{late}.png", scan)
     keep_radar.add(late)
 
-    runs = local_runner.run_pipeline(
-        [seq], tmp_path / "work", cfg, seed=0,
-        item_filter=lambda s, items: [i for i in items if s not in ("accumulate", "stack")
-                                      or _newest(i) in keep_radar])
+    runs = _run(cfg, item_filter=lambda s, items: [i for i in items if s not in ("accumulate", "stack")
+                                                   or _newest(i) in keep_radar])
     seg_err = runs["segment"].errors
     assert list(seg_err) == [bad_seg] and str(img) in seg_err[bad_seg]
     fuse_err = runs["fuse"].errors

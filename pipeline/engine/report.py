@@ -1,14 +1,18 @@
 """``status`` (per stage: done / stale / failed / skipped / missing, and why), ``dag`` (the
-stage graph as mermaid) and what ``run`` says about its plan (``describe_runs``) and its
-failures (``print_failures``). None of it imports dask nor torch."""
+stage graph as mermaid), what ``run`` says about its plan (``describe_runs``) and its
+failures (``print_failures``), and each stage's items with their outputs, results and errors
+(``stage_outcomes``, for code that reads a run's outputs). None of it imports dask nor torch."""
 
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 from pipeline.engine.dataset_check import check_dataset
 from pipeline.engine.plan import Plan, PlannedItem
+from pipeline.stage_api import Item
 
 STATE_ORDER = ("done", "stale", "failed", "skipped", "missing")
 SHOW_REASONS = 3
@@ -112,3 +116,31 @@ def print_failures(plan: Plan, failures: list[dict], blocked: list[PlannedItem],
         out(f"  {len(blocked)} items blocked: their upstream is not done and its stage was not selected")
     out("tracebacks are in the stage manifests (<work>/<stage>.manifest.jsonl); "
         "the next run retries only the failed and skipped items")
+
+
+@dataclass
+class StageOutcome:
+    """One stage of a plan as its manifest records it: the planned items, each item's output
+    path, the ``info`` its run returned (items done) and why it is not done (the others: the
+    error of a failed or skipped item, else the plan's reason)."""
+
+    items: list[Item]
+    outputs: dict[str, Path]
+    results: dict[str, dict]
+    errors: dict[str, str]
+
+    def output(self, key: str) -> Path:
+        return self.outputs[key]
+
+
+def stage_outcomes(plan: Plan) -> dict[str, StageOutcome]:
+    """Per stage of ``plan`` (planned after a run): its items and what became of them."""
+    out = {}
+    for stage in plan.stages:
+        items = plan.items[stage]
+        errors = {pi.key: (pi.record or {}).get("error", "") if pi.state in ("failed", "skipped") else pi.reason
+                  for pi in items if pi.state != "done"}
+        out[stage] = StageOutcome(items=[pi.item for pi in items], outputs={pi.key: pi.output for pi in items},
+                                  results={pi.key: pi.record.get("info", {}) for pi in items if pi.state == "done"},
+                                  errors=errors)
+    return out
