@@ -10,6 +10,13 @@ import numpy as np
 
 from pipeline.classes import RADAR_CLASSES
 
+# the range-band tables' columns: (title, key, width, is a ratio)
+LABEL_BAND_COLUMNS = (("coverage", "coverage", 10, True), ("accuracy", "accuracy_labelled", 10, True),
+                      ("labelled", "labelled_cells", 12, False), ("obj. cells", "object_labelled_cells", 12, False),
+                      ("Empty prec", "empty_precision", 12, True), ("Empty rec", "empty_recall", 11, True))
+AUDIT_BAND_COLUMNS = (("obj->Empty", "object_as_empty", 11, True), ("Empty prec", "empty_precision", 11, True),
+                      ("strong obj cells", "strong_object_cells", 18, False))
+
 
 def _ratio(v: float | None) -> str:
     """A ratio to three decimals; ``   -`` where there is none."""
@@ -40,12 +47,7 @@ def format_label_table(summary: Mapping[str, Any]) -> str:
     rows.append("(~ = within ±1 azimuth, ±3 bins; recall~ over object boundary cells)")
     rows.append(f"Empty: precision {f(summary['empty_precision'])}, recall {f(summary['empty_recall'])} "
                 "(cells labelled Empty that are / truly Empty cells that are labelled so)")
-    rows += band_table(summary["bands"], (("coverage", "coverage", 10, True),
-                                          ("accuracy", "accuracy_labelled", 10, True),
-                                          ("labelled", "labelled_cells", 12, False),
-                                          ("obj. cells", "object_labelled_cells", 12, False),
-                                          ("Empty prec", "empty_precision", 12, True),
-                                          ("Empty rec", "empty_recall", 11, True)))
+    rows += band_table(summary["bands"], LABEL_BAND_COLUMNS)
     return "\n".join(rows)
 
 
@@ -53,13 +55,10 @@ def format_audit(audit: Mapping[str, Any] | None) -> str:
     """The strong-return audit table (``audit``)."""
     if not audit:
         return "(no strong-return audit: no radar scans beside the truth)"
-    f = _ratio
     rows = [f"strong returns (power > {audit['strong_power']}): objects labelled Empty "
-            f"{f(audit['object_as_empty'])}, Empty precision {f(audit['empty_precision'])}, "
-            f"labelled Empty {f(audit['strong_labelled_empty'])}"]
-    rows += band_table(audit["bands"], (("obj->Empty", "object_as_empty", 11, True),
-                                        ("Empty prec", "empty_precision", 11, True),
-                                        ("strong obj cells", "strong_object_cells", 18, False)))
+            f"{_ratio(audit['object_as_empty'])}, Empty precision {_ratio(audit['empty_precision'])}, "
+            f"labelled Empty {_ratio(audit['strong_labelled_empty'])}"]
+    rows += band_table(audit["bands"], AUDIT_BAND_COLUMNS)
     return "\n".join(rows)
 
 
