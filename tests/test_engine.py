@@ -439,3 +439,44 @@ def test_dask_names_a_graph_without_walking_each_task_spec():
     assert normalize_token(a) == a.token and a.token != b.token   # two specs never share a token
     item = Item(key="seq/1", inputs=("/x",), deps=(), meta={"big": list(range(10))})
     assert normalize_token(ItemTask(item, "seq/s/1.npz")) == ("seq/1", "seq/s/1.npz")
+
+
+def test_an_item_filter_runs_only_those_items_and_what_they_need(project):
+    """The engine's item filter (what the in-process runner once offered): thin one stage, and
+    only the upstream items the kept ones need run; the rest stay unplanned."""
+    from pipeline.engine.report import stage_outcomes
+
+    keep = {"drive-a/toy/1020"}
+
+    def only(stage, items):
+        return [it for it in items if stage != "sample" or it.key in keep]
+
+    rc, out = run(project / "stages.yaml", item_filter=only)
+    assert rc == 0, out
+    runs = stage_outcomes(build_plan(load_config(project / "stages.yaml"), item_filter=only))
+    assert [it.key for it in runs["sample"].items] == sorted(keep)
+    window = runs["window"].items
+    assert [it.key for it in window] == sorted(keep)
+    assert {it.key for it in runs["source"].items} == {k for _, k in window[0].deps}
+    assert not any(r.errors for r in runs.values())
+    for name, r in runs.items():
+        assert set(r.results) == {it.key for it in r.items}
+        assert all(r.output(it.key).is_file() for it in r.items)
+    # nothing outside the filter ran
+    assert set(records(project, "sample")) == keep
+    assert len(records(project, "source")) == len(runs["source"].items) < 2 * N
+
+
+def test_a_config_variant_runs_in_its_own_work_dir(project):
+    from pipeline.engine.variants import config_variant
+
+    base = load_config(project / "stages.yaml")
+    var = config_variant(base, {"window": {"half_width": 2}}, work=project / "v" / "work",
+                         shards=project / "v" / "shards", path=project / "v" / "stages.yaml")
+    assert var.work_dir == project / "v" / "work" and var.shards_dir == project / "v" / "shards"
+    assert var.stage_params("window").half_width == 2
+    assert var.stage_params("sample") == base.stage_params("sample")
+    assert load_config(project / "v" / "stages.yaml").raw == var.raw
+    rc, out = run(project / "v" / "stages.yaml")
+    assert rc == 0, out
+    assert not (project / "work").exists()
