@@ -10,7 +10,7 @@ from pipeline.errors import run_verb
 
 VERBS: dict[str, tuple[str, str, str]] = {
     # verb: (module, function, one-line help)
-    "simulate": ("pipeline.sim.cli", "main", "write a synthetic drive in the RobotCar layout"),
+    "simulate": ("pipeline.engine.cli", "simulate_main", "write a synthetic drive in the RobotCar layout"),
     "run": ("pipeline.engine.cli", "run_main", "run the stages of stages.yaml and write shards"),
     "status": ("pipeline.engine.cli", "status_main", "per stage: items done, stale, failed, missing"),
     "dag": ("pipeline.engine.cli", "dag_main", "print the stage graph (mermaid)"),
@@ -18,7 +18,7 @@ VERBS: dict[str, tuple[str, str, str]] = {
     "push": ("pipeline.sharing", "push_main", "copy a dataset to the shared location"),
     "pull": ("pipeline.sharing", "pull_main", "copy a dataset from the shared location"),
     "datasets": ("pipeline.sharing", "datasets_main", "list local (or --remote) datasets"),
-    "evaluate-labels": ("pipeline.stages.evaluate_labels", "main",
+    "evaluate-labels": ("pipeline.label_eval.cli", "main",
                         "score the accumulated labels against the simulator's truth"),
 }
 
