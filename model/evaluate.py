@@ -40,13 +40,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.config import TrainConfig, load_train_config
+from model.config import TrainConfig
 from model.data import MANIFEST, ShardDataset, check_files, has_truth, make_loader, read_manifest
 from model.losses import train_class_pixels
 from model.metrics import confusion_matrix, iou_per_class, json_float, mean_iou, row_normalised
 from model.rssnet import N_CLASSES, RSSNet
-from model.train import (BEST, LAST, autocast_for, in_channels, load_checkpoint, pick_device, save_json,
-                         select_scans)
+from model.train import (BEST, LAST, autocast_for, in_channels, load_checkpoint, load_train_config, pick_device,
+                         save_json, select_scans)
 from pipeline.classes import EMPTY, IGNORE, RADAR_CLASSES
 from pipeline.errors import FormatError, PipelineError
 

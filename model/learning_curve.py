@@ -43,9 +43,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from model.config import TrainConfig, config_dict, load_train_config
+from model.config import TrainConfig, config_dict
 from model.data import drive_rows, has_truth, read_manifest
-from model.train import LAST, METRICS, write_atomically, save_json
+from model.train import LAST, METRICS, load_train_config, write_atomically, save_json
 from pipeline.classes import PEDESTRIAN, POLE, RADAR_CLASSES
 from pipeline.errors import PipelineError
 

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.config import TrainConfig, config_dict, load_train_config
+from model.config import TrainConfig, config_dict
 from model.data import (DriveSelection, ShardDataset, check_files, drive_rows, has_truth, make_loader,
                         read_manifest)
 from model.losses import class_weights, train_class_pixels, weighted_cross_entropy
@@ -371,6 +371,15 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
             msg += f", val mIoU {val_miou:.3f} (non-Empty {record['val_miou_non_empty'] or 0:.3f})"
         print(msg + (" *best*" if is_best else ""), flush=True)
     return metrics
+
+
+def load_train_config(path: str | Path, overrides: list[str] | None = None) -> tuple[TrainConfig, Path, Path]:
+    """stages.yaml -> (its ``train:`` with the command-line ``--key value`` overrides, the dataset
+    dir ``<paths.shards>/<dataset.name>``, the runs dir ``<paths.runs>``), all checked by
+    pipeline.config (the raw drives need not exist: shards may have been pulled)."""
+    from pipeline.config import load_config, with_overrides
+    config = load_config(path, check_paths=False)
+    return with_overrides(config.train, overrides or []), config.dataset_dir, config.paths.runs
 
 
 def main(argv: list[str] | None = None) -> int:

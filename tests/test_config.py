@@ -213,3 +213,18 @@ def test_stage_validate_rejects_impossible_values_at_their_line(tmp_path, patter
     with pytest.raises(ConfigError) as e:
         load_config(p)
     assert str(e.value).startswith(f"{p}:{line}: {key}: ") and fragment in str(e.value)
+
+
+def test_a_broken_model_config_is_an_error_not_a_plain_mapping(tmp_path, monkeypatch):
+    """train: is checked against model.config.TrainConfig; a model module that does not import
+    is an error naming it, never a train section silently left unchecked."""
+    p = write_default(tmp_path)
+    monkeypatch.setitem(sys.modules, "model.config", None)      # importing it raises ImportError
+    with pytest.raises(ConfigError, match=r"train: cannot import model.config"):
+        load_config(p)
+
+
+def test_train_section_is_a_checked_train_config(tmp_path):
+    from model.config import TrainConfig
+    train = load_config(write_default(tmp_path)).train
+    assert isinstance(train, TrainConfig) and train.epochs == 36 and train.unlabelled_weight == 0.05

@@ -4,7 +4,7 @@ uninterrupted run), checkpoints load with weights_only=True; evaluate writes its
 from __future__ import annotations
 
 import json
-import sys
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -13,7 +13,8 @@ import torch
 
 from model import evaluate as evaluate_mod
 from model import train as train_mod
-from model.config import TrainConfig, load_train_config, make_train_config
+from model.config import TrainConfig
+from model.train import load_train_config
 from pipeline.errors import ConfigError
 from test_model_support import label_bands, make_dataset
 
@@ -26,7 +27,7 @@ def tiny(tmp_path_factory):
 
 def cfg(**kw) -> TrainConfig:
     base = dict(width=0.125, epochs=1, batch_size=4, lr=0.01, num_workers=0, device="cpu", seed=0,
-                eval_figures=2, foreshortened_radius_m=5.0, threads=1)
+                eval_figures=2, foreshortened_radius_m=5.0, threads=1, unlabelled_weight=0.0)
     return TrainConfig(**{**base, **kw})
 
 
@@ -154,20 +155,29 @@ def test_radius_mask_uses_the_sdk_grid():
     assert m.sum() == 4 and m[1:3, 1:3].all()
 
 
-def test_config_overrides_and_errors(tmp_path, monkeypatch):
-    c = make_train_config({"epochs": 3, "width": 0.5}, {"epochs": "2", "device": "cpu", "amp": "false"})
+def _train_yaml(tmp_path: Path, train: str) -> Path:
+    """A minimal stages.yaml (one stage; the drive need not exist) with this ``train:`` body."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    p = tmp_path / "stages.yaml"
+    p.write_text("dataset:\n  name: ds\n  sequences: [raw/drive]\npaths:\n  shards: sh\n  runs: runs\n"
+                 "stages:\n  segment: {}\ntrain:\n" + "".join(f"  {line}\n" for line in train.splitlines()))
+    return p
+
+
+def test_config_overrides_and_errors(tmp_path):
+    # A train: section and command-line overrides, both checked by pipeline.config's checker.
+    yaml_path = _train_yaml(tmp_path, "epochs: 3\nwidth: 0.5")
+    c, _, _ = load_train_config(yaml_path, ["--epochs", "2", "--device", "cpu", "--amp", "false"])
     assert (c.epochs, c.width, c.device, c.amp) == (2, 0.5, "cpu", False)
-    with pytest.raises(ConfigError, match="train.width"):
-        make_train_config({"width": -1})
-    with pytest.raises(ConfigError, match="train.device"):
-        make_train_config({"device": "tpu"})
-    with pytest.raises(ConfigError, match="unknown"):
-        make_train_config({"epoch": 3})
-    # Fallback reading of stages.yaml (without pipeline.config) and the CLI end to end.
-    monkeypatch.setitem(sys.modules, "pipeline.config", None)
-    yaml_path = tmp_path / "stages.yaml"
-    yaml_path.write_text("dataset:\n  name: ds\npaths:\n  shards: sh\n  runs: runs\n"
-                         "train:\n  epochs: 5\n  width: 0.125\n")
+    for body, key in (("width: -1", "train.width"), ("device: tpu", "train.device"), ("epoch: 3", "unknown")):
+        with pytest.raises(ConfigError, match=key):
+            load_train_config(_train_yaml(tmp_path / "bad", body))
+    with pytest.raises(ConfigError, match="command line: train.epochs: expected an integer, got 'two'"):
+        load_train_config(yaml_path, ["--epochs", "two"])
+    with pytest.raises(ConfigError, match="command line: train.width: must be > 0"):
+        load_train_config(yaml_path, ["--width=-1"])
+    # Paths relative to the yaml file, and the CLI end to end.
+    yaml_path = _train_yaml(tmp_path, "epochs: 5\nwidth: 0.125")
     c, ds_dir, runs = load_train_config(yaml_path, ["--epochs", "1", "--batch-size=2"])
     assert (c.epochs, c.batch_size, c.width) == (1, 2, 0.125)
     assert ds_dir == tmp_path / "sh" / "ds" and runs == tmp_path / "runs"

@@ -31,8 +31,8 @@ sys.path.insert(0, str(HERE.parent))
 from common import Row, median_time  # noqa: E402
 from test_model_support import make_dataset  # noqa: E402
 
-from model.config import make_train_config  # noqa: E402
 from model.data import ShardDataset, make_loader  # noqa: E402
+from pipeline.config import load_config  # noqa: E402
 from model.losses import weighted_cross_entropy  # noqa: E402
 from model.rssnet import RSSNet  # noqa: E402
 
@@ -42,7 +42,7 @@ SAMPLES = 48          # 3 shards of 16: enough for 2 workers
 def defaults() -> tuple[int, object]:
     raw = yaml.safe_load((HERE.parents[1] / "stages.yaml").read_text())
     size = int(((raw.get("stages") or {}).get("stack") or {}).get("width_px", 320))
-    return size, make_train_config(raw.get("train"))
+    return size, load_config(HERE.parents[1] / "stages.yaml", check_paths=False).train
 
 
 def loader_rate(ds: ShardDataset, workers: int, batch_size: int, repeat: int = 3) -> float:
