@@ -62,7 +62,8 @@ def town(tmp_path_factory):
 
 def cfg(**kw) -> TrainConfig:
     base = dict(width=0.125, epochs=1, batch_size=4, lr=0.01, num_workers=0, device="cpu", seed=0,
-                eval_figures=0, foreshortened_radius_m=5.0, threads=1)
+                eval_figures=0, foreshortened_radius_m=5.0, threads=1,
+                unlabelled_weight=0.0)
     return TrainConfig(**{**base, **kw})
 
 
@@ -177,7 +178,7 @@ def test_learning_curve_writes_its_table_and_resumes(town, tmp_path, capsys):
     assert list(csv.DictReader((out / "learning_curve.csv").open())) == rows
     # A run recorded before a TrainConfig field existed is read with that field's default: the
     # same run where the config asks for the default (target: labels), another run where it
-    # asks for something else (stages.yaml's unlabelled_weight 0.05 against the default 0).
+    # asks for something else (the command line's foreshortened_radius_m 5 against the default 40).
     metrics = tmp_path / "runs" / "default-lc-d1" / "metrics.json"
     record = json.loads(metrics.read_text())
     assert record["config"]["target"] == TrainConfig().target
@@ -186,8 +187,8 @@ def test_learning_curve_writes_its_table_and_resumes(town, tmp_path, capsys):
     assert lc.main(argv) == 0
     assert capsys.readouterr().out.count("not retrained") == 4
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
-    assert record["config"]["unlabelled_weight"] != TrainConfig().unlabelled_weight
-    record["config"].pop("unlabelled_weight")
+    assert record["config"]["foreshortened_radius_m"] != TrainConfig().foreshortened_radius_m
+    record["config"].pop("foreshortened_radius_m")
     metrics.write_text(json.dumps(record))
     assert lc.main(argv) == 0
     assert capsys.readouterr().out.count("not retrained") == 3

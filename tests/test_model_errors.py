@@ -30,7 +30,7 @@ def tiny(tmp_path_factory):
 
 def cfg(**kw) -> TrainConfig:
     base = dict(width=0.125, epochs=1, batch_size=4, num_workers=0, device="cpu", eval_figures=0,
-                foreshortened_radius_m=5.0, threads=1)
+                foreshortened_radius_m=5.0, threads=1, unlabelled_weight=0.0)
     return TrainConfig(**{**base, **kw})
 
 

@@ -75,7 +75,7 @@ def make_checkpoint(run: Path) -> None:
 
 def cfg() -> TrainConfig:
     return TrainConfig(width=WIDTH, batch_size=4, num_workers=0, device="cpu", eval_figures=1,
-                       foreshortened_radius_m=RADIUS, threads=1)
+                       foreshortened_radius_m=RADIUS, threads=1, unlabelled_weight=0.0)
 
 
 def direct_confusion(truth: np.ndarray, pred: np.ndarray, keep: np.ndarray) -> np.ndarray:
