@@ -47,21 +47,24 @@ class Item:
 
 @dataclass
 class PlanContext:
-    """What ``plan`` may look at."""
+    """What ``plan`` may look at. Settings come only as validated Params: the stage's own as
+    ``plan``'s argument, every stage's in ``stage_params`` (a value one stage owns, such as
+    ``accumulate.lidar_stride``, is read by the others from there: one default, one check)."""
 
     sequences: list[Path]                    # sequence directories of the dataset
     calibration: dict[str, Path]             # sequence name -> dir holding extrinsics/ and models/
-    config: Mapping[str, Any]                # the whole validated config, as plain dicts
+    poses: str                               # dataset.poses: the pose source of the pose chain
     seed: int                                # the global seed
     upstream: Mapping[str, list[Item]]       # items already planned for earlier stages
+    stage_params: Mapping[str, Any] = field(default_factory=dict)  # stage name -> its validated Params
 
 
 @dataclass
 class RunContext:
-    """What ``run`` may use."""
+    """What ``run`` may use (sent to the workers: small)."""
 
     output_path: Path                        # write the item's one output here (tmp name)
     seed: int                                # the global seed: rng_for(ctx.seed, NAME, item.key)
-    config: Mapping[str, Any]                # the whole validated config, as plain dicts
     upstream_output: Callable[[str, str], Path]  # (stage, key) -> final output path of that item
     calibration: Mapping[str, Path] = field(default_factory=dict)  # sequence name -> calibration dir
+    stage_params: Mapping[str, Any] = field(default_factory=dict)  # stage name -> its validated Params

@@ -432,7 +432,7 @@ def test_dask_names_a_graph_without_walking_each_task_spec():
             raise AssertionError("the config was walked")
 
     def spec() -> StageSpec:
-        return StageSpec(stage="s", module="m", params=None, work="/w", exts={}, seed=0, config=Untouchable(),
+        return StageSpec(stage="s", module="m", params=None, work="/w", exts={}, seed=0, stage_params=Untouchable(),
                          calibration={})
 
     a, b = spec(), spec()

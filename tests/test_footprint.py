@@ -296,8 +296,7 @@ def test_stack_writes_footprint_labels_and_the_visible_truth(small_drive, tmp_pa
         write_npz(out, shape=np.array(lab.shape, np.int64), fill=np.uint8(255), cells=flat,
                   cell_label=lab.ravel()[flat], cell_count=np.ones(flat.size, np.uint16))
         acc_items.append(Item(key=key, inputs=(), deps=(), meta={}))
-    ctx = PlanContext(sequences=[seq], calibration={}, config={"dataset": {"poses": "ins"}},
-                      seed=0, upstream={"accumulate": acc_items})
+    ctx = PlanContext(sequences=[seq], calibration={}, poses="ins", seed=0, upstream={"accumulate": acc_items})
     items = {it.meta["timestamps"][0]: it for it in stack.plan(ctx, stack.Params())}
     pick = [items[newest], items[ts[len(ts) // 2 + 1]]]
     assert pick[0].meta["truth"] and pick[0].inputs[-1] == str(stack.truth_path(seq, newest))
@@ -306,7 +305,7 @@ def test_stack_writes_footprint_labels_and_the_visible_truth(small_drive, tmp_pa
     def run(it, **kw):
         out = tmp_path / "stack" / f"{it.key}.{len(kw)}.npz"
         out.parent.mkdir(parents=True, exist_ok=True)
-        rctx = RunContext(output_path=out, seed=0, config={},
+        rctx = RunContext(output_path=out, seed=0,
                           upstream_output=lambda s, k: acc_dir / f"{k}.npz")
         stack.run(it, dataclasses.replace(stack.Params(), **kw), rctx)
         with np.load(out) as z:

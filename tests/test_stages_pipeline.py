@@ -188,7 +188,8 @@ def test_bad_inputs_fail_only_their_items_with_a_message_naming_the_file(small_d
     # plan once to pick the victims among the items those radar scans need
     from pipeline.stage_api import PlanContext
     from pipeline.stages import accumulate, fuse, segment
-    ctx = PlanContext(sequences=[seq], calibration={}, config=cfg, seed=0, upstream={})
+    ctx = PlanContext(sequences=[seq], calibration={}, poses=cfg["dataset"]["poses"], seed=0, upstream={},
+                      stage_params={s: local_runner.make_params(s, cfg) for s in cfg["stages"]})
     seg_items = segment.plan(ctx, local_runner.make_params("segment", cfg))
     ctx.upstream = {"segment": seg_items}
     fuse_items = fuse.plan(ctx, local_runner.make_params("fuse", cfg))

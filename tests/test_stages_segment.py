@@ -49,12 +49,12 @@ class TinySegmenter(torch.nn.Module):
 
 
 def _ctx(seq: Path, out: Path) -> RunContext:
-    return RunContext(output_path=out, seed=0, config={}, upstream_output=lambda s, k: Path("/nonexistent"),
+    return RunContext(output_path=out, seed=0, upstream_output=lambda s, k: Path("/nonexistent"),
                       calibration={seq.name: seq.parent})
 
 
 def _plan(seq: Path, params) -> list[Item]:
-    ctx = PlanContext(sequences=[seq], calibration={seq.name: seq.parent}, config={}, seed=0, upstream={})
+    ctx = PlanContext(sequences=[seq], calibration={seq.name: seq.parent}, poses="ins", seed=0, upstream={})
     return segment.plan(ctx, params)
 
 

@@ -59,6 +59,12 @@ class Config:
         self._known(name)
         return self._params[name]
 
+    @property
+    def params_by_stage(self) -> dict[str, Any]:
+        """Stage name -> its validated ``Params``, in run order (what the engine hands every
+        stage as ``ctx.stage_params``)."""
+        return dict(self._params)
+
     def stage_module_name(self, name: str) -> str:
         self._known(name)
         return self._modules[name]

@@ -99,8 +99,9 @@ def build_plan(config: Config, *, hash_progress: bool = False) -> Plan:
         plan.exts[stage] = str(mod.OUTPUT_EXT)
         plan.upstream[stage] = tuple(mod.UPSTREAM)
         plan.code[stage] = code_hash(modules[stage])
-        ctx = PlanContext(sequences=config.sequences, calibration=config.calibration(), config=config.raw,
-                          seed=config.seed, upstream={u: planned[u] for u in plan.upstream[stage]})
+        ctx = PlanContext(sequences=config.sequences, calibration=config.calibration(), poses=config.dataset.poses,
+                          seed=config.seed, upstream={u: planned[u] for u in plan.upstream[stage]},
+                          stage_params=config.params_by_stage)
         try:
             items = list(mod.plan(ctx, config.stage_params(stage)))
         except ConfigError as err:        # "stages.<stage>.<key>: ...": name the file and line

@@ -156,7 +156,8 @@ def build_graph(plan: Plan, runs: list[PlannedItem], *, pin_threads: bool = True
     for stage in dict.fromkeys(pi.stage for pi in runs):
         specs[stage] = StageSpec(stage=stage, module=plan.modules[stage], params=cfg.stage_params(stage),
                                            work=str(cfg.work_dir), exts=dict(plan.exts), seed=cfg.seed,
-                                           config=cfg.raw, calibration=calibration, pin_threads=pin_threads)
+                                           stage_params=cfg.params_by_stage, calibration=calibration,
+                                           pin_threads=pin_threads)
     task_of: dict[tuple[str, str], str] = {}
     members: dict[str, list[PlannedItem]] = {}
     keys = []

@@ -34,14 +34,14 @@ class StageSpec:
     work: str
     exts: Mapping[str, str]          # stage -> OUTPUT_EXT, for upstream_output
     seed: int
-    config: Mapping[str, Any]
+    stage_params: Mapping[str, Any]  # stage name -> validated Params (RunContext.stage_params)
     calibration: Mapping[str, str]
     pin_threads: bool = True
     token: str = field(default_factory=lambda: uuid.uuid4().hex, compare=False)
 
     def __dask_tokenize__(self) -> str:
         """What dask hashes for this spec when it names the graph: a token of its own. Hashing
-        the fields (the whole config) in each of the ~220 tasks that embed the spec took
+        the fields (every stage's params) in each of the ~220 tasks that embed the spec took
         ``client.get`` 1.5-2.3 s before the first task could start."""
         return self.token
 
@@ -140,8 +140,8 @@ def run_item(spec: StageSpec, task: ItemTask, upstream: list[dict]) -> dict:
         seq, _, sub = key.partition("/")
         return work / seq / stage / f"{sub}{spec.exts[stage]}"
 
-    ctx = RunContext(output_path=tmp, seed=spec.seed, config=spec.config, upstream_output=upstream_output,
-                     calibration={k: Path(v) for k, v in spec.calibration.items()})
+    ctx = RunContext(output_path=tmp, seed=spec.seed, upstream_output=upstream_output,
+                     calibration={k: Path(v) for k, v in spec.calibration.items()}, stage_params=spec.stage_params)
     t0 = time.perf_counter()
     try:
         module = importlib.import_module(spec.module)

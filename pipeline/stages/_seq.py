@@ -11,6 +11,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from pipeline.geometry.se3 import se3_inverse
+from pipeline.stage_api import PlanContext
 
 
 def calibration_dir(calibration: Mapping[str, Any], seq_root: str | Path) -> str:
@@ -94,27 +95,18 @@ def nearest_times(candidates: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.where(np.abs(t - left) <= np.abs(right - t), left, right)
 
 
-def lidar_stride(config: Mapping[str, Any]) -> int:
-    """accumulate.lidar_stride: accumulation uses every n-th LiDAR scan, so fuse and segment
-    plan only those scans (and the images they need) instead of computing and discarding."""
-    try:
-        return max(1, int(stage_cfg(config, "accumulate").get("lidar_stride", 1)))
-    except (TypeError, ValueError):
-        return 1
+def lidar_stride(ctx: PlanContext) -> int:
+    """accumulate.lidar_stride (its Params own it; 1 without an accumulate stage): accumulation
+    uses every n-th LiDAR scan, so fuse and segment plan only those scans (and the images they
+    need) instead of computing and discarding."""
+    accumulate = ctx.stage_params.get("accumulate")
+    return 1 if accumulate is None else accumulate.lidar_stride
 
 
-def used_lidar_timestamps(seq, lidar: str, config: Mapping[str, Any]) -> np.ndarray:
-    """The scans of ``lidar`` the pipeline uses: every lidar_stride-th of the sequence."""
-    return seq.timestamps(lidar)[::lidar_stride(config)]
+def used_lidar_timestamps(seq, lidar: str, stride: int) -> np.ndarray:
+    """The scans of ``lidar`` the pipeline uses: every ``stride``-th of the sequence."""
+    return seq.timestamps(lidar)[::stride]
 
 
 def sequences_of(ctx) -> list[Path]:
     return [Path(s) for s in ctx.sequences]
-
-
-def pose_source(config: Mapping[str, Any]) -> str:
-    return str((config.get("dataset") or {}).get("poses", "ins"))
-
-
-def stage_cfg(config: Mapping[str, Any], name: str) -> Mapping[str, Any]:
-    return ((config.get("stages") or {}).get(name)) or {}

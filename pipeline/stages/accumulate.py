@@ -65,7 +65,7 @@ class Params:
     window_before_s: float = 8.0
     window_after_s: float = 8.0
     window_m: float | None = None
-    lidar_stride: int = 2
+    lidar_stride: int = 4
     moving_window_s: float | None = 0.5
     height_band_m: tuple[float, float] = (-1.0, 1.0)
     motion_compensation: bool = True
@@ -151,7 +151,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
     _validate(params)
     by_seq: dict[str, dict[str, list[tuple[int, str]]]] = {}
     periods: dict[str, dict[str, int]] = {}      # per sequence and LiDAR: one revolution (µs)
-    firing = str(_seq.stage_cfg(ctx.config, "fuse").get("point_times", "firing")) == "firing"
+    firing = ctx.stage_params["fuse"].point_times == "firing"
     for it in ctx.upstream.get("fuse", []):
         by_seq.setdefault(it.sequence, {}).setdefault(it.meta["lidar"], []).append(
             (int(it.meta["timestamp"]), it.key))
@@ -169,7 +169,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
             k = np.array([x[1] for x in lst], dtype=object)
             scans.append((t, k))      # fuse already planned every lidar_stride-th scan only
         if params.window_m is not None and not params.single_scan:
-            chain = _seq.pose_chain(str(root), cal, _seq.pose_source(ctx.config))
+            chain = _seq.pose_chain(str(root), cal, ctx.poses)
             s_radar = _path_distance(chain, radar_ts)
             s_scans = [_path_distance(chain, t) for t, _ in scans]
         for i, tr in enumerate(radar_ts):
@@ -196,7 +196,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
                       "scan_timestamps": [t for t, _ in deps],
                       "scan_lidars": [key.split("/")[-2] for _, key in deps],
                       "lidar_periods_us": dict(sorted(periods.get(root.name, {}).items())),
-                      "pose_source": _seq.pose_source(ctx.config)}))
+                      "pose_source": ctx.poses}))
     return items
 
 

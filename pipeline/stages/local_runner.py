@@ -61,13 +61,15 @@ def run_pipeline(sequences: list[Path], work: Path, config: Mapping[str, Any], *
     upstream: dict[str, list[Item]] = {}
     runs: dict[str, StageRun] = {}
     chain_hash = hashlib.sha256(str(seed).encode())
+    stage_params = {n: make_params(n, config, overrides.get(n)) for n in dict.fromkeys([*(config.get("stages") or {}), *stages])}
+    poses = str((config.get("dataset") or {}).get("poses", "ins"))
     for name in stages:
         mod = stage_module(name)
         params = make_params(name, config, overrides.get(name))
         chain_hash.update(name.encode() + json.dumps(dataclasses.asdict(params), sort_keys=True,
                                                      default=str).encode())
-        ctx = PlanContext(sequences=[Path(s) for s in sequences], calibration=calibration,
-                          config=config, seed=seed, upstream=dict(upstream))
+        ctx = PlanContext(sequences=[Path(s) for s in sequences], calibration=calibration, poses=poses,
+                          seed=seed, upstream=dict(upstream), stage_params=stage_params)
         items = mod.plan(ctx, params)
         if item_filter is not None:
             items = item_filter(name, items)
@@ -106,8 +108,8 @@ def run_pipeline(sequences: list[Path], work: Path, config: Mapping[str, Any], *
                 continue
             out.parent.mkdir(parents=True, exist_ok=True)
             tmp = out.with_name(out.name + f".tmp{os.getpid()}")
-            rctx = RunContext(output_path=tmp, seed=seed, config=config,
-                              upstream_output=upstream_output, calibration=calibration)
+            rctx = RunContext(output_path=tmp, seed=seed, upstream_output=upstream_output,
+                              calibration=calibration, stage_params=stage_params)
             try:
                 sr.results[item.key] = mod.run(item, params, rctx)
                 os.replace(tmp, out)

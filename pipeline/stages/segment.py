@@ -75,13 +75,13 @@ def item_key(seq_name: str, camera: str, ts: int) -> str:
     return f"{seq_name}/{camera}/{int(ts)}"
 
 
-def needed_images(seq, camera: str, lidars, config) -> np.ndarray:
+def needed_images(seq, camera: str, lidars, lidar_stride: int) -> np.ndarray:
     """Sorted unique timestamps of the ``camera`` images nearest to every used scan of ``lidars``
-    (every accumulate.lidar_stride-th scan)."""
+    (every ``lidar_stride``-th scan: accumulate.lidar_stride)."""
     cam_ts = seq.timestamps(camera)
     if len(cam_ts) == 0:
         return np.zeros(0, np.int64)
-    want = [_seq.nearest_times(cam_ts, _seq.used_lidar_timestamps(seq, l, config)) for l in lidars]
+    want = [_seq.nearest_times(cam_ts, _seq.used_lidar_timestamps(seq, l, lidar_stride)) for l in lidars]
     return np.unique(np.concatenate(want)) if want else np.zeros(0, np.int64)
 
 
@@ -99,6 +99,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
     if params.backend not in BACKENDS:
         raise ConfigError(f"stages.segment.backend: {params.backend!r} is not one of {BACKENDS}")
     items: list[Item] = []
+    stride = _seq.lidar_stride(ctx)
     for root in _seq.sequences_of(ctx):
         cal = _seq.calibration_dir(ctx.calibration, root)
         seq = _seq.open_sequence(str(root), cal)
@@ -107,7 +108,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
         for camera in params.cameras:
             if camera not in seq.sensors:
                 continue
-            for ts in needed_images(seq, camera, lidars, ctx.config):
+            for ts in needed_images(seq, camera, lidars, stride):
                 src = _source_path(root, camera, int(ts), params)
                 items.append(Item(
                     key=item_key(root.name, camera, int(ts)),

@@ -140,7 +140,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
                 inputs=tuple(str(seq.path("radar", t)) for t in group) + ((truth,) if truth else ()),
                 deps=(("accumulate", key),),
                 meta={"sequence": str(root), "calibration": cal, "timestamps": group,
-                      "pose_source": _seq.pose_source(ctx.config), "truth": truth}))
+                      "pose_source": ctx.poses, "truth": truth}))
             xy.append(where.get(newest))
     located = [i for i, p in enumerate(xy) if p is not None]
     splits = assign_splits(np.array([xy[i] for i in located]).reshape(-1, 2), ctx.seed,
@@ -155,7 +155,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
 def _newest_positions(root: Path, cal, ctx: PlanContext, ts: np.ndarray) -> dict[int, tuple[float, float]]:
     """World (x, y) of the radar at each scan's timestamp, for the scans the pose chain covers."""
     try:
-        chain = _seq.pose_chain(str(root), cal, _seq.pose_source(ctx.config))
+        chain = _seq.pose_chain(str(root), cal, ctx.poses)
     except (PipelineError, OSError):   # no usable poses: every item fails in run() with the reason
         return {}
     T_vr = _seq.extrinsics(str(root), cal, "radar")
