@@ -18,6 +18,11 @@ G = np.array([[0, 0, 1, 0], [1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1]], float)
 F, C, SIZE = 200.0, 100.0, 200
 
 
+def _params(**kw) -> Params:
+    """fuse.Params with doubt off unless asked for (the defaults doubt: stages.yaml's 1 px, 8 px, 0.1)."""
+    return Params(**{"boundary_px": 0, "depth_doubt_px": 0, "depth_doubt_rel": 0.0, **kw})
+
+
 def _model() -> CameraModel:
     return CameraModel("mono_left", F, F, C, C, G, SIZE, SIZE)
 
@@ -48,17 +53,17 @@ def test_wall_behind_a_bloated_pole_takes_no_pole_label_and_the_pole_keeps_it():
     label_map, pole, wall, in_bloat = _pole_scene()
     pts = np.vstack([pole, wall])
     n = pole.shape[0]
-    today = label_points(pts, label_map, _model(), np.eye(4), Params())
+    today = label_points(pts, label_map, _model(), np.eye(4), _params())
     assert (today[n:][in_bloat] == POLE).sum() > 20          # the failure being fixed
-    doubt = Params(boundary_px=1, depth_doubt_px=8, depth_doubt_rel=0.05)
+    doubt = _params(boundary_px=1, depth_doubt_px=8, depth_doubt_rel=0.05)
     lab = label_points(pts, label_map, _model(), np.eye(4), doubt)
     assert (lab[:n] == POLE).all()                           # the pole's own points keep it
     assert not (lab[n:] == POLE).any()                       # no wall point borrows it
     assert (lab[n:][~in_bloat] == BUILDING).mean() > 0.9     # the wall away from it keeps its own
     # each rule alone: the boundary mask takes the bloat's outer pixel, the depth test the rest
-    only_b = label_points(pts, label_map, _model(), np.eye(4), Params(boundary_px=1))
+    only_b = label_points(pts, label_map, _model(), np.eye(4), _params(boundary_px=1))
     assert 0 < (only_b[n:] == POLE).sum() < (today[n:] == POLE).sum()
-    only_d = label_points(pts, label_map, _model(), np.eye(4), Params(depth_doubt_px=8))
+    only_d = label_points(pts, label_map, _model(), np.eye(4), _params(depth_doubt_px=8))
     assert not (only_d[n:] == POLE).any() and (only_d[:n] == POLE).all()
 
 
@@ -67,11 +72,11 @@ def test_a_point_inside_a_large_uniform_region_keeps_its_label():
     label_map[:, :30] = POLE                                 # another class, far away
     u, v = np.meshgrid(np.arange(60, 181, 3.0), np.arange(20, 181, 8.0))
     pts = _at_pixels(u.ravel(), v.ravel(), 12.0)
-    for p in (Params(boundary_px=3), Params(boundary_px=3, depth_doubt_px=12, depth_doubt_rel=0.05)):
+    for p in (_params(boundary_px=3), _params(boundary_px=3, depth_doubt_px=12, depth_doubt_rel=0.05)):
         assert (label_points(pts, label_map, _model(), np.eye(4), p) == BUILDING).all()
     # and a point right at that boundary does not
     edge = _at_pixels(np.array([31.0]), np.array([100.0]), 12.0)
-    assert label_points(edge, label_map, _model(), np.eye(4), Params(boundary_px=3))[0] == NO_LABEL
+    assert label_points(edge, label_map, _model(), np.eye(4), _params(boundary_px=3))[0] == NO_LABEL
 
 
 def test_an_oblique_wall_keeps_its_labels_with_the_relative_tolerance():
@@ -81,9 +86,9 @@ def test_an_oblique_wall_keeps_its_labels_with_the_relative_tolerance():
     y, z = np.meshgrid(np.linspace(-4, 4, 200), np.linspace(-1.0, 1.0, 12))
     pts = np.column_stack([(12 + 0.6 * y).ravel(), y.ravel(), z.ravel()])
     label_map = np.full((SIZE, SIZE), BUILDING, np.uint8)
-    base = label_points(pts, label_map, _model(), np.eye(4), Params())
-    abs_only = label_points(pts, label_map, _model(), np.eye(4), Params(depth_doubt_px=8))
-    rel = label_points(pts, label_map, _model(), np.eye(4), Params(depth_doubt_px=8, depth_doubt_rel=0.05))
+    base = label_points(pts, label_map, _model(), np.eye(4), _params())
+    abs_only = label_points(pts, label_map, _model(), np.eye(4), _params(depth_doubt_px=8))
+    rel = label_points(pts, label_map, _model(), np.eye(4), _params(depth_doubt_px=8, depth_doubt_rel=0.05))
     kept = lambda lab: (lab == BUILDING).sum() / (base == BUILDING).sum()  # noqa: E731
     assert (base == BUILDING).sum() > 2000
     assert kept(abs_only) < 0.9 and kept(rel) > 0.97
@@ -108,12 +113,12 @@ def test_no_doubt_reproduces_the_labels_of_before_exactly(zbuffer):
     rng = np.random.default_rng(4)
     label_map = rng.integers(0, 19, (SIZE // 8, SIZE // 8)).astype(np.uint8).repeat(8, 0).repeat(8, 1)
     pts = np.column_stack([rng.uniform(1, 30, 5000), rng.uniform(-20, 20, 5000), rng.uniform(-10, 10, 5000)])
-    p = Params(zbuffer=zbuffer, boundary_px=0, depth_doubt_px=0)
+    p = _params(zbuffer=zbuffer, boundary_px=0, depth_doubt_px=0)
     lab = label_points(pts, label_map, _model(), np.eye(4), p)
     assert np.array_equal(lab, _today(pts, label_map, _model(), p))
     assert (lab != NO_LABEL).sum() > 1000
     # a doubting setting does change them (the comparison can fail)
-    assert not np.array_equal(label_points(pts, label_map, _model(), np.eye(4), Params(boundary_px=1)), lab)
+    assert not np.array_equal(label_points(pts, label_map, _model(), np.eye(4), _params(boundary_px=1)), lab)
 
 
 def _near_other_class_slow(label_map: np.ndarray, r: int) -> np.ndarray:

@@ -5,6 +5,7 @@ accumulate's height groups, the radar header's inflate)."""
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
 
 import numpy as np
@@ -105,10 +106,11 @@ def test_label_points_kernel_gives_the_reference_labels(seed):
     pts, label_map, model = _camera_scene(rng, 4000)
     T = np.eye(4)
     T[:3, 3] = rng.normal(0, 0.2, 3)
-    for params in (fuse.Params(), fuse.Params(zbuffer=False),
-                   fuse.Params(boundary_px=1, depth_doubt_px=8, depth_doubt_rel=0.1),
-                   fuse.Params(zbuffer_splat_px=0, boundary_px=2, depth_doubt_px=3, zbuffer_tolerance_m=0.2),
-                   fuse.Params(depth_doubt_px=1, depth_doubt_rel=0.3)):
+    off = fuse.Params(boundary_px=0, depth_doubt_px=0, depth_doubt_rel=0.0)     # no doubt
+    for params in (off, dataclasses.replace(off, zbuffer=False),
+                   dataclasses.replace(off, boundary_px=1, depth_doubt_px=8, depth_doubt_rel=0.1),
+                   dataclasses.replace(off, zbuffer_splat_px=0, boundary_px=2, depth_doubt_px=3, zbuffer_tolerance_m=0.2),
+                   dataclasses.replace(off, depth_doubt_px=1, depth_doubt_rel=0.3)):
         want = fuse.label_points(pts, label_map, model, T, params, kernel=False)
         got = fuse.label_points(pts, label_map, model, T, params, kernel=True)
         assert (want != 255).sum() > 50
@@ -119,7 +121,7 @@ def test_label_points_kernel_falls_back_on_non_finite_points():
     rng = np.random.default_rng(9)
     pts, label_map, model = _camera_scene(rng, 500)
     pts[7] = np.nan
-    params = fuse.Params(boundary_px=1, depth_doubt_px=8)
+    params = fuse.Params(boundary_px=1, depth_doubt_px=8, depth_doubt_rel=0.0)
     want = fuse.label_points(pts, label_map, model, np.eye(4), params, kernel=False)
     assert np.array_equal(fuse.label_points(pts, label_map, model, np.eye(4), params, kernel=True), want)
 

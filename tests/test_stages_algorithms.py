@@ -216,14 +216,15 @@ def test_fuse_label_points_reads_the_pixel_and_hides_the_occluded():
     wall = np.column_stack([np.full(2000, 10.0), yz])
     far = np.column_stack([np.full(2000, 20.0), yz * 2])
     pts = np.vstack([wall, far])
-    lab = label_points(pts, label_map, model, np.eye(4), Params(zbuffer=True))
+    off = dict(boundary_px=0, depth_doubt_px=0, depth_doubt_rel=0.0)      # the pixel as it is: no doubt
+    lab = label_points(pts, label_map, model, np.eye(4), Params(zbuffer=True, **off))
     # u = fx*y/x + cx = 5y + 50; pixel column floor(u + 0.5) >= 50  <=>  y >= -0.1
     assert np.array_equal(lab[:2000] == 13, wall[:, 1] >= -0.1)
     assert (lab[2000:] == 255).mean() > 0.95                            # hidden behind the wall
-    lab_nz = label_points(pts, label_map, model, np.eye(4), Params(zbuffer=False))
+    lab_nz = label_points(pts, label_map, model, np.eye(4), Params(zbuffer=False, **off))
     assert (lab_nz[2000:] != 255).mean() > 0.95                         # the SDK labels them anyway
     # behind the camera: never labelled
-    assert (label_points(-pts, label_map, model, np.eye(4), Params()) == 255).all()
+    assert (label_points(-pts, label_map, model, np.eye(4), Params(**off)) == 255).all()
     # firing order: azimuth swept since the first point, as a fraction of a revolution
     az = np.linspace(0.3, 0.3 + 2 * np.pi * 0.999, 50)
     p = np.stack([np.sin(az), -np.cos(az), np.zeros(50)], 1)

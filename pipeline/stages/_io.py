@@ -3,8 +3,11 @@ temporary output path, read back with errors that name the file."""
 
 from __future__ import annotations
 
+import io
 import os
+import re
 import threading
+import zipfile
 import zlib
 from collections import OrderedDict
 from pathlib import Path
@@ -129,18 +132,72 @@ def write_npz(path: str | os.PathLike, **arrays) -> None:
         np.savez(f, **arrays)
 
 
-def read_npz(path: str | os.PathLike, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """Load the named arrays of an npz (no pickles); FormatError naming the file otherwise."""
+def read_npz(path: str | os.PathLike, keys: tuple[str, ...], *layouts: tuple[str, ...], what: str = "",
+             in_place: bool = False) -> dict[str, np.ndarray]:
+    """Load the named arrays of an npz (no pickles); FormatError naming the file otherwise.
+
+    ``layouts``: other key sets an older writer used; the first set the file holds whole is
+    read (a file holding none is named with the set it comes closest to). ``what`` names the
+    kind of file in that message (``"not a fuse output: missing arrays ..."``). ``in_place``:
+    an uncompressed npz is read in one go and its arrays viewed in place (read-only)."""
+    layouts = (keys,) + layouts
+    if in_place and (stored := _stored_npz(path)) is not None:
+        whole = next((ks for ks in layouts if all(k in stored for k in ks)), None)
+        if whole is not None:
+            return {k: stored[k] for k in whole}
     try:
         with np.load(path, allow_pickle=False) as z:
+            keys = max(layouts, key=lambda ks: sum(k in z.files for k in ks))   # ties: the first
             missing = [k for k in keys if k not in z.files]
             if missing:
-                raise FormatError(path, f"missing arrays {missing} (has {z.files})")
+                raise FormatError(path, f"{'not ' + what + ': ' if what else ''}missing arrays {missing} "
+                                        f"(has {z.files})")
             return {k: z[k] for k in keys}
     except FormatError:
         raise
-    except (OSError, ValueError, EOFError) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
         raise FormatError(path, f"unreadable npz: {err}") from err
+
+
+_NPY_HEADER = re.compile(r"\{'descr': '([<>|][a-z][0-9]+)', 'fortran_order': False, 'shape': \(([0-9, ]*)\), \}")
+
+
+def _stored_npz(path: str | os.PathLike) -> dict[str, np.ndarray] | None:
+    """The arrays of an uncompressed npz (``np.savez``), read in one go and viewed in place
+    (read-only; 0.3 ms instead of np.load's 1.4 for a fuse output: zipfile and the header's
+    literal_eval per array cost more than the bytes); CRCs checked. None for anything else
+    (compressed members, other headers, a damaged file), which np.load then reads or names."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            infos = zf.infolist()
+    except (OSError, zipfile.BadZipFile, ValueError, EOFError):
+        return None
+    out = {}
+    for info in infos:
+        start = info.header_offset + 30
+        if (info.compress_type != zipfile.ZIP_STORED or not info.filename.endswith(".npy")
+                or data[info.header_offset:info.header_offset + 4] != b"PK\x03\x04"):
+            return None
+        start += int.from_bytes(data[start - 4:start - 2], "little") + int.from_bytes(data[start - 2:start], "little")
+        blob = memoryview(data)[start:start + info.file_size]
+        if len(blob) != info.file_size or zlib.crc32(blob) != info.CRC or bytes(blob[:6]) != b"\x93NUMPY":
+            return None
+        wide = blob[6] >= 2
+        hlen = int.from_bytes(blob[8:12] if wide else blob[8:10], "little")
+        body = 12 if wide else 10
+        m = _NPY_HEADER.match(bytes(blob[body:body + hlen]).decode("latin1"))
+        if m is None:
+            return None
+        dtype = np.dtype(m.group(1))
+        shape = tuple(int(v) for v in m.group(2).replace(" ", "").split(",") if v)
+        count = int(np.prod(shape)) if shape else 1
+        if body + hlen + count * dtype.itemsize != info.file_size:
+            return None
+        arr = np.frombuffer(data, dtype, count, offset=start + body + hlen).reshape(shape)
+        out[info.filename[:-4]] = arr
+    return out
 
 
 def peak_rss_mb() -> float:

@@ -39,8 +39,6 @@ repeat the reference's float operations in order, so the labels are the same bit
 
 from __future__ import annotations
 
-import re
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -54,7 +52,7 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq, segment
 from ._inflate import read_plain_png
-from ._io import FileCache, peak_rss_mb, read_label_png, write_npz
+from ._io import FileCache, peak_rss_mb, read_label_png, read_npz, write_npz
 from .binning import jit, use_kernels
 from .projection import (NO_LABEL, borrowed_label, camera_labels, choose_labels, near_other_class,
                          pixel_indices, signed_permutation, zbuffer_visible)
@@ -69,9 +67,9 @@ class Params:
     zbuffer: bool = True
     zbuffer_tolerance_m: float = 0.5
     zbuffer_splat_px: int = 2
-    boundary_px: int = 0              # no label from a camera within this of another class (px)
-    depth_doubt_px: int = 0           # ...nor behind a nearer point of its label this close (px)
-    depth_doubt_rel: float = 0.0      # "behind": by > max(zbuffer_tolerance_m, this * depth)
+    boundary_px: int = 1              # no label from a camera within this of another class (px)
+    depth_doubt_px: int = 8           # ...nor behind a nearer point of its label this close (px)
+    depth_doubt_rel: float = 0.1      # "behind": by > max(zbuffer_tolerance_m, this * depth)
     multi_view: Literal["random", "vote"] = "random"
     point_times: Literal["firing", "scan"] = "firing"
 
@@ -93,8 +91,8 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
     if params.multi_view not in ("random", "vote"):
         from pipeline.errors import ConfigError
         raise ConfigError(f"stages.fuse.multi_view: {params.multi_view!r} is not random | vote")
-    seg = segment.Params(**{k: v for k, v in _seq.stage_cfg(ctx.config, "segment").items()
-                            if k in segment.Params.__dataclass_fields__})
+    seg = ctx.stage_params["segment"]          # the cameras and LiDARs are segment's settings
+    stride = _seq.lidar_stride(ctx)
     planned = {it.key for it in ctx.upstream.get("segment", [])}
     items: list[Item] = []
     for root in _seq.sequences_of(ctx):
@@ -105,7 +103,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
         for lidar in seg.lidars:
             if lidar not in seq.sensors:
                 continue
-            lts = _seq.used_lidar_timestamps(seq, lidar, ctx.config)
+            lts = _seq.used_lidar_timestamps(seq, lidar, stride)
             img_ts = {c: _seq.nearest_times(seq.timestamps(c), lts) for c in cameras}
             for i, ts in enumerate(lts):
                 cams = [c for c in cameras if segment.item_key(root.name, c, img_ts[c][i]) in planned]
@@ -116,7 +114,7 @@ def plan(ctx: PlanContext, params: Params) -> list[Item]:
                     meta={"sequence": str(root), "calibration": cal, "lidar": lidar,
                           "timestamp": int(ts), "cameras": list(cams),
                           "image_timestamps": [int(img_ts[c][i]) for c in cams],
-                          "all_cameras": list(seg.cameras), "pose_source": _seq.pose_source(ctx.config),
+                          "all_cameras": list(seg.cameras), "pose_source": ctx.poses,
                           "period_us": _scan_period_us(seq, lidar)}))
         # in time order across the LiDARs: neighbouring items (packed into one task) then
         # share camera images, which the label-map cache decodes once
@@ -351,7 +349,7 @@ def read_fused(path, origin: np.ndarray | None = None) -> FusedScan:
     stored offsets as they are; a file of the earlier layout (float64 ``points_world``) is
     converted exactly as ``write_fused`` would have stored it (the same bits); a new file with
     another origin is re-based in float64 (within float32 rounding)."""
-    z = _load_arrays(path)
+    z = read_npz(path, FUSED_KEYS, _OLD_KEYS, what="a fuse output", in_place=True)
     if "world" in z:
         world, org = z["world"], np.asarray(z["origin"], np.float64).reshape(-1)
         if org.shape != (3,):
@@ -370,68 +368,3 @@ def read_fused(path, origin: np.ndarray | None = None) -> FusedScan:
     if z["camera"].shape != (n,):
         raise FormatError(path, f"camera has shape {z['camera'].shape}, expected ({n},)")
     return FusedScan(z["points"], world, org, z["label"], z["camera"], int(z["timestamp"]))
-
-
-def _load_arrays(path) -> dict[str, np.ndarray]:
-    """The arrays of a fuse output, this layout's or the earlier one's (float64
-    ``points_world``, no origin), opened once; FormatError naming the file otherwise."""
-    import zipfile
-    fast = _stored_npz(path)
-    if fast is not None:
-        keys = _OLD_KEYS if "points_world" in fast and "world" not in fast else FUSED_KEYS
-        if all(k in fast for k in keys):
-            return {k: fast[k] for k in keys}
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            keys = _OLD_KEYS if "points_world" in z.files and "world" not in z.files else FUSED_KEYS
-            missing = [k for k in keys if k not in z.files]
-            if missing:
-                raise FormatError(path, f"not a fuse output: missing arrays {missing} (has {z.files})")
-            return {k: z[k] for k in keys}
-    except FormatError:
-        raise
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-        raise FormatError(path, f"unreadable npz: {err}") from err
-
-
-_NPY_HEADER = re.compile(r"\{'descr': '([<>|][a-z][0-9]+)', 'fortran_order': False, 'shape': \(([0-9, ]*)\), \}")
-
-
-def _stored_npz(path) -> dict[str, np.ndarray] | None:
-    """The arrays of an uncompressed npz (``np.savez``), read in one go and viewed in place
-    (read-only; 0.3 ms instead of np.load's 1.4 for a fuse output: zipfile and the header's
-    literal_eval per array cost more than the bytes); CRCs checked. None for anything else
-    (compressed members, other headers, a damaged file), which np.load then reads or names."""
-    import io
-    import zipfile
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-        with zipfile.ZipFile(io.BytesIO(data)) as zf:
-            infos = zf.infolist()
-    except (OSError, zipfile.BadZipFile, ValueError, EOFError):
-        return None
-    out = {}
-    for info in infos:
-        start = info.header_offset + 30
-        if (info.compress_type != zipfile.ZIP_STORED or not info.filename.endswith(".npy")
-                or data[info.header_offset:info.header_offset + 4] != b"PK\x03\x04"):
-            return None
-        start += int.from_bytes(data[start - 4:start - 2], "little") + int.from_bytes(data[start - 2:start], "little")
-        blob = memoryview(data)[start:start + info.file_size]
-        if len(blob) != info.file_size or zlib.crc32(blob) != info.CRC or bytes(blob[:6]) != b"\x93NUMPY":
-            return None
-        wide = blob[6] >= 2
-        hlen = int.from_bytes(blob[8:12] if wide else blob[8:10], "little")
-        body = 12 if wide else 10
-        m = _NPY_HEADER.match(bytes(blob[body:body + hlen]).decode("latin1"))
-        if m is None:
-            return None
-        dtype = np.dtype(m.group(1))
-        shape = tuple(int(v) for v in m.group(2).replace(" ", "").split(",") if v)
-        count = int(np.prod(shape)) if shape else 1
-        if body + hlen + count * dtype.itemsize != info.file_size:
-            return None
-        arr = np.frombuffer(data, dtype, count, offset=start + body + hlen).reshape(shape)
-        out[info.filename[:-4]] = arr
-    return out
