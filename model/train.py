@@ -37,11 +37,11 @@ import torch
 from tqdm import tqdm
 
 from model.config import TrainConfig, config_dict
-from model.data import (DriveSelection, ShardDataset, check_files, drive_rows, has_truth, make_loader,
-                        read_manifest)
-from model.losses import class_weights, train_class_pixels, weighted_cross_entropy
+from model.data import ShardDataset, make_loader
+from model.losses import weighted_cross_entropy
 from model.metrics import confusion_matrix, iou_per_class, json_float, mean_iou
-from model.rssnet import N_CLASSES, OUTPUT_STRIDE, RSSNet, count_parameters
+from model.rssnet import N_CLASSES, RSSNet, count_parameters
+from model.train_data import Data, open_data
 from pipeline.classes import RADAR_CLASSES
 from pipeline.errors import PipelineError
 
@@ -121,15 +121,6 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return ckpt
 
 
-def input_size(dataset: ShardDataset) -> int:
-    """The dataset's image width (px), checked against the network's output stride."""
-    width = int(dataset.manifest.get("width_px", 0))
-    if width and width % OUTPUT_STRIDE:
-        raise PipelineError(f"{dataset.dir}: samples are {width}x{width} px but RSS-Net needs a size "
-                            f"divisible by {OUTPUT_STRIDE} (set stages.stack.width_px)")
-    return width
-
-
 def select_scans(x: torch.Tensor, input_scans: int | None) -> torch.Tensor:
     """The newest ``input_scans`` channels of a (B, C, H, W) batch (all for None).
 
@@ -164,32 +155,6 @@ def in_channels(cfg: TrainConfig | dict) -> int:
     return 3 if n is None else int(n)
 
 
-def check_target(cfg: TrainConfig, dataset_dir: Path, manifest: dict) -> None:
-    if cfg.target == "truth" and not has_truth(manifest):
-        raise PipelineError(f"{dataset_dir}: train.target is truth but this dataset has no truth (its manifest's "
-                            f"has_truth is not true: a real drive, a mix, or written before schema 2); "
-                            f"train on its labels (target: labels)")
-
-
-def truth_class_pixels(manifest: dict, n_classes: int = N_CLASSES) -> np.ndarray:
-    """Σ of the manifest's per-shard ``truth_class_pixels`` over the train split (int64)."""
-    try:
-        return train_class_pixels(manifest, n_classes, key="truth_class_pixels")
-    except ValueError as e:
-        raise PipelineError(str(e)) from None
-
-
-def loss_pixels(cfg: TrainConfig, manifest: dict, selection: DriveSelection | None) -> np.ndarray:
-    """The class pixel counts the loss weights come from: the train split's labels (of the
-    chosen drives, from the index, with ``drives``), or its truth (the whole train split: the
-    index counts labels only)."""
-    if cfg.target == "truth":
-        return truth_class_pixels(manifest)
-    if selection is not None:
-        return np.asarray(selection.class_pixels.get("train", np.zeros(N_CLASSES, np.int64)), np.int64)
-    return train_class_pixels(manifest, N_CLASSES)
-
-
 @torch.no_grad()
 def validation_loss(model: torch.nn.Module, loader, loss_fn, device: torch.device, autocast,
              cfg: TrainConfig | None = None) -> dict:
@@ -210,6 +175,108 @@ def validation_loss(model: torch.nn.Module, loader, loss_fn, device: torch.devic
 
 
 # ---------------------------------------------------------------- the trainer
+def step_budget(cfg: TrainConfig, n_train: int) -> tuple[int, int, int]:
+    """(steps per epoch, total steps, epochs): ``max_steps`` fixes the steps, else ``epochs``."""
+    steps_per_epoch = math.ceil(n_train / cfg.batch_size)
+    if cfg.max_steps is not None:                       # a fixed budget: epochs follow the steps
+        return steps_per_epoch, cfg.max_steps, math.ceil(cfg.max_steps / steps_per_epoch)
+    return steps_per_epoch, cfg.epochs * steps_per_epoch, cfg.epochs
+
+
+def resume(cfg: TrainConfig, run_dir: Path, device: torch.device, model, optimizer, scaler, metrics: dict,
+           data: Data) -> tuple[int, float]:
+    """Load ``last.pt`` into the model, optimiser and scaler (and the metrics of the epochs it
+    holds); (epochs done, best val mIoU). A checkpoint of another width/input/target/drives or
+    one that does not fit is an error suggesting ``--fresh``."""
+    last_path = run_dir / LAST
+    try:
+        ckpt = load_checkpoint(last_path, device)
+    except PipelineError as err:
+        raise PipelineError(f"{err}; cannot resume from it: use --fresh to start over") from None
+    if ckpt["config"]["width"] != cfg.width:
+        raise PipelineError(f"{last_path}: was trained with width {ckpt['config']['width']}, "
+                            f"config says {cfg.width}; use --fresh to start over")
+    for key in ("input_scans", "target", "drives"):
+        if ckpt["config"].get(key, TrainConfig.__dataclass_fields__[key].default) != getattr(cfg, key):
+            raise PipelineError(f"{last_path}: was trained with {key} {ckpt['config'].get(key)!r}, config says "
+                                f"{getattr(cfg, key)!r}; use --fresh to start over")
+    try:
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+    except (RuntimeError, KeyError, TypeError, ValueError) as e:
+        raise PipelineError(f"{last_path}: its weights or optimiser state do not fit this run "
+                            f"({str(e).splitlines()[0][:160]}); use --fresh to start over") from None
+    if ckpt.get("scaler"):
+        scaler.load_state_dict(ckpt["scaler"])
+    start_epoch = int(ckpt["epoch"])
+    best = ckpt["best_val_miou"] if ckpt.get("best_val_miou") is not None else -math.inf
+    if (run_dir / METRICS).exists():
+        old = json.loads((run_dir / METRICS).read_text(encoding="utf-8"))
+        metrics["epochs"] = [e for e in old.get("epochs", []) if e["epoch"] < start_epoch]
+        metrics["best"] = old.get("best")
+    fingerprint = data.train.manifest.get("fingerprint")
+    if ckpt.get("dataset_fingerprint") != str(fingerprint):
+        print(f"warning: {last_path} was trained on dataset {ckpt.get('dataset_fingerprint')}, now {fingerprint}")
+    print(f"resuming {last_path} after epoch {start_epoch} (--fresh to start over)")
+    return start_epoch, best
+
+
+def train_epoch(cfg: TrainConfig, model, optimizer, scaler, loss_fn, autocast, device: torch.device, data: Data,
+                epoch: int, budget: tuple[int, int, int], progress: bool) -> dict[str, Any]:
+    """One epoch of updates (cut short where ``max_steps`` ends); its record for metrics.json."""
+    steps_per_epoch, total_steps, n_epochs = budget
+    loader = make_loader(data.train, cfg.batch_size, cfg.num_workers, pin_memory=device.type == "cuda")
+    steps = min(steps_per_epoch, total_steps - epoch * steps_per_epoch)
+    bar = tqdm(loader, total=steps, desc=f"epoch {epoch + 1}/{n_epochs}", disable=not progress, dynamic_ncols=True)
+    loss_sum, seen, t0 = 0.0, 0, time.perf_counter()
+    # max_steps may end the last epoch early (islice fetches no batch beyond it).
+    for i, batch in enumerate(bar if steps == steps_per_epoch else itertools.islice(bar, steps)):
+        x, y = batch_xy(batch, cfg)
+        lr = lr_at(epoch * steps_per_epoch + i, total_steps, cfg.lr)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+        with autocast():
+            loss = loss_fn(model(x).float(), y)
+        optimizer.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+        loss_sum += float(loss.detach()) * len(x)
+        seen += len(x)
+        bar.set_postfix(loss=f"{loss_sum / seen:.4f}", samples_s=f"{seen / (time.perf_counter() - t0):.1f}")
+    bar.close()
+    train_time = time.perf_counter() - t0
+    record: dict[str, Any] = {"epoch": epoch, "train_loss": loss_sum / max(1, seen),
+                              "samples_per_s": seen / train_time, "train_time_s": train_time, "lr_end": lr}
+    if cfg.max_steps is not None:
+        record["steps_end"] = epoch * steps_per_epoch + steps
+    return record
+
+
+def validation_record(cfg: TrainConfig, model, loss_fn, autocast, device: torch.device, val_ds: ShardDataset) -> dict:
+    """val loss, mIoU (all classes and non-Empty) and per-class IoU of one pass over val."""
+    val = validation_loss(model, make_loader(val_ds, cfg.batch_size, min(cfg.num_workers, len(val_ds.shards))),
+                          loss_fn, device, autocast, cfg)
+    iou = iou_per_class(val["confusion"])
+    return dict(val_loss=val["loss"], val_miou=json_float(mean_iou(val["confusion"])),
+                val_miou_non_empty=json_float(mean_iou(val["confusion"], skip_empty=True)),
+                val_iou={n: json_float(v) for n, v in zip(RADAR_CLASSES, iou)})
+
+
+def checkpoint(cfg: TrainConfig, model, optimizer, scaler, epoch: int, best: float, data: Data) -> dict:
+    """What ``last.pt`` (and ``best.pt``) hold after ``epoch``: tensors and plain values only."""
+    return {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "scaler": scaler.state_dict() if scaler.is_enabled() else None,
+            "epoch": epoch + 1, "config": config_dict(cfg),
+            "data_state": {"seed": cfg.seed, "next_epoch": epoch + 1,
+                           "order": "shard order + in-shard permutation + flips by (seed, epoch)"},
+            "best_val_miou": None if best == -math.inf else float(best),
+            "class_weights": data.weights.tolist(), "class_names": list(RADAR_CLASSES),
+            "dataset_fingerprint": str(data.train.manifest.get("fingerprint")),
+            "input_size": data.size}
+
+
 def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fresh: bool = False,
           progress: bool = True) -> dict:
     """Train (or resume) one run; returns the metrics dict also written to metrics.json."""
@@ -219,150 +286,58 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
     device = pick_device(cfg.device)
     autocast, amp_dtype = autocast_for(device, cfg.amp)
     torch.manual_seed(cfg.seed)
-
-    manifest = read_manifest(dataset_dir)
-    check_target(cfg, dataset_dir, manifest)
-    check_files(dataset_dir, manifest, ("train", "val"))    # a corrupt shard fails here, named
-    selection = drive_rows(dataset_dir, cfg.drives) if cfg.drives is not None else None
-    truth = cfg.target == "truth"
-    train_ds = ShardDataset(dataset_dir, "train", seed=cfg.seed, shuffle=True, flips=cfg.flips, with_truth=truth,
-                            rows=None if selection is None else selection.rows.get("train", {}))
-    val_ds = ShardDataset(dataset_dir, "val", seed=cfg.seed, shuffle=False, flips=False, with_truth=truth,
-                          rows=None if selection is None else selection.rows.get("val", {}))
-    if len(train_ds) == 0:
-        raise PipelineError(f"{dataset_dir}: the train split has no samples"
-                            + (f" of the first {cfg.drives} drive(s) ({', '.join(selection.sequences)})"
-                               if selection is not None else ""))
-    size = input_size(train_ds)
-    pixels = loss_pixels(cfg, train_ds.manifest, selection)
-    weights = class_weights(pixels, empty_weight=cfg.empty_weight)
-    loss_fn = weighted_cross_entropy(weights, device, unlabelled_weight=cfg.unlabelled_weight)
-
+    data = open_data(cfg, dataset_dir)
+    loss_fn = weighted_cross_entropy(data.weights, device, unlabelled_weight=cfg.unlabelled_weight)
     model = RSSNet(width=cfg.width, in_ch=in_channels(cfg)).to(device)
-    n_params = count_parameters(model)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
-    steps_per_epoch = math.ceil(len(train_ds) / cfg.batch_size)
-    if cfg.max_steps is not None:                       # a fixed budget: epochs follow the steps
-        total_steps = cfg.max_steps
-        n_epochs = math.ceil(total_steps / steps_per_epoch)
-    else:
-        total_steps = cfg.epochs * steps_per_epoch
-        n_epochs = cfg.epochs
+    budget = step_budget(cfg, len(data.train))
+    _, total_steps, n_epochs = budget
 
     metrics: dict[str, Any] = {
         "run_name": cfg.run_name, "config": config_dict(cfg),
-        "dataset": {"dir": str(dataset_dir), "fingerprint": train_ds.manifest.get("fingerprint")},
-        "parameters": n_params, "input_size": size, "device": str(device),
+        "dataset": {"dir": str(dataset_dir), "fingerprint": data.train.manifest.get("fingerprint")},
+        "parameters": count_parameters(model), "input_size": data.size, "device": str(device),
         "amp": str(amp_dtype).replace("torch.", "") if amp_dtype else None,
-        "class_pixels_train": pixels.tolist(), "class_weights": weights.tolist(),
+        "class_pixels_train": data.pixels.tolist(), "class_weights": data.weights.tolist(),
         "class_names": list(RADAR_CLASSES), "epochs": [], "best": None,
     }
     if cfg.drives is not None or cfg.max_steps is not None or cfg.target != "labels" or cfg.input_scans is not None:
-        metrics.update(train_samples=len(train_ds), val_samples=len(val_ds), total_steps=total_steps,
+        metrics.update(train_samples=len(data.train), val_samples=len(data.val), total_steps=total_steps,
                        target=cfg.target, input_channels=in_channels(cfg),
-                       sequences=None if selection is None else list(selection.sequences))
+                       sequences=None if data.selection is None else list(data.selection.sequences))
     start_epoch, best = 0, -math.inf
-    last_path = run_dir / LAST
     if fresh and (run_dir / BEST).exists():
         (run_dir / BEST).unlink()                       # a stale best.pt would outlive the new run
-    if last_path.exists() and not fresh:
-        try:
-            ckpt = load_checkpoint(last_path, device)
-        except PipelineError as err:
-            raise PipelineError(f"{err}; cannot resume from it: use --fresh to start over") from None
-        if ckpt["config"]["width"] != cfg.width:
-            raise PipelineError(f"{last_path}: was trained with width {ckpt['config']['width']}, "
-                                f"config says {cfg.width}; use --fresh to start over")
-        for key in ("input_scans", "target", "drives"):
-            if ckpt["config"].get(key, TrainConfig.__dataclass_fields__[key].default) != getattr(cfg, key):
-                raise PipelineError(f"{last_path}: was trained with {key} {ckpt['config'].get(key)!r}, config says "
-                                    f"{getattr(cfg, key)!r}; use --fresh to start over")
-        try:
-            model.load_state_dict(ckpt["model"])
-            optimizer.load_state_dict(ckpt["optimizer"])
-        except (RuntimeError, KeyError, TypeError, ValueError) as e:
-            raise PipelineError(f"{last_path}: its weights or optimiser state do not fit this run "
-                                f"({str(e).splitlines()[0][:160]}); use --fresh to start over") from None
-        if ckpt.get("scaler"):
-            scaler.load_state_dict(ckpt["scaler"])
-        start_epoch = int(ckpt["epoch"])
-        best = ckpt["best_val_miou"] if ckpt.get("best_val_miou") is not None else -math.inf
-        if (run_dir / METRICS).exists():
-            old = json.loads((run_dir / METRICS).read_text(encoding="utf-8"))
-            metrics["epochs"] = [e for e in old.get("epochs", []) if e["epoch"] < start_epoch]
-            metrics["best"] = old.get("best")
-        if ckpt.get("dataset_fingerprint") != str(train_ds.manifest.get("fingerprint")):
-            print(f"warning: {last_path} was trained on dataset {ckpt.get('dataset_fingerprint')}, "
-                  f"now {train_ds.manifest.get('fingerprint')}")
-        print(f"resuming {last_path} after epoch {start_epoch} (--fresh to start over)")
-    print(f"RSS-Net width {cfg.width}: {n_params:,} parameters; {len(train_ds)} train / "
-          f"{len(val_ds)} val samples of {size}x{size} px; device {device}"
+    if (run_dir / LAST).exists() and not fresh:
+        start_epoch, best = resume(cfg, run_dir, device, model, optimizer, scaler, metrics, data)
+    print(f"RSS-Net width {cfg.width}: {metrics['parameters']:,} parameters; {len(data.train)} train / "
+          f"{len(data.val)} val samples of {data.size}x{data.size} px; device {device}"
           + (f" ({metrics['amp']} autocast)" if amp_dtype else ""))
     if "total_steps" in metrics:
-        print(f"target {cfg.target}, {in_channels(cfg)} input channel(s), {total_steps} steps over {n_epochs} "
-              f"epoch(s)" + (f"; drives: {', '.join(selection.sequences)}" if selection is not None else ""))
+        print(f"target {cfg.target}, {in_channels(cfg)} input channel(s), {total_steps} steps over {n_epochs} epoch(s)"
+              + (f"; drives: {', '.join(data.selection.sequences)}" if data.selection is not None else ""))
     if start_epoch >= n_epochs:
-        budget = f"train.max_steps = {cfg.max_steps}" if cfg.max_steps is not None else f"train.epochs = {cfg.epochs}"
-        print(f"already trained for {start_epoch} epoch(s) ({budget}); nothing to do")
+        budget_txt = f"train.max_steps = {cfg.max_steps}" if cfg.max_steps is not None else f"train.epochs = {cfg.epochs}"
+        print(f"already trained for {start_epoch} epoch(s) ({budget_txt}); nothing to do")
         return metrics
-    if len(val_ds) == 0:
+    if len(data.val) == 0:
         print("the val split is empty: skipping validation (best.pt is not written)")
 
     model.train()
     for epoch in range(start_epoch, n_epochs):
-        train_ds.set_epoch(epoch)
-        loader = make_loader(train_ds, cfg.batch_size, cfg.num_workers, pin_memory=device.type == "cuda")
-        steps = min(steps_per_epoch, total_steps - epoch * steps_per_epoch)
-        bar = tqdm(loader, total=steps, desc=f"epoch {epoch + 1}/{n_epochs}",
-                   disable=not progress, dynamic_ncols=True)
-        loss_sum, seen, t0 = 0.0, 0, time.perf_counter()
-        # max_steps may end the last epoch early (islice fetches no batch beyond it).
-        for i, batch in enumerate(bar if steps == steps_per_epoch else itertools.islice(bar, steps)):
-            x, y = batch_xy(batch, cfg)
-            lr = lr_at(epoch * steps_per_epoch + i, total_steps, cfg.lr)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
-            with autocast():
-                loss = loss_fn(model(x).float(), y)
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.step(optimizer)
-            scaler.update()
-            loss_sum += float(loss.detach()) * len(x)
-            seen += len(x)
-            bar.set_postfix(loss=f"{loss_sum / seen:.4f}", samples_s=f"{seen / (time.perf_counter() - t0):.1f}")
-        bar.close()
-        train_time = time.perf_counter() - t0
-        record: dict[str, Any] = {"epoch": epoch, "train_loss": loss_sum / max(1, seen),
-                                  "samples_per_s": seen / train_time, "train_time_s": train_time,
-                                  "lr_end": lr}
-        if cfg.max_steps is not None:
-            record["steps_end"] = epoch * steps_per_epoch + steps
-        if len(val_ds):
-            val = validation_loss(model, make_loader(val_ds, cfg.batch_size, min(cfg.num_workers, len(val_ds.shards))),
-                           loss_fn, device, autocast, cfg)
-            iou = iou_per_class(val["confusion"])
-            record.update(val_loss=val["loss"], val_miou=json_float(mean_iou(val["confusion"])),
-                          val_miou_non_empty=json_float(mean_iou(val["confusion"], skip_empty=True)),
-                          val_iou={n: json_float(v) for n, v in zip(RADAR_CLASSES, iou)})
+        data.train.set_epoch(epoch)
+        record = train_epoch(cfg, model, optimizer, scaler, loss_fn, autocast, device, data, epoch, budget, progress)
+        if len(data.val):
+            record.update(validation_record(cfg, model, loss_fn, autocast, device, data.val))
         metrics["epochs"].append(record)
         val_miou = record.get("val_miou")
         is_best = val_miou is not None and val_miou > best
         if is_best:
             best = val_miou
             metrics["best"] = {"epoch": epoch, "val_miou": val_miou}
-        ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "scaler": scaler.state_dict() if scaler.is_enabled() else None,
-                "epoch": epoch + 1, "config": config_dict(cfg),
-                "data_state": {"seed": cfg.seed, "next_epoch": epoch + 1,
-                               "order": "shard order + in-shard permutation + flips by (seed, epoch)"},
-                "best_val_miou": None if best == -math.inf else float(best),
-                "class_weights": weights.tolist(), "class_names": list(RADAR_CLASSES),
-                "dataset_fingerprint": str(train_ds.manifest.get("fingerprint")),
-                "input_size": size}
-        save_checkpoint(last_path, ckpt)
+        ckpt = checkpoint(cfg, model, optimizer, scaler, epoch, best, data)
+        save_checkpoint(run_dir / LAST, ckpt)
         if is_best:
             save_checkpoint(run_dir / BEST, ckpt)
         save_json(run_dir / METRICS, metrics)
