@@ -34,7 +34,7 @@ def sample_sequence(robotcar_sample: Path) -> Path:
 def small_drive(tmp_path_factory) -> Path:
     """A small simulated drive (``--preset small``), written once per session; returns the
     sequence directory (calibration lies beside it in its parent)."""
-    from pipeline.sim import simulate
+    from pipeline.sim.drive import simulate
 
     root = tmp_path_factory.mktemp("sim")
     return simulate(root / "sim-small", preset="small", seed=0, progress=False)

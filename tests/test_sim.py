@@ -273,7 +273,7 @@ def _digest(root: Path) -> dict[str, str]:
 
 
 def test_same_seed_same_bytes_and_raw_png_matches_bin(tmp_path: Path):
-    from pipeline.sim import simulate
+    from pipeline.sim.drive import simulate
     from pipeline.sim.cli import main
 
     assert main(["--out", str(tmp_path / "a" / "d"), "--preset", "tiny", "--seconds", "0.8",
@@ -330,7 +330,7 @@ def test_refuses_to_overwrite_different_calibration(tmp_path: Path, monkeypatch)
 
 
 def test_bad_arguments():
-    from pipeline.sim import simulate
+    from pipeline.sim.drive import simulate
     with pytest.raises(ValueError, match="preset"):
         simulate("/nonexistent/x", preset="huge")
     with pytest.raises(ValueError, match="seconds"):

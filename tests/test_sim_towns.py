@@ -252,7 +252,7 @@ def test_drives_never_share_a_split_square(routes):
 # ------------------------------------------------------------------ a whole (tiny) drive
 @pytest.fixture(scope="module")
 def tiny_seed3(tmp_path_factory):
-    from pipeline.sim import simulate
+    from pipeline.sim.drive import simulate
     root = tmp_path_factory.mktemp("town3")
     return simulate(root / "sim-tiny-3", preset="tiny", seed=3, progress=False)
 
@@ -289,6 +289,6 @@ def _tree_digest(root: Path) -> dict[str, str]:
 @pytest.mark.slow
 def test_another_town_is_the_same_on_two_workers(tiny_seed3, tmp_path):
     """Each worker process rebuilds the seeded route and town: the drive is byte-identical."""
-    from pipeline.sim import simulate
+    from pipeline.sim.drive import simulate
     two = simulate(tmp_path / "sim-tiny-3", preset="tiny", seed=3, progress=False, workers=2)
     assert _tree_digest(two) == _tree_digest(tiny_seed3)

@@ -42,7 +42,7 @@ def _ensure_drive() -> bool:
         print("bench_pipeline: skipped (no data/raw/sim-default; make simulate or RSS_BENCH_FULL=1)",
               file=sys.stderr)
         return False
-    from pipeline.sim import simulate
+    from pipeline.sim.drive import simulate
     simulate(DRIVE, preset="default", seconds=40, seed=0, progress=True)
     return True
 
