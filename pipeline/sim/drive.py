@@ -201,14 +201,9 @@ def resolve_args(preset: str, seconds: float | None, workers: int | None) -> tup
     return p, seconds, workers
 
 
-def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | None = None, seed: int = 0,
-             lidar_png: bool = False, progress: bool = True, workers: int | None = None) -> Path:
-    """Write a complete synthetic drive at `out` (RobotCar layout + sim/ ground truth) and its
-    calibration (extrinsics/, models/) in out's parent. Returns the sequence directory."""
-    p, seconds, workers = resolve_args(preset, seconds, workers)
-    out = Path(out)
-    sched = schedule(seconds)
-    out.parent.mkdir(parents=True, exist_ok=True)
+def _make_folders(out: Path) -> tuple[Path, Path]:
+    """The empty ``<out>.partial`` sequence folders and the calibration staging folder
+    (whatever a failed run left in either is removed first)."""
     partial = out.with_name(out.name + ".partial")
     calib_tmp = out.with_name(f".{out.name}.calibration.partial")
     for d in (partial, calib_tmp):
@@ -219,56 +214,69 @@ def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | N
         if sub not in ("gps", "vo", "gt"):
             (partial / "sim" / sub).mkdir(parents=True, exist_ok=True)
     (partial / "sim" / "radar_visible").mkdir(parents=True, exist_ok=True)
+    return partial, calib_tmp
 
-    args = (int(seed), seconds, p.camera_scale, str(partial), bool(lidar_png))
+
+def _frame_tasks(sched: dict[str, np.ndarray], chunk: int = 12) -> list[tuple[str, list[int]]]:
+    """The frames as (sensor, up to ``chunk`` start times) tasks, sensors interleaved over time."""
     tasks = []
-    chunk = 12
     for sensor, starts in sched.items():
         for i in range(0, len(starts), chunk):
             tasks.append((sensor, [int(t) for t in starts[i:i + chunk]]))
-    tasks.sort(key=lambda tk: tk[1][0])                 # interleave sensors over time
-    total = sum(len(s) for s in sched.values())
+    tasks.sort(key=lambda tk: tk[1][0])
+    return tasks
+
+
+def _write_frames(sched: dict[str, np.ndarray], args: tuple, workers: int, desc: str,
+                  progress: bool) -> dict[str, list[int]]:
+    """Simulate and write every frame (``args`` as _setup takes them), in ``workers``
+    processes or, for one, in this one; returns each sensor's file timestamps."""
     names: dict[str, list[int]] = {s: [] for s in sched}
     from tqdm import tqdm
-    bar = tqdm(total=total, desc=f"simulate {out.name}", unit="frame", disable=not progress)
+    bar = tqdm(total=sum(len(s) for s in sched.values()), desc=desc, unit="frame", disable=not progress)
     try:
         if workers > 1:
             with ProcessPoolExecutor(max_workers=workers, initializer=_setup, initargs=args) as pool:
-                for sensor, got in pool.map(_run, tasks):
+                for sensor, got in pool.map(_run, _frame_tasks(sched)):
                     names[sensor] += got
                     bar.update(len(got))
         else:
             _setup(*args)
-            for task in tasks:
+            for task in _frame_tasks(sched):
                 sensor, got = _run(task)
                 names[sensor] += got
                 bar.update(len(got))
     finally:
         bar.close()
-    route, world = (_CTX["route"], _CTX["world"]) if workers <= 1 else build_scene(int(seed), seconds)
+    return names
 
+
+def _write_poses(partial: Path, route: Route, names: dict[str, list[int]], seconds: float, seed: int) -> None:
+    """The timestamps files, INS, VO and radar odometry, and the exact trajectory (sim/)."""
     for sensor, ts in names.items():
         stem = "stereo" if sensor == "stereo/centre" else sensor
         write_timestamps(partial / f"{stem}.timestamps", np.sort(np.array(ts, dtype=np.int64)))
     t_pose = np.arange(T0_US, T0_US + SENSOR_DELAY_US + int(seconds * 1e6) + 500_000, INS_PERIOD_US, dtype=np.int64)
-    write_ins(partial / "gps" / "ins.csv", poses.ins_columns(route, t_pose, calib.T_vehicle_sensor("ins"),
-                                                                   int(seed)))
-    write_vo(partial / "vo" / "vo.csv", poses.vo_columns(route, np.sort(np.array(names["stereo/centre"])), int(seed)))
+    write_ins(partial / "gps" / "ins.csv", poses.ins_columns(route, t_pose, calib.T_vehicle_sensor("ins"), seed))
+    write_vo(partial / "vo" / "vo.csv", poses.vo_columns(route, np.sort(np.array(names["stereo/centre"])), seed))
     write_radar_odometry(partial / "gt" / "radar_odometry.csv",
                          poses.radar_odometry_columns(route, np.sort(np.array(names["radar"])),
                                                       calib.T_vehicle_sensor("radar")))
     t_traj = np.arange(T0_US, t_pose[-1] + 1, TRAJECTORY_PERIOD_US, dtype=np.int64)
     poses.write_trajectory(partial / "sim" / "trajectory.csv", route, t_traj)
-    world.to_json(partial / "sim" / "world.json")
-    info = {
-        "preset": preset, "seed": int(seed), "seconds": seconds, "t0_us": T0_US,
+
+
+def _drive_info(preset: str, p: Preset, seconds: float, seed: int, lidar_png: bool) -> dict:
+    """sim/info.json: how the drive was made and what its files mean."""
+    return {
+        "preset": preset, "seed": seed, "seconds": seconds, "t0_us": T0_US,
         "camera_scale": p.camera_scale,
         "camera_sizes": {cam: list(_camera_size(cam, p.camera_scale)) for cam in calib.CAMERA_RIG},
         "rates_hz": {"radar": 1e6 / radar.SCAN_PERIOD_US, "velodyne": 1e6 / lidar.PERIOD_US,
                      **{cam: calib.CAMERA_RIG[cam][5] for cam in calib.CAMERA_RIG}, "ins": 50.0},
         "world_frame": ("NED, the frame of sim/world.json and sim/trajectory.csv; gps/ins.csv "
                         "northing/easting = utm_origin + world (x, y), down = world z"),
-        "utm_origin": list(poses.utm_origin(int(seed))), "utm_zone": poses.UTM_ZONE,
+        "utm_origin": list(poses.utm_origin(seed)), "utm_zone": poses.UTM_ZONE,
         "camera_height_m": CAMERA_HEIGHT_M,
         "radar": {"row_time": f"row i at row-0 time + {radar.AZ_STEP_US} * i us; file name = row 0",
                   "beam_az_deg": radar.BEAM_AZ_DEG, "beam_el_half_deg": radar.BEAM_EL_HALF_DEG},
@@ -304,8 +312,24 @@ def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | N
         "radar_odometry": "exact relative radar-frame poses between consecutive scans' row-0 times",
         "lidar_png": bool(lidar_png),
     }
-    (partial / "sim" / "info.json").write_text(json.dumps(info, indent=1))
 
+
+def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | None = None, seed: int = 0,
+             lidar_png: bool = False, progress: bool = True, workers: int | None = None) -> Path:
+    """Write a complete synthetic drive at `out` (RobotCar layout + sim/ ground truth) and its
+    calibration (extrinsics/, models/) in out's parent. Returns the sequence directory."""
+    p, seconds, workers = resolve_args(preset, seconds, workers)
+    out, seed = Path(out), int(seed)
+    sched = schedule(seconds)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial, calib_tmp = _make_folders(out)
+    args = (seed, seconds, p.camera_scale, str(partial), bool(lidar_png))
+    names = _write_frames(sched, args, workers, f"simulate {out.name}", progress)
+    route, world = (_CTX["route"], _CTX["world"]) if workers <= 1 else build_scene(seed, seconds)
+    _write_poses(partial, route, names, seconds, seed)
+    world.to_json(partial / "sim" / "world.json")
+    info = _drive_info(preset, p, seconds, seed, lidar_png)
+    (partial / "sim" / "info.json").write_text(json.dumps(info, indent=1))
     _write_calibration(calib_tmp, p.camera_scale)
     _install_calibration(calib_tmp, out.parent)
     if out.exists():
