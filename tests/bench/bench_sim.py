@@ -19,8 +19,8 @@ from common import Row, median_time
 def run() -> list[Row]:
     from pipeline.robotcar import RadarScan, save_bayer_image, save_radar, save_velodyne_bin
     from pipeline.seeding import rng_for
-    from pipeline.sim import calib, camera, lidar, radar, simulate
-    from pipeline.sim.drive import T0_US, _write_png, build_scene
+    from pipeline.sim import calib, camera, lidar, radar
+    from pipeline.sim.drive import T0_US, _write_png, build_scene, simulate
 
     rows: list[Row] = []
     tmp = Path(tempfile.mkdtemp(prefix="bench_sim_"))
