@@ -1,7 +1,7 @@
 """The camera's numba rasteriser against cv2.fillPoly (which it reproduces pixel for pixel, so
 the default drive's images do not depend on which one drew them) and the pair look-ups of the
 label / Bayer images against cv2.LUT. A failure here after an OpenCV upgrade means its polygon
-edge rules changed: the kernel (pipeline/sim/camera.py, _fill_poly) must follow them."""
+edge rules changed: the kernel (pipeline/sim/raster.py, fill_poly) must follow them."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pipeline.sim import camera
-from pipeline.sim.camera import SHIFT, _fill_poly
+from pipeline.sim.raster import SHIFT, fill_poly
 
 
 def _polygon(rng: np.random.Generator, kind: int, w: int, h: int) -> np.ndarray:
@@ -43,8 +43,8 @@ def test_fill_poly_is_cv2_fillpoly(kind: int):
         # drawn at an offset into a larger image, nothing may land outside the w x h window
         code = np.zeros((h + 5, w + 7), np.uint8)
         zbuf = np.ones(code.shape, np.float32)
-        _fill_poly(zbuf, code, pts.astype(np.int64), len(pts), w, h, 3, 2, 0, f0, f0, f0, np.uint8(1), uu, uu,
-                   *scratch)
+        fill_poly(zbuf, code, pts.astype(np.int64), len(pts), w, h, 3, 2, 0, f0, f0, f0, np.uint8(1), uu, uu,
+                  *scratch)
         np.testing.assert_array_equal(code[2:2 + h, 3:3 + w], ref, err_msg=str(pts.tolist()))
         assert code.sum() == ref.sum()
 

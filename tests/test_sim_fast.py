@@ -11,7 +11,8 @@ import pytest
 
 from pipeline.robotcar.camera import mosaic
 from pipeline.sim import camera
-from pipeline.sim.camera import SHIFT, _CODE_RGB, _draw_faces, bayer_from_code
+from pipeline.sim.camera import _CODE_RGB, _draw_faces, bayer_from_code
+from pipeline.sim.raster import SHIFT
 
 
 @pytest.mark.parametrize("pattern", ["gbrg", "rggb", "grbg", "bggr"])
