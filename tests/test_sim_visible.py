@@ -14,11 +14,12 @@ import numpy as np
 from pipeline.classes import BIKE, CONSTRUCTION, EMPTY, IGNORE, PEDESTRIAN, VEGETATION, VEHICLE
 from pipeline.robotcar import read_timestamps
 from pipeline.seeding import rng_for
+from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
 from pipeline.sim import calib, radar
 from pipeline.sim.route import Route
 from pipeline.sim.world import _Builder, _rect
 
-CENTRES = (np.arange(radar.N_BINS) + 0.5) * radar.RES_M
+CENTRES = (np.arange(N_BINS) + 0.5) * RADAR_RESOLUTION_M
 
 
 def _standing_route() -> Route:
@@ -45,19 +46,19 @@ def _expected_row(s_in: float, cls: int) -> np.ndarray:
 def _rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per row: index of the first non-Empty cell (N_BINS if none) and its value."""
     nz = v != EMPTY
-    k = np.where(nz.any(axis=1), np.argmax(nz, axis=1), radar.N_BINS)
-    return k, v[np.arange(len(v)), np.minimum(k, radar.N_BINS - 1)]
+    k = np.where(nz.any(axis=1), np.argmax(nz, axis=1), N_BINS)
+    return k, v[np.arange(len(v)), np.minimum(k, N_BINS - 1)]
 
 
 # ------------------------------------------------------------------ the rule on hand-made intervals
 def test_one_wall_empty_before_class_for_one_metre_hidden_after():
     v = _vis((7, CONSTRUCTION, 20.0, 1.0))
-    assert v.shape == (radar.N_AZ, radar.N_BINS) and v.dtype == np.uint8
+    assert v.shape == (N_AZIMUTHS, N_BINS) and v.dtype == np.uint8
     np.testing.assert_array_equal(v[7], _expected_row(20.0, CONSTRUCTION))
-    k = int(np.ceil(20.0 / radar.RES_M - 0.5))
+    k = int(np.ceil(20.0 / RADAR_RESOLUTION_M - 0.5))
     assert v[7, k - 1] == EMPTY and v[7, k] == CONSTRUCTION
     assert (v[7] == CONSTRUCTION).sum() in (23, 24)              # 1.0 m / 0.0432 m
-    assert (v[np.arange(radar.N_AZ) != 7] == EMPTY).all()        # the other rays see nothing
+    assert (v[np.arange(N_AZIMUTHS) != 7] == EMPTY).all()        # the other rays see nothing
 
 
 def test_object_out_of_the_beam_neither_labels_nor_blocks():
@@ -100,12 +101,12 @@ def test_low_object_does_not_block_a_wall_behind_it():
     T_vr = calib.T_vehicle_sensor("radar")
     ts, enc, power, truth, vis = radar.simulate_scan(b.build(0), _standing_route(), T_vr, 0, rng_for(0, "v"))
     ox = T_vr[0, 3]
-    k_bike = int((8.0 - ox) / radar.RES_M)
+    k_bike = int((8.0 - ox) / RADAR_RESOLUTION_M)
     assert (truth[0, k_bike + 1:k_bike + 6] == BIKE).all()
     k, c = _rows(vis)
-    assert c[0] == CONSTRUCTION and abs(k[0] - (20.0 - ox) / radar.RES_M) < 2
+    assert c[0] == CONSTRUCTION and abs(k[0] - (20.0 - ox) / RADAR_RESOLUTION_M) < 2
     assert (vis[0, :k[0]] == EMPTY).all() and (vis[0, k[0] + 25:] == IGNORE).all()
-    assert vis.shape == truth.shape == (radar.N_AZ, radar.N_BINS) and vis.dtype == np.uint8
+    assert vis.shape == truth.shape == (N_AZIMUTHS, N_BINS) and vis.dtype == np.uint8
 
 
 def test_vegetation_hides_the_building_behind_it():
@@ -114,10 +115,10 @@ def test_vegetation_hides_the_building_behind_it():
     b.add(_rect(np.array([0.0, 40.0]), np.array([1.0, 0.0]), 10.0, 2.0), 12, "building")
     _, _, _, truth, vis = radar.simulate_scan(b.build(0), _standing_route(), calib.T_vehicle_sensor("radar"),
                                               0, rng_for(0, "t"))
-    k_bld = int((38.0 - 0.12) / radar.RES_M)
+    k_bld = int((38.0 - 0.12) / RADAR_RESOLUTION_M)
     assert (truth[100, k_bld + 3:k_bld + 20] == CONSTRUCTION).all()
     k, c = _rows(vis)
-    assert c[100] == VEGETATION and abs(k[100] - (14.0 - 0.12) / radar.RES_M) < 2
+    assert c[100] == VEGETATION and abs(k[100] - (14.0 - 0.12) / RADAR_RESOLUTION_M) < 2
     assert (vis[100, k_bld:] == IGNORE).all()
     assert (vis[300] == EMPTY).all()                                 # nothing on the left
 
@@ -133,10 +134,10 @@ def test_small_drive_writes_visible_truth_that_agrees_with_occupancy(small_drive
     for t in ts:
         vis = cv2.imread(str(small_drive / "sim" / "radar_visible" / f"{t}.png"), cv2.IMREAD_UNCHANGED)
         truth = cv2.imread(str(small_drive / "sim" / "radar" / f"{t}.png"), cv2.IMREAD_UNCHANGED)
-        assert vis.shape == (radar.N_AZ, radar.N_BINS) and vis.dtype == np.uint8
+        assert vis.shape == (N_AZIMUTHS, N_BINS) and vis.dtype == np.uint8
         assert set(np.unique(vis)) <= {*range(7), IGNORE}
         k, c = _rows(vis)
-        hit = k < radar.N_BINS
+        hit = k < N_BINS
         assert (c[hit] != IGNORE).all()                              # a class band before hidden cells
         # each row: Empty run, one class band of ~1 m (or cut by the last bin), then only 255
         for a in np.nonzero(hit)[0]:
@@ -149,6 +150,6 @@ def test_small_drive_writes_visible_truth_that_agrees_with_occupancy(small_drive
         # out-of-beam objects (bicycles, low cars, tree trunks) are passed: occupied but visible-Empty
         passed += int(((vis == EMPTY) & (truth != EMPTY)).sum())
         empty += int((vis == EMPTY).sum())
-    assert seen > 0.5 * len(ts) * radar.N_AZ                       # a town: most rays meet something
+    assert seen > 0.5 * len(ts) * N_AZIMUTHS                       # a town: most rays meet something
     assert agree > 0.95 * seen
     assert 0.002 * empty < passed < 0.08 * empty

@@ -21,7 +21,7 @@ from pipeline.robotcar import (CameraModel, RadarScan, VelodyneRaw, save_camera_
                                write_ins, write_radar_odometry, write_timestamps, write_vo)
 from pipeline.robotcar.radar import encode_radar
 from pipeline.seeding import rng_for
-from pipeline.sim import calib, camera, lidar, poses, radar
+from pipeline.sim import calib, camera, lidar, poses, radar, radar_power
 from pipeline.sim.route import CAMERA_HEIGHT_M, Route, build_route
 from pipeline.sim.world import World, build_world
 
@@ -279,7 +279,7 @@ def _drive_info(preset: str, p: Preset, seconds: float, seed: int, lidar_png: bo
         "utm_origin": list(poses.utm_origin(seed)), "utm_zone": poses.UTM_ZONE,
         "camera_height_m": CAMERA_HEIGHT_M,
         "radar": {"row_time": f"row i at row-0 time + {radar.AZ_STEP_US} * i us; file name = row 0",
-                  "beam_az_deg": radar.BEAM_AZ_DEG, "beam_el_half_deg": radar.BEAM_EL_HALF_DEG},
+                  "beam_az_deg": radar.BEAM_AZ_DEG, "beam_el_half_deg": radar_power.BEAM_EL_HALF_DEG},
         "radar_truth": ("sim/radar/<ts>.png: class of the object whose footprint contains the cell "
                         "centre on the beam-centre ray at that azimuth's time and pose (occupancy, any "
                         "height, not only the first surface), else 0 Empty; overlaps: "
