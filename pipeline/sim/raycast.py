@@ -257,6 +257,96 @@ def _search_right(a, v):
     return lo
 
 
+@jit_inline
+def _group_origin(o, t, g0, g1):
+    """Rays g0..g1-1: mean origin (ogx, ogy), mean time tg (µs), time span (s), and the
+    farthest origin's distance from the mean."""
+    n = g1 - g0
+    sx = 0.0
+    sy = 0.0
+    st = 0.0
+    tmin, tmax = t[g0], t[g0]
+    for r in range(g0, g1):
+        sx += o[r, 0]
+        sy += o[r, 1]
+        st += t[r]
+        tmin = min(tmin, t[r])
+        tmax = max(tmax, t[r])
+    ogx, ogy = sx / n, sy / n
+    tg = np.int64(np.round(st / n))
+    dt_span = (tmax - tmin) / 1e6
+    spread = 0.0
+    for r in range(g0, g1):
+        ex, ey = o[r, 0] - ogx, o[r, 1] - ogy
+        spread = max(spread, np.sqrt(ex * ex + ey * ey))
+    return ogx, ogy, tg, dt_span, spread
+
+
+@jit_inline
+def _group_bearings(ang, g0, g1, orders):
+    """The group's bearings sorted twice round (A2, 2n entries; orders[g0 + j] = the ray of
+    A2[j]) and the arc holding them all, the circle less its widest gap: (A2, mid, half)."""
+    n = g1 - g0
+    two_pi = 2.0 * np.pi
+    order = np.argsort(ang[g0:g1], kind="mergesort")
+    A2 = np.empty(2 * n)
+    for j in range(n):
+        A2[j] = ang[g0 + order[j]]
+        A2[n + j] = A2[j] + two_pi
+        orders[g0 + j] = g0 + order[j]
+    gap, a_start = A2[n] - A2[n - 1], A2[0]
+    for j in range(n - 1):
+        if A2[j + 1] - A2[j] > gap:
+            gap, a_start = A2[j + 1] - A2[j], A2[j + 1]
+    arc_half = (two_pi - gap) / 2
+    return A2, a_start + arc_half, arc_half
+
+
+@jit_inline
+def _extreme_vertices(verts, k, shx, shy, ogx, ogy, relx, rely):
+    """(cross, dot) with rel of object k's two extreme vertices (shifted by (shx, shy), seen
+    from (ogx, ogy)), picked by a pseudo-angle relative to rel (monotone on (-pi, pi])."""
+    p_lo, p_hi = 3.0, -3.0
+    c_lo = d_lo = c_hi = d_hi = 0.0
+    for m in range(verts.shape[1]):
+        px = verts[k, m, 0] + shx - ogx
+        py = verts[k, m, 1] + shy - ogy
+        cr = relx * py - rely * px
+        dt = relx * px + rely * py
+        den = abs(cr) + abs(dt)
+        q = cr / den if den > 0.0 else 0.0
+        if dt < 0.0:
+            q = (2.0 - q) if cr >= 0.0 else (-2.0 - q)
+        if q < p_lo:
+            p_lo, c_lo, d_lo = q, cr, dt
+        if q > p_hi:
+            p_hi, c_hi, d_hi = q, cr, dt
+    return c_lo, d_lo, c_hi, d_hi
+
+
+@jit_inline
+def _gather_pairs(i0s, cnts, orders, bounds):
+    """(rays, objs): per group g and object c, cnts[g, c] rays from sorted position i0s[g, c]."""
+    G, C = cnts.shape
+    tot = 0
+    for gi in range(G):
+        for c in range(C):
+            tot += cnts[gi, c]
+    rays = np.empty(tot, np.int64)
+    objs = np.empty(tot, np.int64)
+    w = 0
+    for gi in range(G):
+        g0 = bounds[gi]
+        n = bounds[gi + 1] - g0
+        for c in range(C):
+            i0 = i0s[gi, c]
+            for j in range(cnts[gi, c]):
+                rays[w] = orders[g0 + (i0 + j) % n]
+                objs[w] = c
+                w += 1
+    return rays, objs
+
+
 @jit
 def _pairs_kernel(centre, radius, vel, verts, cand, o, ang, t, t0_us, bounds):
     """``_pairs_reference`` per (group, object). The vertex span is the bearing of the two
@@ -266,7 +356,6 @@ def _pairs_kernel(centre, radius, vel, verts, cand, o, ang, t, t0_us, bounds):
     by at least 0.05 m of margin, so a ray that meets the object is inside both."""
     C = cand.shape[0]
     G = bounds.shape[0] - 1
-    V = verts.shape[1]
     two_pi = 2.0 * np.pi
     i0s = np.zeros((G, C), np.int64)
     cnts = np.zeros((G, C), np.int64)
@@ -276,36 +365,8 @@ def _pairs_kernel(centre, radius, vel, verts, cand, o, ang, t, t0_us, bounds):
         n = g1 - g0
         if n == 0:
             continue
-        sx = 0.0
-        sy = 0.0
-        st = 0.0
-        tmin, tmax = t[g0], t[g0]
-        for r in range(g0, g1):
-            sx += o[r, 0]
-            sy += o[r, 1]
-            st += t[r]
-            tmin = min(tmin, t[r])
-            tmax = max(tmax, t[r])
-        ogx, ogy = sx / n, sy / n
-        tg = np.int64(np.round(st / n))
-        dt_span = (tmax - tmin) / 1e6
-        spread = 0.0
-        for r in range(g0, g1):
-            ex, ey = o[r, 0] - ogx, o[r, 1] - ogy
-            spread = max(spread, np.sqrt(ex * ex + ey * ey))
-        order = np.argsort(ang[g0:g1], kind="mergesort")
-        A2 = np.empty(2 * n)
-        for j in range(n):
-            A2[j] = ang[g0 + order[j]]
-            A2[n + j] = A2[j] + two_pi
-            orders[g0 + j] = g0 + order[j]
-        # the arc holding every bearing of the group: the circle less its widest gap
-        gap, a_start = A2[n] - A2[n - 1], A2[0]
-        for j in range(n - 1):
-            if A2[j + 1] - A2[j] > gap:
-                gap, a_start = A2[j + 1] - A2[j], A2[j + 1]
-        arc_half = (two_pi - gap) / 2
-        arc_mid = a_start + arc_half
+        ogx, ogy, tg, dt_span, spread = _group_origin(o, t, g0, g1)
+        A2, arc_mid, arc_half = _group_bearings(ang, g0, g1, orders)
         dts = (tg - t0_us) / 1e6
         for c in range(C):
             k = cand[c]
@@ -327,22 +388,7 @@ def _pairs_kernel(centre, radius, vel, verts, cand, o, ang, t, t0_us, bounds):
             off = abs((beta - arc_mid + np.pi) % two_pi - np.pi)
             if off > arc_half + (min(radius[k] / D, 1.0) + ratio) * (np.pi / 2) + 1e-6:
                 continue
-            # extreme vertices by a pseudo-angle relative to rel (monotone on (-pi, pi])
-            p_lo, p_hi = 3.0, -3.0
-            c_lo = d_lo = c_hi = d_hi = 0.0
-            for m in range(V):
-                px = verts[k, m, 0] + shx - ogx
-                py = verts[k, m, 1] + shy - ogy
-                cr = relx * py - rely * px
-                dt = relx * px + rely * py
-                den = abs(cr) + abs(dt)
-                q = cr / den if den > 0.0 else 0.0
-                if dt < 0.0:
-                    q = (2.0 - q) if cr >= 0.0 else (-2.0 - q)
-                if q < p_lo:
-                    p_lo, c_lo, d_lo = q, cr, dt
-                if q > p_hi:
-                    p_hi, c_hi, d_hi = q, cr, dt
+            c_lo, d_lo, c_hi, d_hi = _extreme_vertices(verts, k, shx, shy, ogx, ogy, relx, rely)
             widen = np.arcsin(ratio)
             lo = beta + np.arctan2(c_lo, d_lo) - widen
             hi = beta + np.arctan2(c_hi, d_hi) + widen
@@ -354,20 +400,4 @@ def _pairs_kernel(centre, radius, vel, verts, cand, o, ang, t, t0_us, bounds):
             i1 = _search_right(A2, lo + 2 * alpha)
             i0s[gi, c] = i0
             cnts[gi, c] = min(i1, i0 + n) - i0
-    tot = 0
-    for gi in range(G):
-        for c in range(C):
-            tot += cnts[gi, c]
-    rays = np.empty(tot, np.int64)
-    objs = np.empty(tot, np.int64)
-    w = 0
-    for gi in range(G):
-        g0 = bounds[gi]
-        n = bounds[gi + 1] - g0
-        for c in range(C):
-            i0 = i0s[gi, c]
-            for j in range(cnts[gi, c]):
-                rays[w] = orders[g0 + (i0 + j) % n]
-                objs[w] = c
-                w += 1
-    return rays, objs
+    return _gather_pairs(i0s, cnts, orders, bounds)
