@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.classes import TRAIN_ID
-from pipeline.stages import oracle
+from pipeline.stages import oracle, oracle_swaps
 from pipeline.stages._io import read_label_png, write_label_png
 
 SHAPES = [(96, 128), (64, 64), (50, 37), (3, 5), (1, 9), (130, 101)]
@@ -48,19 +48,19 @@ def _ref_edge_noise(label, fraction, rng):
 def _ref_swap_objects(label, prob, rng):
     if prob <= 0:
         return label
-    g = oracle._SWAP_GRID
+    g = oracle_swaps._SWAP_GRID
     small = label[g // 2::g, g // 2::g]
     H, W = label.shape
     out = label.copy()
     present = np.unique(small)
-    for c in sorted(oracle._SWAPS):
+    for c in sorted(oracle_swaps._SWAPS):
         if c not in present:
             continue
         n, comp = cv2.connectedComponents((small == c).view(np.uint8), connectivity=8)
         if n <= 1:
             continue
         swap = rng.random(n) < prob
-        partner = np.asarray(oracle._SWAPS[c])[rng.integers(0, len(oracle._SWAPS[c]), n)]
+        partner = np.asarray(oracle_swaps._SWAPS[c])[rng.integers(0, len(oracle_swaps._SWAPS[c]), n)]
         swap[0] = False
         if not swap.any():
             continue
@@ -72,7 +72,7 @@ def _ref_swap_objects(label, prob, rng):
     return out
 
 
-_CLASSES = np.array(sorted(set(oracle._SWAPS) | set(oracle.THIN_CLASSES) | {255}), np.uint8)
+_CLASSES = np.array(sorted(set(oracle_swaps._SWAPS) | set(oracle.THIN_CLASSES) | {255}), np.uint8)
 
 
 def _blocky(shape, seed, classes=_CLASSES, n_rect=40):
@@ -135,7 +135,7 @@ def test_swap_objects_in_the_swap_box_matches_the_whole_image_reference(shape, p
     for seed in range(4):
         lab = _blocky(shape, seed, n_rect=60)
         r_got, r_want = np.random.default_rng(seed), np.random.default_rng(seed)
-        got = oracle.swap_objects(lab, prob, r_got)
+        got = oracle_swaps.swap_objects(lab, prob, r_got)
         want = _ref_swap_objects(lab, prob, r_want)
         assert np.array_equal(got, want)
         assert r_got.random() == r_want.random()        # the same number of draws was made

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.stages import _deflate, _io, oracle
+from pipeline.stages import _deflate, _io, oracle, oracle_swaps
 
 
 def _blocky(shape, seed, k=19, n_rect=60):
@@ -103,7 +103,7 @@ def test_component_counts_match_cv2():
         if t % 2:
             small = np.ascontiguousarray(np.repeat(np.repeat(small[::3, ::3], 3, 0), 3, 1)[:H, :W])
         counts = np.zeros(256, np.int64)
-        oracle._component_counts(small, counts)
+        oracle_swaps._component_counts(small, counts)
         for c in range(256):
             mask = cv2.compare(small, c, cv2.CMP_EQ)
             want = cv2.connectedComponents(mask, connectivity=8)[0] - 1 if mask.any() else 0
@@ -115,8 +115,8 @@ def test_swap_kernel_path_equals_the_reference_path(prob):
     for seed, shape in enumerate([(1024, 1024), (240, 320), (50, 37), (9, 9)]):
         lab = _blocky(shape, seed, n_rect=120)
         r1, r2 = np.random.default_rng(seed), np.random.default_rng(seed)
-        got = oracle.swap_objects(lab, prob, r1, kernel=True)
-        want = oracle.swap_objects(lab, prob, r2, kernel=False)
+        got = oracle_swaps.swap_objects(lab, prob, r1, kernel=True)
+        want = oracle_swaps.swap_objects(lab, prob, r2, kernel=False)
         assert np.array_equal(got, want)
         assert r1.random() == r2.random()                   # the same draws were made
 
