@@ -187,6 +187,13 @@ def test_velodyne_raw_bad_files(tmp_path):
 
 
 # ---------------------------------------------------------------------------- timestamps
+def _assert_refused(read, path, text: str, match: str) -> None:
+    """``read`` of a file holding ``text`` raises FormatError with a message matching ``match``."""
+    path.write_text(text)
+    with pytest.raises(FormatError, match=match):
+        read(path)
+
+
 def test_timestamps_round_trip_and_errors(tmp_path):
     rng = np.random.default_rng(7)
     ts = np.sort(rng.integers(1.5e15, 1.6e15, 300)).astype(np.int64)
@@ -195,18 +202,10 @@ def test_timestamps_round_trip_and_errors(tmp_path):
     assert path.read_text().splitlines()[0] == f"{ts[0]} 1"
     (tmp_path / "one.timestamps").write_text("5\n\n7 1\n")
     np.testing.assert_array_equal(read_timestamps(tmp_path / "one.timestamps"), [5, 7])
-    junk = tmp_path / "junk.timestamps"
-    junk.write_text("1547131046353776 1\n1547131046606586 1\nhello world\n")
-    with pytest.raises(FormatError, match=r"junk.timestamps: line 3.*hello world"):
-        read_timestamps(junk)
-    many = tmp_path / "many.timestamps"
-    many.write_text("1 1\n2 1 3\n")
-    with pytest.raises(FormatError, match="many.timestamps: line 2"):
-        read_timestamps(many)
-    flt = tmp_path / "float.timestamps"
-    flt.write_text("1.5 1\n")
-    with pytest.raises(FormatError, match="float.timestamps: line 1"):
-        read_timestamps(flt)
+    _assert_refused(read_timestamps, tmp_path / "junk.timestamps",
+                    "1547131046353776 1\n1547131046606586 1\nhello world\n", r"junk.timestamps: line 3.*hello world")
+    _assert_refused(read_timestamps, tmp_path / "many.timestamps", "1 1\n2 1 3\n", "many.timestamps: line 2")
+    _assert_refused(read_timestamps, tmp_path / "float.timestamps", "1.5 1\n", "float.timestamps: line 1")
 
 
 # ---------------------------------------------------------------------------- extrinsics
@@ -284,23 +283,14 @@ def test_pose_csv_round_trips_exactly(tmp_path, kind):
 
 
 def test_pose_csv_errors(tmp_path):
-    p = tmp_path / "ins.csv"
-    p.write_text("timestamp,northing,easting\n1,2,3\n")
-    with pytest.raises(FormatError, match=r"ins.csv.*lacks column\(s\) ins_status, latitude"):
-        read_ins(p)
+    _assert_refused(read_ins, tmp_path / "ins.csv", "timestamp,northing,easting\n1,2,3\n",
+                    r"ins.csv.*lacks column\(s\) ins_status, latitude")
     v = tmp_path / "vo.csv"
-    v.write_text(",".join(VO_COLUMNS) + "\n2,1,0,0,0,0,0,0\n3,2,0,0,x,0,0,0\n")
-    with pytest.raises(FormatError, match=r"vo.csv: line 3, column 'z'.*'x' is not a number"):
-        read_vo(v)
-    v.write_text(",".join(VO_COLUMNS) + "\n2,1,0,0,0,0,0\n")
-    with pytest.raises(FormatError, match=r"vo.csv: line 2: 7 fields"):
-        read_vo(v)
-    v.write_text(",".join(VO_COLUMNS) + "\n2.5,1,0,0,0,0,0,0\n")
-    with pytest.raises(FormatError, match=r"line 2, column 'source_timestamp'.*not an integer"):
-        read_vo(v)
-    e = tmp_path / "empty.csv"
-    e.write_text("")
-    with pytest.raises(FormatError, match="empty.csv.*empty"):
-        read_radar_odometry(e)
+    head = ",".join(VO_COLUMNS) + "\n"
+    _assert_refused(read_vo, v, head + "2,1,0,0,0,0,0,0\n3,2,0,0,x,0,0,0\n",
+                    r"vo.csv: line 3, column 'z'.*'x' is not a number")
+    _assert_refused(read_vo, v, head + "2,1,0,0,0,0,0\n", r"vo.csv: line 2: 7 fields")
+    _assert_refused(read_vo, v, head + "2.5,1,0,0,0,0,0,0\n", r"line 2, column 'source_timestamp'.*not an integer")
+    _assert_refused(read_radar_odometry, tmp_path / "empty.csv", "", "empty.csv.*empty")
     with pytest.raises(ValueError):
         write_vo(tmp_path / "w.csv", {"x": [1.0]})

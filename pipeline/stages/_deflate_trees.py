@@ -26,29 +26,28 @@ def _reverse(code: int, n: int) -> int:
     return int(f"{code:0{n}b}"[::-1], 2)
 
 
+def _assign_codes(code_of: np.ndarray, base: np.ndarray, extra: np.ndarray, codes: range, v: int,
+                  shift: int = 0, offset: int = 0) -> int:
+    """zlib's tr_static_init loop: each code in turn starts at value v << shift (base) and
+    covers the next 1 << (extra - shift) entries of code_of from offset + v; returns the next v."""
+    for code in codes:
+        base[code] = v << shift
+        code_of[offset + v:offset + v + (1 << (extra[code] - shift))] = code
+        v += 1 << (extra[code] - shift)
+    return v
+
+
 def _tables() -> dict[str, np.ndarray]:
     """Length/distance code maps and the fixed Huffman trees (RFC 1951, section 3.2.5-6)."""
     length_code = np.zeros(256, np.int64)
     base_length = np.zeros(29, np.int64)
-    n = 0
-    for code in range(28):
-        base_length[code] = n
-        length_code[n:n + (1 << EXTRA_LBITS[code])] = code
-        n += 1 << EXTRA_LBITS[code]
+    _assign_codes(length_code, base_length, EXTRA_LBITS, range(28), 0)
     length_code[255] = 28                    # length 258 is code 285, not 284 + 31
     base_length[28] = 255
     dist_code = np.zeros(512, np.int64)
     base_dist = np.zeros(30, np.int64)
-    d = 0
-    for code in range(16):
-        base_dist[code] = d
-        dist_code[d:d + (1 << EXTRA_DBITS[code])] = code
-        d += 1 << EXTRA_DBITS[code]
-    d >>= 7
-    for code in range(16, 30):
-        base_dist[code] = d << 7
-        dist_code[256 + d:256 + d + (1 << (EXTRA_DBITS[code] - 7))] = code
-        d += 1 << (EXTRA_DBITS[code] - 7)
+    d = _assign_codes(dist_code, base_dist, EXTRA_DBITS, range(16), 0)
+    _assign_codes(dist_code, base_dist, EXTRA_DBITS, range(16, 30), d >> 7, shift=7, offset=256)
     slen = np.array([8] * 144 + [9] * 112 + [7] * 24 + [8] * 8, np.int64)
     scode = np.zeros(288, np.int64)
     nxt, code = {}, 0
