@@ -1,7 +1,8 @@
-"""Pinhole cameras with the real intrinsics and extrinsics: a z-buffered rasteriser of the
-world's prism faces (numba kernels that cover exactly the pixels of cv2.fillPoly with sub-pixel
-shift; per-face inverse depth, which is affine in the pixel coordinates), the analytic ground plane (road / sidewalk / terrain polygons) and
-sky. Gives the trainId label image a perfect segmenter would output and a shaded colour image.
+"""Pinhole cameras with the real intrinsics and extrinsics: the world's prism faces (back faces
+culled, clipped to the near plane, near to far) and the analytic ground plane (road / sidewalk /
+terrain polygons) and sky, drawn z-buffered by raster.py's kernels into one code image per frame
+(trainId and shade level per pixel), and that image's look-ups: the trainId label image a
+perfect segmenter would output, the shaded colour image and its Bayer mosaic.
 Pixel (row i, column j) shows the ray through u = j, v = i (u = fx·y/x + cx, v = fy·z/x + cy
 in the camera frame x fwd, y right, z down)."""
 
@@ -11,15 +12,14 @@ import sys
 from dataclasses import dataclass
 
 import cv2
-import numba
 import numpy as np
 
 from pipeline.classes import TRAIN_ID
+from pipeline.sim.raster import SHIFT, faces_kernel, ground_kernel, jit
 from pipeline.sim.world import FRONT, P, ROAD_HALF_M, World
 
 NEAR_M = 0.1
 FAR_M = 200.0
-SHIFT = 3
 SKY = TRAIN_ID["sky"]
 _COLOUR = np.zeros((256, 3))
 for _name, _c in {"road": (82, 82, 88), "sidewalk": (160, 150, 145), "building": (150, 110, 90),
@@ -173,248 +173,7 @@ def _screen_polys(faces_c: np.ndarray, cam: Pinhole):
             np.concatenate(pts), start, count)
 
 
-# ------------------------------------------------------------------ numba kernels
-# The rasteriser below reproduces cv2.fillPoly(img, [pts], 1, LINE_8, shift=SHIFT) pixel for
-# pixel (OpenCV's CollectPolyEdges: the 8-connected outline through the rounded vertices, then
-# FillEdgeCollection: the scanline spans between the sorted edge crossings of each row, in
-# 16-bit fixed point) so that one kernel call draws every face of a frame without a mask image
-# per face; the per-pixel z-test update is idempotent, so a pixel met twice (outline and span)
-# is updated once.
-_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
-_jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-_XY = 16                                      # OpenCV's XY_SHIFT
-
-
-@_jit_inline
-def _tdiv(a, b):
-    """C (truncating) integer division."""
-    q = abs(a) // abs(b)
-    return q if (a >= 0) == (b >= 0) else -q
-
-
-@_jit_inline
-def _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, uu, vv):
-    gx, gy = x + ox, y + oy
-    if mode == 0:                              # ground: paint the code where the ground is (not sky)
-        if zbuf[gy, gx] != 0.0:
-            code[gy, gx] = fc
-    else:                                      # face: z-test against the inverse depth a u + b v + c
-        inv = a * uu[gx] + b * vv[gy]
-        inv += c
-        if inv > zbuf[gy, gx]:
-            zbuf[gy, gx] = inv
-            code[gy, gx] = fc
-
-
-@_jit_inline
-def _span(zbuf, code, y, xa, xb, ox, oy, mode, a, b, c, fc, uu, vv):
-    """_put over the pixels xa..xb of row y, written without branches (every pixel stored, with
-    its old or new value) so that the loop vectorises."""
-    gy = y + oy
-    zr, cr = zbuf[gy], code[gy]
-    if mode == 0:
-        for gx in range(xa + ox, xb + ox + 1):
-            cr[gx] = fc if zr[gx] != 0.0 else cr[gx]
-    else:
-        bv = b * vv[gy]
-        for gx in range(xa + ox, xb + ox + 1):
-            inv = a * uu[gx] + bv
-            inv += c
-            z = zr[gx]
-            m = inv > z
-            zr[gx] = inv if m else z
-            cr[gx] = fc if m else cr[gx]
-
-
-@_jit_inline
-def _clip_line(w, h, x1, y1, x2, y2):
-    """cv::clipLine to a w x h image: (x1, y1, x2, y2, inside)."""
-    right, bottom = w - 1, h - 1
-    c1 = (x1 < 0) + (x1 > right) * 2 + (y1 < 0) * 4 + (y1 > bottom) * 8
-    c2 = (x2 < 0) + (x2 > right) * 2 + (y2 < 0) * 4 + (y2 > bottom) * 8
-    if (c1 & c2) == 0 and (c1 | c2) != 0:
-        if c1 & 12:
-            t = 0 if c1 < 8 else bottom
-            x1 += np.int64(np.float64(t - y1) * (x2 - x1) / (y2 - y1))
-            y1 = t
-            c1 = (x1 < 0) + (x1 > right) * 2
-        if c2 & 12:
-            t = 0 if c2 < 8 else bottom
-            x2 += np.int64(np.float64(t - y2) * (x2 - x1) / (y2 - y1))
-            y2 = t
-            c2 = (x2 < 0) + (x2 > right) * 2
-        if (c1 & c2) == 0 and (c1 | c2) != 0:
-            if c1:
-                t = 0 if c1 == 1 else right
-                y1 += np.int64(np.float64(t - x1) * (y2 - y1) / (x2 - x1))
-                x1 = t
-                c1 = 0
-            if c2:
-                t = 0 if c2 == 1 else right
-                y2 += np.int64(np.float64(t - x2) * (y2 - y1) / (x2 - x1))
-                x2 = t
-                c2 = 0
-    return x1, y1, x2, y2, (c1 | c2) == 0
-
-
-@_jit_inline
-def _outside(w, h, x1, y1, x2, y2):
-    return x1 < 0 or x1 >= w or x2 < 0 or x2 >= w or y1 < 0 or y1 >= h or y2 < 0 or y2 >= h
-
-
-@_jit
-def _line(zbuf, code, x1, y1, x2, y2, w, h, ox, oy, mode, a, b, c, fc, uu, vv):
-    """cv::Line (LineIterator, 8-connected, left to right, clipped to w x h)."""
-    if _outside(w, h, x1, y1, x2, y2):
-        x1, y1, x2, y2, inside = _clip_line(w, h, x1, y1, x2, y2)
-        if not inside:
-            return
-    dx, dy = x2 - x1, y2 - y1
-    if dx < 0:
-        dx, dy = -dx, -dy
-        x1, y1 = x2, y2
-    sy = 1
-    if dy < 0:
-        dy, sy = -dy, -1
-    vert = dy > dx
-    if vert:
-        dx, dy = dy, dx
-    err = dx - (dy + dy)
-    x, y = x1, y1
-    for _ in range(dx + 1):
-        _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, uu, vv)
-        minor = err < 0
-        err -= dy + dy
-        if minor:
-            err += dx + dx
-        if vert:
-            y += sy
-            if minor:
-                x += 1
-        else:
-            x += 1
-            if minor:
-                y += sy
-
-
-@_jit
-def _fill_poly(zbuf, code, pts, n, w, h, ox, oy, mode, a, b, c, fc, uu, vv, ey0, ey1, ex, edx, xs):
-    """cv::fillPoly of the polygon pts[:n] (fixed point, SHIFT bits, coordinates relative to
-    a w x h image placed at (ox, oy) of zbuf / code), each covered pixel passed to _put.
-    ey0, ey1, ex, edx, xs: scratch arrays of at least n entries."""
-    sh = _XY - SHIFT
-    half = (1 << SHIFT) >> 1
-    px = np.int64(pts[n - 1, 0]) << sh
-    py = (np.int64(pts[n - 1, 1]) + half) >> SHIFT
-    ne = 0
-    for i in range(n):
-        qx = np.int64(pts[i, 0]) << sh
-        qy = (np.int64(pts[i, 1]) + half) >> SHIFT
-        tx0, tx1 = (px + (1 << (_XY - 1))) >> _XY, (qx + (1 << (_XY - 1))) >> _XY
-        _line(zbuf, code, tx0, py, tx1, qy, w, h, ox, oy, mode, a, b, c, fc, uu, vv)
-        # OpenCV >= 4.9: the edge runs through the (clipped) rounded outline end points
-        cy0, cy1 = py, qy
-        if _outside(w, h, tx0, py, tx1, qy):
-            tx0, ty0, tx1, ty1, _ = _clip_line(w, h, tx0, py, tx1, qy)
-            if ty0 != ty1:
-                cy0, cy1 = ty0, ty1
-        if py != qy:
-            cx0, cx1 = tx0 << _XY, tx1 << _XY
-            d = _tdiv(cx1 - cx0, cy1 - cy0)
-            if py < qy:
-                ey0[ne], ey1[ne], ex[ne] = py, qy, cx0 + (py - cy0) * d
-            else:
-                ey0[ne], ey1[ne], ex[ne] = qy, py, cx1 + (qy - cy1) * d
-            edx[ne] = d
-            ne += 1
-        px, py = qx, qy
-    if ne < 2:
-        return
-    ylo, yhi = ey0[0], ey1[0]
-    for k in range(1, ne):
-        ylo = min(ylo, ey0[k])
-        yhi = max(yhi, ey1[k])
-    for y in range(max(ylo, 0), min(yhi, h)):
-        m = 0
-        for k in range(ne):
-            if ey0[k] <= y < ey1[k]:
-                v = ex[k] + (y - ey0[k]) * edx[k]
-                j = m
-                while j > 0 and xs[j - 1] > v:
-                    xs[j] = xs[j - 1]
-                    j -= 1
-                xs[j] = v
-                m += 1
-        for k in range(0, m - 1, 2):
-            x1 = (xs[k] + (1 << _XY) - 1) >> _XY
-            x2 = xs[k + 1] >> _XY
-            if x1 < w and x2 >= 0:
-                _span(zbuf, code, y, max(x1, 0), min(x2, w - 1), ox, oy, mode, a, b, c, fc, uu, vv)
-
-
-@_jit
-def _faces_kernel(zbuf, code, X0, X1, Y0, Y1, cm, A, B, C, pts, start, count, order, fcode, ok):
-    """_draw_faces' loop: face q's polygon is pts[start[order[q]]:][:count[order[q]]]."""
-    H, W = zbuf.shape
-    uu = np.arange(W).astype(np.float32)
-    vv = np.arange(H).astype(np.float32)
-    nmax = 1
-    for k in range(len(count)):
-        nmax = max(nmax, count[k])
-    loc = np.empty((nmax, 2), np.int64)
-    ey0, ey1 = np.empty(nmax, np.int64), np.empty(nmax, np.int64)
-    ex, edx, xs = np.empty(nmax, np.int64), np.empty(nmax, np.int64), np.empty(nmax, np.int64)
-    for q in range(len(order)):
-        if not ok[q]:
-            continue
-        x0, x1, y0, y1 = X0[q], X1[q], Y0[q], Y1[q]
-        c = cm[q]
-        hit = False                             # not (cm <= min of the box): some pixel is farther
-        for y in range(y0, y1):
-            zr = zbuf[y]
-            for x in range(x0, x1):
-                hit |= not c <= zr[x]
-            if hit:
-                break
-        if not hit:
-            continue                            # fully behind what is drawn already
-        s, n = start[order[q]], count[order[q]]
-        for i in range(n):
-            loc[i, 0] = np.int64(pts[s + i, 0]) - (x0 << SHIFT)
-            loc[i, 1] = np.int64(pts[s + i, 1]) - (y0 << SHIFT)
-        _fill_poly(zbuf, code, loc, n, x1 - x0, y1 - y0, x0, y0, 1, A[q], B[q], C[q], fcode[q], uu, vv,
-                   ey0, ey1, ex, edx, xs)
-
-
-@_jit
-def _ground_kernel(zbuf, code, ga, gb, gc, thr, road, sky, pts, start, count, order, gcode):
-    """zbuf = inverse depth of the ground (0 for sky, where it is <= thr), code = road / sky,
-    then the ground polygons order[j] painted gcode[j] where the ground is."""
-    H, W = zbuf.shape
-    uu = np.arange(W).astype(np.float32)
-    vv = np.arange(H).astype(np.float32)
-    f0 = np.float32(0.0)
-    for y in range(H):
-        bv = gb * vv[y]
-        zr, cr = zbuf[y], code[y]
-        for x in range(W):
-            z = ga * uu[x] + bv
-            z += gc
-            s = z <= thr
-            zr[x] = f0 if s else z
-            cr[x] = sky if s else road
-    nmax = 1
-    for k in range(len(count)):
-        nmax = max(nmax, count[k])
-    ey0, ey1 = np.empty(nmax, np.int64), np.empty(nmax, np.int64)
-    ex, edx, xs = np.empty(nmax, np.int64), np.empty(nmax, np.int64), np.empty(nmax, np.int64)
-    for j in range(len(order)):
-        s, n = start[order[j]], count[order[j]]
-        _fill_poly(zbuf, code, pts[s:s + n], n, W, H, 0, 0, 0, f0, f0, f0, gcode[j], uu, vv,
-                   ey0, ey1, ex, edx, xs)
-
-
-@_jit
+@jit
 def _pair_lut_kernel(c16, tables, out16):
     H, W2 = c16.shape
     for y in range(H):
@@ -423,7 +182,7 @@ def _pair_lut_kernel(c16, tables, out16):
             orow[x] = t[cr[x]]
 
 
-@_jit
+@jit
 def _bayer_kernel(code, luts, out):
     H, W = code.shape
     for y in range(H):
@@ -500,7 +259,7 @@ def _draw_faces(zbuf: np.ndarray, code: np.ndarray, box: tuple, cmax: np.ndarray
     count = np.array([len(p) for p in polys], np.int64)
     start = np.r_[0, np.cumsum(count)[:-1]].astype(np.int64) if len(count) else count
     pts = np.concatenate(polys).astype(np.int32) if len(count) else np.zeros((0, 2), np.int32)
-    _faces_kernel(zbuf, code, *box, np.asarray(cmax, np.float64), *coeffs, pts, start, count,
+    faces_kernel(zbuf, code, *box, np.asarray(cmax, np.float64), *coeffs, pts, start, count,
                   np.arange(len(count), dtype=np.int64), fcode, ok)
 
 
@@ -527,7 +286,7 @@ def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_see
     gfaces = np.array(gpolys) @ R_cw.T + t_cw
     gi, _, _, _, gpts, gstart, gcount = _screen_polys(gfaces, cam)
     gcode = (np.asarray(gcls, np.int64)[gi] * LEVELS + GROUND_LEVEL).astype(np.uint8)
-    _ground_kernel(zbuf, code, gA, gB, gC, np.float32(1.0 / 2000.0), np.uint8(TRAIN_ID["road"] * LEVELS + GROUND_LEVEL),
+    ground_kernel(zbuf, code, gA, gB, gC, np.float32(1.0 / 2000.0), np.uint8(TRAIN_ID["road"] * LEVELS + GROUND_LEVEL),
                    np.uint8(SKY * LEVELS + GROUND_LEVEL), gpts, gstart, gcount, np.arange(len(gi)), gcode)
 
     # objects: back-face culled faces, near-to-far, z-buffered; label and shade written per face
@@ -560,5 +319,5 @@ def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_see
         cmax = np.maximum.reduce([A * X0 + B * Y0, A * (X1 - 1) + B * Y0, A * X0 + B * (Y1 - 1),
                                   A * (X1 - 1) + B * (Y1 - 1)]) + C
         ok = (X1 > X0) & (Y1 > Y0)
-        _faces_kernel(zbuf, code, X0, X1, Y0, Y1, cmax, A, B, C, pts, start, count, srt, face_code[order], ok)
+        faces_kernel(zbuf, code, X0, X1, Y0, Y1, cmax, A, B, C, pts, start, count, srt, face_code[order], ok)
     return code

@@ -1,0 +1,248 @@
+"""The cameras' rasteriser: numba kernels that reproduce cv2.fillPoly(img, [pts], 1, LINE_8,
+shift=SHIFT) pixel for pixel (OpenCV's CollectPolyEdges: the 8-connected outline through the
+rounded vertices, then FillEdgeCollection: the scanline spans between the sorted edge crossings
+of each row, in 16-bit fixed point), so that one kernel call draws every face of a frame without
+a mask image per face. Each covered pixel is z-tested against the face's inverse depth (affine
+in the pixel coordinates) or, for the ground, painted where the ground is; the update is
+idempotent, so a pixel met twice (outline and span) is updated once. camera.py prepares the
+faces and calls faces_kernel / ground_kernel."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+SHIFT = 3                                     # fractional bits of the fixed-point polygon vertices
+_XY = 16                                      # OpenCV's XY_SHIFT
+jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+_jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+
+
+@_jit_inline
+def _tdiv(a, b):
+    """C (truncating) integer division."""
+    q = abs(a) // abs(b)
+    return q if (a >= 0) == (b >= 0) else -q
+
+
+@_jit_inline
+def _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, uu, vv):
+    gx, gy = x + ox, y + oy
+    if mode == 0:                              # ground: paint the code where the ground is (not sky)
+        if zbuf[gy, gx] != 0.0:
+            code[gy, gx] = fc
+    else:                                      # face: z-test against the inverse depth a u + b v + c
+        inv = a * uu[gx] + b * vv[gy]
+        inv += c
+        if inv > zbuf[gy, gx]:
+            zbuf[gy, gx] = inv
+            code[gy, gx] = fc
+
+
+@_jit_inline
+def _span(zbuf, code, y, xa, xb, ox, oy, mode, a, b, c, fc, uu, vv):
+    """_put over the pixels xa..xb of row y, written without branches (every pixel stored, with
+    its old or new value) so that the loop vectorises."""
+    gy = y + oy
+    zr, cr = zbuf[gy], code[gy]
+    if mode == 0:
+        for gx in range(xa + ox, xb + ox + 1):
+            cr[gx] = fc if zr[gx] != 0.0 else cr[gx]
+    else:
+        bv = b * vv[gy]
+        for gx in range(xa + ox, xb + ox + 1):
+            inv = a * uu[gx] + bv
+            inv += c
+            z = zr[gx]
+            m = inv > z
+            zr[gx] = inv if m else z
+            cr[gx] = fc if m else cr[gx]
+
+
+@_jit_inline
+def _clip_line(w, h, x1, y1, x2, y2):
+    """cv::clipLine to a w x h image: (x1, y1, x2, y2, inside)."""
+    right, bottom = w - 1, h - 1
+    c1 = (x1 < 0) + (x1 > right) * 2 + (y1 < 0) * 4 + (y1 > bottom) * 8
+    c2 = (x2 < 0) + (x2 > right) * 2 + (y2 < 0) * 4 + (y2 > bottom) * 8
+    if (c1 & c2) == 0 and (c1 | c2) != 0:
+        if c1 & 12:
+            t = 0 if c1 < 8 else bottom
+            x1 += np.int64(np.float64(t - y1) * (x2 - x1) / (y2 - y1))
+            y1 = t
+            c1 = (x1 < 0) + (x1 > right) * 2
+        if c2 & 12:
+            t = 0 if c2 < 8 else bottom
+            x2 += np.int64(np.float64(t - y2) * (x2 - x1) / (y2 - y1))
+            y2 = t
+            c2 = (x2 < 0) + (x2 > right) * 2
+        if (c1 & c2) == 0 and (c1 | c2) != 0:
+            if c1:
+                t = 0 if c1 == 1 else right
+                y1 += np.int64(np.float64(t - x1) * (y2 - y1) / (x2 - x1))
+                x1 = t
+                c1 = 0
+            if c2:
+                t = 0 if c2 == 1 else right
+                y2 += np.int64(np.float64(t - x2) * (y2 - y1) / (x2 - x1))
+                x2 = t
+                c2 = 0
+    return x1, y1, x2, y2, (c1 | c2) == 0
+
+
+@_jit_inline
+def _outside(w, h, x1, y1, x2, y2):
+    return x1 < 0 or x1 >= w or x2 < 0 or x2 >= w or y1 < 0 or y1 >= h or y2 < 0 or y2 >= h
+
+
+@jit
+def _line(zbuf, code, x1, y1, x2, y2, w, h, ox, oy, mode, a, b, c, fc, uu, vv):
+    """cv::Line (LineIterator, 8-connected, left to right, clipped to w x h)."""
+    if _outside(w, h, x1, y1, x2, y2):
+        x1, y1, x2, y2, inside = _clip_line(w, h, x1, y1, x2, y2)
+        if not inside:
+            return
+    dx, dy = x2 - x1, y2 - y1
+    if dx < 0:
+        dx, dy = -dx, -dy
+        x1, y1 = x2, y2
+    sy = 1
+    if dy < 0:
+        dy, sy = -dy, -1
+    vert = dy > dx
+    if vert:
+        dx, dy = dy, dx
+    err = dx - (dy + dy)
+    x, y = x1, y1
+    for _ in range(dx + 1):
+        _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, uu, vv)
+        minor = err < 0
+        err -= dy + dy
+        if minor:
+            err += dx + dx
+        if vert:
+            y += sy
+            if minor:
+                x += 1
+        else:
+            x += 1
+            if minor:
+                y += sy
+
+
+@jit
+def fill_poly(zbuf, code, pts, n, w, h, ox, oy, mode, a, b, c, fc, uu, vv, ey0, ey1, ex, edx, xs):
+    """cv::fillPoly of the polygon pts[:n] (fixed point, SHIFT bits, coordinates relative to
+    a w x h image placed at (ox, oy) of zbuf / code), each covered pixel passed to _put.
+    ey0, ey1, ex, edx, xs: scratch arrays of at least n entries."""
+    sh = _XY - SHIFT
+    half = (1 << SHIFT) >> 1
+    px = np.int64(pts[n - 1, 0]) << sh
+    py = (np.int64(pts[n - 1, 1]) + half) >> SHIFT
+    ne = 0
+    for i in range(n):
+        qx = np.int64(pts[i, 0]) << sh
+        qy = (np.int64(pts[i, 1]) + half) >> SHIFT
+        tx0, tx1 = (px + (1 << (_XY - 1))) >> _XY, (qx + (1 << (_XY - 1))) >> _XY
+        _line(zbuf, code, tx0, py, tx1, qy, w, h, ox, oy, mode, a, b, c, fc, uu, vv)
+        # OpenCV >= 4.9: the edge runs through the (clipped) rounded outline end points
+        cy0, cy1 = py, qy
+        if _outside(w, h, tx0, py, tx1, qy):
+            tx0, ty0, tx1, ty1, _ = _clip_line(w, h, tx0, py, tx1, qy)
+            if ty0 != ty1:
+                cy0, cy1 = ty0, ty1
+        if py != qy:
+            cx0, cx1 = tx0 << _XY, tx1 << _XY
+            d = _tdiv(cx1 - cx0, cy1 - cy0)
+            if py < qy:
+                ey0[ne], ey1[ne], ex[ne] = py, qy, cx0 + (py - cy0) * d
+            else:
+                ey0[ne], ey1[ne], ex[ne] = qy, py, cx1 + (qy - cy1) * d
+            edx[ne] = d
+            ne += 1
+        px, py = qx, qy
+    if ne < 2:
+        return
+    ylo, yhi = ey0[0], ey1[0]
+    for k in range(1, ne):
+        ylo = min(ylo, ey0[k])
+        yhi = max(yhi, ey1[k])
+    for y in range(max(ylo, 0), min(yhi, h)):
+        m = 0
+        for k in range(ne):
+            if ey0[k] <= y < ey1[k]:
+                v = ex[k] + (y - ey0[k]) * edx[k]
+                j = m
+                while j > 0 and xs[j - 1] > v:
+                    xs[j] = xs[j - 1]
+                    j -= 1
+                xs[j] = v
+                m += 1
+        for k in range(0, m - 1, 2):
+            x1 = (xs[k] + (1 << _XY) - 1) >> _XY
+            x2 = xs[k + 1] >> _XY
+            if x1 < w and x2 >= 0:
+                _span(zbuf, code, y, max(x1, 0), min(x2, w - 1), ox, oy, mode, a, b, c, fc, uu, vv)
+
+
+@jit
+def faces_kernel(zbuf, code, X0, X1, Y0, Y1, cm, A, B, C, pts, start, count, order, fcode, ok):
+    """camera._draw_faces' loop (z-buffered faces, near to far): face q's polygon is pts[start[order[q]]:][:count[order[q]]]."""
+    H, W = zbuf.shape
+    uu = np.arange(W).astype(np.float32)
+    vv = np.arange(H).astype(np.float32)
+    nmax = 1
+    for k in range(len(count)):
+        nmax = max(nmax, count[k])
+    loc = np.empty((nmax, 2), np.int64)
+    ey0, ey1 = np.empty(nmax, np.int64), np.empty(nmax, np.int64)
+    ex, edx, xs = np.empty(nmax, np.int64), np.empty(nmax, np.int64), np.empty(nmax, np.int64)
+    for q in range(len(order)):
+        if not ok[q]:
+            continue
+        x0, x1, y0, y1 = X0[q], X1[q], Y0[q], Y1[q]
+        c = cm[q]
+        hit = False                             # not (cm <= min of the box): some pixel is farther
+        for y in range(y0, y1):
+            zr = zbuf[y]
+            for x in range(x0, x1):
+                hit |= not c <= zr[x]
+            if hit:
+                break
+        if not hit:
+            continue                            # fully behind what is drawn already
+        s, n = start[order[q]], count[order[q]]
+        for i in range(n):
+            loc[i, 0] = np.int64(pts[s + i, 0]) - (x0 << SHIFT)
+            loc[i, 1] = np.int64(pts[s + i, 1]) - (y0 << SHIFT)
+        fill_poly(zbuf, code, loc, n, x1 - x0, y1 - y0, x0, y0, 1, A[q], B[q], C[q], fcode[q], uu, vv,
+                   ey0, ey1, ex, edx, xs)
+
+
+@jit
+def ground_kernel(zbuf, code, ga, gb, gc, thr, road, sky, pts, start, count, order, gcode):
+    """zbuf = inverse depth of the ground (0 for sky, where it is <= thr), code = road / sky,
+    then the ground polygons order[j] painted gcode[j] where the ground is."""
+    H, W = zbuf.shape
+    uu = np.arange(W).astype(np.float32)
+    vv = np.arange(H).astype(np.float32)
+    f0 = np.float32(0.0)
+    for y in range(H):
+        bv = gb * vv[y]
+        zr, cr = zbuf[y], code[y]
+        for x in range(W):
+            z = ga * uu[x] + bv
+            z += gc
+            s = z <= thr
+            zr[x] = f0 if s else z
+            cr[x] = sky if s else road
+    nmax = 1
+    for k in range(len(count)):
+        nmax = max(nmax, count[k])
+    ey0, ey1 = np.empty(nmax, np.int64), np.empty(nmax, np.int64)
+    ex, edx, xs = np.empty(nmax, np.int64), np.empty(nmax, np.int64), np.empty(nmax, np.int64)
+    for j in range(len(order)):
+        s, n = start[order[j]], count[order[j]]
+        fill_poly(zbuf, code, pts[s:s + n], n, W, H, 0, 0, 0, f0, f0, f0, gcode[j], uu, vv,
+                   ey0, ey1, ex, edx, xs)
+
