@@ -135,7 +135,7 @@ def test_too_little_free_space_stops_before_the_graph(built, monkeypatch):
 
 @pytest.mark.parametrize("code", [errno.ENOSPC, errno.EACCES])
 def test_a_failed_shard_write_is_one_named_error_and_leaves_nothing(built, monkeypatch, capsys, code):
-    import pipeline.shards as shards
+    import pipeline.shards.writer as shards
 
     dataset = built.parent / "shards" / "toy"
     shutil.rmtree(dataset)
