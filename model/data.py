@@ -1,7 +1,8 @@
 """Streaming the shards (pipeline/README.md "Shards") into training batches.
 
-``ShardDataset`` is an ``IterableDataset`` over one split of a shard dataset. It reads the
-file format and ``manifest.json`` directly with h5py (no pipeline import needed):
+``ShardDataset`` is an ``IterableDataset`` over one split of a shard dataset. The manifest
+and the shards' layout are read and checked by the shard-format module (``pipeline.shards.format``:
+``open_dataset``, ``check_layout``); the samples are read here with h5py:
 
 - the split's shards are shuffled (seeded by ``(seed, epoch)``) and dealt round-robin to the
   consumers = ranks (``torch.distributed`` when initialised) x DataLoader workers, so each
@@ -29,7 +30,6 @@ have unrestricted, and a selection of every row gives exactly the unrestricted s
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Mapping, Sequence
@@ -41,8 +41,10 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from pipeline.errors import FormatError
 from pipeline.seeding import rng_for
-
-MANIFEST = "manifest.json"
+from pipeline.sample_index import INDEX_FILE, pixel_sums
+from pipeline.shards.format import (
+    MANIFEST, DatasetManifest, ShardEntry, check_layout, open_dataset, read_index, sha256_of,
+)
 
 
 class ShardError(FormatError):
@@ -60,62 +62,21 @@ class ShardError(FormatError):
         super().__init__(path, reason)
 
 
-def check_files(dataset_dir: str | Path, manifest: dict, splits: Sequence[str]) -> None:
+def check_files(manifest: DatasetManifest, splits: Sequence[str]) -> None:
     """Every shard of ``splits`` exists with the manifest's size and sha256 (FormatError naming
     the first that does not): a corrupt shard fails before training, not in a worker mid-epoch."""
-    from pipeline.shards import sha256_of
-
-    root = Path(dataset_dir)
-    for s in manifest.get("shards", []):
-        if s.get("split") not in splits:
+    hint = "rebuild it (make labels) or pull the dataset again; `python -m pipeline verify` lists every problem"
+    for entry in manifest.entries:
+        if entry.split not in splits:
             continue
-        path = root / str(s.get("file"))
-        hint = "rebuild it (make labels) or pull the dataset again; `python -m pipeline verify` lists every problem"
+        path = entry.path
         if not path.is_file():
             raise FormatError(path, f"missing (the manifest lists it); {hint}")
         size = path.stat().st_size
-        if s.get("bytes") is not None and size != int(s["bytes"]):
-            raise FormatError(path, f"{size} bytes, the manifest says {s['bytes']} (truncated or replaced); {hint}")
-        if s.get("sha256") and sha256_of(path) != s["sha256"]:
+        if size != entry.bytes:
+            raise FormatError(path, f"{size} bytes, the manifest says {entry.bytes} (truncated or replaced); {hint}")
+        if sha256_of(path) != entry.sha256:
             raise FormatError(path, f"sha256 differs from the manifest's (corrupt or edited); {hint}")
-
-
-@dataclass(frozen=True)
-class ShardEntry:
-    """One shard as the manifest lists it."""
-
-    file: str
-    split: str
-    samples: int
-    class_pixels: tuple[int, ...]
-
-
-def read_manifest(dataset_dir: str | Path) -> dict:
-    """The dataset's ``manifest.json`` as a dict (FormatError when missing or malformed)."""
-    path = Path(dataset_dir) / MANIFEST
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise FormatError(path, "no manifest.json: not a shard dataset (run `make labels`)") from None
-    except (OSError, ValueError) as e:
-        raise FormatError(path, f"cannot read manifest ({e})") from None
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("shards"), list):
-        raise FormatError(path, "manifest has no 'shards' list")
-    return manifest
-
-
-def split_shards(manifest: dict, split: str, where: str | Path = MANIFEST) -> list[ShardEntry]:
-    """The shards of ``split``, in file-name order."""
-    out = []
-    for i, s in enumerate(manifest["shards"]):
-        try:
-            entry = ShardEntry(str(s["file"]), str(s["split"]), int(s["samples"]),
-                               tuple(int(c) for c in s.get("class_pixels", ())))
-        except (KeyError, TypeError, ValueError) as e:
-            raise FormatError(where, f"shards[{i}] is malformed ({e!r})") from None
-        if entry.split == split:
-            out.append(entry)
-    return sorted(out, key=lambda e: e.file)
 
 
 def rank_and_world() -> tuple[int, int]:
@@ -123,11 +84,6 @@ def rank_and_world() -> tuple[int, int]:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         return torch.distributed.get_rank(), torch.distributed.get_world_size()
     return 0, 1
-
-
-def has_truth(manifest: dict) -> bool:
-    """Whether the dataset's shards hold ``truth`` (manifest ``has_truth``; schema 1 had none)."""
-    return manifest.get("has_truth") is True
 
 
 def flip_all(arrays: tuple[np.ndarray, ...], hflip: bool, vflip: bool) -> tuple[np.ndarray, ...]:
@@ -162,22 +118,22 @@ class ShardDataset(IterableDataset):
         self.flips = flips
         self.block_samples = block_samples
         self.epoch = 0
-        self.manifest = read_manifest(self.dir)
-        self.shards = split_shards(self.manifest, split, self.dir / MANIFEST)
+        self.manifest = open_dataset(self.dir)
+        self.shards = sorted((e for e in self.manifest.entries if e.split == split), key=lambda e: e.file)
         self.rows: dict[str, np.ndarray] | None = None
         if rows is not None:
             self.rows = {}
             for shard in self.shards:
                 chosen = np.unique(np.asarray(list(rows.get(shard.file, ())), dtype=np.int64))
                 if chosen.size and (chosen[0] < 0 or chosen[-1] >= shard.samples):
-                    raise FormatError(self.dir / shard.file, f"rows {chosen.tolist()[:4]}... chosen, but the "
-                                                             f"shard holds {shard.samples} samples")
+                    raise FormatError(shard.path, f"rows {chosen.tolist()[:4]}... chosen, but the "
+                                                  f"shard holds {shard.samples} samples")
                 if chosen.size:
                     self.rows[shard.file] = chosen
             self.shards = [s for s in self.shards if s.file in self.rows]
         self.num_samples = sum(s.samples if self.rows is None else len(self.rows[s.file]) for s in self.shards)
         self.with_truth = with_truth
-        if with_truth and not has_truth(self.manifest):
+        if with_truth and not self.manifest.has_truth:
             raise FormatError(self.dir / MANIFEST, "the dataset has no truth (has_truth is not true: a real "
                                                    "drive, a mix, or written before schema 2); it can only be "
                                                    "scored against its labels")
@@ -230,7 +186,7 @@ class ShardDataset(IterableDataset):
     def iter_shard(self, shard: ShardEntry) -> Iterator[tuple[np.ndarray, ...]]:
         """uint8 (radar (3, H, W), label (H, W)[, truth (H, W)]) of one shard, permuted and
         flipped together."""
-        path = self.dir / shard.file
+        path = shard.path
         keys = (str(self.epoch), shard.file)
         try:
             f = h5py.File(path, "r")
@@ -272,11 +228,12 @@ class ShardDataset(IterableDataset):
 def check_shard(f: h5py.File, path: Path, samples: int, with_truth: bool = False
                 ) -> tuple[h5py.Dataset, ...]:
     """The radar and label (and, ``with_truth``, truth) datasets of an open shard, after
-    checking shapes and dtypes."""
+    checking their shapes and dtypes and the shard's layout (``check_layout``)."""
     names = ("radar", "label") + (("truth",) if with_truth else ())
     for name in names:
         if name not in f:
             raise FormatError(path, f"no {name!r} dataset in shard")
+    check_layout(f, path)
     radar = f["radar"]
     if radar.dtype != np.uint8 or radar.ndim != 4 or radar.shape[1] != 3:
         raise FormatError(path, f"'radar' must be uint8 (K, 3, H, W), got {radar.dtype} {radar.shape}")
@@ -309,13 +266,10 @@ def drive_rows(dataset_dir: str | Path, drives: int) -> DriveSelection:
     drives than the dataset's sequences is a FormatError naming the index."""
     import pyarrow.compute as pc
 
-    from pipeline.sample_index import pixel_sums
-    from pipeline.shards import read_index
-
     table = read_index(dataset_dir)
     names = sorted(set(table.column("sequence").to_pylist()))
     if drives > len(names):
-        raise FormatError(Path(dataset_dir) / "index.parquet",
+        raise FormatError(Path(dataset_dir) / INDEX_FILE,
                           f"train.drives is {drives} but the dataset holds {len(names)} sequence(s): "
                           f"{', '.join(names[:8])}{' ...' if len(names) > 8 else ''}")
     chosen = table.filter(pc.is_in(table["sequence"], value_set=pa_strings(names[:drives])))

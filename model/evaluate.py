@@ -41,14 +41,14 @@ import torch
 from tqdm import tqdm
 
 from model.config import TrainConfig, load_train_config
-from model.data import MANIFEST, ShardDataset, check_files, has_truth, make_loader, read_manifest
-from model.losses import train_class_pixels
+from model.data import ShardDataset, check_files, make_loader
 from model.metrics import confusion_matrix, iou_per_class, json_float, mean_iou, row_normalised
 from model.rssnet import N_CLASSES, RSSNet
 from model.train import (BEST, LAST, autocast_for, in_channels, load_checkpoint, pick_device, save_json,
                          select_scans)
 from pipeline.classes import EMPTY, IGNORE, RADAR_CLASSES
-from pipeline.errors import FormatError, PipelineError
+from pipeline.errors import PipelineError
+from pipeline.shards.format import open_dataset
 
 # A fixed palette: class -> RGB (255 = ignore -> grey).
 PALETTE = np.array([
@@ -83,15 +83,6 @@ def radius_mask(width_px: int, resolution_m: float, radius_m: float) -> np.ndarr
     at (i - (W - 1) / 2) * resolution metres)."""
     c = (np.arange(width_px) - (width_px - 1) / 2.0) * resolution_m
     return np.hypot(c[:, None], c[None, :]) <= radius_m
-
-
-def shard_resolution(ds: ShardDataset) -> float:
-    """The dataset's ``resolution_m`` from its manifest (``verify`` checks that every shard's
-    attribute matches it, so no shard needs opening here)."""
-    value = ds.manifest.get("resolution_m")
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise FormatError(ds.dir / MANIFEST, f"resolution_m {value!r} is not a positive number")
-    return float(value)
 
 
 def batch_histogram(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor | None = None) -> np.ndarray:
@@ -320,8 +311,7 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
     ckpt_path = Path(checkpoint) if checkpoint else default_checkpoint(run_dir)
     if not ckpt_path.exists():
         raise PipelineError(f"{ckpt_path}: no such checkpoint")
-    manifest = read_manifest(dataset_dir)
-    check_files(dataset_dir, manifest, ("train", split))    # a corrupt shard fails here, named
+    check_files(open_dataset(dataset_dir), ("train", split))    # a corrupt shard fails here, named
     device = pick_device(cfg.device)
     autocast, _ = autocast_for(device, cfg.amp)
     ckpt = load_checkpoint(ckpt_path, device)
@@ -335,12 +325,12 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
     model.eval()
 
     train = ShardDataset(dataset_dir, "train", shuffle=False, flips=False)
-    with_truth = has_truth(train.manifest)
+    with_truth = train.manifest.has_truth
     test = ShardDataset(dataset_dir, split, shuffle=False, flips=False, with_truth=with_truth)
     if len(test) == 0:
         raise PipelineError(f"{dataset_dir}: the {split} split has no samples")
-    resolution = shard_resolution(test)
-    width_px = int(test.manifest.get("width_px") or 0)
+    # the grid from the manifest (verify checks every shard's attributes against it)
+    resolution, width_px = test.manifest.resolution_m, test.manifest.width_px
     radius = cfg.foreshortened_radius_m
     (run_dir / "figures").mkdir(parents=True, exist_ok=True)
 
@@ -351,7 +341,6 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
                             total=-(-len(test) // cfg.batch_size), disable=not progress):
         truth = rest[0] if rest else None
         if tally is None:
-            width_px = width_px or x.shape[-1]
             tally = Tally(radius_mask(x.shape[-1], resolution, radius))
         with autocast():
             pred = model(select_scans(x, input_scans).to(device)).argmax(1).cpu()
@@ -362,7 +351,7 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
     assert tally is not None
 
     # Baselines, from the train split's counts (majority) and intensities (threshold).
-    pixels = train_class_pixels(train.manifest, N_CLASSES)
+    pixels = train.manifest.class_pixels("train")
     majority = int(np.argmax(pixels))
     commonest = int(np.argmax(pixels[1:]) + 1)
     if tau is None:

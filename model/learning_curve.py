@@ -44,10 +44,11 @@ from pathlib import Path
 from typing import Any
 
 from model.config import TrainConfig, config_dict, load_train_config
-from model.data import drive_rows, has_truth, read_manifest
+from model.data import drive_rows
 from model.train import LAST, METRICS, write_atomically, save_json
 from pipeline.classes import PEDESTRIAN, POLE, RADAR_CLASSES
 from pipeline.errors import PipelineError
+from pipeline.shards.format import open_dataset, read_index
 
 OUT_DIR = "learning_curve"
 TABLE, CSV_FILE, JSON_FILE = "learning_curve.md", "learning_curve.csv", "learning_curve.json"
@@ -229,8 +230,8 @@ def learning_curve(base: TrainConfig, dataset_dir: str | Path, runs_dir: str | P
 
     dataset_dir, runs_dir = Path(dataset_dir), Path(runs_dir)
     out_dir = Path(out_dir) if out_dir else runs_dir / OUT_DIR
-    manifest = read_manifest(dataset_dir)
-    if upper_bound and not has_truth(manifest):
+    manifest = open_dataset(dataset_dir)
+    if upper_bound and not manifest.has_truth:
         raise PipelineError(f"{dataset_dir}: --upper-bound trains on the truth, but this dataset has none "
                             f"(manifest has_truth is not true)")
     n_seq = len(set(_all_sequences(dataset_dir)))   # index.parquet, checked against the manifest
@@ -281,7 +282,7 @@ def learning_curve(base: TrainConfig, dataset_dir: str | Path, runs_dir: str | P
     table = [{k: v for k, v in r.items() if k != "details"} for r in rows]
     write_atomically(out_dir / TABLE, lambda p: p.write_text(markdown(table, head), encoding="utf-8"))
     write_atomically(out_dir / CSV_FILE, lambda p: p.write_text(csv_text(table), encoding="utf-8"))
-    save_json(out_dir / JSON_FILE, {"dataset": str(dataset_dir), "fingerprint": manifest.get("fingerprint"),
+    save_json(out_dir / JSON_FILE, {"dataset": str(dataset_dir), "fingerprint": manifest.fingerprint,
                                     "steps": steps, "radius_m": radius, "columns": COLUMNS, "rows": rows})
     print(markdown(table, []).strip())
     print(f"wrote {out_dir / TABLE}, {CSV_FILE} and {JSON_FILE}")
@@ -289,8 +290,6 @@ def learning_curve(base: TrainConfig, dataset_dir: str | Path, runs_dir: str | P
 
 
 def _all_sequences(dataset_dir: Path) -> list[str]:
-    from pipeline.shards import read_index
-
     return read_index(dataset_dir).column("sequence").to_pylist()
 
 

@@ -37,13 +37,13 @@ import torch
 from tqdm import tqdm
 
 from model.config import TrainConfig, config_dict, load_train_config
-from model.data import (DriveSelection, ShardDataset, check_files, drive_rows, has_truth, make_loader,
-                        read_manifest)
-from model.losses import class_weights, train_class_pixels, weighted_cross_entropy
+from model.data import DriveSelection, ShardDataset, check_files, drive_rows, make_loader
+from model.losses import class_weights, weighted_cross_entropy
 from model.metrics import confusion_matrix, iou_per_class, json_float, mean_iou
 from model.rssnet import N_CLASSES, OUTPUT_STRIDE, RSSNet, count_parameters
 from pipeline.classes import RADAR_CLASSES
 from pipeline.errors import PipelineError
+from pipeline.shards.format import DatasetManifest, open_dataset
 
 LAST, BEST, METRICS = "last.pt", "best.pt", "metrics.json"
 WARMUP_FRACTION, FINAL_LR_FRACTION = 0.05, 0.05
@@ -123,7 +123,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 def input_size(dataset: ShardDataset) -> int:
     """The dataset's image width (px), checked against the network's output stride."""
-    width = int(dataset.manifest.get("width_px", 0))
+    width = dataset.manifest.width_px
     if width and width % OUTPUT_STRIDE:
         raise PipelineError(f"{dataset.dir}: samples are {width}x{width} px but RSS-Net needs a size "
                             f"divisible by {OUTPUT_STRIDE} (set stages.stack.width_px)")
@@ -164,22 +164,22 @@ def in_channels(cfg: TrainConfig | dict) -> int:
     return 3 if n is None else int(n)
 
 
-def check_target(cfg: TrainConfig, dataset_dir: Path, manifest: dict) -> None:
-    if cfg.target == "truth" and not has_truth(manifest):
+def check_target(cfg: TrainConfig, dataset_dir: Path, manifest: DatasetManifest) -> None:
+    if cfg.target == "truth" and not manifest.has_truth:
         raise PipelineError(f"{dataset_dir}: train.target is truth but this dataset has no truth (its manifest's "
                             f"has_truth is not true: a real drive, a mix, or written before schema 2); "
                             f"train on its labels (target: labels)")
 
 
-def truth_class_pixels(manifest: dict, n_classes: int = N_CLASSES) -> np.ndarray:
+def truth_class_pixels(manifest: DatasetManifest) -> np.ndarray:
     """Σ of the manifest's per-shard ``truth_class_pixels`` over the train split (int64)."""
     try:
-        return train_class_pixels(manifest, n_classes, key="truth_class_pixels")
+        return manifest.truth_class_pixels("train")
     except ValueError as e:
         raise PipelineError(str(e)) from None
 
 
-def loss_pixels(cfg: TrainConfig, manifest: dict, selection: DriveSelection | None) -> np.ndarray:
+def loss_pixels(cfg: TrainConfig, manifest: DatasetManifest, selection: DriveSelection | None) -> np.ndarray:
     """The class pixel counts the loss weights come from: the train split's labels (of the
     chosen drives, from the index, with ``drives``), or its truth (the whole train split: the
     index counts labels only)."""
@@ -187,7 +187,7 @@ def loss_pixels(cfg: TrainConfig, manifest: dict, selection: DriveSelection | No
         return truth_class_pixels(manifest)
     if selection is not None:
         return np.asarray(selection.class_pixels.get("train", np.zeros(N_CLASSES, np.int64)), np.int64)
-    return train_class_pixels(manifest, N_CLASSES)
+    return manifest.class_pixels("train")
 
 
 @torch.no_grad()
@@ -220,9 +220,9 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
     autocast, amp_dtype = autocast_for(device, cfg.amp)
     torch.manual_seed(cfg.seed)
 
-    manifest = read_manifest(dataset_dir)
+    manifest = open_dataset(dataset_dir)
     check_target(cfg, dataset_dir, manifest)
-    check_files(dataset_dir, manifest, ("train", "val"))    # a corrupt shard fails here, named
+    check_files(manifest, ("train", "val"))    # a corrupt shard fails here, named
     selection = drive_rows(dataset_dir, cfg.drives) if cfg.drives is not None else None
     truth = cfg.target == "truth"
     train_ds = ShardDataset(dataset_dir, "train", seed=cfg.seed, shuffle=True, flips=cfg.flips, with_truth=truth,
@@ -252,7 +252,7 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
 
     metrics: dict[str, Any] = {
         "run_name": cfg.run_name, "config": config_dict(cfg),
-        "dataset": {"dir": str(dataset_dir), "fingerprint": train_ds.manifest.get("fingerprint")},
+        "dataset": {"dir": str(dataset_dir), "fingerprint": train_ds.manifest.fingerprint},
         "parameters": n_params, "input_size": size, "device": str(device),
         "amp": str(amp_dtype).replace("torch.", "") if amp_dtype else None,
         "class_pixels_train": pixels.tolist(), "class_weights": weights.tolist(),
@@ -292,9 +292,9 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
             old = json.loads((run_dir / METRICS).read_text(encoding="utf-8"))
             metrics["epochs"] = [e for e in old.get("epochs", []) if e["epoch"] < start_epoch]
             metrics["best"] = old.get("best")
-        if ckpt.get("dataset_fingerprint") != str(train_ds.manifest.get("fingerprint")):
+        if ckpt.get("dataset_fingerprint") != train_ds.manifest.fingerprint:
             print(f"warning: {last_path} was trained on dataset {ckpt.get('dataset_fingerprint')}, "
-                  f"now {train_ds.manifest.get('fingerprint')}")
+                  f"now {train_ds.manifest.fingerprint}")
         print(f"resuming {last_path} after epoch {start_epoch} (--fresh to start over)")
     print(f"RSS-Net width {cfg.width}: {n_params:,} parameters; {len(train_ds)} train / "
           f"{len(val_ds)} val samples of {size}x{size} px; device {device}"
@@ -360,7 +360,7 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
                                "order": "shard order + in-shard permutation + flips by (seed, epoch)"},
                 "best_val_miou": None if best == -math.inf else float(best),
                 "class_weights": weights.tolist(), "class_names": list(RADAR_CLASSES),
-                "dataset_fingerprint": str(train_ds.manifest.get("fingerprint")),
+                "dataset_fingerprint": train_ds.manifest.fingerprint,
                 "input_size": size}
         save_checkpoint(last_path, ckpt)
         if is_best:

@@ -1,5 +1,6 @@
 """Tiny shard datasets written with h5py in exactly the format of pipeline/README.md "Shards"
-(independent of pipeline/shards.py), for the model tests and benchmarks.
+(independent of the shard writer, pipeline/shards/; index.parquet by pipeline/sample_index.py),
+for the model tests and benchmarks.
 
 Each sample's radar is random uint8 except channel 2, which is constant = the sample's id (so a
 test can tell samples apart after flips); channel 1 carries an asymmetric ramp (row + column)
@@ -15,6 +16,8 @@ from typing import Callable
 
 import h5py
 import numpy as np
+
+from pipeline import sample_index
 
 CLASS_NAMES = ["Empty", "Construction", "Pole-like", "Pedestrian", "Vehicle", "Bike-like", "Vegetation"]
 
@@ -71,7 +74,7 @@ def make_dataset(root: Path, splits: dict[str, int], *, size: int = 32, per_shar
     out = Path(root) / name
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    shards, sample_id = [], 0
+    shards, sample_id, index_rows = [], 0, []
     for split in ("train", "val", "test"):
         n = splits.get(split, 0)
         if n == 0:
@@ -105,9 +108,18 @@ def make_dataset(root: Path, splits: dict[str, int], *, size: int = 32, per_shar
                            "bytes": path.stat().st_size, "class_pixels": _class_pixels(label)})
             if truth_fn is not None:
                 shards[-1]["truth_class_pixels"] = _class_pixels(truth)
+            near, far = sample_index.label_counts(label, sample_index.near_mask((size, size), resolution_m), path)
+            index_rows.append(sample_index.shard_rows(
+                split=split, shard=fname, sequences=["tiny-seq"] * k, timestamps=np.arange(k) + 10**15,
+                poses=np.tile(np.eye(4), (k, 1, 1)), near=near, far=far, has_truth=truth_fn is not None))
+    index = out / sample_index.INDEX_FILE
+    rows = sample_index.write_index(index, index_rows)
     manifest = {"schema_version": 2, "name": name, "fingerprint": "f" * 16, "created": "2026-01-01T00:00:00Z",
                 "config": {}, "class_names": CLASS_NAMES, "resolution_m": resolution_m, "width_px": size,
                 "has_truth": truth_fn is not None,
-                "splits": {s: int(v) for s, v in splits.items()}, "shards": shards}
+                "splits": {s: int(v) for s, v in splits.items()},
+                "index": {"file": index.name, "sha256": hashlib.sha256(index.read_bytes()).hexdigest(),
+                          "bytes": index.stat().st_size, "rows": rows},
+                "shards": shards}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return out
