@@ -15,9 +15,9 @@ VERBS: dict[str, tuple[str, str, str]] = {
     "status": ("pipeline.engine.cli", "status_main", "per stage: items done, stale, failed, missing"),
     "dag": ("pipeline.engine.cli", "dag_main", "print the stage graph (mermaid)"),
     "verify": ("pipeline.shards", "verify_main", "re-check a dataset's checksums, schema and counts"),
-    "push": ("pipeline.sharing", "push_main", "copy a dataset to the shared location"),
-    "pull": ("pipeline.sharing", "pull_main", "copy a dataset from the shared location"),
-    "datasets": ("pipeline.sharing", "datasets_main", "list local (or --remote) datasets"),
+    "push": ("pipeline.sharing_cli", "push_main", "copy a dataset to the shared location"),
+    "pull": ("pipeline.sharing_cli", "pull_main", "copy a dataset from the shared location"),
+    "datasets": ("pipeline.sharing_cli", "datasets_main", "list local (or --remote) datasets"),
     "evaluate-labels": ("pipeline.stages.evaluate_labels", "main",
                         "score the accumulated labels against the simulator's truth"),
 }

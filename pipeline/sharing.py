@@ -12,29 +12,27 @@ last, after every shard and the index have arrived and matched their sha256: a p
 temporary name and moved into place. A pull lands in a temporary local folder, every checksum
 and the schema are checked before any shard is used, and the folder is renamed into place.
 A manifest read from the shared location is untrusted input (``shards.manifest_from_dict``).
+The command lines (push, pull, datasets) are in pipeline/sharing_cli.py.
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
-import json
 import os
 import shutil
 import sys
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
 
-from pipeline import sample_index
-from pipeline.errors import ConfigError, FormatError, PipelineError
+from pipeline.errors import FormatError, PipelineError
 from pipeline.shards import (
-    MANIFEST, SPLITS, DatasetManifest, IndexEntry, ShardEntry, holding, install_directory, is_safe_component,
-    is_safe_name, open_dataset, remove_leftovers, parse_manifest_bytes, read_index, verify_dataset,
+    MANIFEST, DatasetManifest, IndexEntry, ShardEntry, holding, install_directory, is_safe_component, open_dataset,
+    parse_manifest_bytes, remove_leftovers, verify_dataset,
 )
 
 ListedFile = ShardEntry | IndexEntry
@@ -345,198 +343,3 @@ def list_remote(url: str) -> list[tuple[str, DatasetManifest | FormatError]]:
         except OSError as err:
             out.append((rdir, FormatError(_display(fs, mpath), f"unreadable: {err}")))
     return out
-
-
-def _get(d: Any, *keys: str) -> Any:
-    for k in keys:
-        if not isinstance(d, dict) or k not in d:
-            return None
-        d = d[k]
-    return d
-
-
-def config_summary(config: dict) -> str:
-    """One line naming the settings that most change a dataset (whatever of them is present)."""
-    parts = []
-    seqs = _get(config, "dataset", "sequences")
-    if isinstance(seqs, list):
-        parts.append("seq=" + ",".join(Path(str(s)).name for s in seqs))
-    for label, keys in (("seed", ("seed",)), ("segment", ("stages", "segment", "backend")),
-                        ("resolve", ("stages", "accumulate", "resolve")),
-                        ("unlabelled", ("stages", "accumulate", "unlabelled"))):
-        v = _get(config, *keys)
-        if v is not None:
-            parts.append(f"{label}={v}")
-    before, after = _get(config, "stages", "accumulate", "window_before_s"), _get(config, "stages", "accumulate", "window_after_s")
-    if before is not None or after is not None:
-        parts.append(f"window={before}s/{after}s")
-    res, width = _get(config, "stages", "stack", "resolution_m"), _get(config, "stages", "stack", "width_px")
-    if res is not None or width is not None:
-        parts.append(f"grid={width}px@{res}m")
-    if not parts:
-        text = json.dumps(config, sort_keys=True, separators=(",", ":"))
-        return text if len(text) <= 80 else text[:77] + "..."
-    return " ".join(parts)
-
-
-def _size(n: int) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
-        if n < 1024 or unit == "TiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return str(n)
-
-
-def format_datasets_table(found: list[tuple[str, DatasetManifest | FormatError]]) -> str:
-    head = ("fingerprint", "name", "created", "train", "val", "test", "size", "config")
-    rows = [head]
-    for where, m in found:
-        if isinstance(m, FormatError):
-            rows.append((Path(where).name[:12], "?", "?", "", "", "", "", f"BROKEN: {m}"))
-        else:
-            rows.append((m.fingerprint[:12], m.name, m.created, *(str(m.splits[s]) for s in SPLITS),
-                         _size(m.total_bytes), config_summary(m.config)))
-    widths = [max(len(r[i]) for r in rows) for i in range(len(head) - 1)]
-    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)) + "  " + r[-1] for r in rows)
-
-
-# --------------------------------------------------------------------------------------------
-# CLI
-
-@dataclass
-class _Settings:
-    shards_dir: Path
-    dataset_dir: Path
-    remote_url: str | None
-
-
-def _settings(config_path: Path) -> _Settings:
-    """paths.shards, the dataset folder and remote.url from stages.yaml (validated by
-    pipeline.config when it imports, else read with yaml.safe_load)."""
-    try:
-        from pipeline.config import load_config
-    except ImportError:
-        load_config = None
-    if load_config is not None:
-        cfg = load_config(config_path, check_paths=False)
-        return _Settings(Path(cfg.shards_dir), Path(cfg.dataset_dir), cfg.remote.url)
-    import yaml
-
-    try:
-        doc = yaml.safe_load(config_path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as err:
-        raise ConfigError(f"{config_path}: cannot read config: {err}") from None
-    base = config_path.resolve().parent
-    shards = Path(_get(doc, "paths", "shards") or "data/shards").expanduser()
-    shards = shards if shards.is_absolute() else base / shards
-    name = _get(doc, "dataset", "name") or ""
-    url = _get(doc, "remote", "url")
-    if url and "://" not in url and not Path(url).expanduser().is_absolute():
-        url = str(base / Path(url).expanduser())
-    return _Settings(shards, shards / name, url)
-
-
-def _need_url(url: str | None, flag: str, config: Path) -> str:
-    if not url:
-        raise ConfigError(f"{config}: remote.url is not set; pass {flag} URL or set remote.url in stages.yaml")
-    return url
-
-
-def push_main(argv: list[str]) -> int:
-    """``python -m pipeline push``: copy a dataset to the shared location."""
-    ap = argparse.ArgumentParser(prog="python -m pipeline push", description="Copy a dataset (shards + manifest) to "
-                                 "<url>/<fingerprint>/; resumable, the dataset appears only when complete.")
-    ap.add_argument("--config", type=Path, default=Path("stages.yaml"))
-    ap.add_argument("--to", dest="url", help="shared location: a directory or fsspec URL (default remote.url)")
-    ap.add_argument("--dataset", type=Path, help="dataset folder (default <paths.shards>/<dataset.name>)")
-    ap.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
-    settings = _settings(args.config) if args.url is None or args.dataset is None else None
-    url = args.url or _need_url(settings.remote_url if settings else None, "--to", args.config)
-    dataset = args.dataset or settings.dataset_dir
-    r = push(dataset, url, progress=not args.no_progress)
-    print(f"pushed {r.name} ({r.fingerprint[:12]}) to {r.location}: {r.copied} files copied, "
-          f"{r.skipped} already there, {_size(r.bytes)}")
-    return 0
-
-
-def pull_main(argv: list[str]) -> int:
-    """``python -m pipeline pull``: copy a dataset from the shared location, verified."""
-    ap = argparse.ArgumentParser(prog="python -m pipeline pull", description="Copy a dataset from the shared location "
-                                 "into <paths.shards>/<name>, checking every checksum before it is used.")
-    ap.add_argument("--config", type=Path, default=Path("stages.yaml"))
-    ap.add_argument("--from", dest="url", help="shared location (default remote.url)")
-    which = ap.add_mutually_exclusive_group()
-    which.add_argument("--fingerprint", help="the dataset's fingerprint")
-    which.add_argument("--name", help="the newest dataset of this name (default dataset.name)")
-    ap.add_argument("--into", type=Path, help="folder of datasets (default paths.shards)")
-    ap.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
-    need_config = args.url is None or args.into is None or (args.fingerprint is None and args.name is None)
-    settings = _settings(args.config) if need_config else None
-    url = args.url or _need_url(settings.remote_url if settings else None, "--from", args.config)
-    name = args.name if args.fingerprint is not None or args.name else settings.dataset_dir.name
-    into = args.into or settings.shards_dir
-    r = pull(url, fingerprint=args.fingerprint, name=None if args.fingerprint else name, shards_dir=into,
-             progress=not args.no_progress)
-    print(f"pulled {r.name} ({r.fingerprint[:12]}) into {r.location}: {r.copied} files copied, "
-          f"{r.skipped} already there, verified")
-    return 0
-
-
-def datasets_main(argv: list[str]) -> int:
-    """``python -m pipeline datasets``: the datasets here (or at the shared location)."""
-    ap = argparse.ArgumentParser(prog="python -m pipeline datasets", description="List datasets: fingerprint, name, "
-                                 "created, samples per split, size and the config that made them.")
-    ap.add_argument("--config", type=Path, default=Path("stages.yaml"))
-    where = ap.add_mutually_exclusive_group()
-    where.add_argument("--remote", nargs="?", const="", default=None, metavar="URL",
-                       help="list the shared location (remote.url, or the URL given) instead of paths.shards")
-    where.add_argument("--samples", metavar="NAME", help="summarise the samples of one local dataset from its "
-                       "index.parquet (NAME under paths.shards, or a folder path with a /)")
-    ap.add_argument("--shards", type=Path, help="folder of local datasets (default paths.shards)")
-    ap.add_argument("--json", action="store_true", help="full manifests (with the whole config) as JSON")
-    args = ap.parse_args(argv)
-    if args.samples is not None:
-        if args.json:
-            ap.error("--samples prints a text summary; it takes no --json")
-        print(samples_summary(_samples_dir(args.samples, args.shards, args.config)))
-        return 0
-    if args.remote is not None:
-        url = args.remote or _need_url(_settings(args.config).remote_url, "--remote", args.config)
-        found = list_remote(url)
-    else:
-        found = list_local(args.shards or _settings(args.config).shards_dir)
-    if args.json:
-        out = []
-        for where, m in found:
-            if isinstance(m, FormatError):
-                out.append({"location": where, "error": str(m)})
-            else:
-                out.append({"location": where, "fingerprint": m.fingerprint, "name": m.name, "created": m.created,
-                            "splits": m.splits, "bytes": m.total_bytes, "config": m.config})
-        print(json.dumps(out, indent=2))
-    elif not found:
-        print("no datasets")
-    else:
-        print(format_datasets_table(found))
-    return 0
-
-
-def _samples_dir(name: str, shards: Path | None, config: Path) -> Path:
-    """The dataset folder of ``--samples NAME``: a plain name lies under ``--shards`` (default
-    paths.shards); a name with a separator (``./ds``, ``/data/ds``) is the folder itself."""
-    if not is_safe_name(name):
-        return Path(name)
-    return (shards or _settings(config).shards_dir) / name
-
-
-def samples_summary(dataset_dir: str | os.PathLike) -> str:
-    """What ``datasets --samples`` prints: samples per split, class pixel shares within 40 m and
-    beyond, samples holding each class within 40 m and each sequence's time span, all from the
-    dataset's index.parquet (checked against the manifest's sha256 first)."""
-    manifest = open_dataset(dataset_dir)
-    table = read_index(dataset_dir)
-    head = (f"{manifest.name} ({manifest.fingerprint[:12]}) at {manifest.root}: {table.num_rows} samples, "
-            f"{'with' if manifest.has_truth else 'no'} truth")
-    return "\n".join([head, ""] + sample_index.summary_lines(table))

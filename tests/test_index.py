@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import math
 import pickle
-import uuid
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
@@ -25,6 +24,7 @@ from pipeline.errors import FormatError, PipelineError
 from pipeline.shards import MANIFEST, open_dataset, read_index, read_shard, sha256_of, verify_dataset, write_dataset
 from pipeline.sharing import pull, pull_if_available, push
 from tests.test_shards import H, W, _downgrade_to_schema_1, _edit_manifest, save_sample
+from tests.test_sharing import memory_location
 
 RES = 4.0            # 24 px at 4 m: pixel centres reach 46 m along an axis, so labels lie beyond 40 m too
 INDEX = "index.parquet"
@@ -347,11 +347,8 @@ def location(request, tmp_path):
     if request.param == "dir":
         yield str(tmp_path / "shared")
     else:
-        url = f"memory://rss-index-{uuid.uuid4().hex}"
-        yield url
-        fs, root = sharing.open_location(url)
-        if fs.exists(root):
-            fs.rm(root, recursive=True)
+        with memory_location("rss-index") as url:
+            yield url
 
 
 def test_index_round_trips_through_push_and_pull(dataset, location, tmp_path):

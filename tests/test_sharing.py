@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import uuid
 from pathlib import Path
+from typing import Iterator
 
 import fsspec
 import h5py
@@ -17,12 +19,15 @@ from pipeline.__main__ import main as cli_main
 from pipeline.errors import FormatError, PipelineError
 from pipeline.shards import MANIFEST, SCHEMA_VERSION, open_dataset, sha256_of, verify_dataset, write_dataset
 from pipeline.sharing import find_remote, list_remote, pull, pull_if_available, push
+from pipeline.sharing_cli import config_summary
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def make_dataset(tmp: Path, *, n: int = 11, seed: int = 0, fingerprint: str = "fpA1b2c3", name: str = "ds") -> Path:
-    """A small dataset of random samples (stack-stage .npz format) written with write_dataset."""
+def make_dataset(tmp: Path, *, n: int = 11, seed: int = 0, fingerprint: str = "fpA1b2c3", name: str = "ds",
+                 stack: dict | None = None) -> Path:
+    """A small dataset of random samples (stack-stage .npz format, 16 x 16 px at 0.5 m) written
+    with write_dataset; ``stack`` is the config's stack section it records (default: that grid)."""
     rng = np.random.default_rng(seed)
     folder = tmp / f"samples-{seed}"
     folder.mkdir(parents=True)
@@ -37,7 +42,7 @@ def make_dataset(tmp: Path, *, n: int = 11, seed: int = 0, fingerprint: str = "f
         paths.append(p)
     out = tmp / "local" / name
     write_dataset(paths, out, name=name, fingerprint=fingerprint,
-                  config={"seed": seed, "stages": {"stack": {"resolution_m": 0.5, "width_px": 16}}},
+                  config={"seed": seed, "stages": {"stack": stack or {"resolution_m": 0.5, "width_px": 16}}},
                   samples_per_shard=2, progress=False)
     return out
 
@@ -55,8 +60,17 @@ def location(request, tmp_path):
     elif request.param == "file-url":
         yield "file://" + str(tmp_path / "shared-url")
     else:
-        url = f"memory://rss-test-{uuid.uuid4().hex}"
+        with memory_location("rss-test") as url:
+            yield url
+
+
+@contextlib.contextmanager
+def memory_location(prefix: str) -> Iterator[str]:
+    """A fresh fsspec ``memory://`` location (``prefix`` + a random suffix), removed afterwards."""
+    url = f"memory://{prefix}-{uuid.uuid4().hex}"
+    try:
         yield url
+    finally:
         fs, root = sharing.open_location(url)
         if fs.exists(root):
             fs.rm(root, recursive=True)
@@ -278,6 +292,16 @@ def test_cli_reads_remote_url_and_paths_from_stages_yaml(tmp_path, capsys, monke
     (tmp_path / "data" / "shards" / "ds" / MANIFEST).unlink()
     assert cli_main(["pull", "--config", str(cfg), "--no-progress"]) == 0  # by dataset.name
     assert verify_dataset(tmp_path / "data" / "shards" / "ds") == []
+
+
+def test_datasets_table_shows_the_grid_the_shards_hold_not_the_raw_stack_settings(tmp_path, capsys):
+    # With stack.preset: paper the preset chooses the grid and the raw resolution_m / width_px
+    # (here 0.2 m, 640 px) are not what the shards hold (16 px at 0.5 m): the manifest says.
+    dataset = make_dataset(tmp_path, stack={"preset": "paper", "resolution_m": 0.2, "width_px": 640})
+    assert config_summary(open_dataset(dataset)).endswith("grid=16px@0.5m")
+    assert cli_main(["datasets", "--shards", str(dataset.parent)]) == 0
+    table = capsys.readouterr().out
+    assert "grid=16px@0.5m" in table and "640px" not in table and "0.2m" not in table
 
 
 def test_memory_location_is_reachable_through_fsspec():
