@@ -5,7 +5,7 @@ Writes ``<paths.runs>/<run_name>/eval.json`` and PNG figures under ``.../figures
 
 - row-normalised confusion matrices (rows = true class) over the full sensing horizon and over
   a foreshortened one (pixels within ``train.foreshortened_radius_m`` of the sensor, using the
-  shards' ``resolution_m``), with per-class IoU, mIoU over all 7 classes and over the 6
+  manifest's ``resolution_m``), with per-class IoU, mIoU over all 7 classes and over the 6
   non-Empty ones (classes neither present nor predicted are left out of the means);
 - the same numbers for two trivial baselines, so the model's are worth something:
   *majority* (every pixel = the train split's most common class, from the manifest) and
