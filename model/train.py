@@ -214,7 +214,7 @@ def resume(cfg: TrainConfig, run_dir: Path, device: torch.device, model, optimiz
         old = json.loads((run_dir / METRICS).read_text(encoding="utf-8"))
         metrics["epochs"] = [e for e in old.get("epochs", []) if e["epoch"] < start_epoch]
         metrics["best"] = old.get("best")
-    fingerprint = data.train.manifest.get("fingerprint")
+    fingerprint = data.train.manifest.fingerprint
     if ckpt.get("dataset_fingerprint") != str(fingerprint):
         print(f"warning: {last_path} was trained on dataset {ckpt.get('dataset_fingerprint')}, now {fingerprint}")
     print(f"resuming {last_path} after epoch {start_epoch} (--fresh to start over)")
@@ -273,7 +273,7 @@ def checkpoint(cfg: TrainConfig, model, optimizer, scaler, epoch: int, best: flo
                            "order": "shard order + in-shard permutation + flips by (seed, epoch)"},
             "best_val_miou": None if best == -math.inf else float(best),
             "class_weights": data.weights.tolist(), "class_names": list(RADAR_CLASSES),
-            "dataset_fingerprint": str(data.train.manifest.get("fingerprint")),
+            "dataset_fingerprint": data.train.manifest.fingerprint,
             "input_size": data.size}
 
 
@@ -296,7 +296,7 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
 
     metrics: dict[str, Any] = {
         "run_name": cfg.run_name, "config": config_dict(cfg),
-        "dataset": {"dir": str(dataset_dir), "fingerprint": data.train.manifest.get("fingerprint")},
+        "dataset": {"dir": str(dataset_dir), "fingerprint": data.train.manifest.fingerprint},
         "parameters": count_parameters(model), "input_size": data.size, "device": str(device),
         "amp": str(amp_dtype).replace("torch.", "") if amp_dtype else None,
         "class_pixels_train": data.pixels.tolist(), "class_weights": data.weights.tolist(),

@@ -9,37 +9,38 @@ from pathlib import Path
 import numpy as np
 
 from model.config import TrainConfig
-from model.data import DriveSelection, ShardDataset, check_files, drive_rows, has_truth, read_manifest
-from model.losses import class_weights, train_class_pixels
+from model.data import DriveSelection, ShardDataset, check_files, drive_rows
+from model.losses import class_weights
 from model.rssnet import N_CLASSES, OUTPUT_STRIDE
 from pipeline.errors import PipelineError
+from pipeline.shards.format import DatasetManifest, open_dataset
 
 
 def input_size(dataset: ShardDataset) -> int:
     """The dataset's image width (px), checked against the network's output stride."""
-    width = int(dataset.manifest.get("width_px", 0))
+    width = dataset.manifest.width_px
     if width and width % OUTPUT_STRIDE:
         raise PipelineError(f"{dataset.dir}: samples are {width}x{width} px but RSS-Net needs a size "
                             f"divisible by {OUTPUT_STRIDE} (set stages.stack.width_px)")
     return width
 
 
-def check_target(cfg: TrainConfig, dataset_dir: Path, manifest: dict) -> None:
-    if cfg.target == "truth" and not has_truth(manifest):
+def check_target(cfg: TrainConfig, dataset_dir: Path, manifest: DatasetManifest) -> None:
+    if cfg.target == "truth" and not manifest.has_truth:
         raise PipelineError(f"{dataset_dir}: train.target is truth but this dataset has no truth (its manifest's "
                             f"has_truth is not true: a real drive, a mix, or written before schema 2); "
                             f"train on its labels (target: labels)")
 
 
-def truth_class_pixels(manifest: dict, n_classes: int = N_CLASSES) -> np.ndarray:
+def truth_class_pixels(manifest: DatasetManifest) -> np.ndarray:
     """Σ of the manifest's per-shard ``truth_class_pixels`` over the train split (int64)."""
     try:
-        return train_class_pixels(manifest, n_classes, key="truth_class_pixels")
+        return manifest.truth_class_pixels("train")
     except ValueError as e:
         raise PipelineError(str(e)) from None
 
 
-def loss_pixels(cfg: TrainConfig, manifest: dict, selection: DriveSelection | None) -> np.ndarray:
+def loss_pixels(cfg: TrainConfig, manifest: DatasetManifest, selection: DriveSelection | None) -> np.ndarray:
     """The class pixel counts the loss weights come from: the train split's labels (of the
     chosen drives, from the index, with ``drives``), or its truth (the whole train split: the
     index counts labels only)."""
@@ -47,7 +48,7 @@ def loss_pixels(cfg: TrainConfig, manifest: dict, selection: DriveSelection | No
         return truth_class_pixels(manifest)
     if selection is not None:
         return np.asarray(selection.class_pixels.get("train", np.zeros(N_CLASSES, np.int64)), np.int64)
-    return train_class_pixels(manifest, N_CLASSES)
+    return manifest.class_pixels("train")
 
 
 @dataclass
@@ -64,9 +65,9 @@ class Data:
 
 def open_data(cfg: TrainConfig, dataset_dir: Path) -> Data:
     """The run's splits (checked: target available, shards readable, a non-empty train split)."""
-    manifest = read_manifest(dataset_dir)
+    manifest = open_dataset(dataset_dir)
     check_target(cfg, dataset_dir, manifest)
-    check_files(dataset_dir, manifest, ("train", "val"))    # a corrupt shard fails here, named
+    check_files(manifest, ("train", "val"))    # a corrupt shard fails here, named
     selection = drive_rows(dataset_dir, cfg.drives) if cfg.drives is not None else None
     truth = cfg.target == "truth"
     train_ds = ShardDataset(dataset_dir, "train", seed=cfg.seed, shuffle=True, flips=cfg.flips, with_truth=truth,
