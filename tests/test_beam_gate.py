@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from pipeline.classes import IGNORE, VEHICLE
-from pipeline.stages import accumulate as acc
+from pipeline.stages.label_grid import accumulate_points
+from pipeline.stages.point_gates import in_beam
 
 BAND = (-1.0, 1.0)
 
@@ -18,9 +19,9 @@ def _az() -> np.ndarray:
 
 def _grid(points: np.ndarray, gate: float | None, kernel: bool) -> tuple[np.ndarray, np.ndarray]:
     cls = np.full(len(points), VEHICLE, np.uint8)
-    return acc.accumulate_points([(np.asarray(points, np.float32).T, cls)], _az(), np.eye(4), None, BAND,
-                                 np.random.default_rng(0), "vote", "ignore", kernel=kernel,
-                                 beam_elevation_deg=gate)
+    return accumulate_points([(np.asarray(points, np.float32).T, cls)], _az(), np.eye(4), None, BAND,
+                             np.random.default_rng(0), "vote", "ignore", kernel=kernel,
+                             beam_elevation_deg=gate)
 
 
 @pytest.mark.parametrize("kernel", [False, True])
@@ -45,7 +46,7 @@ def test_gate_is_symmetric_and_matches_the_angle():
     elev = np.degrees(np.arctan2(np.abs(p[:, 2]), np.hypot(p[:, 0], p[:, 1])))
     p = p[np.abs(elev - 3.0) > 0.01]                        # clear of float32 rounding at the edge
     elev = np.degrees(np.arctan2(np.abs(p[:, 2]), np.hypot(p[:, 0], p[:, 1])))
-    q, cls = acc.in_beam(np.asarray(p, np.float32).T, np.arange(len(p)).astype(np.uint8), 3.0)
+    q, cls = in_beam(np.asarray(p, np.float32).T, np.arange(len(p)).astype(np.uint8), 3.0)
     assert q.shape[1] == int((elev <= 3.0).sum())
     assert np.allclose(np.sort(q[0]), np.sort(p[elev <= 3.0, 0].astype(np.float32)))
 
@@ -57,7 +58,7 @@ def test_in_beam_kernel_equals_the_reference():
     q = q[:, ::2]                                           # a strided view, as the band cut gives
     cls = rng.integers(0, 7, q.shape[1]).astype(np.uint8)
     for deg in (1.0, 4.6, 20.0):
-        got, got_cls = acc.in_beam(q, cls, deg, kernel=True)
-        want, want_cls = acc.in_beam(q, cls, deg, kernel=False)
+        got, got_cls = in_beam(q, cls, deg, kernel=True)
+        want, want_cls = in_beam(q, cls, deg, kernel=False)
         assert np.array_equal(got, want) and np.array_equal(got_cls, want_cls)
         assert 0 < got.shape[1] < q.shape[1]

@@ -8,7 +8,7 @@ from pipeline.classes import CONSTRUCTION, EMPTY, POLE, VEHICLE
 from pipeline.stages import evaluate_labels as ev
 from pipeline.stages import label_report
 from pipeline.stages._io import write_label_png
-from pipeline.stages.accumulate import write_polar_labels
+from pipeline.stages.polar_labels import write_polar_labels
 
 
 def _truth():

@@ -13,6 +13,7 @@ from pipeline.classes import CONSTRUCTION, EMPTY, IGNORE, VEHICLE
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M
 from pipeline.geometry.se3 import se3_from_xyzrpy
 from pipeline.stages import accumulate as acc
+from pipeline.stages import label_grid, point_groups, polar_labels, radar_header
 from pipeline.stages import binning
 from pipeline.stages import freespace as fs
 
@@ -45,9 +46,9 @@ def _labels(evidence: list[tuple[np.ndarray, np.ndarray]], scans: list[fs.RaySca
     """accumulate's free-space grid from labelled points (pairs of (n, 3) points, classes) and
     ray scans, all in the radar frame of a still radar."""
     parts = [(np.asarray(p, np.float32).T, np.asarray(c, np.uint8)) for p, c in evidence]
-    label, count = acc.accumulate_points(parts, _az(), np.eye(4), None, BAND,
-                                         np.random.default_rng(0), "vote", "ignore", kernel=kernel)
-    return acc.free_space_labels(label, count, scans, _az(), np.eye(4), None, BAND, BAND, MARGIN, R0)
+    label, count = label_grid.accumulate_points(parts, _az(), np.eye(4), None, BAND,
+                                                np.random.default_rng(0), "vote", "ignore", kernel=kernel)
+    return label_grid.free_space_labels(label, count, scans, _az(), np.eye(4), None, BAND, BAND, MARGIN, R0)
 
 
 def _wall(x: float, ys: np.ndarray, z: float = 0.0) -> np.ndarray:
@@ -252,8 +253,8 @@ def test_compose_and_runs_kernels_equal_the_reference():
     assert np.array_equal(got, fs.compose(label, count, diff, blocked, kernel=False))
     assert {EMPTY, IGNORE} <= set(np.unique(got[count == 0]))
     for flat_c in (count.ravel(), np.zeros(count.size, np.uint16), np.ones(count.size, np.uint16)):
-        fast = acc.sparse_layout(got.ravel(), flat_c, kernel=True)
-        ref = acc.sparse_layout(got.ravel(), flat_c, kernel=False)
+        fast = polar_labels.sparse_layout(got.ravel(), flat_c, kernel=True)
+        ref = polar_labels.sparse_layout(got.ravel(), flat_c, kernel=False)
         assert all(np.array_equal(f, r) for f, r in zip(fast, ref))
 
 
@@ -319,13 +320,14 @@ def test_unlabelled_empty_and_ignore_give_the_reference_grids(unlabelled):
         cls = rng.integers(0, 7, n).astype(np.uint8)
         C = _random_azimuth_poses(rng)
         plain = [(xyz[:, :n // 2].astype(np.float32), cls[:n // 2]), (xyz[:, n // 2:].astype(np.float32), cls[n // 2:])]
-        groups = [acc.PointGroup.of_points(xyz[:, :n // 2].T, cls[:n // 2], C[100]),
-                  acc.PointGroup.of_points(xyz[:, n // 2:].T, cls[n // 2:], C[300])]
+        groups = [point_groups.PointGroup.of_points(xyz[:, :n // 2].T, cls[:n // 2], C[100]),
+                  point_groups.PointGroup.of_points(xyz[:, n // 2:].T, cls[n // 2:], C[300])]
         for parts in (plain, groups):
             for poses in (C, None):
                 for rule in ("random", "vote"):
-                    got, want = (acc.accumulate_points(parts, _az(), C[200], poses, BAND, np.random.default_rng(1),
-                                                       rule, unlabelled, kernel=kernel) for kernel in (True, False))
+                    got, want = (label_grid.accumulate_points(parts, _az(), C[200], poses, BAND,
+                                                              np.random.default_rng(1), rule, unlabelled,
+                                                              kernel=kernel) for kernel in (True, False))
                     assert got[1].sum() > 1000
                     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
 
@@ -340,14 +342,14 @@ def test_polar_labels_round_trip_with_free_space_runs_and_the_old_layout(tmp_pat
     hit = rng.choice(label.size, 30000, replace=False)
     label.ravel()[hit] = rng.integers(0, 7, hit.size)
     count.ravel()[hit] = rng.integers(1, 65535, hit.size)
-    acc.write_polar_labels(tmp_path / "a.npz", label, count)
-    got_l, got_c = acc.read_polar_labels(tmp_path / "a.npz")
+    polar_labels.write_polar_labels(tmp_path / "a.npz", label, count)
+    got_l, got_c = polar_labels.read_polar_labels(tmp_path / "a.npz")
     assert np.array_equal(got_l, label) and np.array_equal(got_c, count)
     assert (tmp_path / "a.npz").stat().st_size < 30000 * 7 + 800 * 5 + 2000
     flat = np.flatnonzero(count.ravel())
     write_npz(tmp_path / "old.npz", shape=np.array([400, N_BINS]), fill=np.uint8(EMPTY),
               cells=flat.astype(np.int32), cell_label=label.ravel()[flat], cell_count=count.ravel()[flat])
-    old_l, old_c = acc.read_polar_labels(tmp_path / "old.npz")
+    old_l, old_c = polar_labels.read_polar_labels(tmp_path / "old.npz")
     assert np.array_equal(old_c, count) and (old_l[count == 0] == EMPTY).all()
 
 
@@ -379,17 +381,17 @@ def test_radar_header_reader_matches_load_radar(tmp_path, png_filter):
     ok, buf = cv2.imencode(".png", encode_radar(scan), opts)              # None: libpng's adaptive choice
     path = tmp_path / "radar.png"
     path.write_bytes(buf.tobytes())
-    head, full = acc.read_radar_header(path), load_radar(path)
+    head, full = radar_header.read_radar_header(path), load_radar(path)
     assert np.array_equal(head.timestamps, full.timestamps) and np.array_equal(head.azimuths, full.azimuths)
-    assert acc._png_row_heads(path, acc.RADAR_PNG_SHAPE, 11) is not None          # the fast path ran
+    assert radar_header._png_row_heads(path, radar_header.RADAR_PNG_SHAPE, 11) is not None  # the fast path ran
     small = tmp_path / "small.png"                                              # not a radar PNG
     cv2.imwrite(str(small), np.zeros((10, 20), np.uint8))
     with pytest.raises(FormatError, match="small.png"):
-        acc.read_radar_header(small)
+        radar_header.read_radar_header(small)
     truncated = tmp_path / "cut.png"
     truncated.write_bytes(buf.tobytes()[:len(buf) // 2])
     with pytest.raises(FormatError, match="cut.png"):
-        acc.read_radar_header(truncated)
+        radar_header.read_radar_header(truncated)
 
 
 def test_a_ray_carves_only_below_the_beam_with_a_slope():

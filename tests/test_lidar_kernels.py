@@ -12,7 +12,7 @@ import pytest
 
 from pipeline.errors import FormatError
 from pipeline.robotcar import CameraModel
-from pipeline.stages import accumulate as acc
+from pipeline.stages.point_groups import PointGroup
 from pipeline.stages import _inflate, fuse
 from pipeline.stages.projection import signed_permutation
 
@@ -144,8 +144,8 @@ def test_height_group_kernel_gives_the_reference_group():
     cls_all = rng.choice(np.r_[np.arange(7), 255], 20000).astype(np.uint8)
     T = se3_from_xyzrpy(np.array([3.0, -2.0, 1.5, 0.03, -0.05, 0.7]))
     for moving in (False, True):
-        got = acc.PointGroup.of_scan(world, cls_all, moving, T, kernel=True)
-        want = acc.PointGroup.of_scan(world, cls_all, moving, T, kernel=False)
+        got = PointGroup.of_scan(world, cls_all, moving, T, kernel=True)
+        want = PointGroup.of_scan(world, cls_all, moving, T, kernel=False)
         assert len(want.cls) > 1000
         for name in ("xyz", "cls", "bucket", "normal", "centre"):
             assert np.array_equal(getattr(got, name), getattr(want, name)), name

@@ -171,7 +171,7 @@ def _az():
 
 
 def test_accumulate_points_bins_known_cells_and_applies_azimuth_poses():
-    from pipeline.stages.accumulate import accumulate_points
+    from pipeline.stages.label_grid import accumulate_points
     az = _az()
     rng = np.random.default_rng(0)
     a_true = rng.integers(0, 400, 300)
@@ -263,7 +263,7 @@ def _random_azimuth_poses(rng, n=400, tilt=0.08, shift_m=3.0):
 def test_accumulate_height_prefilter_drops_only_points_the_exact_band_drops(monkeypatch):
     """The mid-frame height pre-filter (widened by band_slack) must give exactly the grid that
     binning every point gives: compare with the slack made huge, on random pitched motion."""
-    import pipeline.stages.accumulate as acc
+    import pipeline.stages.label_grid as grid
     az = _az()
     for seed in range(4):
         rng = np.random.default_rng(seed)
@@ -274,17 +274,18 @@ def test_accumulate_height_prefilter_drops_only_points_the_exact_band_drops(monk
         C = _random_azimuth_poses(rng)
         T_mid = C[200]                                   # the scan's mid-time pose
         args = ([(xyz[:, :n // 2], cls[:n // 2]), (xyz[:, n // 2:], cls[n // 2:])], az, T_mid, C, (-1.0, 2.5))
-        got = acc.accumulate_points(*args, np.random.default_rng(0), "vote", "ignore")
+        got = grid.accumulate_points(*args, np.random.default_rng(0), "vote", "ignore")
         with monkeypatch.context() as m:
-            m.setattr(acc, "band_slack", lambda *a: 1e9)
-            want = acc.accumulate_points(*args, np.random.default_rng(0), "vote", "ignore")
+            m.setattr(grid, "band_slack", lambda *a: 1e9)
+            want = grid.accumulate_points(*args, np.random.default_rng(0), "vote", "ignore")
         assert got[1].sum() > 1000, "the test must bin something"
         assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), seed
 
 
 def test_band_slack_bounds_the_height_change_of_binned_points():
     from pipeline.geometry.se3 import se3_inverse
-    from pipeline.stages.accumulate import band_slack, mid_to_azimuth
+    from pipeline.stages.label_grid import mid_to_azimuth
+    from pipeline.stages.point_gates import band_slack
     rng = np.random.default_rng(7)
     for _ in range(5):
         C = _random_azimuth_poses(rng, shift_m=rng.uniform(0, 6))
@@ -305,8 +306,9 @@ def test_height_sorted_point_groups_bin_exactly_like_plain_points(monkeypatch):
     """A PointGroup is cut to a height slice before the exact band test: on random scans seen
     from random other (tilted, moved, turned) radar frames, the grid must equal the one from
     the same points given plainly."""
-    import pipeline.stages.accumulate as acc
     from pipeline.geometry.se3 import se3_from_xyzrpy
+    from pipeline.stages.label_grid import accumulate_points
+    from pipeline.stages.point_groups import PointGroup
     az = _az()
     for seed in range(4):
         rng = np.random.default_rng(100 + seed)
@@ -317,10 +319,10 @@ def test_height_sorted_point_groups_bin_exactly_like_plain_points(monkeypatch):
             T_scan = C[200] @ W                           # the radar moved and turned on the ground
             p = np.column_stack([rng.uniform(-120, 120, (8000, 2)), rng.uniform(-6, 6, 8000)])
             cls = rng.integers(0, 7, 8000).astype(np.uint8)
-            groups.append(acc.PointGroup.of_points(p, cls, T_scan))
+            groups.append(PointGroup.of_points(p, cls, T_scan))
             plain.append((p.T.astype(np.float32), cls))
         args = (az, C[200], C, (-1.0, 2.5), np.random.default_rng(0), "vote", "ignore")
-        got, want = acc.accumulate_points(groups, *args), acc.accumulate_points(plain, *args)
+        got, want = accumulate_points(groups, *args), accumulate_points(plain, *args)
         assert want[1].sum() > 1000
         assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), seed
         cut = sum(g.near_band(C[200], -1.0, 2.5).stop - g.near_band(C[200], -1.0, 2.5).start for g in groups)
@@ -330,7 +332,7 @@ def test_height_sorted_point_groups_bin_exactly_like_plain_points(monkeypatch):
 def test_polar_labels_round_trip_sparse_and_reject_bad_files(tmp_path):
     from pipeline.errors import FormatError
     from pipeline.stages._io import write_npz
-    from pipeline.stages.accumulate import read_polar_labels, write_polar_labels
+    from pipeline.stages.polar_labels import read_polar_labels, write_polar_labels
     rng = np.random.default_rng(5)
     for fill in (0, 255):
         label = np.full((400, 3768), fill, np.uint8)

@@ -16,7 +16,7 @@ import yaml
 from pipeline.classes import TRAIN_ID
 from pipeline.stages import local_runner
 from pipeline.stages._io import read_npz
-from pipeline.stages.accumulate import read_polar_labels
+from pipeline.stages.polar_labels import read_polar_labels
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -46,10 +46,11 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq
 from ._io import FileCache, peak_rss_mb, read_label_png, write_npz
-from .accumulate import _radar_poses, read_polar_labels
+from .accumulate import item_key as accumulate_key
 from .binning import jit, use_kernels
 from ._inflate import inflate
-from .accumulate import item_key as accumulate_key
+from .polar_labels import read_polar_labels
+from .radar_poses import radar_poses_at, scan_mid_time
 from .splits import assign_splits
 
 NAME = "stack"
@@ -163,7 +164,7 @@ def _newest_positions(root: Path, cal, ctx: PlanContext, ts: np.ndarray) -> dict
     ok = ts[chain.covers(ts)]
     if ok.size == 0:
         return {}
-    T = _radar_poses(chain, T_vr, ok, root)
+    T = radar_poses_at(chain, T_vr, ok, root)
     return {int(t): (float(p[0, 3]), float(p[1, 3])) for t, p in zip(ok, T)}
 
 
@@ -332,7 +333,7 @@ def _stack_radar(m: dict, scans: list, paths: tuple[str, ...], res: float, width
     chain = _seq.pose_chain(m["sequence"], m["calibration"], m["pose_source"])
     T_vr = _seq.extrinsics(m["sequence"], m["calibration"], "radar")
     t_ref = int(m["timestamps"][0])
-    T_w_ref = _radar_poses(chain, T_vr, np.array([t_ref]), Path(paths[0]))[0]
+    T_w_ref = radar_poses_at(chain, T_vr, np.array([t_ref]), Path(paths[0]))[0]
     T_ref_w = se3_inverse(T_w_ref)
     radar = np.empty((len(scans), width, width), np.uint8)
     newest = None
@@ -341,8 +342,7 @@ def _stack_radar(m: dict, scans: list, paths: tuple[str, ...], res: float, width
         if motion_compensation:
             T = T_ref_w @ _azimuth_poses(chain, T_vr, scan, path)
         else:
-            t_mid = int(az_ts[0] + (az_ts[-1] - az_ts[0]) // 2)
-            T_one = T_ref_w @ _radar_poses(chain, T_vr, np.array([t_mid]), Path(path))[0]
+            T_one = T_ref_w @ radar_poses_at(chain, T_vr, np.array([scan_mid_time(az_ts)]), Path(path))[0]
             T = np.broadcast_to(T_one, (az_ts.size, 4, 4))
         sampler = PolarResampler(scan.azimuths, res, width, azimuth_poses=T)
         radar[c] = sampler.linear_uint8(scan.power)
@@ -357,12 +357,12 @@ _POSES: "OrderedDict[str, tuple]" = OrderedDict()
 
 
 def _azimuth_poses(chain, T_vr: np.ndarray, scan, path: str) -> np.ndarray:
-    """``_radar_poses`` at the scan's azimuth times, kept for the scan's other items."""
+    """``radar_poses_at`` at the scan's azimuth times, kept for the scan's other items."""
     hit = _POSES.get(path)
     if hit is not None and hit[0] is chain and hit[1] is T_vr and hit[2] is scan:
         _POSES.move_to_end(path)
         return hit[3]
-    T = _radar_poses(chain, T_vr, scan.timestamps.astype(np.int64), Path(path))
+    T = radar_poses_at(chain, T_vr, scan.timestamps.astype(np.int64), Path(path))
     T.setflags(write=False)
     _POSES[path] = (chain, T_vr, scan, T)
     while len(_POSES) > _RADAR_CACHE.size:

@@ -1,0 +1,98 @@
+"""Which points can reach a radar scan's label grid: the height band around the radar plane
+(widened by ``band_slack`` while the per-azimuth poses are still to come) and the beam's
+elevation (``in_beam``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M
+
+from .binning import band_keep_kernel, jit, use_kernels
+from .point_groups import PointGroup, band_slices
+
+
+def band_slack(K: np.ndarray, height_band: tuple[float, float]) -> float:
+    """The most the per-azimuth poses can change the height of a point that ends in the grid.
+
+    K_a (``label_grid.mid_to_azimuth``) moves mid-frame points q into azimuth a's frame. For a point
+    that lands within the radar's reach R and the band, |q| <= sqrt(R^2 + Z^2) + |t(inv K_a)|,
+    so |z_a - q_z| <= |K_a[2, :3] - e_z| |q| + |K_a[2, 3]|. A point whose mid-frame height is
+    further than this from the band cannot be binned: the pre-filter drops nothing it should
+    keep."""
+    K = np.asarray(K, np.float64)
+    t_inv = -np.einsum("aji,aj->ai", K[:, :3, :3], K[:, :3, 3])          # translation of inv(K_a)
+    reach = np.hypot(N_BINS * RADAR_RESOLUTION_M, max(abs(height_band[0]), abs(height_band[1])))
+    q = reach + np.linalg.norm(t_inv, axis=1)
+    tilt = np.linalg.norm(K[:, 2, :3] - np.array([0.0, 0.0, 1.0]), axis=1)
+    return float(np.max(tilt * q + np.abs(K[:, 2, 3]))) + 1e-3      # + float32 rounding
+
+
+def points_in_band(parts, T: np.ndarray, lo: float, hi: float, fast: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Frame-T coordinates (3, n) float32 and classes of the points whose height in T
+    (4x4: F -> frame) lies in [lo, hi], part by part (a matmul per part into cache-sized
+    pieces is 3x faster than one over their concatenation, and only the survivors are ever
+    concatenated). A PointGroup part is first cut to its height slice. ``fast``: the add, test
+    and compress after each matmul in one kernel pass (``binning.band_keep_kernel``)."""
+    M = np.asarray(T, np.float32)
+    R, t = M[:3, :3], M[:3, 3:4]
+    groups = [p for p in parts if isinstance(p, PointGroup)]
+    cuts = dict(zip(map(id, groups), band_slices(groups, T, lo, hi)))
+    pieces = [(part.xyz[:, cuts[id(part)]], part.cls[cuts[id(part)]]) if isinstance(part, PointGroup)
+              else part for part in parts]
+    if fast:
+        return _points_in_band_fast(pieces, R, t, lo, hi)
+    qs, cs = [], []
+    for xyz, cls in pieces:
+        q = R @ np.asarray(xyz, np.float32)
+        q += t
+        keep = np.flatnonzero((q[2] <= -lo) & (q[2] >= -hi))      # height = -z
+        qs.append(q[:, keep])
+        cs.append(cls[keep])
+    if not qs:
+        return np.zeros((3, 0), np.float32), np.zeros(0, np.uint8)
+    return np.concatenate(qs, axis=1), np.concatenate(cs)
+
+
+def _points_in_band_fast(pieces, R: np.ndarray, t: np.ndarray, lo: float, hi: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """``points_in_band``'s loop with the kernel: the same float32 add and comparisons (a Python
+    float compared with float32 is rounded to float32 first)."""
+    n = sum(int(np.shape(cls)[0]) for _, cls in pieces)
+    out, out_cls = np.empty((3, n), np.float32), np.empty(n, np.uint8)
+    tt = np.ascontiguousarray(t.ravel())
+    zmax, zmin = np.float32(-lo), np.float32(-hi)
+    k = 0
+    for xyz, cls in pieces:
+        q = R @ np.asarray(xyz, np.float32)
+        k = band_keep_kernel(q, tt, np.ascontiguousarray(cls, np.uint8), zmax, zmin, out, out_cls, k)
+    return out[:, :k], out_cls[:k]
+
+
+def in_beam(q: np.ndarray, cls: np.ndarray, max_deg: float, kernel: bool | None = None
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """The points (3, n) float32 of a radar frame within ``max_deg`` of its beam centre (the
+    x-y plane), with their classes: z^2 <= (x^2 + y^2) tan^2, in float64 (kernel and reference
+    alike)."""
+    t2 = float(np.tan(np.radians(float(max_deg)))) ** 2
+    if use_kernels(kernel):
+        out, out_cls = np.empty_like(q), np.empty_like(cls)
+        k = _in_beam_kernel(q, cls, t2, out, out_cls)
+        return out[:, :k], out_cls[:k]
+    x, y, z = (np.asarray(c, np.float64) for c in q)
+    keep = z * z <= (x * x + y * y) * t2
+    return np.ascontiguousarray(q[:, keep]), cls[keep]
+
+
+@jit
+def _in_beam_kernel(q, cls, t2, out, out_cls) -> int:
+    """``in_beam``'s test and compress in one pass; returns the number kept."""
+    k = 0
+    for i in range(q.shape[1]):
+        x, y, z = np.float64(q[0, i]), np.float64(q[1, i]), np.float64(q[2, i])
+        if z * z <= (x * x + y * y) * t2:
+            out[0, k], out[1, k], out[2, k] = q[0, i], q[1, i], q[2, i]
+            out_cls[k] = cls[i]
+            k += 1
+    return k
