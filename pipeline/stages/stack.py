@@ -175,22 +175,24 @@ def _load_radar(path: str):
     from pipeline.robotcar import load_radar
     from pipeline.robotcar.radar import decode_radar
 
-    try:
-        with open(path, "rb") as f:
-            img = _decode_grey_png(f.read())
-    except OSError:
-        img = None
+    img = _decode_grey_png_file(path)
     return load_radar(path) if img is None else decode_radar(img, path)
 
 
 def _read_label(path: str) -> np.ndarray:
     """``read_label_png``, its PNG decoded by ``_decode_grey_png`` where that can."""
+    img = _decode_grey_png_file(path)
+    return read_label_png(path) if img is None else img
+
+
+def _decode_grey_png_file(path: str) -> np.ndarray | None:
+    """``_decode_grey_png`` of the file's bytes; None where it cannot (or the file cannot be
+    read: the caller's reader then names the file in its error)."""
     try:
         with open(path, "rb") as f:
-            img = _decode_grey_png(f.read())
+            return _decode_grey_png(f.read())
     except OSError:
-        img = None
-    return read_label_png(path) if img is None else img
+        return None
 
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
