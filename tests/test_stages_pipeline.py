@@ -20,7 +20,7 @@ from pipeline.engine.plan import build_plan
 from pipeline.engine.report import StageOutcome, stage_outcomes
 from pipeline.engine.runner import run_pipeline
 from pipeline.stages._io import read_npz
-from pipeline.stages.accumulate import read_polar_labels
+from pipeline.stages.polar_labels import read_polar_labels
 
 REPO = Path(__file__).resolve().parents[1]
 
