@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.geometry.footprint import cell_pixels, resolve_counts
+from pipeline.geometry.footprint import cell_pixels
+from pipeline.geometry.footprint_labels import resolve_counts
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M, PolarResampler
 
 A = 400

@@ -9,8 +9,9 @@ import pytest
 
 from pipeline.geometry import se3_from_xyzrpy, se3_inverse, transform_points
 from pipeline.geometry.polar import (ENCODER_SIZE, N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M,
-                                     PolarResampler, _static_grid, cartesian_grid,
-                                     points_to_polar, polar_to_cartesian)
+                                     PolarResampler, cartesian_grid, points_to_polar,
+                                     polar_to_cartesian)
+from pipeline.geometry.polar.grid import static_grid
 
 AZ = (13 + 14 * np.arange(N_AZIMUTHS)) / ENCODER_SIZE * 2 * np.pi   # the real encoder values
 
@@ -75,10 +76,10 @@ def test_seam_interpolates_between_last_and_first_azimuth():
 def test_linear_output_is_cached_and_deterministic():
     rng = np.random.default_rng(0)
     polar = rng.integers(0, 255, (N_AZIMUTHS, N_BINS), dtype=np.uint8)
-    _static_grid.cache_clear()
+    static_grid.cache_clear()
     a = polar_to_cartesian(polar, AZ, 0.5, 320)
     b = polar_to_cartesian(polar, AZ, 0.5, 320)
-    info = _static_grid.cache_info()
+    info = static_grid.cache_info()
     assert info.hits >= 1 and info.misses == 1
     assert a.dtype == np.float32 and a.shape == (320, 320)
     np.testing.assert_array_equal(a, b)

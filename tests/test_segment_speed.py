@@ -71,7 +71,7 @@ def test_label_png_bytes_are_cv2s(shape, monkeypatch):
                 np.zeros(shape, np.uint8)):
         want = cv2.imencode(".png", lab, _io._PNG_FAST)[1].tobytes()
         assert _io.encode_label_png(lab) == want
-    monkeypatch.setattr("pipeline.stages.binning.KERNELS", False)     # RSS_NUMBA=0: cv2 itself
+    monkeypatch.setattr("pipeline.numba_kernels.KERNELS", False)     # RSS_NUMBA=0: cv2 itself
     assert _io.encode_label_png(lab) == want
 
 

@@ -15,7 +15,7 @@ import pytest
 
 from pipeline.geometry import footprint as fp
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M, PolarResampler
-from pipeline.stages import binning, stack
+from pipeline.stages import stack
 
 A = 400
 GRIDS = {"default": (0.5, 320), "paper": stack.PRESETS["paper"], "odd": (0.75, 301)}
@@ -159,7 +159,7 @@ def inflater(request, monkeypatch):
 
 @pytest.mark.parametrize("kernels", [False, True])
 def test_png_decoder_equals_cv2_on_none_and_sub_rows(kernels, inflater, monkeypatch):
-    monkeypatch.setattr(binning, "KERNELS", kernels)
+    monkeypatch.setattr("pipeline.numba_kernels.KERNELS", kernels)
     rng = np.random.default_rng(5)
     img = rng.integers(0, 256, (37, 501), dtype=np.uint8)
     for filters in (np.zeros(37, np.int64), np.ones(37, np.int64), rng.integers(0, 2, 37)):

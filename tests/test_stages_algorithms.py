@@ -77,14 +77,14 @@ def test_resolve_cells_random_matches_point_proportions_and_vote_majority():
 
 
 def test_azimuth_index_fast_path_agrees_with_geometry_points_to_polar():
-    from pipeline.geometry.polar import points_to_polar
+    from pipeline.geometry.polar import azimuth_index, points_to_polar, range_bin
     az = (np.arange(400) * 14 + 13) / 5600 * 2 * np.pi
     p = np.random.default_rng(0).uniform(-150, 150, (20000, 3))
     a_ref, r_ref = points_to_polar(p, az)
-    a = binning.azimuth_index(p[:, 0], p[:, 1], az)
+    a = azimuth_index(p[:, 0], p[:, 1], az)
     ok = a_ref >= 0
     assert np.mean(a[ok] == a_ref[ok]) > 0.9999
-    r = binning.range_bin(p[:, 0], p[:, 1], 0.0432)
+    r = range_bin(p[:, 0], p[:, 1], 0.0432)
     assert np.array_equal(r[ok], r_ref[ok])
 
 

@@ -1,4 +1,5 @@
-"""Footprint sampling of polar label grids onto the Cartesian grid.
+"""Footprint sampling's geometry: where every polar cell centre of a scan lands in the
+Cartesian grid (``footprint_labels`` labels the pixels from it).
 
 Nearest sampling gives each Cartesian pixel the one polar cell its centre falls in; a 0.5 m
 pixel holds ~12 range bins (4.32 cm) of one or more azimuths, so a thin object labelled in a
@@ -6,12 +7,6 @@ few cells is lost in most of its pixels. Footprint sampling gives each pixel the
 polar cells whose centre falls inside it, each cell centre moved by its own azimuth's pose
 T_target_radar(t_a) (planar: the centre lies in the radar plane, z = 0, so x, y of the moved
 point use only the pose's top-left 2x2 block and translation; exact, no approximation).
-
-Rule per pixel: any object cell (classes 1..6) -> an object class (several: ``vote`` takes
-the one with most cells, ties to the lower class id; ``random`` draws one with probability
-proportional to its cell count); else any Empty cell (0) -> Empty; else (only ignore cells,
-255 or any value > 6) -> 255. Pixels that hold no cell centre (far out, where the azimuth
-spacing exceeds the pixel) keep the caller's ``fallback`` (the nearest cell's value).
 
 Pixel of a point (x, y) in the target frame: row floor((R - x)/res + 0.5), column
 floor((y + R)/res + 0.5) with R = (W - 1)/2 * res, the convention of ``polar.cartesian_grid``.
@@ -21,29 +16,22 @@ as one BLAS product each) and ``footprint_labels`` serves every label grid of th
 
 Kernels (unless ``RSS_NUMBA=0`` or ``kernels=False``; the numpy code is the reference, the
 same bits, tested): ``cell_pixels`` floors, clips and counts in one pass, its products by FMA
-in the kernel where this BLAS rounds them so (``blas_is_fused``, else BLAS as before);
-``footprint_labels`` marks Empty / ignore and collects the object cells in one pass, then
-counts them per pixel in pixel order, so ``random`` draws the same numbers.
+in the kernel where this BLAS rounds them so (``blas_is_fused``, else BLAS as before).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Literal
 
 import numpy as np
 from numba import types
 from numba.extending import intrinsic
 
-from pipeline.stages.binning import jit, use_kernels
+from pipeline.classes import EMPTY, IGNORE
+from pipeline.numba_kernels import jit, jit_inline, use_kernels
 
-EMPTY = 0
-N_OBJECT = 6                  # object classes 1..6
-IGNORE = 255
 _ROWS_PER_BLOCK = 16          # azimuth rows per BLAS product: the float64 buffers stay in cache
-
-Resolve = Literal["random", "vote"]
 
 
 @dataclass(frozen=True)
@@ -143,7 +131,7 @@ def cell_pixels(azimuths: np.ndarray, resolution_m: float, width_px: int, *,
     if not fast:
         count = _run_counts(pixel.ravel(), (W + 2) ** 2)
     fp = CellPixels(pixel=pixel, count=count, inside=_padded_inside(W),
-                    uncovered=np.flatnonzero(_unpadded(count, W) == 0),
+                    uncovered=np.flatnonzero(unpadded(count, W) == 0),
                     base=np.where(count > 0, np.uint8(EMPTY), np.uint8(IGNORE)), width_px=W)
     for a in (fp.pixel, fp.count, fp.inside, fp.uncovered, fp.base):
         a.setflags(write=False)
@@ -195,27 +183,42 @@ def _fused_products(coef, r, out):
             out[i, b] = _fma(coef[i, 1], r[b], coef[i, 0])
 
 
+@jit_inline
+def _padded_pixel(x, y, clip, hi, W):
+    """Padded pixel index of the fractional (row, column) (x, y), clipped to the border (0 and
+    ``hi`` = W + 1) when ``clip``, floored by the cast: ``_block_pixels`` for one cell."""
+    if clip:
+        x = min(max(x, 0.0), hi)
+        y = min(max(y, 0.0), hi)
+    return np.int32(x) * np.int32(W + 2) + np.int32(y)
+
+
+@jit_inline
+def _count_run(p, last, run, count):
+    """A ray stays ~10 bins in a pixel, so its cells are counted by runs: pixel ``p`` follows
+    a run of ``run`` cells in ``last``; a new pixel adds that run to ``count``. Returns the
+    (pixel, length) of the run now open (the caller adds the last one)."""
+    if p != last:
+        if run:
+            count[last] += run
+        last, run = p, 0
+    return last, run + 1
+
+
 @jit
 def _ray_pixels_kernel(rows, cols, r, safe, W, out, count):
     """``_block_pixels_kernel`` of all azimuth rows with the products computed in place
-    (``_fused_products``), no (2n, nb) buffer: where ``blas_is_fused``."""
+    (``_fused_products``), no (2n, nb) buffer: where ``blas_is_fused``. Only the products
+    differ from ``_block_pixels_kernel`` (FMA here, BLAS's there); the pixel and count steps
+    are the shared helpers."""
     hi = W + 1.0
     for a in range(out.shape[0]):
         r0, r1, c0, c1 = rows[a, 0], rows[a, 1], cols[a, 0], cols[a, 1]
         last, run = -1, 0
         for b in range(out.shape[1]):
-            x = _fma(r1, r[b], r0)
-            y = _fma(c1, r[b], c0)
-            if b >= safe:
-                x = min(max(x, 0.0), hi)
-                y = min(max(y, 0.0), hi)
-            p = np.int32(x) * np.int32(W + 2) + np.int32(y)
+            p = _padded_pixel(_fma(r1, r[b], r0), _fma(c1, r[b], c0), b >= safe, hi, W)
             out[a, b] = p
-            if p != last:
-                if run:
-                    count[last] += run
-                last, run = p, 0
-            run += 1
+            last, run = _count_run(p, last, run, count)
         if run:
             count[last] += run
 
@@ -242,19 +245,11 @@ def _block_pixels_kernel(f, safe, W, out, count):
     n = out.shape[0]
     hi = W + 1.0
     for r in range(n):
-        last, run = -1, 0                    # a ray stays ~10 bins in a pixel: count runs
+        last, run = -1, 0
         for b in range(f.shape[1]):
-            x, y = f[r, b], f[n + r, b]
-            if b >= safe:
-                x = min(max(x, 0.0), hi)
-                y = min(max(y, 0.0), hi)
-            p = np.int32(x) * np.int32(W + 2) + np.int32(y)
+            p = _padded_pixel(f[r, b], f[n + r, b], b >= safe, hi, W)
             out[r, b] = p
-            if p != last:
-                if run:
-                    count[last] += run
-                last, run = p, 0
-            run += 1
+            last, run = _count_run(p, last, run, count)
         if run:
             count[last] += run
 
@@ -268,148 +263,7 @@ def _run_counts(pixel: np.ndarray, n: int) -> np.ndarray:
     return np.bincount(pixel[starts], weights=lengths, minlength=n).astype(np.int64)
 
 
-def _unpadded(flat: np.ndarray, W: int) -> np.ndarray:
+def unpadded(flat: np.ndarray, W: int) -> np.ndarray:
     """The (W, W) grid of a flat padded (W + 2)^2 array (a view)."""
     return flat.reshape(W + 2, W + 2)[1:-1, 1:-1]
 
-
-def footprint_labels(polar: np.ndarray, cells: CellPixels, fallback: np.ndarray, *,
-                     resolve: Resolve = "vote",
-                     rng: np.random.Generator | None = None,
-                     kernels: bool | None = None) -> np.ndarray:
-    """(W, W) uint8 labels of ``polar`` (A, B) uint8 by the footprint rule (module docstring).
-    ``fallback``: the values of the pixels without a cell centre, in the order of
-    ``cells.uncovered`` (e.g. their nearest cells' values). ``random`` needs ``rng``.
-    ``kernels``: the passes over the cells by numba kernels (None: RSS_NUMBA); the same
-    counts in the same pixel order, so the same draws and labels."""
-    if resolve not in ("random", "vote"):
-        raise ValueError(f"resolve must be 'random' or 'vote', got {resolve!r}")
-    if resolve == "random" and rng is None:
-        raise ValueError("resolve='random' needs a numpy Generator (rng)")
-    polar = np.asarray(polar)
-    if polar.dtype != np.uint8 or polar.ndim != 2 or polar.shape[0] != cells.pixel.shape[0]:
-        raise ValueError(f"footprint_labels wants a uint8 polar grid with {cells.pixel.shape[0]} "
-                         f"rows, got {polar.shape} {polar.dtype}")
-    if polar.shape[1] < cells.n_bins:
-        raise ValueError(f"polar grid has {polar.shape[1]} bins, the cells {cells.n_bins}")
-    W = cells.width_px
-    fallback = np.asarray(fallback)
-    if fallback.shape != cells.uncovered.shape:
-        raise ValueError(f"fallback must hold {cells.uncovered.size} values (the uncovered "
-                         f"pixels), got shape {fallback.shape}")
-    lab = polar[:, :cells.n_bins]
-    if use_kernels(kernels):
-        out = np.full(cells.count.size, IGNORE, np.uint8)
-        slot = np.full(cells.count.size, -1, np.int32)
-        obj = np.empty(lab.size, np.int32)
-        n_obj, n_cells = _mark_cells_kernel(lab, cells.pixel, cells.inside, out, slot, obj)
-        at = np.empty(n_obj, np.intp)
-        counts = np.zeros((n_obj, N_OBJECT), np.int64)
-        _count_objects_kernel(lab, cells.pixel, obj[:n_cells], slot, at, counts)
-        if n_obj:
-            out[at] = resolve_counts(counts, resolve, rng)
-    else:
-        pix = cells.pixel.ravel()
-        out = _empty_or_ignore(lab, pix, cells)
-        at, cls = _object_pixels(lab, pix, cells.inside, resolve, rng)
-        out[at] = cls
-    img = _unpadded(out, W).copy()
-    img.ravel()[cells.uncovered] = fallback
-    return img
-
-
-@jit
-def _mark_cells_kernel(lab, pixel, inside, out, slot, obj):
-    """Empty (in ``out``, else left 255) where a pixel holds a cell that is not ignore; slot 0
-    where a grid pixel holds an object cell, whose flat cell index goes to ``obj``. Returns
-    (how many such pixels, how many such cells)."""
-    n_obj, n_cells = 0, 0
-    nb = lab.shape[1]
-    for a in range(lab.shape[0]):
-        for b in range(nb):
-            v = lab[a, b]
-            if v <= N_OBJECT:
-                p = pixel[a, b]
-                out[p] = EMPTY
-                if v >= 1 and inside[p]:
-                    obj[n_cells] = a * nb + b
-                    n_cells += 1
-                    if slot[p] < 0:
-                        slot[p] = 0
-                        n_obj += 1
-    return n_obj, n_cells
-
-
-@jit
-def _count_objects_kernel(lab, pixel, obj, slot, at, counts):
-    """Rank the object pixels in pixel order (``at``: the padded pixel of each rank), then
-    count the object cells ``obj`` per pixel and class into ``counts`` (n, 6), as
-    ``_object_pixels``."""
-    k = 0
-    for p in range(slot.size):
-        if slot[p] == 0:
-            slot[p] = k
-            at[k] = p
-            k += 1
-    nb = lab.shape[1]
-    for c in obj:
-        a, b = c // nb, c % nb
-        counts[slot[pixel[a, b]], lab[a, b] - 1] += 1
-
-
-def _empty_or_ignore(lab: np.ndarray, pix: np.ndarray, cells: CellPixels) -> np.ndarray:
-    """Flat padded uint8: Empty where a pixel holds a cell that is not ignore (> 6), else 255.
-    Right for every pixel without an object cell (objects overwrite the rest). Counts the
-    rarer side: the ignore cells of a label grid, the kept cells of a mostly hidden truth."""
-    ignored = lab > N_OBJECT
-    n = np.count_nonzero(ignored)
-    if n == 0:
-        return cells.base.copy()
-    if 2 * n <= ignored.size:
-        n_ignored = np.bincount(pix[np.flatnonzero(ignored)], minlength=cells.count.size)
-        out = cells.base.copy()
-        out[cells.count == n_ignored] = IGNORE       # only ignore cells (or none: already 255)
-        return out
-    n_kept = np.bincount(pix[np.flatnonzero(lab <= N_OBJECT)], minlength=cells.count.size)
-    return np.where(n_kept > 0, np.uint8(EMPTY), np.uint8(IGNORE))
-
-
-def _object_pixels(lab: np.ndarray, pix: np.ndarray, inside: np.ndarray, resolve: Resolve,
-                   rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
-    """(padded pixel, class uint8) of every grid pixel holding object cells, resolved."""
-    obj = np.flatnonzero((lab - np.uint8(1)) < N_OBJECT)      # 1..6; 0 wraps to 255
-    at = pix[obj]
-    keep = inside[at]
-    at, cls = at[keep], lab.ravel()[obj[keep]]
-    if at.size == 0:
-        return at, cls
-    pixels, which = _compact(at, inside.size)
-    counts = np.bincount(which * N_OBJECT + (cls.astype(np.intp) - 1),
-                         minlength=pixels.size * N_OBJECT).reshape(pixels.size, N_OBJECT)
-    return pixels, resolve_counts(counts, resolve, rng)
-
-
-def _compact(at: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(the distinct values of ``at`` sorted, the position of each entry among them), for
-    values in [0, n): a mark and a rank table instead of a sort."""
-    mark = np.zeros(n, bool)
-    mark[at] = True
-    pixels = np.flatnonzero(mark)
-    rank = np.empty(n, np.intp)
-    rank[pixels] = np.arange(pixels.size)
-    return pixels, rank[at]
-
-
-def resolve_counts(counts: np.ndarray, resolve: Resolve,
-                   rng: np.random.Generator | None = None) -> np.ndarray:
-    """One object class (1..6, uint8) per row of cell counts (n, 6), each row with at least one
-    cell: ``vote`` the largest count (ties: lower class), ``random`` drawn in proportion to the
-    counts (only rows with several classes draw, in row order)."""
-    chosen = np.argmax(counts, axis=1)
-    if resolve == "random":
-        several = np.flatnonzero(np.count_nonzero(counts, axis=1) > 1)
-        if several.size:
-            cum = np.cumsum(counts[several], axis=1)
-            u = rng.integers(0, cum[:, -1])
-            chosen[several] = np.count_nonzero(cum <= u[:, None], axis=1)
-    return (chosen + 1).astype(np.uint8)

@@ -28,7 +28,7 @@ from numba import types
 from numba.extending import intrinsic
 
 from ._inflate import library
-from .binning import jit
+from pipeline.numba_kernels import jit
 
 WSIZE = 1 << 15
 MAX_DIST = WSIZE - 262              # WSIZE - MIN_LOOKAHEAD

@@ -55,7 +55,7 @@ def _fast_png_ok(shape: tuple[int, int]) -> bool:
     if (shape[1] + 1) * shape[0] <= 16384:
         return False
     from . import _deflate
-    from .binning import use_kernels
+    from pipeline.numba_kernels import use_kernels
     return use_kernels(None) and _deflate.matches_zlib()
 
 

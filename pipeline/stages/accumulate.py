@@ -40,16 +40,17 @@ import numpy as np
 
 from pipeline.classes import EMPTY, IGNORE, MOVING_CLASSES, trainid_lut
 from pipeline.errors import ConfigError, FormatError, PoseCoverageError
-from pipeline.geometry.polar import ENCODER_SIZE, N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
+from pipeline.geometry.polar import (ENCODER_SIZE, N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M, azimuth_index,
+                                     fast_azimuth_index, fast_cells, range_bin)
 from pipeline.geometry.se3 import se3_inverse
+from pipeline.numba_kernels import jit, use_kernels
 from pipeline.seeding import rng_for
 from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq, freespace
 from ._io import peak_rss_mb, read_npz, write_npz
-from .binning import (azimuth_index, azimuth_move_kernel, band_keep_kernel, fast_azimuth_index,
-                      fast_cells, height_group_kernel, jit, range_bin, range_keep_kernel, resolve_cells,
-                      resolve_cells_fast, use_kernels)
+from .binning import (azimuth_move_kernel, band_keep_kernel, height_group_kernel, range_keep_kernel,
+                      resolve_cells, resolve_cells_fast)
 from ._inflate import png_rows
 from .fuse import firing_fraction, read_fused, sequence_origin
 

@@ -1,76 +1,27 @@
-"""Accumulate's array algorithms: points to polar cells, and one label per cell.
+"""Accumulate's array algorithms: one label per polar cell, and the per-point passes.
 
 Resolving a cell by "one of its points with equal probability" (the paper) is the same
 distribution as drawing a class with probability proportional to how many of the cell's
 points carry it; we draw from the per-cell class counts (one bincount), which never sorts
-or loops over points.
+or loops over points. Which cell a point falls in is geometry's
+(``pipeline.geometry.polar.cells``).
 
 The numpy functions are the reference; numba kernels (``*_kernel``, used by accumulate unless
-``RSS_NUMBA=0``) do the per-point passes between numpy's vectorised transcendental functions
-(arctan2 and hypot stay numpy: its SIMD float32 versions are 10-20x faster than a scalar
-libm call, and the kernels must round exactly like the reference). The kernels use only
-float32 / float64 adds, multiplies and comparisons in the reference's order, so they give the
-same grids bit for bit (tests compare them on random inputs).
+``RSS_NUMBA=0``) do the per-point passes between numpy's vectorised functions. The kernels use
+only float32 / float64 adds, multiplies and comparisons in the reference's order, so they give
+the same grids bit for bit (tests compare them on random inputs).
 """
 
 from __future__ import annotations
 
 import math
-import os
 
-import numba
 import numpy as np
 
 from pipeline.classes import EMPTY, IGNORE, RADAR_CLASSES
+from pipeline.numba_kernels import jit
 
 N_CLASSES = len(RADAR_CLASSES)
-TWO_PI = 2.0 * np.pi
-
-KERNELS = os.environ.get("RSS_NUMBA", "1") != "0"     # numba kernels (else the numpy reference)
-# cache=True: compiled once per machine, a ~0.1 s load per process after that;
-# error_model="numpy": no zero-division checks (nothing divides by a variable here)
-jit = numba.njit(cache=True, nogil=True, error_model="numpy")
-jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-
-
-def uniform_azimuths(azimuths: np.ndarray) -> tuple[float, float] | None:
-    """(first azimuth, step) when the azimuths are evenly spaced (every real and simulated
-    scan: encoder step 14 of 5600), else None."""
-    az = np.asarray(azimuths, dtype=np.float64)
-    step = (az[-1] - az[0]) / (az.size - 1)
-    if step > 0 and np.allclose(np.diff(az), step, atol=1e-9, rtol=0):
-        return float(az[0]), float(step)
-    return None
-
-
-def azimuth_index(x: np.ndarray, y: np.ndarray, azimuths: np.ndarray) -> np.ndarray:
-    """Nearest azimuth row (int64) of points (x, y) in the radar frame (0 = forward, clockwise
-    towards +y), wrapping at 2π. Fast path for evenly spaced azimuths."""
-    A = azimuths.size
-    uni = uniform_azimuths(azimuths)
-    if uni is not None:
-        az0, step = uni
-        ang = np.arctan2(y, x)                       # float32 in, float32 out: half the traffic
-        ang -= np.asarray(az0, ang.dtype)
-        ang *= np.asarray(1.0 / step, ang.dtype)
-        idx = np.rint(ang, out=ang).astype(np.int32)
-        # arctan2 spans (-π, π]: one wrap at most, done with arithmetic on the comparison
-        # (masked adds and integer modulo branch per element: 3-4x slower on points in no
-        # particular order)
-        idx += (idx < 0) * np.int32(A)
-        idx -= (idx >= A) * np.int32(A)
-        return idx
-    from pipeline.geometry.polar import points_to_polar
-    pts = np.stack([x, y, np.zeros_like(x)], axis=1).astype(np.float64)
-    a, r = points_to_polar(pts, azimuths, n_bins=np.iinfo(np.int32).max)
-    return a
-
-
-def range_bin(x: np.ndarray, y: np.ndarray, range_resolution_m: float) -> np.ndarray:
-    """floor(range / resolution) as int32 (computed in the inputs' precision)."""
-    r = np.hypot(x, y)
-    r *= np.asarray(1.0 / range_resolution_m, r.dtype)
-    return np.floor(r, out=r).astype(np.int32)
 
 
 def resolve_cells(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: str,
@@ -109,11 +60,6 @@ def resolve_cells(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: str,
     count = np.zeros(n_cells, np.uint16)
     count[occ] = np.minimum(n_pts, np.iinfo(np.uint16).max)
     return label, count
-
-
-def use_kernels(kernel: bool | None) -> bool:
-    """Whether to run the numba kernels: the argument if given, else RSS_NUMBA (default on)."""
-    return KERNELS if kernel is None else bool(kernel)
 
 
 def resolve_cells_fast(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: str,
@@ -242,50 +188,6 @@ def range_keep_kernel(rng_m, inv_res, in_band, n_bins, x, y, cls, r_out) -> int:
             x[k], y[k], cls[k], r_out[k] = x[i], y[i], cls[i], r
             k += 1
     return k
-
-
-def fast_azimuth_index(x: np.ndarray, y: np.ndarray, azimuths: np.ndarray) -> np.ndarray:
-    """``azimuth_index`` with the steps after numpy's arctan2 in one kernel pass (evenly spaced
-    azimuths; else the numpy function itself)."""
-    uni = uniform_azimuths(azimuths)
-    if uni is None:
-        return azimuth_index(x, y, azimuths)
-    ang = np.arctan2(y, x)
-    out = np.empty(ang.size, np.int32)
-    azimuth_kernel(ang, np.asarray(uni[0], ang.dtype), np.asarray(1.0 / uni[1], ang.dtype), azimuths.size, out)
-    return out
-
-
-def fast_cells(x: np.ndarray, y: np.ndarray, r: np.ndarray, azimuths: np.ndarray, n_bins: int) -> np.ndarray:
-    """Flat cells azimuth_index(x, y) * n_bins + r (int64), the azimuth as ``fast_azimuth_index``."""
-    uni = uniform_azimuths(azimuths)
-    if uni is None:
-        return azimuth_index(x, y, azimuths).astype(np.intp) * n_bins + r
-    ang = np.arctan2(y, x)
-    out = np.empty(ang.size, np.int64)
-    cells_kernel(ang, r, np.asarray(uni[0], ang.dtype), np.asarray(1.0 / uni[1], ang.dtype),
-                 azimuths.size, n_bins, out)
-    return out
-
-
-@jit_inline
-def _azimuth_of(ang, az0, inv_step, A: int) -> int:
-    """``azimuth_index``'s steps after arctan2, in the input's precision: (ang - az0) * inv_step,
-    rounded half to even, wrapped once."""
-    a = round((ang - az0) * inv_step)
-    return a + A * (a < 0) - A * (a >= A)
-
-
-@jit
-def azimuth_kernel(ang, az0, inv_step, A, out) -> None:
-    for i in range(ang.size):
-        out[i] = _azimuth_of(ang[i], az0, inv_step, A)
-
-
-@jit
-def cells_kernel(ang, r, az0, inv_step, A, n_bins, out) -> None:
-    for i in range(ang.size):
-        out[i] = _azimuth_of(ang[i], az0, inv_step, A) * n_bins + r[i]
 
 
 @jit

@@ -53,9 +53,8 @@ from functools import lru_cache
 import numpy as np
 
 from pipeline.classes import EMPTY, IGNORE
-from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M
-
-from .binning import azimuth_index, jit as _kernel, jit_inline as _inline, uniform_azimuths, use_kernels
+from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M, azimuth_index, uniform_azimuths
+from pipeline.numba_kernels import jit as _kernel, jit_inline as _inline, use_kernels
 
 COLUMNS = 2048            # firing columns a revolution is cut into for select_rays
 INV_RES = 1.0 / RADAR_RESOLUTION_M

@@ -55,7 +55,7 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 from . import _seq, segment
 from ._inflate import read_plain_png
 from ._io import FileCache, peak_rss_mb, read_label_png, write_npz
-from .binning import jit, use_kernels
+from pipeline.numba_kernels import jit, use_kernels
 from .projection import (NO_LABEL, borrowed_label, camera_labels, choose_labels, near_other_class,
                          pixel_indices, signed_permutation, zbuffer_visible)
 

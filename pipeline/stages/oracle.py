@@ -14,7 +14,7 @@ import numpy as np
 
 from pipeline.classes import TRAIN_ID
 
-from .binning import jit, use_kernels
+from pipeline.numba_kernels import jit, use_kernels
 from ._deflate import _load8
 
 # Thin structures that a network's coarse output stride tends to fatten.

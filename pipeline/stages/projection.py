@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from .binning import jit, jit_inline, use_kernels
+from pipeline.numba_kernels import jit, jit_inline, use_kernels
 
 NO_LABEL = 255
 

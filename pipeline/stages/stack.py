@@ -47,7 +47,7 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 from . import _seq
 from ._io import FileCache, peak_rss_mb, read_label_png, write_npz
 from .accumulate import _radar_poses, read_polar_labels
-from .binning import jit, use_kernels
+from pipeline.numba_kernels import jit, use_kernels
 from ._inflate import inflate
 from .accumulate import item_key as accumulate_key
 from .splits import assign_splits

@@ -1,0 +1,22 @@
+"""The numba kernels' switch and decorators, shared by geometry and the stages.
+
+``RSS_NUMBA=0`` runs the numpy references instead of the kernels (a kernel gives its
+reference's results bit for bit; tests compare them). Every kernel is compiled by ``jit``
+(its helpers by ``jit_inline``): cache=True compiles once per machine, a ~0.1 s load per
+process after that; error_model="numpy" drops the zero-division checks (IEEE division).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numba
+
+KERNELS = os.environ.get("RSS_NUMBA", "1") != "0"     # numba kernels (else the numpy reference)
+jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+
+
+def use_kernels(kernel: bool | None) -> bool:
+    """Whether to run the numba kernels: the argument if given, else RSS_NUMBA (default on)."""
+    return KERNELS if kernel is None else bool(kernel)
