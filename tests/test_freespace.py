@@ -1,4 +1,4 @@
-"""Observed free space (pipeline/stages/freespace.py) and the numba kernels of accumulate, on
+"""Observed free space (pipeline/stages/freespace/) and the numba kernels of accumulate, on
 small synthetic scenes and random arrays (no simulator needed).
 
 Frames as in the radar: x forward, y right, z down, height = -z; the LiDAR origin sits 0.5 m
@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from pipeline.classes import CONSTRUCTION, EMPTY, IGNORE, VEHICLE
-from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M
+from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M, azimuth_index
 from pipeline.geometry.se3 import se3_from_xyzrpy
 from pipeline.stages import accumulate as acc
 from pipeline.stages import binning
 from pipeline.stages import freespace as fs
+from pipeline.stages.freespace import bins, kernels, reference
 
 BAND = (-1.0, 2.5)
 MARGIN = 0.2
@@ -28,7 +29,7 @@ def _az() -> np.ndarray:
 
 def _cell(x: float, y: float) -> tuple[int, int]:
     """The (azimuth, range bin) of a point in the radar frame."""
-    a = fs.azimuth_bins_reference(np.array([x]), np.array([y]), _az())[0]
+    a = bins.azimuth_bins_reference(np.array([x]), np.array([y]), _az())[0]
     return int(a), int(np.floor(np.hypot(x, y) / RADAR_RESOLUTION_M))
 
 
@@ -184,13 +185,13 @@ def test_carve_kernel_equals_the_numpy_reference(seed):
 
 
 def test_azimuth_bins_match_the_nearest_azimuth_and_the_kernel():
-    """The boundary test agrees with ``binning.azimuth_index`` (nearest azimuth) away from the
+    """The boundary test agrees with ``geometry.polar.azimuth_index`` (nearest azimuth) away from the
     boundaries; radial rays along the exact boundaries paint like the reference, one azimuth
     each."""
     rng = np.random.default_rng(3)
     x, y = rng.uniform(-100, 100, (2, 50000))
-    a = fs.azimuth_bins_reference(x, y, _az())
-    near = binning.azimuth_index(x, y, _az())
+    a = bins.azimuth_bins_reference(x, y, _az())
+    near = azimuth_index(x, y, _az())
     assert (a == near).mean() > 0.999
     beta = _az() + 0.5 * (_az()[1] - _az()[0])
     p1 = np.column_stack([40 * np.cos(beta), 40 * np.sin(beta)])          # end on a boundary
@@ -198,10 +199,10 @@ def test_azimuth_bins_match_the_nearest_azimuth_and_the_kernel():
         diff, _ = fs.new_grids(400)
         if kernel:
             for (px, py) in p1:
-                fs._paint(0.0, 0.0, px, py, _az()[0], 1 / (_az()[1] - _az()[0]), *fs.boundaries(_az()),
-                          fs.INV_RES, diff)
+                kernels._paint(0.0, 0.0, px, py, _az()[0], 1 / (_az()[1] - _az()[0]),
+                               *bins.boundaries(_az()), bins.INV_RES, diff)
         else:
-            fs.paint_segments_reference(np.zeros(400), np.zeros(400), p1[:, 0], p1[:, 1], _az(), diff)
+            reference.paint_segments_reference(np.zeros(400), np.zeros(400), p1[:, 0], p1[:, 1], _az(), diff)
         if kernel:
             got = diff.copy()
         else:
@@ -401,7 +402,7 @@ def test_a_ray_carves_only_below_the_beam_with_a_slope():
     assert keep[0] and p0x[0] == 0.0 and abs(p1x[0] - 39.8) < 1e-9      # no slope: to the margin
     keep, p0x, _, p1x, _ = fs.clip_to_band(o, e, -3.0, 0.0, 0.2, 0.1)
     assert keep[0] and p0x[0] == 0.0 and abs(p1x[0] - 10.0) < 1e-9      # -1 + 0.1 r <= 0
-    t = fs._in_band(0.0, 0.0, -1.0, 40.0, 0.0, -1.0, -3.0, 0.0, 0.1)
+    t = kernels._in_band(0.0, 0.0, -1.0, 40.0, 0.0, -1.0, -3.0, 0.0, 0.1)
     assert abs(t[0]) < 1e-12 and abs(t[1] - 0.25) < 1e-12             # the kernel twin agrees
     keep, *_ = fs.clip_to_band(o, e, -0.5, 0.0, 0.2, 0.1)
     assert not keep[0]                                                 # below the band: nothing
