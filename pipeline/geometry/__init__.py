@@ -6,8 +6,11 @@ polar/Cartesian grids.
 - ``rot_to_quat``, ``quat_to_rot``, ``quat_multiply``, ``quat_slerp`` (shortest arc, batched).
 - ``PoseChain``: T_world_frame over time; SLERP + constant-velocity interpolation, vectorised;
   queries outside the chain raise ``PoseCoverageError``.
-- ``pipeline.geometry.polar``: ``cartesian_grid``, ``polar_to_cartesian`` (optionally motion
-  compensated per azimuth), ``points_to_polar`` and the radar constants.
+- ``pipeline.geometry.polar``: the radar constants, ``cartesian_grid``, ``polar_to_cartesian`` /
+  ``PolarResampler`` (optionally motion compensated per azimuth), ``points_to_polar`` and the
+  fast point binning (``azimuth_index``, ``range_bin``, ``fast_cells``).
+- ``pipeline.geometry.footprint`` / ``footprint_labels``: label grids sampled by every cell
+  centre inside a pixel (``PolarResampler.footprint``).
 
 ``T_a_b`` maps points in frame b to frame a, 4x4 float64.
 """

@@ -64,8 +64,8 @@ def _seam_padded(polar: np.ndarray) -> np.ndarray:
 
 class PolarResampler:
     """Where each pixel of the (W, W) Cartesian grid samples one scan's polar grids, as
-    ``polar_to_cartesian`` does: the motion-compensated searches (see the module docstring)
-    run once per scan, on first use, and serve every grid of that scan sampled the same way.
+    ``polar_to_cartesian`` does: the motion-compensated searches (``search``) run once per
+    scan, on first use, and serve every grid of that scan sampled the same way.
 
     ``linear`` is ``polar_to_cartesian(..., interpolation="linear")``, ``nearest`` the same with
     ``"nearest"`` (its search follows each azimuth's own pose: a cell belongs to one azimuth),
