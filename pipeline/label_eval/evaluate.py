@@ -53,7 +53,7 @@ from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
 
 from pipeline.label_eval.audit import BAND_NAMES, BANDS_M, StrongReturnAudit, score_stacked
 from pipeline.stages._io import read_label_png
-from pipeline.stages.accumulate import read_polar_labels
+from pipeline.stages.polar_labels import read_polar_labels
 
 K = len(RADAR_CLASSES)
 

@@ -17,7 +17,8 @@ import numpy as np
 
 from pipeline.classes import TRAIN_ID
 from pipeline.sim.calib import HDL32E_ELEVATIONS, VELODYNE_Z_OFFSET
-from pipeline.sim.raycast import KERNELS, candidates, cast, clip_one, clip_reference, jit
+from pipeline.numba_kernels import KERNELS, jit
+from pipeline.sim.raycast import candidates, cast, clip_one, clip_reference
 from pipeline.sim.route import BLOCK_PITCH_M, Route
 from pipeline.sim.world import FRONT, ROAD_HALF_M, World, ground_class
 

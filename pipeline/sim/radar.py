@@ -25,7 +25,8 @@ from pipeline.classes import (BIKE, CONSTRUCTION, IGNORE, PEDESTRIAN, POLE, RADA
                               VEGETATION, VEHICLE, trainid_lut)
 from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
 from pipeline.sim.radar_power import SIGMA_EL, to_power
-from pipeline.sim.raycast import KERNELS, Intervals, candidates, cast, jit
+from pipeline.numba_kernels import KERNELS, jit
+from pipeline.sim.raycast import Intervals, candidates, cast
 from pipeline.sim.route import Route
 from pipeline.sim.world import World
 

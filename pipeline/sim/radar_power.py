@@ -14,7 +14,7 @@ import numpy as np
 from numba.core.extending import intrinsic
 
 from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
-from pipeline.sim.raycast import KERNELS, jit, jit_inline
+from pipeline.numba_kernels import KERNELS, jit, jit_inline
 
 BEAM_EL_HALF_DEG = 1.8               # half-power half-width in elevation
 SIGMA_EL = np.radians(BEAM_EL_HALF_DEG / 1.177)

@@ -13,18 +13,13 @@ radar-like rays). Radar scan (default drive): pairs 25.6 -> 2.4 ms, clip 15.5 ->
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
+from pipeline.numba_kernels import KERNELS, jit, jit_inline
 from pipeline.sim.world import World
 
-KERNELS = os.environ.get("RSS_NUMBA", "1") != "0"     # numba kernels (else the numpy reference)
-# cache=True: compiled once per machine; error_model="numpy": IEEE division (x / 0 = inf), as numpy
-jit = numba.njit(cache=True, nogil=True, error_model="numpy")
-jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 
 
 @dataclass

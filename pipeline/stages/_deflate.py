@@ -30,7 +30,7 @@ import numpy as np
 from ._deflate_trees import D_CODES, L_CODES, TABLES, flush_block
 from ._inflate import library
 from ._words import load8
-from .binning import jit, jit_inline
+from pipeline.numba_kernels import jit, jit_inline
 
 WSIZE = 1 << 15
 MAX_DIST = WSIZE - 262              # WSIZE - MIN_LOOKAHEAD

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .binning import jit
+from pipeline.numba_kernels import jit
 
 L_CODES, D_CODES, BL_CODES = 286, 30, 19
 HEAP_SIZE = 2 * L_CODES + 1

@@ -10,8 +10,10 @@ from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M
 from pipeline.geometry.se3 import se3_inverse
 
 from . import freespace
-from .binning import (azimuth_index, azimuth_move_kernel, fast_azimuth_index, fast_cells, range_bin,
-                      range_keep_kernel, resolve_cells, resolve_cells_fast, use_kernels)
+from pipeline.geometry.polar import azimuth_index, fast_azimuth_index, fast_cells, range_bin
+from pipeline.numba_kernels import use_kernels
+
+from .binning import azimuth_move_kernel, range_keep_kernel, resolve_cells, resolve_cells_fast
 from .point_gates import band_slack, in_beam, points_in_band
 
 

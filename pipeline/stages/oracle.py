@@ -15,8 +15,9 @@ import numpy as np
 
 from pipeline.classes import TRAIN_ID
 
+from pipeline.numba_kernels import jit, use_kernels
+
 from ._words import load8
-from .binning import jit, use_kernels
 from .oracle_swaps import padded_box, swap_objects
 
 # Thin structures that a network's coarse output stride tends to fatten.

@@ -10,7 +10,7 @@ import numpy as np
 
 from pipeline.classes import TRAIN_ID
 
-from .binning import jit, use_kernels
+from pipeline.numba_kernels import jit, use_kernels
 
 # Confusable pairs; a swapped object takes its partner's class.
 SWAP_PAIRS: tuple[tuple[str, str], ...] = (

@@ -8,7 +8,9 @@ import numpy as np
 
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M
 
-from .binning import band_keep_kernel, jit, use_kernels
+from pipeline.numba_kernels import jit, use_kernels
+
+from .binning import band_keep_kernel
 from .point_groups import PointGroup, band_slices
 
 

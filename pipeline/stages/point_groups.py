@@ -9,7 +9,9 @@ import numpy as np
 
 from pipeline.classes import MOVING_CLASSES
 
-from .binning import height_group_kernel, use_kernels
+from pipeline.numba_kernels import use_kernels
+
+from .binning import height_group_kernel
 
 
 HEIGHT_BUCKET_M = 0.25

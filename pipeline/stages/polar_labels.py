@@ -16,7 +16,7 @@ from pipeline.errors import FormatError
 from pipeline.geometry.polar import N_AZIMUTHS, N_BINS
 
 from ._io import read_npz, write_npz
-from .binning import jit, use_kernels
+from pipeline.numba_kernels import jit, use_kernels
 
 
 def write_polar_labels(path: str | os.PathLike, label: np.ndarray, count: np.ndarray) -> None:

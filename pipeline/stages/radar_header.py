@@ -11,7 +11,7 @@ import numpy as np
 from pipeline.geometry.polar import ENCODER_SIZE, N_AZIMUTHS, N_BINS
 
 from ._inflate import png_rows
-from .binning import jit
+from pipeline.numba_kernels import jit
 
 
 RADAR_HEADER_BYTES = 11                        # per azimuth row: int64 time, uint16 encoder, flag

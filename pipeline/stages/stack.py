@@ -46,8 +46,9 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 
 from . import _seq
 from ._io import FileCache, peak_rss_mb, read_label_png, write_npz
+from pipeline.numba_kernels import jit, use_kernels
+
 from .accumulate import item_key as accumulate_key
-from .binning import jit, use_kernels
 from ._inflate import inflate
 from .polar_labels import read_polar_labels
 from .radar_poses import radar_poses_at, scan_mid_time
