@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import sample_index
+from pipeline.config import load_config
 from pipeline.errors import ConfigError, FormatError
 from pipeline.sharing import TransferReport, list_local, list_remote, pull, push
 from pipeline.shards import SPLITS, DatasetManifest, is_safe_name, open_dataset, read_index
@@ -99,29 +100,10 @@ class _Settings:
 
 
 def _settings(config_path: Path) -> _Settings:
-    """paths.shards, the dataset folder and remote.url from stages.yaml (validated by
-    pipeline.config when it imports, else read with yaml.safe_load)."""
-    try:
-        from pipeline.config import load_config
-    except ImportError:
-        load_config = None
-    if load_config is not None:
-        cfg = load_config(config_path, check_paths=False)
-        return _Settings(Path(cfg.shards_dir), Path(cfg.dataset_dir), cfg.remote.url)
-    import yaml
-
-    try:
-        doc = yaml.safe_load(config_path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as err:
-        raise ConfigError(f"{config_path}: cannot read config: {err}") from None
-    base = config_path.resolve().parent
-    shards = Path(_get(doc, "paths", "shards") or "data/shards").expanduser()
-    shards = shards if shards.is_absolute() else base / shards
-    name = _get(doc, "dataset", "name") or ""
-    url = _get(doc, "remote", "url")
-    if url and "://" not in url and not Path(url).expanduser().is_absolute():
-        url = str(base / Path(url).expanduser())
-    return _Settings(shards, shards / name, url)
+    """paths.shards, the dataset folder and remote.url from stages.yaml, read and checked by
+    pipeline.config like every other command's."""
+    cfg = load_config(config_path, check_paths=False)
+    return _Settings(Path(cfg.shards_dir), Path(cfg.dataset_dir), cfg.remote.url)
 
 
 def _need_url(url: str | None, flag: str, config: Path) -> str:

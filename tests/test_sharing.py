@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import sys
 import uuid
 from pathlib import Path
 from typing import Iterator
@@ -274,10 +273,7 @@ def test_cli_with_flags(dataset, tmp_path, capsys):
         fs.rm(root, recursive=True)
 
 
-@pytest.mark.parametrize("via", ["load_config", "yaml"])
-def test_cli_reads_remote_url_and_paths_from_stages_yaml(tmp_path, capsys, monkeypatch, via):
-    if via == "yaml":
-        monkeypatch.setitem(sys.modules, "pipeline.config", None)  # import fails: the yaml fallback
+def test_cli_reads_remote_url_and_paths_from_stages_yaml(tmp_path, capsys):
     text = (REPO / "stages.yaml").read_text()
     assert "  url: null" in text and "name: sim-default" in text
     cfg = tmp_path / "stages.yaml"
