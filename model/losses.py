@@ -52,20 +52,6 @@ def class_weights(class_pixels: Sequence[int] | np.ndarray, empty_weight: float 
     return weights
 
 
-def train_class_pixels(manifest: dict, n_classes: int = 7, key: str = "class_pixels") -> np.ndarray:
-    """Σ of the manifest's per-shard ``key`` counts (``class_pixels`` of the labels, or
-    ``truth_class_pixels``) over the train split (int64)."""
-    total = np.zeros(n_classes, dtype=np.int64)
-    for s in manifest.get("shards", []):
-        if s.get("split") == "train":
-            counts = np.asarray(s.get(key, []), dtype=np.int64)
-            if counts.shape != (n_classes,):
-                raise ValueError(f"manifest shard {s.get('file')!r}: {key} must hold "
-                                 f"{n_classes} counts, got {s.get(key)!r}")
-            total += counts
-    return total
-
-
 def weighted_cross_entropy(weights: Sequence[float] | np.ndarray, device: torch.device | str = "cpu",
                            unlabelled_weight: float = 0.0) -> nn.Module:
     """Cross-entropy with these class weights; label 255 is ignored, or, with

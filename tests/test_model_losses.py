@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from model.losses import class_weights, train_class_pixels, weighted_cross_entropy
+from model.losses import class_weights, weighted_cross_entropy
 from model.metrics import confusion_matrix, iou_per_class, mean_iou, row_normalised
 
 
@@ -40,13 +40,6 @@ def test_class_weights_properties_on_random_counts():
     assert class_weights([0] * 7) == pytest.approx([0.1] + [1.0] * 6)
     with pytest.raises(ValueError):
         class_weights([1, -1, 2])
-
-
-def test_train_class_pixels_sums_only_the_train_split():
-    manifest = {"shards": [{"file": "a", "split": "train", "class_pixels": [1, 2, 3, 4, 5, 6, 7]},
-                           {"file": "b", "split": "val", "class_pixels": [9] * 7},
-                           {"file": "c", "split": "train", "class_pixels": [1] * 7}]}
-    assert train_class_pixels(manifest).tolist() == [2, 3, 4, 5, 6, 7, 8]
 
 
 def test_loss_ignores_label_255():
