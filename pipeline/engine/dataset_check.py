@@ -4,20 +4,20 @@ when a shard was deleted, truncated or edited since.
 
 Cheap check (always): every file the manifest lists (``shards[*]`` and ``index``) exists as a
 regular file with the manifest's size. With ``hashes`` (``--verify``): also its sha256.
-Works on the manifest as plain JSON, so any shard writer with the contract's manifest fields
-(``file``, ``bytes``, ``sha256``) is checked the same way.
+Works on the manifest as plain JSON, not through ``pipeline.shards.format.open_dataset``: the
+engine takes any shards module (``run_pipeline(shards=...)``; the engine tests use a toy one),
+so this checks only the contract's manifest fields (``fingerprint``, ``shards[*]`` / ``index``
+with ``file``, ``bytes``, ``sha256``); ``verify`` checks the whole format.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-MANIFEST = "manifest.json"
-_BLOCK = 4 << 20
+from pipeline.shards.format import MANIFEST, sha256_of
 
 
 @dataclass(frozen=True)
@@ -42,14 +42,6 @@ class DatasetState:
             return "up to date"
         more = f" (+{len(self.problems) - 1} more)" if len(self.problems) > 1 else ""
         return f"damaged: {self.problems[0]}{more}"
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(_BLOCK):
-            h.update(block)
-    return h.hexdigest()
 
 
 def listed_files(manifest: Any, source: Path) -> tuple[list[dict], list[str]]:
@@ -81,7 +73,7 @@ def file_problem(path: Path, entry: dict, hashes: bool) -> str | None:
         return f"{path}: not a regular file"
     if st.st_size != entry["bytes"]:
         return f"{path}: {st.st_size} bytes, the manifest says {entry['bytes']} (truncated or replaced)"
-    if hashes and sha256_file(path) != entry["sha256"]:
+    if hashes and sha256_of(path) != entry["sha256"]:
         return f"{path}: sha256 differs from the manifest's (edited or corrupt)"
     return None
 
