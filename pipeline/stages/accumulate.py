@@ -11,7 +11,7 @@ equal probability per point, the paper; or vote), trainIds mapped to the 7 radar
 
 Cells without labelled points (``unlabelled``): ``free_space`` (default) makes a cell Empty only
 where a LiDAR ray of a scan within ``free_window_s`` crossed the height band above it without a
-return there (``freespace.py``: observed free space), and ignore where nothing was observed or an
+return there (``freespace``: observed free space), and ignore where nothing was observed or an
 unlabelled return of those scans lies in it; ``empty`` / ``ignore`` (ablations, today's grids
 exactly) give every such cell one label. Labelled points always win over free space (a car seen
 in the moving window stays a car however many earlier or later rays crossed its place); rays of
@@ -59,7 +59,6 @@ OUTPUT_EXT = ".npz"
 UPSTREAM: tuple[str, ...] = ("fuse",)
 
 
-
 @dataclass(frozen=True)
 class Params:
     window_before_s: float = 8.0
@@ -67,7 +66,7 @@ class Params:
     window_m: float | None = None
     lidar_stride: int = 4
     moving_window_s: float | None = 0.5
-    height_band_m: tuple[float, float] = (-1.0, 1.0)
+    height_band_m: tuple[float, float] = (-2.0, 2.0)
     motion_compensation: bool = True
     resolve: Literal["random", "vote"] = "random"
     unlabelled: Literal["free_space", "empty", "ignore"] = "free_space"
@@ -75,10 +74,10 @@ class Params:
     free_margin_m: float = 0.2     # a ray stops carving this far (in the plane) short of its return
     free_min_range_m: float = 2.0  # rays carve from this range on (nearer: ego vehicle, radar clutter)
     free_rays: Literal["column", "all"] = "column"   # column: per firing column the ray reaching furthest
-    free_band_m: tuple[float, float] | None = None   # heights where a ray's crossing carves (None: height_band_m)
-    free_below_beam_deg: float = 0.0   # a ray carves only this far below the beam centre (0: the whole band)
-    beam_elevation_deg: float | None = None   # points further above/below the beam centre take no label
-    free_shadow_m: float = 0.0     # free cells this far (range) behind an object/blocked cell stay ignore
+    free_band_m: tuple[float, float] | None = (-3.0, 0.0)   # heights where a ray's crossing carves (None: height_band_m)
+    free_below_beam_deg: float = 4.6   # a ray carves only this far below the beam centre (0: the whole band)
+    beam_elevation_deg: float | None = 4.6   # points further above/below the beam centre take no label
+    free_shadow_m: float = 1.0     # free cells this far (range) behind an object/blocked cell stay ignore
     free_shadow_azimuths: int = 0  # ... and behind one on an azimuth this many either side
     class_map: dict[str, str] | None = None   # None = the paper grouping (classes.DEFAULT_GROUPING)
     single_scan: bool = False      # ablation: only the LiDAR scan nearest in time (per LiDAR)
