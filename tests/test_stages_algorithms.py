@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.classes import EMPTY, IGNORE, TRAIN_ID
-from pipeline.stages import binning, oracle, projection, splits
+from pipeline.stages import binning, oracle, oracle_swaps, projection, splits
 
 
 def test_zbuffer_hides_points_behind_a_nearer_surface():
@@ -118,7 +118,7 @@ def test_oracle_bloat_grows_poles_and_swaps_whole_objects():
     grown = oracle.bloat_thin(lab, 2)
     assert (grown == pole).sum() > (lab == pole).sum()
     assert ((lab == pole) <= (grown == pole)).all()
-    swapped = oracle.swap_objects(lab, 1.0, np.random.default_rng(0))
+    swapped = oracle_swaps.swap_objects(lab, 1.0, np.random.default_rng(0))
     car = lab == TRAIN_ID["car"]
     assert (swapped[car] == TRAIN_ID["truck"]).all()        # the whole car became a truck
     assert oracle.edge_noise(lab, 0.0, np.random.default_rng(0)) is lab

@@ -1,6 +1,6 @@
 """Reading zlib streams and plain PNGs fast: the system's libdeflate through ctypes where it is
 installed (3x zlib's inflate), zlib otherwise, the same bytes either way (``RSS_LIBDEFLATE=0``
-keeps zlib). Used by segment (truth maps), fuse (label maps), accumulate (the radar header rows)
+keeps zlib). Used by segment (truth maps), fuse (label maps), radar_header (the radar header rows)
 and stack (radar and truth scans); ``_deflate`` writes."""
 
 from __future__ import annotations

@@ -148,7 +148,7 @@ def _resolve_kernel(cell, cls, index, occ, u, random, label, count) -> None:
 def band_keep_kernel(q, t, cls, zmax, zmin, out, out_cls, k) -> int:
     """Points q + t (q (3, n) float32 from the BLAS transform, t (3,) float32) with
     zmin <= z <= zmax (float32), appended to ``out`` (3, N) / ``out_cls`` from column k;
-    returns the next free column (``_near_band``'s add, test and compress in one pass)."""
+    returns the next free column (``point_gates.points_in_band``'s add, test and compress in one pass)."""
     for i in range(q.shape[1]):
         z = q[2, i] + t[2]
         if z <= zmax and z >= zmin:
@@ -192,7 +192,7 @@ def range_keep_kernel(rng_m, inv_res, in_band, n_bins, x, y, cls, r_out) -> int:
 
 @jit
 def height_group_kernel(world, cls_all, moving, want_moving, normal, offset, bucket_m):
-    """One PointGroup's arrays (``accumulate.PointGroup.of_points``) straight from a fused
+    """One PointGroup's arrays (``point_groups.PointGroup.of_points``) straight from a fused
     scan's points: those with a radar class (cls_all != 255) that are moving (``moving[cls]``)
     or not as ``want_moving``, ordered by height bucket floor((p . normal + offset) / bucket_m),
     firing order within a bucket (a stable counting sort). world (N, 3) float32. Returns
