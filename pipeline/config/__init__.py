@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from pipeline.config.checker import Checker, to_plain
 from pipeline.config.located import dotted, read_doc
-from pipeline.config.sections import (DatasetSection, PathsSection, RemoteSection, ShardsSection, check_dataset,
+from pipeline.config.sections import (DatasetSection, PathsSection, RemoteSection, ShardsSection, check_dataset_section,
                                       check_remote, check_shards)
 from pipeline.config.stage_params import check_stages
 from pipeline.config.train import check_train, with_overrides
@@ -157,7 +157,7 @@ def load_config(path: str | Path, *, check_paths: bool = True) -> Config:
     for key in REQUIRED_TOP:
         if key not in doc:
             raise ConfigError(f"{path}:1: missing section {key!r}")
-    dataset = check_dataset(chk, loc, doc["dataset"], check_paths=check_paths)
+    dataset = check_dataset_section(chk, loc, doc["dataset"], check_paths=check_paths)
     paths = chk.dataclass(doc.get("paths"), PathsSection, ("paths",))
     seed = chk.value(doc.get("seed", 0), int, ("seed",))
     shards = check_shards(chk, loc, doc.get("shards"))

@@ -32,7 +32,7 @@ class DatasetSection:
     sequences: list[Path] = field(default_factory=list)
     calibration: Optional[Path] = None
     poses: Literal["ins", "vo", "radar_odometry"] = "ins"
-    simulate: Any = None                # a SimulateSection or None (checked by check_dataset)
+    simulate: Any = None                # a SimulateSection or None (checked by check_dataset_section)
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,7 @@ class RemoteSection:
     reuse: bool = True
 
 
-def check_dataset(chk: Checker, loc: Located, body: Any, *, check_paths: bool) -> DatasetSection:
+def check_dataset_section(chk: Checker, loc: Located, body: Any, *, check_paths: bool) -> DatasetSection:
     """``dataset``: a plain name, at least one sequence (listed or simulated), unique sequence
     names, and (``check_paths``) the listed drives and the calibration directory exist."""
     dataset = chk.dataclass(body, DatasetSection, ("dataset",))

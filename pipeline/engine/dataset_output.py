@@ -1,6 +1,6 @@
 """The dataset at the end of a run: already there and whole (``dataset_up_to_date``), pulled
 from the shared location (``pull_dataset``), or written from the last stage's outputs and
-verified (``write_dataset``)."""
+verified (``write_and_verify``)."""
 
 from __future__ import annotations
 
@@ -52,7 +52,7 @@ def pull_dataset(config: Config, fp: str, out: Callable[[str], None]) -> bool:
         return False
 
 
-def write_dataset(plan: Plan, fp: str, shards: ModuleType, progress: bool, out: Callable[[str], None],
+def write_and_verify(plan: Plan, fp: str, shards: ModuleType, progress: bool, out: Callable[[str], None],
                   map_fn: Callable | None = None, release: Callable[[], None] = lambda: None) -> int:
     """Write the dataset ``fp`` of the last stage's outputs with the ``shards`` module (on the
     workers through ``map_fn``), call ``release`` (the cluster may close), verify it and say

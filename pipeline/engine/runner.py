@@ -15,7 +15,7 @@ from typing import Any, Callable
 
 from pipeline.config import Config
 from pipeline.engine.cluster import Cluster, start_cluster_early
-from pipeline.engine.dataset_output import dataset_up_to_date, pull_dataset, shards_module, write_dataset
+from pipeline.engine.dataset_output import dataset_up_to_date, pull_dataset, shards_module, write_and_verify
 from pipeline.engine.graph import build_graph
 from pipeline.engine.item_filter import ItemFilter
 from pipeline.engine.plan import Plan, PlannedItem, build_plan, select_runs
@@ -145,7 +145,7 @@ def _finish(plan: Plan, fp: str, results: dict, blocked: list[PlannedItem], whol
         out(f"stages {', '.join(stages)} done; the dataset is written when {plan.last_stage} runs")
         return 0
     t0 = time.perf_counter()
-    rc = write_dataset(plan, fp, shards_module(shards), progress, out, map_fn, release)
+    rc = write_and_verify(plan, fp, shards_module(shards), progress, out, map_fn, release)
     timings["dataset"] = time.perf_counter() - t0
     return rc
 
