@@ -7,7 +7,11 @@ mid-time pose finds each point's azimuth, a second applies that azimuth's own po
 per azimuth, indexed per point) and recomputes azimuth and range. Points within the height
 band around the radar plane are binned; a cell's label is drawn from its points (random:
 equal probability per point, the paper; or vote), trainIds mapped to the 7 radar classes by
-``class_map``. Moving classes can be limited to scans within ``moving_window_s``.
+``class_map``. Moving classes can be limited to scans within ``moving_window_s``. Beam-centre
+support (``centre_support_deg``): an object cell is kept only where a labelled point lies within
+that angle of its azimuth's beam centre, in the cell or at most ``centre_depth_m`` in front of it
+(a wall seen at grazing incidence crosses an azimuth cell over metres of range, most of them in
+front of where the beam centre meets it); the others take ignore, keeping their count.
 
 Cells without labelled points (``unlabelled``): ``free_space`` (default) makes a cell Empty only
 where a LiDAR ray of a scan within ``free_window_s`` crossed the height band above it without a
@@ -79,6 +83,10 @@ class Params:
     beam_elevation_deg: float | None = 4.6   # points further above/below the beam centre take no label
     free_shadow_m: float = 1.0     # free cells this far (range) behind an object/blocked cell stay ignore
     free_shadow_azimuths: int = 0  # ... and behind one on an azimuth this many either side
+    # an object cell is kept only where, on its azimuth, a labelled object point lies within this
+    # angle of the beam centre, in the cell or at most centre_depth_m in front of it (None: off)
+    centre_support_deg: float | None = 0.1
+    centre_depth_m: float = 1.0    # ... the radar's echo spans about this depth behind a surface
     class_map: dict[str, str] | None = None   # None = the paper grouping (classes.DEFAULT_GROUPING)
     single_scan: bool = False      # ablation: only the LiDAR scan nearest in time (per LiDAR)
 
@@ -116,6 +124,11 @@ def _validate(params: Params) -> None:
         raise ConfigError("stages.accumulate.beam_elevation_deg: must be in (0, 90) degrees or null")
     if not float(params.free_shadow_m) >= 0:
         raise ConfigError("stages.accumulate.free_shadow_m: must be >= 0 (metres)")
+    if params.centre_support_deg is not None and not 0.0 < float(params.centre_support_deg) <= 0.45:
+        raise ConfigError("stages.accumulate.centre_support_deg: must be in (0, 0.45] degrees (half an "
+                          "azimuth step) or null")
+    if not float(params.centre_depth_m) >= 0:
+        raise ConfigError("stages.accumulate.centre_depth_m: must be >= 0 (metres)")
     if not 0 <= int(params.free_shadow_azimuths) <= 16:
         raise ConfigError("stages.accumulate.free_shadow_azimuths: must be in 0..16")
     if int(params.lidar_stride) < 1:
@@ -225,7 +238,8 @@ def run(item: Item, params: Params, ctx: RunContext) -> dict:
     label, count = accumulate_points(parts, scan.azimuths, T_mid, az_poses,
                                      band, rng_for(ctx.seed, NAME, item.key), params.resolve,
                                      "ignore" if free else params.unlabelled,
-                                     beam_elevation_deg=params.beam_elevation_deg)
+                                     beam_elevation_deg=params.beam_elevation_deg,
+                                     centre_support=_centre_support(params))
     if free:
         label = free_space_labels(label, count, rays, scan.azimuths, T_mid, az_poses, band,
                                   _free_band(params), float(params.free_margin_m),
@@ -244,6 +258,17 @@ def _free_band(params: Params) -> tuple[float, float, float]:
     above it, may pass over an object the radar sees, so it proves nothing there."""
     lo, hi = (float(b) for b in (params.height_band_m if params.free_band_m is None else params.free_band_m))
     return lo, hi, float(np.tan(np.radians(float(params.free_below_beam_deg))))
+
+
+def _centre_support(params: Params) -> tuple[float, int] | None:
+    """(angle rad, depth bins) of the beam-centre support (``point_gates.centre_supported``), or
+    None. A wall seen at grazing incidence crosses an azimuth cell over metres of range, and its
+    points fill all of them; on the beam centre, which the radar's echo peaks on, the wall starts
+    only where it crosses that ray: the cells in front of it are Empty to the radar."""
+    if params.centre_support_deg is None:
+        return None
+    return (float(np.radians(float(params.centre_support_deg))),
+            int(round(float(params.centre_depth_m) / RADAR_RESOLUTION_M)))
 
 
 def _shadow(params: Params) -> tuple[int, int]:

@@ -14,7 +14,7 @@ from pipeline.geometry.polar import azimuth_index, fast_azimuth_index, fast_cell
 from pipeline.numba_kernels import use_kernels
 
 from .binning import azimuth_move_kernel, range_keep_kernel, resolve_cells, resolve_cells_fast
-from .point_gates import band_slack, in_beam, points_in_band
+from .point_gates import band_slack, centre_hits, centre_supported, in_beam, points_in_band
 
 
 def _apply_rows(M, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> list[np.ndarray]:
@@ -38,7 +38,8 @@ def mid_to_azimuth(T_mid: np.ndarray, az_poses: np.ndarray) -> np.ndarray:
 def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
                       az_poses: np.ndarray | None, height_band: tuple[float, float],
                       rng: np.random.Generator, resolve: str, unlabelled: str,
-                      kernel: bool | None = None, beam_elevation_deg: float | None = None
+                      kernel: bool | None = None, beam_elevation_deg: float | None = None,
+                      centre_support: tuple[float, int] | None = None
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Bin points into the polar grid of one radar scan.
 
@@ -48,6 +49,9 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     None (one pose for the whole scan). With az_poses, a point's azimuth under T_mid picks
     the pose that moves it; its cell is then recomputed in that azimuth's frame.
     kernel: numba kernels for the per-point passes (same grids; None = RSS_NUMBA, default on).
+    centre_support: (angle rad, depth bins): object cells without a point within that angle of
+    their azimuth's beam centre in them or at most that many bins in front take ignore
+    (``point_gates.centre_supported``); None = off.
     """
     A = azimuths.size
     lo, hi = float(height_band[0]), float(height_band[1])
@@ -61,7 +65,7 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     if beam_elevation_deg is not None:
         q, cls = in_beam(q, cls, float(beam_elevation_deg), fast)
     if fast:
-        return _bin_fast(q, cls, azimuths, K, lo, hi, slack, rng, resolve, unlabelled)
+        return _bin_fast(q, cls, azimuths, K, lo, hi, slack, rng, resolve, unlabelled, centre_support)
     x, y, z = q
     in_band = None                      # all of them, unless the azimuth poses say otherwise
     if K is not None and x.size:
@@ -85,12 +89,22 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     a = azimuth_index(x[ok], y[ok], azimuths).astype(np.intp)
     cell = a * N_BINS + r[ok]
     label, count = resolve_cells(cell, cls[ok], A * N_BINS, resolve, rng, unlabelled)
-    return label.reshape(A, N_BINS), count.reshape(A, N_BINS)
+    return _supported(label.reshape(A, N_BINS), count.reshape(A, N_BINS), x[ok], y[ok], cell, cls[ok],
+                      azimuths, centre_support)
+
+
+def _supported(label, count, x, y, cell, cls, azimuths, centre_support):
+    """``label``, ``count`` with ``centre_support`` applied (None: as they are)."""
+    if centre_support is None:
+        return label, count
+    hits = centre_hits(x, y, cell, cls, azimuths, float(centre_support[0]), label.size)
+    return centre_supported(label, count, hits, int(centre_support[1])), count
 
 
 def _bin_fast(q: np.ndarray, cls: np.ndarray, azimuths: np.ndarray, K: np.ndarray | None,
               lo: float, hi: float, slack: float, rng: np.random.Generator, resolve: str,
-              unlabelled: str) -> tuple[np.ndarray, np.ndarray]:
+              unlabelled: str, centre_support: tuple[float, int] | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
     """The rest of ``accumulate_points`` with kernels for the per-point passes (azimuth pose,
     exact band, range bin and compress, resolve); arctan2 and hypot stay numpy's."""
     A = azimuths.size
@@ -110,7 +124,8 @@ def _bin_fast(q: np.ndarray, cls: np.ndarray, azimuths: np.ndarray, K: np.ndarra
                           x2, y2, cls, r)
     cell = fast_cells(x2[:k], y2[:k], r[:k], azimuths, N_BINS)
     label, count = resolve_cells_fast(cell, cls[:k], A * N_BINS, resolve, rng, unlabelled)
-    return label.reshape(A, N_BINS), count.reshape(A, N_BINS)
+    return _supported(label.reshape(A, N_BINS), count.reshape(A, N_BINS), x2[:k], y2[:k], cell, cls[:k],
+                      azimuths, centre_support)
 
 
 def free_space_labels(label: np.ndarray, count: np.ndarray, rays: list, azimuths: np.ndarray,

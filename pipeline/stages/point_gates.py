@@ -1,11 +1,13 @@
 """Which points can reach a radar scan's label grid: the height band around the radar plane
-(widened by ``band_slack`` while the per-azimuth poses are still to come) and the beam's
-elevation (``in_beam``)."""
+(widened by ``band_slack`` while the per-azimuth poses are still to come), the beam's
+elevation (``in_beam``) and, once binned, the beam-centre support of an object cell
+(``centre_hits``, ``centre_supported``)."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from pipeline.classes import IGNORE, RADAR_CLASSES
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M
 
 from pipeline.numba_kernels import jit, use_kernels
@@ -98,3 +100,38 @@ def _in_beam_kernel(q, cls, t2, out, out_cls) -> int:
             out_cls[k] = cls[i]
             k += 1
     return k
+
+
+def centre_hits(x: np.ndarray, y: np.ndarray, cell: np.ndarray, cls: np.ndarray, azimuths: np.ndarray,
+                max_rad: float, n_cells: int) -> np.ndarray:
+    """(n_cells,) bool: cells holding an object point (class 1..6) within ``max_rad`` of its
+    azimuth row's beam-centre ray. x, y: the binned points in their azimuth's frame; cell: their
+    flat cells (row * N_BINS + bin); the angle in float64 from numpy's arctan2 of x, y (the
+    kernel and reference paths bin the same x, y, so they mark the same cells)."""
+    az = np.asarray(azimuths, np.float64)[np.asarray(cell, np.int64) // N_BINS]
+    off = np.arctan2(y, x).astype(np.float64) - az
+    off = np.abs(np.remainder(off + np.pi, 2 * np.pi) - np.pi)
+    obj = (cls >= 1) & (cls < len(RADAR_CLASSES))
+    hits = np.zeros(n_cells, bool)
+    hits[cell[(off <= float(max_rad)) & obj]] = True
+    return hits
+
+
+def centre_supported(label: np.ndarray, count: np.ndarray, hits: np.ndarray, depth_bins: int) -> np.ndarray:
+    """The label grid (A, B) with object cells that no beam-centre hit supports set to 255.
+
+    The radar's beam centre meets a surface where a point lies on its ray (``centre_hits``), and
+    it echoes from there to about the object's depth behind it. A surface that crosses an
+    azimuth cell obliquely (a wall along the street, seen at grazing incidence) fills that
+    cell's whole range extent with points, metres of it in front of where the beam centre
+    meets the wall: the radar sees Empty there on its beam centre. An object cell is kept when
+    a hit lies in it or at most ``depth_bins`` in front of it on its azimuth; the others keep
+    their count (a return was there: free space never carves them) and take ignore (255)."""
+    hits = np.asarray(hits, bool).reshape(label.shape)
+    c = np.cumsum(hits, axis=1, dtype=np.int32)
+    before = np.zeros_like(c)
+    d = int(depth_bins) + 1
+    before[:, d:] = c[:, :-d]
+    supported = (c - before) > 0
+    obj = (count > 0) & (label >= 1) & (label < len(RADAR_CLASSES))
+    return np.where(obj & ~supported, np.uint8(IGNORE), label).astype(np.uint8)
