@@ -58,8 +58,8 @@ stages:                              # run in this order; each item writes one f
     free_below_beam_deg: 4.6         # ...and only this far below the beam centre: a ray passing higher may fly over an object the radar sees (4.6 deg: the simulated beam's gain 0.01)
     free_shadow_m: 1.0               # free cells this far behind an object (or unlabelled return) on its azimuth stay ignore: the radar's echo spans the object's depth
     free_shadow_azimuths: 0          # ...also behind one this many azimuths either side
-    centre_support_deg: 0.1          # an object cell is kept only where a labelled point lies within this angle of its azimuth's beam centre, in it or...
-    centre_depth_m: 1.0              # ...at most this far in front (a wall at grazing incidence fills metres of an azimuth cell in front of where the beam centre meets it: Construction precision 0.829 -> 0.924, obj. cells 40-80 m 812k -> 491k; null = off)
+    centre_support_deg: null         # an object cell is kept only where a labelled point lies within this angle of its azimuth's beam centre, in it or...
+    centre_depth_m: 1.0              # ...at most this far in front (0.1: Construction precision vs the visible truth 0.829 -> 0.924, obj. cells 40-80 m 812k -> 491k; off: the 1.8 deg beam does echo from a grazing wall's whole cell, the truth samples only the beam centre)
     single_scan: false               # ablation: only the LiDAR scan nearest in time (per LiDAR)
     class_map:                       # Cityscapes trainId name -> radar class (the paper's grouping)
       road: Empty

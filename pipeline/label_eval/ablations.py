@@ -20,7 +20,7 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     "unobserved = ignore (no free space)": {"accumulate": {"unlabelled": "ignore"}},
     "no beam gate": {"accumulate": {"beam_elevation_deg": None}},
     "no shadow behind objects": {"accumulate": {"free_shadow_m": 0.0}},
-    "no beam-centre support": {"accumulate": {"centre_support_deg": None}},
+    "beam-centre support 0.1 deg": {"accumulate": {"centre_support_deg": 0.1}},
     "height band [-1, 1] m": {"accumulate": {"height_band_m": [-1.0, 1.0]}},
     "no per-azimuth motion comp.": {"accumulate": {"motion_compensation": False}},
     "no accumulation (nearest scan)": {"accumulate": {"single_scan": True}},

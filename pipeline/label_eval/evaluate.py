@@ -34,10 +34,11 @@ What counts, against either truth:
 
 Ablations (each switches one design choice off, same drive, same seed, through the engine
 in one shared work dir so only what changed reruns): nearest Cartesian sampling; unobserved
-cells Empty / ignore instead of LiDAR free space; no beam gate; no shadow behind objects; no
-beam-centre support; the height band [-1, 1] m; no class-boundary doubt, no depth doubt in
-fuse; no per-azimuth motion compensation; no accumulation (only the nearest LiDAR scan of each LiDAR); moving
-classes from the whole window; no z-buffer.
+cells Empty / ignore instead of LiDAR free space; no beam gate; no shadow behind objects;
+beam-centre support switched on (off by default); the height band [-1, 1] m; no
+class-boundary doubt, no depth doubt in fuse; no per-azimuth motion compensation; no
+accumulation (only the nearest LiDAR scan of each LiDAR); moving classes from the whole
+window; no z-buffer.
 """
 
 from __future__ import annotations

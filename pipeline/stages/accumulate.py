@@ -85,7 +85,7 @@ class Params:
     free_shadow_azimuths: int = 0  # ... and behind one on an azimuth this many either side
     # an object cell is kept only where, on its azimuth, a labelled object point lies within this
     # angle of the beam centre, in the cell or at most centre_depth_m in front of it (None: off)
-    centre_support_deg: float | None = 0.1
+    centre_support_deg: float | None = None
     centre_depth_m: float = 1.0    # ... the radar's echo spans about this depth behind a surface
     class_map: dict[str, str] | None = None   # None = the paper grouping (classes.DEFAULT_GROUPING)
     single_scan: bool = False      # ablation: only the LiDAR scan nearest in time (per LiDAR)
@@ -264,7 +264,10 @@ def _centre_support(params: Params) -> tuple[float, int] | None:
     """(angle rad, depth bins) of the beam-centre support (``point_gates.centre_supported``), or
     None. A wall seen at grazing incidence crosses an azimuth cell over metres of range, and its
     points fill all of them; on the beam centre, which the radar's echo peaks on, the wall starts
-    only where it crosses that ray: the cells in front of it are Empty to the radar."""
+    only where it crosses that ray, where the visible truth (sampled on the beam centre) starts
+    it. The simulated radar's 1.8 deg beam still returns echoes from the cells in front (its
+    side sub-rays meet the wall there), so this matches the truth's simplification, not the
+    echo: off by default until the truth accounts for the beam's width."""
     if params.centre_support_deg is None:
         return None
     return (float(np.radians(float(params.centre_support_deg))),
