@@ -185,14 +185,20 @@ def field_error(loc: Location, spath: tuple, msg: str, params_cls: type) -> Conf
     return loc.error(spath, msg, key_line=True)
 
 
+_PLAIN = frozenset({int, float, bool, str, type(None)})
+
+
 def to_plain(value: Any) -> Any:
-    """Dataclasses, tuples and Paths -> JSON-able dicts, lists and strings."""
+    """Dataclasses, tuples and Paths -> JSON-able dicts, lists and strings. (Numbers and
+    strings, most of what the engine passes here for every item's meta, return at once.)"""
+    if type(value) in _PLAIN:
+        return value
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, dict):
         return {str(k): to_plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [to_plain(v) for v in value]
+        return [v if type(v) in _PLAIN else to_plain(v) for v in value]
     if isinstance(value, Path):
         return str(value)
     return value

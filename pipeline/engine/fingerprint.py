@@ -213,29 +213,64 @@ def code_hash(module_name: str) -> str:
 def portable_paths(value: Any, roots: list[tuple[str, str]]) -> Any:
     """``value`` with every string that is (or lies under) one of ``roots``' absolute paths
     rewritten to that root's token; ``roots`` = [(absolute path, token)], longest first wins."""
-    ordered = sorted(roots, key=lambda r: len(r[0]), reverse=True)
+    return PortablePaths(roots)(value)
 
-    def fix(v: Any) -> Any:
-        if isinstance(v, str):
-            for prefix, token in ordered:
-                if v == prefix:
-                    return token
-                if v.startswith(prefix.rstrip(os.sep) + os.sep):
-                    return token + "/" + Path(v[len(prefix.rstrip(os.sep)) + 1:]).as_posix()
+
+_SCALARS = frozenset({int, float, bool, type(None)})
+
+
+class PortablePaths:
+    """``portable_paths`` for one set of roots, prepared once: planning applies it to the meta
+    of every item (accumulate's: hundreds of timestamps and LiDAR names each), so a value that
+    cannot hold a path (a number, a string not starting with a separator when every root is
+    absolute) is passed over without a call, and each path string is rewritten once."""
+
+    def __init__(self, roots: list[tuple[str, str]]):
+        ordered = sorted(roots, key=lambda r: len(r[0]), reverse=True)
+        self._roots = [(prefix, prefix.rstrip(os.sep) + os.sep, token) for prefix, token in ordered]
+        self._absolute = all(prefix.startswith(os.sep) for prefix, _ in ordered)
+        self._done: dict[str, str] = {}
+
+    def fix_str(self, v: str) -> str:
+        if self._absolute and not v.startswith(os.sep):
             return v
+        done = self._done.get(v)
+        if done is not None and type(v) is str:
+            return done
+        out = v
+        for prefix, under, token in self._roots:
+            if v == prefix:
+                out = token
+                break
+            if v.startswith(under):
+                out = token + "/" + Path(v[len(under):]).as_posix()
+                break
+        if type(v) is str and len(self._done) < 100_000:
+            self._done[v] = out
+        return out
+
+    def __call__(self, v: Any) -> Any:
+        t = type(v)
+        if t in _SCALARS:
+            return v
+        if t is str or isinstance(v, str):
+            return self.fix_str(v)
         if isinstance(v, dict):
-            return {k: fix(x) for k, x in v.items()}
+            return {k: self._one(x) for k, x in v.items()}
         if isinstance(v, (list, tuple)):
-            return [fix(x) for x in v]
+            return [self._one(x) for x in v] if not self._absolute else [
+                x if type(x) in _SCALARS or (type(x) is str and not x.startswith(os.sep)) else self(x) for x in v]
         return v
 
-    return fix(value)
+    def _one(self, x: Any) -> Any:
+        return x if type(x) in _SCALARS else self(x)
 
 
 def item_parts(*, stage: str, key: str, params_json: str, code: str, input_digests: list[str],
                upstream: list[tuple[str, str, str]], meta: Any, seed: int, calibration: str = "",
-               poses: str = "", param_files: str = "") -> dict[str, Any]:
-    """The parts of an item's fingerprint (see the module docstring)."""
+               poses: str = "", param_files: str = "", meta_json: str | None = None) -> dict[str, Any]:
+    """The parts of an item's fingerprint (see the module docstring); ``meta_json``: the
+    canonical JSON of ``meta`` when the caller has it already."""
     return {
         "engine": FINGERPRINT_VERSION,
         "stage": stage,
@@ -244,7 +279,7 @@ def item_parts(*, stage: str, key: str, params_json: str, code: str, input_diges
         "code": code,
         "inputs": short_hash(canonical_json(input_digests)),
         "upstream": short_hash(canonical_json([list(u) for u in upstream])),
-        "meta": short_hash(canonical_json(meta)),
+        "meta": short_hash(canonical_json(meta) if meta_json is None else meta_json),
         "seed": int(seed),
         "calibration": calibration,
         "poses": poses,

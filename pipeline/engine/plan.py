@@ -4,14 +4,15 @@ stage manifests. Imports neither dask nor torch (``status`` and ``dag`` use it).
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections import Counter
 from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Any
 
 from pipeline.config import Config, to_plain
 from pipeline.engine.fingerprint import (FileHashCache, canonical_json, code_hash, dataset_fingerprint, portable_paths,
-                                         fingerprint_of, item_parts, short_hash, why_changed)
+                                         fingerprint_of, PortablePaths, item_parts, short_hash, why_changed)
 from pipeline.engine.calibration import CalibrationDigests, param_files
 from pipeline.engine.item_filter import ItemFilter, needed_only
 from pipeline.engine.manifest import StageManifest
@@ -22,15 +23,17 @@ SCHEMA_VERSION_DEFAULT = 1
 FILEHASHES = ".filehashes.json"
 
 
-@dataclass
+@dataclass(slots=True)
 class PlannedItem:
-    """One item with everything the engine decided about it."""
+    """One item with everything the engine decided about it. Compact (a million of them fit a
+    client): slots, no per-item Path or output string (both derived from the key), and the
+    fingerprint parts as a tuple of values in ``PART_NAMES`` order."""
 
     stage: str
     item: Item
-    output: Path            # final output path (absolute)
-    rel_output: str         # relative to <work>
-    parts: dict[str, Any]
+    work: Path              # <work> (one object shared by every item)
+    ext: str                # the stage's OUTPUT_EXT
+    part_values: tuple
     fingerprint: str
     state: str = "new"      # done | new | stale | failed | skipped | missing
     reason: str = "new"
@@ -39,6 +42,26 @@ class PlannedItem:
     @property
     def key(self) -> str:
         return self.item.key
+
+    @property
+    def rel_output(self) -> str:
+        """The output path relative to <work>: ``<sequence>/<stage>/<sub/path><ext>``."""
+        seq, _, sub = self.item.key.partition("/")
+        return f"{seq}/{self.stage}/{sub}{self.ext}"
+
+    @property
+    def output(self) -> Path:
+        """The final output path (absolute)."""
+        return self.work / self.rel_output
+
+    @property
+    def parts(self) -> dict[str, Any]:
+        """The parts of the fingerprint (what ``item_parts`` made), as kept in the manifest."""
+        return dict(zip(PART_NAMES, self.part_values))
+
+
+PART_NAMES = tuple(item_parts(stage="", key="", params_json="", code="", input_digests=[], upstream=[], meta=None,
+                              seed=0))
 
 
 @dataclass
@@ -81,12 +104,16 @@ def schema_version() -> int:
 
 def output_path(work: Path, stage: str, key: str, ext: str) -> tuple[Path, str]:
     """``<work>/<sequence>/<stage>/<sub/path><ext>`` (absolute, and relative to work)."""
-    seq, sep, sub = key.partition("/")
-    parts = PurePosixPath(key).parts
-    if not sep or not sub or key.startswith("/") or ".." in parts or "" in key.split("/"):
-        raise PipelineError(f"stage {stage}: bad item key {key!r} (expected '<sequence>/<sub/path>')")
-    rel = f"{seq}/{stage}/{sub}{ext}"
+    rel = _rel_output(stage, key, ext)
     return Path(work) / rel, rel
+
+
+def _rel_output(stage: str, key: str, ext: str) -> str:
+    seq, sep, sub = key.partition("/")
+    names = key.split("/")
+    if not sep or not sub or key.startswith("/") or ".." in names or "" in names:
+        raise PipelineError(f"stage {stage}: bad item key {key!r} (expected '<sequence>/<sub/path>')")
+    return f"{seq}/{stage}/{sub}{ext}"
 
 
 def build_plan(config: Config, *, hash_progress: bool = False, item_filter: ItemFilter | None = None) -> Plan:
@@ -94,13 +121,58 @@ def build_plan(config: Config, *, hash_progress: bool = False, item_filter: Item
     (``item_filter``: only some items, see ``item_filter.needed_only``)."""
     modules = {s: config.stage_module_name(s) for s in config.stage_names}
     plan = Plan(config=config, stages=list(config.stage_names), modules=modules, exts={}, upstream={}, code={})
-    planned: dict[str, list[Item]] = {}
     check_pose_files(config)
+    planned = _plan_items(config, plan, item_filter)
+
+    cache = FileHashCache(config.work_dir / FILEHASHES)
+    # a missing input fails only its item (and what depends on it) when it runs, not the plan
+    digests = cache.digests((p for items in planned.values() for it in items for p in it.inputs),
+                            progress=hash_progress, missing_ok=True)
+    calib = CalibrationDigests(config.sequences, config.calibration(), cache)
+
+    roots = [(str(Path(config.path).resolve().parent), "@config")]
+    roots += [(str(Path(s).resolve()), f"@seq/{Path(s).name}") for s in config.sequences]
+    roots += [(str(Path(c).resolve()), f"@calib/{n}") for n, c in config.calibration().items()]
+    portable = PortablePaths(roots)
+    work = Path(config.work_dir)
+    for stage in plan.stages:
+        plain_params = to_plain(config.stage_params(stage))
+        params_json = canonical_json(portable(plain_params))
+        files_part = _param_files_part(plain_params, roots, cache)
+        records = StageManifest(config.work_dir, stage).load()
+        out = []
+        for it in planned[stage]:
+            meta = to_plain(dict(it.meta))
+            try:
+                meta_json = canonical_json(portable(meta))
+            except PipelineError:
+                raise PipelineError(f"stage {stage}: item {it.key}: meta is not JSON-able: {dict(it.meta)!r}") from None
+            cal_part, pose_part = calib.parts(it.key, meta)
+            parts = item_parts(stage=stage, key=it.key, params_json=params_json, code=plan.code[stage],
+                               input_digests=[digests[p] for p in it.inputs],
+                               upstream=[(s, k, plan.index[(s, k)].fingerprint) for s, k in it.deps],
+                               meta=None, meta_json=meta_json, seed=config.seed,
+                               calibration=cal_part, poses=pose_part, param_files=files_part)
+            _rel_output(stage, it.key, plan.exts[stage])       # a bad key fails the plan
+            pi = PlannedItem(stage=stage, item=it, work=work, ext=plan.exts[stage], part_values=tuple(parts.values()),
+                             fingerprint=fingerprint_of(parts), record=records.get(it.key))
+            pi.state, pi.reason = classify(pi)
+            plan.index[(stage, it.key)] = pi
+            out.append(pi)
+        plan.items[stage] = out
+    cache.save()
+    return plan
+
+
+def _plan_items(config: Config, plan: Plan, item_filter: ItemFilter | None) -> dict[str, list[Item]]:
+    """Every stage's items from its ``plan`` (checked, and compacted: see ``compact_items``)."""
+    planned: dict[str, list[Item]] = {}
+    shared: dict[type, dict] = {int: {}, str: {}}
     for stage in plan.stages:
         mod = config.stage_module(stage)
         plan.exts[stage] = str(mod.OUTPUT_EXT)
         plan.upstream[stage] = tuple(mod.UPSTREAM)
-        plan.code[stage] = code_hash(modules[stage])
+        plan.code[stage] = code_hash(plan.modules[stage])
         ctx = PlanContext(sequences=config.sequences, calibration=config.calibration(), poses=config.dataset.poses,
                           seed=config.seed, upstream={u: planned[u] for u in plan.upstream[stage]},
                           stage_params=config.params_by_stage)
@@ -115,46 +187,44 @@ def build_plan(config: Config, *, hash_progress: bool = False, item_filter: Item
         if item_filter is not None:
             items = list(item_filter(stage, items))
         _check_items(stage, items, plan.upstream[stage], planned)
-        planned[stage] = items
+        planned[stage] = compact_items(items, shared)
     if item_filter is not None:
         planned = needed_only(planned, plan.stages)
+    return planned
 
-    cache = FileHashCache(config.work_dir / FILEHASHES)
-    # a missing input fails only its item (and what depends on it) when it runs, not the plan
-    digests = cache.digests((p for items in planned.values() for it in items for p in it.inputs),
-                            progress=hash_progress, missing_ok=True)
-    calib = CalibrationDigests(config.sequences, config.calibration(), cache)
 
-    roots = [(str(Path(config.path).resolve().parent), "@config")]
-    roots += [(str(Path(s).resolve()), f"@seq/{Path(s).name}") for s in config.sequences]
-    roots += [(str(Path(c).resolve()), f"@calib/{n}") for n, c in config.calibration().items()]
-    for stage in plan.stages:
-        plain_params = to_plain(config.stage_params(stage))
-        params_json = canonical_json(portable_paths(plain_params, roots))
-        files_part = _param_files_part(plain_params, roots, cache)
-        records = StageManifest(config.work_dir, stage).load()
-        out = []
-        for it in planned[stage]:
-            try:
-                meta = to_plain(dict(it.meta))
-                canonical_json(meta)
-            except PipelineError:
-                raise PipelineError(f"stage {stage}: item {it.key}: meta is not JSON-able: {dict(it.meta)!r}") from None
-            cal_part, pose_part = calib.parts(it.key, meta)
-            parts = item_parts(stage=stage, key=it.key, params_json=params_json, code=plan.code[stage],
-                               input_digests=[digests[p] for p in it.inputs],
-                               upstream=[(s, k, plan.index[(s, k)].fingerprint) for s, k in it.deps],
-                               meta=portable_paths(meta, roots), seed=config.seed,
-                               calibration=cal_part, poses=pose_part, param_files=files_part)
-            final, rel = output_path(config.work_dir, stage, it.key, plan.exts[stage])
-            pi = PlannedItem(stage=stage, item=it, output=final, rel_output=rel, parts=parts,
-                             fingerprint=fingerprint_of(parts), record=records.get(it.key))
-            pi.state, pi.reason = classify(pi)
-            plan.index[(stage, it.key)] = pi
-            out.append(pi)
-        plan.items[stage] = out
-    cache.save()
-    return plan
+def compact_items(items: list[Item], shared: dict[type, dict]) -> list[Item]:
+    """``items`` with equal ints and strings in their inputs, deps and meta (and equal dep
+    tuples) made one object each, from ``shared`` (type -> {value: value}, kept across stages).
+    Accumulate's items list ~100 LiDAR scans each, and each scan is in ~60 windows: without
+    this, every item held its own copies (most of the client's memory per item). Values and
+    types stay as they were (only exact ints and strings are shared), so fingerprints do too."""
+    int_of, str_of = shared[int].setdefault, shared[str].setdefault
+    deps_of = shared.setdefault(tuple, {})
+    dep_of = deps_of.get
+
+    def one(v: Any) -> Any:
+        t = type(v)
+        if t is int:
+            return int_of(v, v)
+        if t is str:
+            return str_of(v, v)
+        if t is list or t is tuple:
+            return t([int_of(x, x) if type(x) is int else str_of(x, x) if type(x) is str else one(x) for x in v])
+        return v
+
+    def new_dep(d: Any) -> Any:
+        return deps_of.setdefault(d, one(d)) if type(d) is tuple else d
+
+    out = []
+    for it in items:
+        if type(it) is not Item or type(it.meta) is not dict:
+            out.append(it)
+            continue
+        out.append(Item(key=str_of(it.key, it.key), inputs=one(it.inputs),
+                        deps=tuple([dep_of(d) or new_dep(d) for d in it.deps]),
+                        meta={k: one(v) for k, v in it.meta.items()}))
+    return out
 
 
 def check_pose_files(config: Config) -> None:
@@ -211,7 +281,7 @@ def _check_items(stage: str, items: list, upstream: tuple[str, ...], planned: di
             if k not in known[s]:
                 raise PipelineError(f"stage {stage}: item {it.key} depends on {s}/{k}, which {s} did not plan")
         for p in it.inputs:
-            if not Path(p).is_absolute():
+            if not os.path.isabs(p):
                 raise PipelineError(f"stage {stage}: item {it.key}: input {p!r} is not an absolute path")
 
 
