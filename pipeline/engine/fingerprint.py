@@ -58,10 +58,14 @@ def short_hash(data: bytes | str, size: int = 16) -> str:
     return hashlib.blake2b(data, digest_size=size).hexdigest()
 
 
+# what json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=True) builds per call
+_CANONICAL = json.JSONEncoder(sort_keys=True, separators=(",", ":"), allow_nan=True)
+
+
 def canonical_json(value: Any) -> str:
     """Sorted-key compact JSON; tuples become lists; anything else not JSON-able is an error."""
     try:
-        return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=True)
+        return _CANONICAL.encode(value)
     except TypeError as err:
         raise PipelineError(f"value is not JSON-able for fingerprinting: {err}") from None
 
