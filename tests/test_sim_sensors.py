@@ -164,7 +164,7 @@ def test_radar_truth_and_returns_for_a_box_ahead():
     world = b.build(0)
     route = _standing_route()
     T_vr = calib.T_vehicle_sensor("radar")
-    ts, enc, power, truth, _ = radar.simulate_scan(world, route, T_vr, 0, rng_for(0, "radar"))
+    ts, enc, power, truth, _, _ = radar.simulate_scan(world, route, T_vr, 0, rng_for(0, "radar"))
     np.testing.assert_array_equal(enc, 14 * np.arange(400) + 13)
     assert ts[-1] - ts[0] == 399 * radar.AZ_STEP_US
     ox = T_vr[0, 3]                                            # radar sits behind the camera
@@ -187,7 +187,7 @@ def test_radar_sees_behind_trees_faintly_and_not_behind_walls():
         elif kind == "wall":
             b.add(_rect(np.array([0.0, 15.0]), np.array([1.0, 0.0]), 6.0, 0.15), 4, "wall")
         b.add(_rect(np.array([0.0, 40.0]), np.array([1.0, 0.0]), 10.0, 2.0), 12, "building")
-        ts, enc, power, truth, _ = radar.simulate_scan(b.build(0), _standing_route(), calib.T_vehicle_sensor("radar"),
+        ts, enc, power, truth, _, _ = radar.simulate_scan(b.build(0), _standing_route(), calib.T_vehicle_sensor("radar"),
                                                        0, rng_for(0, "tree"))
         k = int((38.0 - 0.12) / 0.0432)
         return float(power[97:104, k - 5:k + 10].max(axis=1).mean())
@@ -204,7 +204,7 @@ def test_radar_azimuth_rays_start_from_their_own_pose(speed: float):
     route = _standing_route(speed=speed)
     T_vr = calib.T_vehicle_sensor("radar")
     t0 = 100_000
-    ts, _, _, truth, _ = radar.simulate_scan(b.build(0), route, T_vr, t0, rng_for(0, "w"))
+    ts, _, _, truth, _, _ = radar.simulate_scan(b.build(0), route, T_vr, t0, rng_for(0, "w"))
     for a in (0, 399):
         first = np.argmax(truth[a] == CONSTRUCTION)
         x_radar = route.poses(np.array([ts[a]]))[0][0, 3] + T_vr[0, 3]

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.classes import BIKE, CONSTRUCTION, EMPTY, IGNORE, PEDESTRIAN, VEGETATION, VEHICLE
+from pipeline.classes import BIKE, CONSTRUCTION, EMPTY, IGNORE, PEDESTRIAN, POLE, VEGETATION, VEHICLE
 from pipeline.robotcar import read_timestamps
 from pipeline.seeding import rng_for
 from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
@@ -99,7 +99,7 @@ def test_low_object_does_not_block_a_wall_behind_it():
     b.add(_rect(np.array([8.2, 0.0]), np.array([1.0, 0.0]), 0.2, 0.85), 1.05, "bicycle")
     b.add(_rect(np.array([20.1, 0.0]), np.array([1.0, 0.0]), 0.1, 30.0), 5.0, "wall")
     T_vr = calib.T_vehicle_sensor("radar")
-    ts, enc, power, truth, vis = radar.simulate_scan(b.build(0), _standing_route(), T_vr, 0, rng_for(0, "v"))
+    ts, enc, power, truth, vis, _ = radar.simulate_scan(b.build(0), _standing_route(), T_vr, 0, rng_for(0, "v"))
     ox = T_vr[0, 3]
     k_bike = int((8.0 - ox) / RADAR_RESOLUTION_M)
     assert (truth[0, k_bike + 1:k_bike + 6] == BIKE).all()
@@ -113,7 +113,7 @@ def test_vegetation_hides_the_building_behind_it():
     b = _Builder()
     b.add(_rect(np.array([0.0, 15.0]), np.array([1.0, 0.0]), 3.0, 1.0), 4, "vegetation", bottom=0.5)  # a hedge
     b.add(_rect(np.array([0.0, 40.0]), np.array([1.0, 0.0]), 10.0, 2.0), 12, "building")
-    _, _, _, truth, vis = radar.simulate_scan(b.build(0), _standing_route(), calib.T_vehicle_sensor("radar"),
+    _, _, _, truth, vis, _ = radar.simulate_scan(b.build(0), _standing_route(), calib.T_vehicle_sensor("radar"),
                                               0, rng_for(0, "t"))
     k_bld = int((38.0 - 0.12) / RADAR_RESOLUTION_M)
     assert (truth[100, k_bld + 3:k_bld + 20] == CONSTRUCTION).all()
@@ -153,3 +153,98 @@ def test_small_drive_writes_visible_truth_that_agrees_with_occupancy(small_drive
     assert seen > 0.5 * len(ts) * N_AZIMUTHS                       # a town: most rays meet something
     assert agree > 0.95 * seen
     assert 0.002 * empty < passed < 0.08 * empty
+
+
+# ------------------------------------------------------------------ the visible truth over the beam
+S = len(radar.SUB_RAYS)
+
+
+def _beam(*objs: tuple[int, int, int, float, float]) -> np.ndarray:
+    """visible_beam_truth on hand-made intervals (azimuth, sub-ray, class, s_in, elevation gain)."""
+    r = np.array([o[0] * S + o[1] for o in objs], np.int64)
+    c = np.array([o[2] for o in objs], np.uint8)
+    s = np.array([o[3] for o in objs], float)
+    g = np.array([o[4] for o in objs], float)
+    got = radar.visible_beam_truth(r, c, s, g)
+    np.testing.assert_array_equal(got, radar.visible_beam_truth(r, c, s, g, kernel=False))
+    return got
+
+
+def _k(s: float) -> int:
+    """The first cell whose centre lies at or beyond s."""
+    return int(np.ceil(s / RADAR_RESOLUTION_M - 0.5))
+
+
+def test_beam_surface_only_the_centre_ray_meets_is_empty_behind():
+    """A pole only the beam centre meets: its class for 1 m, and where the centre ray is hidden
+    the side sub-rays, which see nothing, make the cells Empty (no 255 on the row)."""
+    v = _beam((7, S // 2, POLE, 20.0, 1.0))
+    row = np.where((CENTRES >= 20.0) & (CENTRES <= 20.0 + radar.VISIBLE_DEPTH_M), POLE, EMPTY)
+    np.testing.assert_array_equal(v[7], row)
+    assert (v[np.arange(N_AZIMUTHS) != 7] == EMPTY).all()
+    np.testing.assert_array_equal(_vis((7, POLE, 20.0, 1.0))[7], _expected_row(20.0, POLE))
+
+
+def test_beam_precedence_weight_then_priority_then_empty_then_hidden():
+    # sub-ray weights: centre 1 > 1, 3 (0.84) > 0, 4 (0.5)
+    assert radar.SUB_WEIGHTS[S // 2] > radar.SUB_WEIGHTS[1] == radar.SUB_WEIGHTS[3] > radar.SUB_WEIGHTS[0]
+    v = _beam((4, 0, VEHICLE, 10.0, 1.0), (4, 1, VEGETATION, 10.3, 1.0), (4, 2, CONSTRUCTION, 10.5, 1.0),
+              (4, 3, VEGETATION, 10.3, 1.0), (4, 4, PEDESTRIAN, 10.0, 1.0))
+    row = v[4]
+    assert (row[:_k(10.0)] == EMPTY).all()                        # every sub-ray Empty
+    assert (row[_k(10.0):_k(10.3)] == PEDESTRIAN).all()           # equal weights (0, 4): TRUTH_PRIORITY
+    assert (row[_k(10.3):_k(10.5)] == VEGETATION).all()           # weight 0.84 beats 0.5 whatever the class
+    assert (row[_k(10.5):_k(11.5 + 1e-9)] == CONSTRUCTION).all()  # the beam centre beats everything
+    assert (row[_k(11.5) + 1:] == IGNORE).all()                   # all five hidden
+    # equal weights, equal entry: the higher TRUTH_PRIORITY; Empty of one sub-ray beats 255 of the others
+    v = _beam((5, 1, VEHICLE, 30.0, 1.0), (5, 3, PEDESTRIAN, 30.0, 1.0), (5, 0, BIKE, 5.0, 1.0),
+              (5, 2, CONSTRUCTION, 5.0, 1.0), (5, 4, CONSTRUCTION, 6.0, 0.5 * radar.VISIBLE_MIN_GAIN))
+    assert (v[5, _k(30.0):_k(31.0)] == PEDESTRIAN).all()
+    assert (v[5, _k(6.0) + 1:_k(30.0)] == EMPTY).all()            # sub-ray 4 sees nothing: Empty to the end
+    assert (v[5, _k(31.0) + 1:] == EMPTY).all()
+
+
+def test_grazing_wall_beam_truth_labels_the_cells_in_front_of_the_centre_crossing():
+    """A wall along the street 3 m to the side: at a small azimuth the beam's outer sub-ray meets it
+    metres before the beam centre does, so those cells (Empty in the beam-centre truth) are
+    Construction in the beam truth; where the centre truth is Construction the beam truth agrees."""
+    b = _Builder()
+    b.add(_rect(np.array([60.0, 3.0]), np.array([1.0, 0.0]), 55.0, 0.1), 5.0, "wall")
+    T_vr = calib.T_vehicle_sensor("radar")
+    _, _, _, truth, vis, beam = radar.simulate_scan(b.build(0), _standing_route(), T_vr, 0, rng_for(0, "g"))
+    assert beam.shape == (N_AZIMUTHS, N_BINS) and beam.dtype == np.uint8
+    obj = (vis >= 1) & (vis <= 6)
+    np.testing.assert_array_equal(beam[obj], vis[obj])           # the centre sub-ray wins its own cells
+    assert not (beam[vis == EMPTY] == IGNORE).any()               # the centre's Empty stays seen
+    a = 5
+    enc = radar.encoder_values()[a] / 5600.0 * 2 * np.pi
+    k_c, c_c = _rows(vis)
+    k_b, c_b = _rows(beam)
+    assert c_c[a] == c_b[a] == CONSTRUCTION
+    # the wall face at y = 2.9, the radar 0.12 m to the side: the outer sub-ray's crossing
+    s_side = (2.9 - T_vr[1, 3]) / np.sin(enc + radar.SUB_RAYS[-1])
+    s_centre = (2.9 - T_vr[1, 3]) / np.sin(enc)
+    assert abs(k_b[a] - s_side / RADAR_RESOLUTION_M) < 3 and abs(k_c[a] - s_centre / RADAR_RESOLUTION_M) < 3
+    front = np.arange(N_BINS) < k_c[a]
+    grazing = front & (beam[a] == CONSTRUCTION)
+    assert grazing.sum() >= 23 and (vis[a, grazing] == EMPTY).all()   # >= 1 m of wall the centre calls Empty
+    assert (truth[a, grazing] == EMPTY).all()                     # and that the occupancy truth does not hold
+    # over the scan: many more Construction cells than the beam-centre truth has
+    assert (beam == CONSTRUCTION).sum() > 1.5 * (vis == CONSTRUCTION).sum()
+
+
+def test_small_drive_writes_the_beam_truth_beside_the_visible_one(small_drive: Path):
+    ts = read_timestamps(small_drive / "radar.timestamps")
+    d = small_drive / "sim" / "radar_visible_beam"
+    assert sorted(p.name for p in d.iterdir()) == sorted(f"{t}.png" for t in ts)
+    info = json.loads((small_drive / "sim" / "info.json").read_text())["radar_visible_beam_truth"]
+    assert info["file"].startswith("sim/radar_visible_beam/") and info["visible_depth_m"] == radar.VISIBLE_DEPTH_M
+    more = 0
+    for t in ts:
+        vis = cv2.imread(str(small_drive / "sim" / "radar_visible" / f"{t}.png"), cv2.IMREAD_UNCHANGED)
+        beam = cv2.imread(str(d / f"{t}.png"), cv2.IMREAD_UNCHANGED)
+        assert beam.shape == vis.shape and beam.dtype == np.uint8 and set(np.unique(beam)) <= {*range(7), IGNORE}
+        obj = (vis >= 1) & (vis <= 6)
+        assert (beam[obj] == vis[obj]).all() and not (beam[vis == EMPTY] == IGNORE).any()
+        more += int(((beam >= 1) & (beam <= 6) & (vis == EMPTY)).sum())
+    assert more > 0

@@ -124,12 +124,13 @@ def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
     for t in starts:
         rng = rng_for(seed, "sim", sensor, str(t))
         if sensor == "radar":
-            ts, enc, power, truth, visible = radar.simulate_scan(world, route, calib.T_vehicle_sensor("radar"),
-                                                                 t, rng)
+            ts, enc, power, truth, visible, visible_beam = radar.simulate_scan(
+                world, route, calib.T_vehicle_sensor("radar"), t, rng)
             scan = RadarScan(timestamps=ts, encoder=enc, valid=np.ones(len(ts), bool), power=power)
             _write_png(out / "radar" / f"{t}.png", encode_radar(scan), _PNG_RADAR_POWER)
             _write_png(out / "sim" / "radar" / f"{t}.png", truth, _PNG_RADAR_TRUTH)
             _write_png(out / "sim" / "radar_visible" / f"{t}.png", visible, _PNG_RADAR_TRUTH)
+            _write_png(out / "sim" / "radar_visible_beam" / f"{t}.png", visible_beam, _PNG_RADAR_TRUTH)
             names.append(int(ts[0]))
         elif sensor.startswith("velodyne"):
             scan = lidar.simulate_scan(world, route, calib.T_vehicle_sensor(sensor), t, VELODYNE_AZ0, rng)
@@ -214,6 +215,7 @@ def _make_folders(out: Path) -> tuple[Path, Path]:
         if sub not in ("gps", "vo", "gt"):
             (partial / "sim" / sub).mkdir(parents=True, exist_ok=True)
     (partial / "sim" / "radar_visible").mkdir(parents=True, exist_ok=True)
+    (partial / "sim" / "radar_visible_beam").mkdir(parents=True, exist_ok=True)
     return partial, calib_tmp
 
 
@@ -295,6 +297,20 @@ def _drive_info(preset: str, p: Preset, seconds: float, seed: int, lidar_png: bo
                      f"hidden; no seen object: Empty to the last bin. The first seen object ends "
                      f"visibility whatever its transmission (poles, trees too); equal s_in: the "
                      f"radar_truth overlap order"),
+            "visible_depth_m": radar.VISIBLE_DEPTH_M, "min_elevation_gain": radar.VISIBLE_MIN_GAIN,
+        },
+        "radar_visible_beam_truth": {
+            "file": "sim/radar_visible_beam/<ts>.png, uint8 (400, 3768), same names as sim/radar",
+            "ray": (f"all {len(radar.SUB_RAYS)} sub-rays of the {radar.BEAM_AZ_DEG} deg beam at that "
+                    f"azimuth's time and pose (offsets {[round(float(np.degrees(o)), 3) for o in radar.SUB_RAYS]} "
+                    f"deg, weights {[round(float(w), 4) for w in radar.SUB_WEIGHTS]}), whose echoes "
+                    f"the radar scan sums"),
+            "seen": "as radar_visible_truth, per sub-ray",
+            "rule": ("per sub-ray the radar_visible_truth rule (Empty before its first seen surface, "
+                     "that class for visible_depth_m, hidden beyond); per cell: the class of a "
+                     "sub-ray that sees an object there (several: the sub-ray of the highest weight, "
+                     "equal weights by the radar_truth overlap order), else 0 Empty if any sub-ray "
+                     "is Empty there, else 255 hidden"),
             "visible_depth_m": radar.VISIBLE_DEPTH_M, "min_elevation_gain": radar.VISIBLE_MIN_GAIN,
         },
         "velodyne": {"timestamp": "file name = time of the middle firing (column N // 2); raw .png "

@@ -15,13 +15,21 @@ s_in + VISIBLE_DEPTH_M (1.0 m)] take that object's class, every cell beyond is 2
 The first seen object ends visibility whatever its transmission (poles, fences, trees, people
 let some energy through, but what lies behind them is not labelled as visible). Objects below
 or above the beam neither label nor block. A ray that sees nothing is Empty to the last bin.
-Equal s_in on one ray resolve by TRUTH_PRIORITY, like the occupancy truth."""
+Equal s_in on one ray resolve by TRUTH_PRIORITY, like the occupancy truth.
+
+And the *beam-width* visible grid (sim/radar_visible_beam/<ts>.png), over all 5 sub-rays of
+the 1.8° beam, since the echo integrates them all (a wall at grazing incidence echoes over
+metres of range in front of where the beam centre meets it): per sub-ray the visible rule above
+(Empty before its first seen surface, that class for VISIBLE_DEPTH_M, hidden beyond); per
+azimuth cell the class of a sub-ray that sees an object there (several: the sub-ray of the
+highest SUB_WEIGHTS, equal weights by TRUTH_PRIORITY), else Empty if any sub-ray is Empty
+there, else 255."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from pipeline.classes import (BIKE, CONSTRUCTION, IGNORE, PEDESTRIAN, POLE, RADAR_CLASSES, TRAIN_ID,
+from pipeline.classes import (BIKE, CONSTRUCTION, EMPTY, IGNORE, PEDESTRIAN, POLE, RADAR_CLASSES, TRAIN_ID,
                               VEGETATION, VEHICLE, trainid_lut)
 from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
 from pipeline.sim.radar_power import SIGMA_EL, to_power
@@ -126,26 +134,82 @@ def _fill_runs(flat, start, stop, value):
         flat[start[i]:stop[i]] = value[i]
 
 
-def visible_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, el_gain: np.ndarray) -> np.ndarray:
-    """Visible class grid uint8 (N_AZIMUTHS, N_BINS) from the beam-centre intervals (ray = azimuth,
-    radar class, entry distance, elevation gain): Empty before the first seen surface, its
-    class for VISIBLE_DEPTH_M, IGNORE beyond; rays that see nothing are all Empty."""
+def visible_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, el_gain: np.ndarray,
+                  n_rays: int = N_AZIMUTHS) -> np.ndarray:
+    """Visible class grid uint8 (n_rays, N_BINS) from intervals (ray in [0, n_rays): the azimuth
+    for the beam-centre intervals, azimuth * S + sub-ray for all sub-rays; radar class, entry
+    distance, elevation gain): Empty before the first seen surface, its class for
+    VISIBLE_DEPTH_M, IGNORE beyond; rays that see nothing are all Empty."""
     seen = (el_gain >= VISIBLE_MIN_GAIN) & (cls > 0) & (cls < len(RADAR_CLASSES))
     a, c, s = ray[seen], cls[seen], s_in[seen]
     order = np.lexsort((-_RANK[c], s, a))                     # per ray: nearest first, then priority
     a, c, s = a[order], c[order], s[order]
     first = np.r_[True, a[1:] != a[:-1]] if len(a) else np.zeros(0, bool)
-    s_first = np.full(N_AZIMUTHS, np.inf)
+    s_first = np.full(n_rays, np.inf)
     s_first[a[first]] = s[first]
-    c_first = np.zeros(N_AZIMUTHS, dtype=np.uint8)
+    c_first = np.zeros(n_rays, dtype=np.uint8)
     c_first[a[first]] = c[first]
     # same cell-centre rule as _fill_truth: centre (k + 0.5) * RADAR_RESOLUTION_M inside [s_in, s_in + depth]
     k0 = np.clip(np.ceil(s_first / RADAR_RESOLUTION_M - 0.5), 0, N_BINS).astype(np.int64)
     k1 = np.clip(np.floor((s_first + VISIBLE_DEPTH_M) / RADAR_RESOLUTION_M - 0.5) + 1, 0, N_BINS).astype(np.int64)
     # each row is three runs: Empty, the class, hidden (np.repeat: ~0.1 ms, a masked where ~5 ms)
-    vals = np.stack([np.zeros(N_AZIMUTHS, np.uint8), c_first, np.full(N_AZIMUTHS, IGNORE, np.uint8)], axis=1)
+    vals = np.stack([np.zeros(n_rays, np.uint8), c_first, np.full(n_rays, IGNORE, np.uint8)], axis=1)
     runs = np.stack([k0, k1 - k0, N_BINS - k1], axis=1)
-    return np.repeat(vals.ravel(), runs.ravel()).reshape(N_AZIMUTHS, N_BINS)
+    return np.repeat(vals.ravel(), runs.ravel()).reshape(n_rays, N_BINS)
+
+
+def _beam_keys() -> np.ndarray:
+    """(S, 256) uint8: per sub-ray, the precedence of a visible value (0 hidden < 1 Empty <
+    objects, by sub-ray weight, then TRUTH_PRIORITY), so the max over sub-rays picks the rule's
+    value."""
+    w_rank = np.unique(np.round(SUB_WEIGHTS, 12), return_inverse=True)[1].reshape(-1)
+    keys = np.zeros((len(SUB_WEIGHTS), 256), np.uint8)
+    keys[:, EMPTY] = 1
+    for c in TRUTH_PRIORITY:
+        keys[:, c] = 2 + w_rank * len(TRUTH_PRIORITY) + _RANK[c]
+    return keys
+
+
+_BEAM_KEYS = _beam_keys()
+_BEAM_VALUE = np.full(256, IGNORE, np.uint8)                  # precedence key -> visible value
+_BEAM_VALUE[1] = EMPTY
+_BEAM_VALUE[_BEAM_KEYS[:, list(TRUTH_PRIORITY)].ravel()] = np.tile(TRUTH_PRIORITY, len(SUB_WEIGHTS))
+
+
+def visible_beam_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, el_gain: np.ndarray,
+                       kernel: bool | None = None) -> np.ndarray:
+    """Beam-width visible grid uint8 (N_AZIMUTHS, N_BINS) from the intervals of all sub-rays
+    (ray = azimuth * S + sub-ray): visible_truth per sub-ray, then per cell the object class of
+    the highest-weight sub-ray that sees one (equal weights: TRUTH_PRIORITY), else Empty where
+    any sub-ray is Empty, else IGNORE (a numba loop unless kernel=False / RSS_NUMBA=0)."""
+    S = len(SUB_WEIGHTS)
+    per_sub = visible_truth(ray, cls, s_in, el_gain, n_rays=N_AZIMUTHS * S).reshape(N_AZIMUTHS, S, N_BINS)
+    if KERNELS if kernel is None else kernel:
+        return _combine_sub_rays(per_sub, _BEAM_KEYS, _BEAM_VALUE)
+    best = np.take(_BEAM_KEYS[0], per_sub[:, 0])
+    for j in range(1, S):
+        np.maximum(best, np.take(_BEAM_KEYS[j], per_sub[:, j]), out=best)
+    return np.take(_BEAM_VALUE, best)
+
+
+@jit
+def _combine_sub_rays(per_sub, keys, value):
+    """value[max over sub-rays j of keys[j, per_sub[a, j, k]]] per cell (a, k): one pass instead
+    of numpy's five table look-ups (~15 ms -> a few for the default drive)."""
+    A, S, B = per_sub.shape
+    out = np.empty((A, B), np.uint8)
+    best = np.empty(B, np.uint8)
+    for a in range(A):
+        kj = keys[0]
+        for k in range(B):
+            best[k] = kj[per_sub[a, 0, k]]
+        for j in range(1, S):
+            kj = keys[j]
+            for k in range(B):
+                best[k] = max(best[k], kj[per_sub[a, j, k]])
+        for k in range(B):
+            out[a, k] = value[best[k]]
+    return out
 
 
 def _elevation_gain(world: World, iv: Intervals, o_r: np.ndarray, slope: np.ndarray) -> np.ndarray:
@@ -160,7 +224,8 @@ def _elevation_gain(world: World, iv: Intervals, o_r: np.ndarray, slope: np.ndar
 
 def simulate_scan(world: World, route: Route, T_vr: np.ndarray, t0_us: int, rng: np.random.Generator):
     """One rotation whose row 0 is at t0_us: (timestamps, encoder, power uint8 (400, 3768),
-    occupancy truth uint8, visible truth uint8), both truths from the beam-centre sub-ray."""
+    occupancy truth uint8, visible truth uint8, beam-width visible truth uint8), the first two
+    truths from the beam-centre sub-ray, the last from all sub-rays."""
     t = azimuth_times(t0_us)
     S = len(SUB_RAYS)
     iv, o_r, slope = _cast_scan(world, route, T_vr, t, SUB_RAYS)
@@ -176,6 +241,7 @@ def simulate_scan(world: World, route: Route, T_vr: np.ndarray, t0_us: int, rng:
     # elevation gain of each object: angular gap between its vertical extent and the beam centre
     el_gain = _elevation_gain(world, iv, o_r, slope)
     visible = visible_truth(az[centre], cls_c, iv.s_in[centre], el_gain[centre])
+    visible_beam = visible_beam_truth(iv.ray, _TO_RADAR[tid], iv.s_in, el_gain)
     gain = el_gain + 0.002
     gain = np.minimum(gain, 1.0)
     veg = tid == TRAIN_ID["vegetation"]
@@ -206,4 +272,4 @@ def simulate_scan(world: World, route: Route, T_vr: np.ndarray, t0_us: int, rng:
     signal = np.bincount(az[rep][ok] * N_BINS + k[ok], weights=a_rep[ok] * falloff,
                          minlength=N_AZIMUTHS * N_BINS).reshape(N_AZIMUTHS, N_BINS)
     power = to_power(signal, slope.reshape(N_AZIMUTHS, S)[:, S // 2], o_r[::S, 2], rng)
-    return t, encoder_values(), power, truth, visible
+    return t, encoder_values(), power, truth, visible, visible_beam

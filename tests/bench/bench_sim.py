@@ -40,7 +40,7 @@ def run() -> list[Row]:
         route, world = build_scene(0, 40.0)
         t = T0_US + 5_000_000
         T_vr = calib.T_vehicle_sensor("radar")
-        ts, enc, power, _, _ = radar.simulate_scan(world, route, T_vr, t, rng_for(0, "b"))
+        ts, enc, power, _, _, _ = radar.simulate_scan(world, route, T_vr, t, rng_for(0, "b"))
         scan = RadarScan(timestamps=ts, encoder=enc, valid=np.ones(400, bool), power=power)
         rows.append(Row("sim", "radar scan (400 x 3768) + truth", 1e3 * median_time(
             lambda: radar.simulate_scan(world, route, T_vr, t, rng_for(0, "b")), repeat=5), "ms/scan",
