@@ -7,6 +7,7 @@ import numpy as np
 from pipeline.classes import CONSTRUCTION, EMPTY, POLE, VEHICLE
 from pipeline.label_eval import evaluate as ev
 from pipeline.label_eval import report as label_report
+from pipeline.robotcar import RadarScan, save_radar
 from pipeline.stages._io import write_label_png
 from pipeline.stages.polar_labels import write_polar_labels
 
@@ -154,3 +155,39 @@ def test_object_pixels_kept_counts_what_the_cartesian_sampling_keeps():
     near = sampler.nearest(polar, fill=255)
     c = _object_pixels(sampler, polar, near)
     assert c["object_pixels_kept"] < 0.6 * c["object_pixels_held"]     # nearest misses most single cells
+
+
+def test_visible_beam_truth_gets_its_own_table_where_the_drive_has_it(tmp_path):
+    """score_work/score_all score the beam-width visible truth (sim/radar_visible_beam) beside the
+    visible and occupancy ones; a drive without it gets None and the report says so."""
+    seq, work = tmp_path / "seq", tmp_path / "work"
+    centre = _visible()
+    beam = centre.copy()
+    beam[100:110, 480:500] = CONSTRUCTION       # a side sub-ray meets the wall ~0.9 m nearer
+    pred = np.zeros_like(centre)
+    count = np.zeros(centre.shape, np.uint16)
+    pred[100:110, 480] = CONSTRUCTION           # a label on the nearer part of the wall
+    count[100:110, 480] = 2
+    (work / "seq" / "accumulate" / "radar").mkdir(parents=True)
+    write_polar_labels(work / "seq" / "accumulate" / "radar" / "7.npz", pred, count)
+    for d, t in (("radar", _truth()), ("radar_visible", centre), ("radar_visible_beam", beam)):
+        (seq / "sim" / d).mkdir(parents=True)
+        write_label_png(seq / "sim" / d / "7.png", t)
+    save_radar(seq / "radar" / "7.png", RadarScan(timestamps=np.arange(400, dtype=np.int64),
+                                                  encoder=np.arange(400, dtype=np.uint16),
+                                                  valid=np.ones(400, bool), power=np.zeros(centre.shape, np.uint8)))
+    doc = ev.score_work(work, [seq])
+    assert set(doc) == {"visible", "occupancy", "visible_beam"}
+    assert doc["visible"]["classes"]["Construction"]["precision_tol"] == 0.0     # Empty on the centre ray
+    assert doc["visible_beam"]["classes"]["Construction"]["precision_tol"] == 1.0
+    text = label_report.format_report(doc)
+    assert "== weak labels vs VISIBLE truth (what the radar can see) ==" in text
+    assert "== weak labels vs VISIBLE truth over the beam" in text and "OCCUPANCY" in text
+    assert text.count("strict mIoU") == 3
+    for p in (seq / "sim" / "radar_visible_beam").iterdir():
+        p.unlink()
+    doc = ev.score_work(work, [seq])
+    assert doc["visible_beam"] is None and doc["visible"] is not None
+    text = label_report.format_report(doc)
+    assert "no visible truth over the beam under <drive>/sim/radar_visible_beam" in text
+    assert text.count("strict mIoU") == 2

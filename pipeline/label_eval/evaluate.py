@@ -1,14 +1,19 @@
 """``python -m pipeline evaluate-labels``: score the weak radar labels against the simulator's
 truth, and (``--ablations``) show what each design choice is worth.
 
-Two truths, per polar cell (400 x 3768 per radar scan), both on the beam-centre ray at each
-azimuth's own time and pose:
+Three truths, per polar cell (400 x 3768 per radar scan), the first two on the beam-centre ray
+at each azimuth's own time and pose:
 - *visible* (``<seq>/sim/radar_visible/<ts>.png``, the main table): what the radar can see.
   Empty in front of the first object surface the beam meets, that object's class from its
   surface to ~1 m behind it, 255 (hidden) beyond. Hidden cells are never scored.
 - *occupancy* (``<seq>/sim/radar/<ts>.png``, the second table): every cell whose centre lies
   inside an object's footprint (a building's interior too), so LiDAR-derived labels, which
   sit on surfaces, can never fill it.
+- *visible over the beam* (``<seq>/sim/radar_visible_beam/<ts>.png``, its own table, where the
+  drive has it): the visible rule on each of the 5 sub-rays the simulated 1.8° beam sums, then
+  per cell the class a sub-ray sees there (the highest-weight one), else Empty if a sub-ray
+  is Empty there, else hidden: a wall at grazing incidence echoes over metres in front of
+  where the beam centre meets it, which the beam-centre truth calls Empty.
 
 What counts, against either truth:
 - strict (per cell): over cells with prediction != 255 and truth != 255: precision
@@ -220,13 +225,13 @@ def score_outputs(scans: Iterable[tuple[Path, ...]]) -> dict[str, Any]:
     return s.summary()
 
 
-TRUTHS = {"visible": "radar_visible", "occupancy": "radar"}
+TRUTHS = {"visible": "radar_visible", "occupancy": "radar", "visible_beam": "radar_visible_beam"}
 
 
 def pairs_in(work: Path, sequences: list[Path], truth: str = "occupancy") -> list[ScanFiles]:
     """ScanFiles for every accumulated scan of ``sequences`` in the engine's work dir
-    (``<work>/<seq>/accumulate/radar/<ts>.npz``) that has a ``truth`` (visible | occupancy)
-    PNG under ``<seq>/sim/``."""
+    (``<work>/<seq>/accumulate/radar/<ts>.npz``) that has a ``truth`` (visible | occupancy |
+    visible_beam) PNG under ``<seq>/sim/``."""
     out = []
     for seq in sequences:
         for p in sorted((work / seq.name / "accumulate" / "radar").glob("*.npz")):
@@ -237,11 +242,13 @@ def pairs_in(work: Path, sequences: list[Path], truth: str = "occupancy") -> lis
 
 
 def score_work(work: Path, sequences: list[Path]) -> dict[str, Any]:
-    """Both tables for a work dir: ``visible`` (None on a drive simulated before the visible
-    truth existed) and ``occupancy``."""
+    """The tables for a work dir: ``visible`` (None on a drive simulated before the visible
+    truth existed), ``occupancy`` and ``visible_beam`` (None on a drive without it)."""
     vis = pairs_in(work, sequences, "visible")
+    beam = pairs_in(work, sequences, "visible_beam")
     return {"visible": score_outputs(vis) if vis else None,
-            "occupancy": score_outputs(pairs_in(work, sequences, "occupancy"))}
+            "occupancy": score_outputs(pairs_in(work, sequences, "occupancy")),
+            "visible_beam": score_outputs(beam) if beam else None}
 
 
 def stacked_in(work: Path, sequences: list[Path]) -> list[Path]:
@@ -250,7 +257,7 @@ def stacked_in(work: Path, sequences: list[Path]) -> list[Path]:
 
 
 def score_all(work: Path, sequences: list[Path]) -> dict[str, Any]:
-    """Polar tables (visible, occupancy) and the Cartesian one (stacked labels vs stacked
+    """Polar tables (visible, occupancy, visible_beam) and the Cartesian one (stacked labels vs stacked
     visible truth) of one work dir."""
     doc = score_work(work, sequences)
     doc["cartesian"] = score_stacked(stacked_in(work, sequences))

@@ -78,13 +78,19 @@ def format_cartesian(cart: Mapping[str, Any] | None) -> str:
 
 def format_report(doc: Mapping[str, Any]) -> str:
     """Everything ``score_all`` measured, as text: visible truth first (what the radar can see),
-    then the occupancy truth, then the stacked samples."""
+    then the visible truth over the beam's width, the occupancy truth, the stacked samples."""
     parts = []
     if doc.get("visible"):
         parts += ["== weak labels vs VISIBLE truth (what the radar can see) ==", format_label_table(doc["visible"]),
                   format_audit(doc["visible"]["audit"])]
     else:
         parts.append("(no visible truth under <drive>/sim/radar_visible: simulate the drive again to get it)")
+    if doc.get("visible_beam"):
+        parts += ["", "== weak labels vs VISIBLE truth over the beam (all 5 sub-rays of the 1.8 deg beam) ==",
+                  format_label_table(doc["visible_beam"]), format_audit(doc["visible_beam"]["audit"])]
+    else:
+        parts.append("(no visible truth over the beam under <drive>/sim/radar_visible_beam: simulate the "
+                     "drive again to get it)")
     parts += ["", "== weak labels vs OCCUPANCY truth (object footprints, interiors included) ==",
               format_label_table(doc["occupancy"]), "", format_cartesian(doc.get("cartesian"))]
     return "\n".join(parts)
