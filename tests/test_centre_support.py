@@ -14,7 +14,7 @@ import pytest
 from pipeline.classes import CONSTRUCTION, EMPTY, IGNORE, VEHICLE
 from pipeline.errors import ConfigError
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M
-from pipeline.geometry.se3 import se3_from_xyzrpy
+from tests.synthetic_scans import random_scene
 from pipeline.stages import accumulate, point_groups
 from pipeline.stages.label_grid import accumulate_points
 from pipeline.stages.point_gates import centre_supported
@@ -103,22 +103,13 @@ def test_centre_supported_rule():
     assert out[1, 50] == EMPTY                                # Empty cells are never touched
 
 
-def _random_azimuth_poses(rng: np.random.Generator) -> np.ndarray:
-    s = np.linspace(-0.5, 0.5, 400)
-    tilt = rng.uniform(-0.08, 0.08, 2)
-    return np.stack([se3_from_xyzrpy(np.r_[v * 3.0, v * 0.9, v * 0.2, tilt[0], tilt[1] + v * 0.01,
-                                           v * rng.uniform(-0.1, 0.1)]) for v in s])
-
-
 def test_kernel_and_reference_give_the_same_grids_with_support():
     """Random pitched motion, plain parts and PointGroups, both rules: the numba path's grids equal
     the numpy reference's bit for bit with the support on."""
     for seed in range(2):
         rng = np.random.default_rng(seed)
         n = 60000
-        xyz = np.stack([rng.uniform(-90, 90, n), rng.uniform(-90, 90, n), rng.uniform(-3, 3, n)])
-        cls = rng.integers(0, 7, n).astype(np.uint8)
-        C = _random_azimuth_poses(rng)
+        xyz, cls, C = random_scene(rng, n, 90, 3)
         plain = [(xyz.astype(np.float32), cls)]
         groups = [point_groups.PointGroup.of_points(xyz.T, cls, C[100])]
         for parts in (plain, groups):

@@ -12,6 +12,7 @@ import pytest
 from pipeline.classes import CONSTRUCTION, EMPTY, IGNORE, VEHICLE
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M, azimuth_index
 from pipeline.geometry.se3 import se3_from_xyzrpy
+from tests.synthetic_scans import random_scene
 from pipeline.stages import accumulate as acc
 from pipeline.stages import label_grid, point_groups, polar_labels, radar_header
 from pipeline.stages import binning
@@ -302,13 +303,6 @@ def test_resolve_kernel_equals_the_numpy_reference(rule, unlabelled):
     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
 
 
-def _random_azimuth_poses(rng: np.random.Generator) -> np.ndarray:
-    s = np.linspace(-0.5, 0.5, 400)
-    tilt = rng.uniform(-0.08, 0.08, 2)
-    return np.stack([se3_from_xyzrpy(np.r_[v * 3.0, v * 0.9, v * 0.2, tilt[0], tilt[1] + v * 0.01,
-                                           v * rng.uniform(-0.1, 0.1)]) for v in s])
-
-
 @pytest.mark.parametrize("unlabelled", ["empty", "ignore"])
 def test_unlabelled_empty_and_ignore_give_the_reference_grids(unlabelled):
     """The ablations keep today's behaviour exactly: accumulate_points with the kernels gives
@@ -317,9 +311,7 @@ def test_unlabelled_empty_and_ignore_give_the_reference_grids(unlabelled):
     for seed in range(3):
         rng = np.random.default_rng(seed)
         n = 60000
-        xyz = np.stack([rng.uniform(-170, 170, n), rng.uniform(-170, 170, n), rng.uniform(-6, 6, n)])
-        cls = rng.integers(0, 7, n).astype(np.uint8)
-        C = _random_azimuth_poses(rng)
+        xyz, cls, C = random_scene(rng, n, 170, 6)
         plain = [(xyz[:, :n // 2].astype(np.float32), cls[:n // 2]), (xyz[:, n // 2:].astype(np.float32), cls[n // 2:])]
         groups = [point_groups.PointGroup.of_points(xyz[:, :n // 2].T, cls[:n // 2], C[100]),
                   point_groups.PointGroup.of_points(xyz[:, n // 2:].T, cls[n // 2:], C[300])]
