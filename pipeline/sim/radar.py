@@ -32,8 +32,8 @@ import numpy as np
 from pipeline.classes import (BIKE, CONSTRUCTION, EMPTY, IGNORE, PEDESTRIAN, POLE, RADAR_CLASSES, TRAIN_ID,
                               VEGETATION, VEHICLE, trainid_lut)
 from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
+from pipeline.numba_kernels import jit, use_kernels
 from pipeline.sim.radar_power import SIGMA_EL, to_power
-from pipeline.numba_kernels import KERNELS, jit
 from pipeline.sim.raycast import Intervals, candidates, cast
 from pipeline.sim.route import Route
 from pipeline.sim.world import World
@@ -117,7 +117,7 @@ def _fill_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, s_out: np.nd
     keep = (k1 > k0) & (cls > 0)
     order = np.argsort(rank[cls[keep]], kind="stable")      # low priority first, overwritten later
     r_, c_, a_, b_ = ray[keep][order], cls[keep][order], k0[keep][order], k1[keep][order]
-    if KERNELS if kernel is None else kernel:
+    if use_kernels(kernel):
         _fill_runs(flat, r_ * N_BINS + a_, r_ * N_BINS + b_, c_)
         return flat.reshape(N_AZIMUTHS, N_BINS)
     n = b_ - a_
@@ -176,20 +176,31 @@ _BEAM_VALUE[1] = EMPTY
 _BEAM_VALUE[_BEAM_KEYS[:, list(TRUTH_PRIORITY)].ravel()] = np.tile(TRUTH_PRIORITY, len(SUB_WEIGHTS))
 
 
+def sub_ray_truths(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, el_gain: np.ndarray) -> np.ndarray:
+    """visible_truth of each sub-ray, uint8 (N_AZIMUTHS, S, N_BINS), from the intervals of all
+    sub-rays (ray = azimuth * S + sub-ray); [:, S // 2] is the beam-centre visible truth."""
+    S = len(SUB_WEIGHTS)
+    return visible_truth(ray, cls, s_in, el_gain, n_rays=N_AZIMUTHS * S).reshape(N_AZIMUTHS, S, N_BINS)
+
+
+def combine_sub_rays(per_sub: np.ndarray, kernel: bool | None = None) -> np.ndarray:
+    """Beam-width visible grid uint8 (N_AZIMUTHS, N_BINS) from ``sub_ray_truths``: per cell the
+    object class of the highest-weight sub-ray that sees one (equal weights: TRUTH_PRIORITY),
+    else Empty where any sub-ray is Empty, else IGNORE (a numba loop unless kernel=False /
+    RSS_NUMBA=0)."""
+    if use_kernels(kernel):
+        return _combine_sub_rays(per_sub, _BEAM_KEYS, _BEAM_VALUE)
+    best = np.take(_BEAM_KEYS[0], per_sub[:, 0])
+    for j in range(1, per_sub.shape[1]):
+        np.maximum(best, np.take(_BEAM_KEYS[j], per_sub[:, j]), out=best)
+    return np.take(_BEAM_VALUE, best)
+
+
 def visible_beam_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, el_gain: np.ndarray,
                        kernel: bool | None = None) -> np.ndarray:
     """Beam-width visible grid uint8 (N_AZIMUTHS, N_BINS) from the intervals of all sub-rays
-    (ray = azimuth * S + sub-ray): visible_truth per sub-ray, then per cell the object class of
-    the highest-weight sub-ray that sees one (equal weights: TRUTH_PRIORITY), else Empty where
-    any sub-ray is Empty, else IGNORE (a numba loop unless kernel=False / RSS_NUMBA=0)."""
-    S = len(SUB_WEIGHTS)
-    per_sub = visible_truth(ray, cls, s_in, el_gain, n_rays=N_AZIMUTHS * S).reshape(N_AZIMUTHS, S, N_BINS)
-    if KERNELS if kernel is None else kernel:
-        return _combine_sub_rays(per_sub, _BEAM_KEYS, _BEAM_VALUE)
-    best = np.take(_BEAM_KEYS[0], per_sub[:, 0])
-    for j in range(1, S):
-        np.maximum(best, np.take(_BEAM_KEYS[j], per_sub[:, j]), out=best)
-    return np.take(_BEAM_VALUE, best)
+    (ray = azimuth * S + sub-ray): ``combine_sub_rays`` of ``sub_ray_truths``."""
+    return combine_sub_rays(sub_ray_truths(ray, cls, s_in, el_gain), kernel)
 
 
 @jit
@@ -240,8 +251,9 @@ def simulate_scan(world: World, route: Route, T_vr: np.ndarray, t0_us: int, rng:
 
     # elevation gain of each object: angular gap between its vertical extent and the beam centre
     el_gain = _elevation_gain(world, iv, o_r, slope)
-    visible = visible_truth(az[centre], cls_c, iv.s_in[centre], el_gain[centre])
-    visible_beam = visible_beam_truth(iv.ray, _TO_RADAR[tid], iv.s_in, el_gain)
+    per_sub = sub_ray_truths(iv.ray, _TO_RADAR[tid], iv.s_in, el_gain)
+    visible = np.ascontiguousarray(per_sub[:, S // 2])      # the beam-centre sub-ray's
+    visible_beam = combine_sub_rays(per_sub)
     gain = el_gain + 0.002
     gain = np.minimum(gain, 1.0)
     veg = tid == TRAIN_ID["vegetation"]

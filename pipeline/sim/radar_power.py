@@ -14,7 +14,7 @@ import numpy as np
 from numba.core.extending import intrinsic
 
 from pipeline.geometry.polar import N_AZIMUTHS, N_BINS, RADAR_RESOLUTION_M
-from pipeline.numba_kernels import KERNELS, jit, jit_inline
+from pipeline.numba_kernels import jit, jit_inline, use_kernels
 
 BEAM_EL_HALF_DEG = 1.8               # half-power half-width in elevation
 SIGMA_EL = np.radians(BEAM_EL_HALF_DEG / 1.177)
@@ -35,7 +35,7 @@ def to_power(signal: np.ndarray, slope: np.ndarray, oz: np.ndarray, rng: np.rand
     between numpy's transcendental functions (arctan2, exp, log10 stay numpy), in
     to_power_reference's order of float32 / float64 operations: the same image bit for bit
     and the same random numbers, in ~1/3 of the time."""
-    if not (KERNELS if kernel is None else kernel) or not _LOG10_ONE_IS_ZERO:
+    if not use_kernels(kernel) or not _LOG10_ONE_IS_ZERO:
         return to_power_reference(signal, slope, oz, rng)
     # ground clutter exponent; arctan2 once per distinct radar height (one on a flat route)
     uz, inv = np.unique(oz, return_inverse=True)
