@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.engine.fingerprint import PortablePaths, canonical_json, item_parts, portable_paths
-from pipeline.engine.plan import PART_NAMES, PlannedItem, compact_items, output_path
+from pipeline.engine.plan import PART_NAMES, PlannedItem, compact_items
 from pipeline.stage_api import Item
 
 
@@ -102,7 +102,7 @@ def test_planned_item_derives_output_and_parts():
     work = Path("/w")
     pi = PlannedItem(stage="fuse", item=Item(key="s/velodyne_left/7"), work=work, ext=".npz",
                      part_values=tuple(parts.values()), fingerprint="fp")
-    assert (pi.output, pi.rel_output) == output_path(work, "fuse", "s/velodyne_left/7", ".npz")
+    assert pi.output == Path("/w/s/fuse/velodyne_left/7.npz")
     assert pi.rel_output == "s/fuse/velodyne_left/7.npz"
     assert pi.parts == parts and pi.key == "s/velodyne_left/7"
     assert not hasattr(pi, "__dict__")      # slots: no per-item dict

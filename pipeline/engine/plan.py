@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import Config, to_plain
-from pipeline.engine.fingerprint import (FileHashCache, canonical_json, code_hash, dataset_fingerprint, portable_paths,
+from pipeline.engine.fingerprint import (FileHashCache, canonical_json, code_hash, dataset_fingerprint,
                                          fingerprint_of, PortablePaths, item_parts, short_hash, why_changed)
 from pipeline.engine.calibration import CalibrationDigests, param_files
 from pipeline.engine.item_filter import ItemFilter, needed_only
@@ -46,8 +46,7 @@ class PlannedItem:
     @property
     def rel_output(self) -> str:
         """The output path relative to <work>: ``<sequence>/<stage>/<sub/path><ext>``."""
-        seq, _, sub = self.item.key.partition("/")
-        return f"{seq}/{self.stage}/{sub}{self.ext}"
+        return relative_output(self.stage, self.item.key, self.ext)
 
     @property
     def output(self) -> Path:
@@ -102,13 +101,9 @@ def schema_version() -> int:
     return int(getattr(shards, "SCHEMA_VERSION", SCHEMA_VERSION_DEFAULT))
 
 
-def output_path(work: Path, stage: str, key: str, ext: str) -> tuple[Path, str]:
-    """``<work>/<sequence>/<stage>/<sub/path><ext>`` (absolute, and relative to work)."""
-    rel = _rel_output(stage, key, ext)
-    return Path(work) / rel, rel
-
-
-def _rel_output(stage: str, key: str, ext: str) -> str:
+def relative_output(stage: str, key: str, ext: str) -> str:
+    """``<sequence>/<stage>/<sub/path><ext>``, the output path relative to <work>; a key not of
+    the form ``<sequence>/<sub/path>`` (or with ``..`` or empty parts) is an error."""
     seq, sep, sub = key.partition("/")
     names = key.split("/")
     if not sep or not sub or key.startswith("/") or ".." in names or "" in names:
@@ -138,7 +133,7 @@ def build_plan(config: Config, *, hash_progress: bool = False, item_filter: Item
     for stage in plan.stages:
         plain_params = to_plain(config.stage_params(stage))
         params_json = canonical_json(portable(plain_params))
-        files_part = _param_files_part(plain_params, roots, cache)
+        files_part = _param_files_part(plain_params, portable, cache)
         records = StageManifest(config.work_dir, stage).load()
         out = []
         for it in planned[stage]:
@@ -153,7 +148,7 @@ def build_plan(config: Config, *, hash_progress: bool = False, item_filter: Item
                                upstream=[(s, k, plan.index[(s, k)].fingerprint) for s, k in it.deps],
                                meta=None, meta_json=meta_json, seed=config.seed,
                                calibration=cal_part, poses=pose_part, param_files=files_part)
-            _rel_output(stage, it.key, plan.exts[stage])       # a bad key fails the plan
+            relative_output(stage, it.key, plan.exts[stage])   # a bad key fails the plan
             pi = PlannedItem(stage=stage, item=it, work=work, ext=plan.exts[stage], part_values=tuple(parts.values()),
                              fingerprint=fingerprint_of(parts), record=records.get(it.key))
             pi.state, pi.reason = classify(pi)
@@ -253,13 +248,13 @@ def check_pose_files(config: Config) -> None:
                                 f"{type(err).__name__}: {err}") from None
 
 
-def _param_files_part(plain_params: Any, roots: list[tuple[str, str]], cache: FileHashCache) -> str:
+def _param_files_part(plain_params: Any, portable: PortablePaths, cache: FileHashCache) -> str:
     """Hash of (portable path, content hash) of the files a stage's params name ('' = none)."""
     files = param_files(plain_params)
     if not files:
         return ""
     digests = cache.digests(files)
-    return short_hash(canonical_json([[portable_paths(f, roots), digests[f]] for f in files]))
+    return short_hash(canonical_json([[portable(f), digests[f]] for f in files]))
 
 
 def _check_items(stage: str, items: list, upstream: tuple[str, ...], planned: dict[str, list[Item]]) -> None:
