@@ -193,24 +193,13 @@ def _padded_pixel(x, y, clip, hi, W):
     return np.int32(x) * np.int32(W + 2) + np.int32(y)
 
 
-@jit_inline
-def _count_run(p, last, run, count):
-    """A ray stays ~10 bins in a pixel, so its cells are counted by runs: pixel ``p`` follows
-    a run of ``run`` cells in ``last``; a new pixel adds that run to ``count``. Returns the
-    (pixel, length) of the run now open (the caller adds the last one)."""
-    if p != last:
-        if run:
-            count[last] += run
-        last, run = p, 0
-    return last, run + 1
-
-
 @jit
 def _ray_pixels_kernel(rows, cols, r, safe, W, out, count):
     """``_block_pixels_kernel`` of all azimuth rows with the products computed in place
     (``_fused_products``), no (2n, nb) buffer: where ``blas_is_fused``. Only the products
-    differ from ``_block_pixels_kernel`` (FMA here, BLAS's there); the pixel and count steps
-    are the shared helpers."""
+    differ from ``_block_pixels_kernel`` (FMA here, BLAS's there); the pixel step is the shared
+    ``_padded_pixel``. The run count is written out in both kernels on purpose: as an inline
+    helper returning (pixel, run) it made both 7x slower (cell_pixels 21 ms instead of 3)."""
     hi = W + 1.0
     for a in range(out.shape[0]):
         r0, r1, c0, c1 = rows[a, 0], rows[a, 1], cols[a, 0], cols[a, 1]
@@ -218,7 +207,11 @@ def _ray_pixels_kernel(rows, cols, r, safe, W, out, count):
         for b in range(out.shape[1]):
             p = _padded_pixel(_fma(r1, r[b], r0), _fma(c1, r[b], c0), b >= safe, hi, W)
             out[a, b] = p
-            last, run = _count_run(p, last, run, count)
+            if p != last:                    # a ray stays ~10 bins in a pixel: count runs
+                if run:
+                    count[last] += run
+                last, run = p, 0
+            run += 1
         if run:
             count[last] += run
 
@@ -249,7 +242,11 @@ def _block_pixels_kernel(f, safe, W, out, count):
         for b in range(f.shape[1]):
             p = _padded_pixel(f[r, b], f[n + r, b], b >= safe, hi, W)
             out[r, b] = p
-            last, run = _count_run(p, last, run, count)
+            if p != last:                    # a ray stays ~10 bins in a pixel: count runs
+                if run:
+                    count[last] += run
+                last, run = p, 0
+            run += 1
         if run:
             count[last] += run
 
