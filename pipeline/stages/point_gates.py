@@ -124,7 +124,8 @@ def centre_supported(label: np.ndarray, count: np.ndarray, hits: np.ndarray, dep
     it echoes from there to about the object's depth behind it. A surface that crosses an
     azimuth cell obliquely (a wall along the street, seen at grazing incidence) fills that
     cell's whole range extent with points, metres of it in front of where the beam centre
-    meets the wall: the radar sees Empty there on its beam centre. An object cell is kept when
+    meets the wall, which the beam-centre visible truth calls Empty (the 1.8 deg beam still
+    echoes from there: off by default, see accumulate). An object cell is kept when
     a hit lies in it or at most ``depth_bins`` in front of it on its azimuth; the others keep
     their count (a return was there: free space never carves them) and take ignore (255)."""
     hits = np.asarray(hits, bool).reshape(label.shape)
