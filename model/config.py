@@ -1,5 +1,6 @@
-"""The trainer's settings (stages.yaml ``train:``) as a torch-free dataclass: its fields, their
-defaults (what stages.yaml asks) and the rules across them. ``pipeline.config`` reads and checks
+"""The trainers' settings as torch-free dataclasses: RSS-Net's (stages.yaml ``train:``) and the
+camera segmenter's (``segmenter:``, model/segmenter.py): their fields, their defaults (what
+stages.yaml asks) and the rules across them. ``pipeline.config`` reads and checks
 the section (and command-line overrides) against it; this module imports nothing of the pipeline.
 """
 
@@ -8,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal, Optional
 
 
@@ -68,9 +70,81 @@ class TrainConfig:
                 raise ValueError(msg)
 
 
-def config_dict(cfg: TrainConfig) -> dict[str, Any]:
-    """Plain-dict form (for checkpoints and metrics)."""
-    return dataclasses.asdict(cfg)
+ALL_CAMERAS = ("stereo/centre", "mono_left", "mono_right", "mono_rear")
 
 
-__all__ = ["TrainConfig", "config_dict"]
+@dataclass
+class SegmenterConfig:
+    """stages.yaml ``segmenter:``: the DeepLabv3+ of stage 1 (model/deeplab.py), trained on
+    simulated drives of seeds no label dataset uses (0 is the default drive, 1..16 the town's),
+    scored on held-out drives of other seeds. Relative paths resolve against the config file."""
+
+    drives_root: Path = Path("data/raw/segmenter")   # drive <s> is <drives_root>/seed-<s:03d>
+    train_seeds: tuple[int, ...] = (901, 902, 903, 904)
+    heldout_seeds: tuple[int, ...] = (951, 952)
+    seconds: float = 12.0                    # length of each drive
+    preset: Literal["default", "small", "tiny"] = "default"   # default: full-size camera images
+    workers: int = 2                         # drives simulated at once (one process each)
+    cameras: tuple[str, ...] = ALL_CAMERAS
+    frame_stride: int = 4                    # every n-th image of each camera of the train drives
+    heldout_frame_stride: int = 8            # ... of the held-out drives (scored at full image size)
+    input_size: tuple[int, int] = (240, 320)  # [H, W] the network sees (stages.segment.input_size)
+    width: float = 0.5                       # MobileNetV2 / head width multiplier
+    steps: int = 600                         # updates of batch_size images
+    batch_size: int = 8
+    lr: float = 0.004                        # AdamW peak; 5 % warm-up, cosine decay to 5 %
+    weight_decay: float = 0.0001
+    class_weighting: Literal["none", "sqrt_inverse"] = "sqrt_inverse"   # loss weight ~ 1/sqrt(pixel share)
+    max_class_weight: float = 10.0           # ... capped at this many times the mean pixel's
+    scale_range: tuple[float, float] = (0.75, 1.5)   # random rescale of each image, then crop / pad
+    flips: bool = True                       # random horizontal flips
+    color_jitter: float = 0.2                # random brightness / contrast change of up to this fraction
+    threads: int = 2                         # torch CPU threads while training (0 = torch's default)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    amp: bool = True                         # CUDA only: bf16 autocast (fp16 + GradScaler where bf16 is missing)
+    seed: int = 0
+    checkpoint_every: int = 100              # steps between atomic checkpoints (a rerun resumes)
+    eval_batch_size: int = 4
+    out: Path = Path("data/models/deeplab_sim.ts")   # the exported TorchScript model
+    run_dir: Path = Path("data/runs/segmenter")       # checkpoint, cached images, scores
+
+    def validate(self) -> None:
+        """ValueError ``"<field>: <what is wrong>"`` for an impossible value."""
+        seeds = tuple(self.train_seeds) + tuple(self.heldout_seeds)
+        checks = [
+            (len(self.train_seeds) >= 1, "train_seeds: needs at least one seed"),
+            (len(self.heldout_seeds) >= 1, "heldout_seeds: needs at least one seed"),
+            (len(set(self.train_seeds)) == len(self.train_seeds), "train_seeds: a seed is listed twice"),
+            (len(set(self.heldout_seeds)) == len(self.heldout_seeds), "heldout_seeds: a seed is listed twice"),
+            (not set(self.train_seeds) & set(self.heldout_seeds),
+             f"heldout_seeds: {sorted(set(self.train_seeds) & set(self.heldout_seeds))} also in train_seeds"),
+            (all(s >= 0 for s in seeds), "train_seeds: seeds must be >= 0"),
+            (self.seconds > 0, "seconds: must be > 0"), (self.workers >= 1, "workers: must be >= 1"),
+            (len(self.cameras) >= 1, "cameras: needs at least one camera"),
+            (len(set(self.cameras)) == len(self.cameras), "cameras: a camera is listed twice"),
+            (self.frame_stride >= 1, "frame_stride: must be >= 1"),
+            (self.heldout_frame_stride >= 1, "heldout_frame_stride: must be >= 1"),
+            (min(self.input_size) >= 16, "input_size: [height, width] must both be >= 16"),
+            (self.width > 0, "width: must be > 0"), (self.steps >= 1, "steps: must be >= 1"),
+            (self.batch_size >= 1, "batch_size: must be >= 1"), (self.lr > 0, "lr: must be > 0"),
+            (self.weight_decay >= 0, "weight_decay: must be >= 0"),
+            (self.max_class_weight >= 1, "max_class_weight: must be >= 1"),
+            (0 < self.scale_range[0] <= self.scale_range[1], "scale_range: must be [low, high] with 0 < low <= high"),
+            (0 <= self.color_jitter < 1, "color_jitter: must be in [0, 1)"),
+            (self.threads >= 0, "threads: must be >= 0"),
+            (self.checkpoint_every >= 1, "checkpoint_every: must be >= 1"),
+            (self.eval_batch_size >= 1, "eval_batch_size: must be >= 1"),
+            (Path(self.out).suffix == ".ts", "out: expected a .ts file (TorchScript)"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(msg)
+
+
+def config_dict(cfg: TrainConfig | SegmenterConfig) -> dict[str, Any]:
+    """Plain-dict form (for checkpoints and metrics; paths as strings)."""
+    return {k: str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
+            for k, v in dataclasses.asdict(cfg).items()}
+
+
+__all__ = ["TrainConfig", "SegmenterConfig", "config_dict"]

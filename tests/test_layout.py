@@ -26,10 +26,12 @@ LAYERS: list[tuple[str, ...]] = [
     ("model",),
     ("pipeline.__main__",),
 ]
-# The one import allowed to point up: the train section's schema is model.config.TrainConfig
-# (torch-free, importing nothing of the pipeline), read by pipeline.config to check stages.yaml's
-# train: section with the same checker as every other section.
-UPWARD_ALLOWED = {("pipeline.config", "model.config"), ("pipeline.config.train", "model.config")}
+# The one import allowed to point up: the train and segmenter sections' schemas are
+# model.config.TrainConfig and SegmenterConfig (torch-free, importing nothing of the pipeline),
+# read by pipeline.config to check stages.yaml's train: and segmenter: sections with the same
+# checker as every other section.
+UPWARD_ALLOWED = {("pipeline.config", "model.config"), ("pipeline.config.train", "model.config"),
+                  ("pipeline.config.segmenter", "model.config")}
 MAX_LINES = 400
 MAX_FUNCTION_LINES = 80
 REASON = re.compile(r"longer than \d+ lines", re.IGNORECASE)   # "Longer than 400 lines because ..."

@@ -4,7 +4,7 @@ The one owner of reading and checking the config: ``located`` reads the YAML kee
 of every key (and merges ``base:`` files), ``checker`` checks values against type hints,
 ``sections`` holds the dataset/paths/shards/remote sections, ``stage_params`` each stage's
 ``Params``, ``train`` the trainer's ``model.config.TrainConfig`` and its command-line
-overrides. Relative paths resolve against the config file's directory. Imports neither torch
+overrides, ``segmenter`` stage 1's DeepLab trainer's ``model.config.SegmenterConfig``. Relative paths resolve against the config file's directory. Imports neither torch
 nor dask.
 """
 
@@ -22,12 +22,13 @@ from pipeline.config.checker import Checker, to_plain
 from pipeline.config.located import dotted, read_doc
 from pipeline.config.sections import (DatasetSection, PathsSection, RemoteSection, ShardsSection, check_dataset_section,
                                       check_remote, check_shards)
+from pipeline.config.segmenter import check_segmenter
 from pipeline.config.stage_params import check_stages
 from pipeline.config.train import check_train, with_overrides
 from pipeline.errors import ConfigError
 
 if TYPE_CHECKING:
-    from model.config import TrainConfig
+    from model.config import SegmenterConfig, TrainConfig
 
 REQUIRED_TOP = ("dataset", "stages")
 _LOCATED = re.compile(r"^[^\n]*:\d+: ")   # "<file>:<line>: ...": a message that names its place
@@ -53,6 +54,7 @@ class Config:
     _modules: dict[str, str] = field(repr=False, default_factory=dict)
     _lines: dict[tuple, int] = field(repr=False, default_factory=dict)
     _files: dict[tuple, str] = field(repr=False, default_factory=dict)
+    segmenter: "SegmenterConfig | None" = None
 
     def stage_params(self, name: str) -> Any:
         """The stage's validated ``Params`` instance."""
@@ -95,7 +97,8 @@ class Config:
         parts = head.strip().split(".")
         if isinstance(err, ConfigError) and _LOCATED.match(msg):
             return err
-        if sep and len(parts) >= 2 and parts[0] in ("stages", "dataset", "paths", "shards", "remote", "train"):
+        sections = ("stages", "dataset", "paths", "shards", "remote", "train", "segmenter")
+        if sep and len(parts) >= 2 and parts[0] in sections:
             path = tuple(parts)
             line = self.line_of(*path)
             if line:
@@ -164,13 +167,16 @@ def load_config(path: str | Path, *, check_paths: bool = True) -> Config:
     remote = check_remote(chk, loc, doc.get("remote"))
     stages = check_stages(chk, loc, doc["stages"])
     train = check_train(chk, loc, doc.get("train"))
+    segmenter = check_segmenter(chk, loc, doc.get("segmenter"), dataset=dataset,
+                                segment=stages.params.get("segment"))
 
     raw_dataset = to_plain(dataset)
     if dataset.simulate is None:
         del raw_dataset["simulate"]
     raw = {"dataset": raw_dataset, "paths": to_plain(paths), "seed": seed, "stages": stages.raw,
-           "shards": to_plain(shards), "remote": to_plain(remote), "train": to_plain(train)}
+           "shards": to_plain(shards), "remote": to_plain(remote), "train": to_plain(train),
+           "segmenter": to_plain(segmenter)}
     lines = {k: v for k, v in loc.lines.items() if k[:1] != ("__key__",)}
     return Config(path=path.resolve(), raw=raw, dataset=dataset, paths=paths, seed=seed, shards=shards,
                   remote=remote, train=train, stage_names=list(stages.params), _params=stages.params,
-                  _modules=stages.modules, _lines=lines, _files=dict(loc.files))
+                  _modules=stages.modules, _lines=lines, _files=dict(loc.files), segmenter=segmenter)

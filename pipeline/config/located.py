@@ -16,7 +16,7 @@ import yaml
 
 from pipeline.errors import ConfigError
 
-TOP_LEVEL = ("base", "dataset", "paths", "seed", "stages", "shards", "remote", "train")
+TOP_LEVEL = ("base", "dataset", "paths", "seed", "stages", "shards", "remote", "train", "segmenter")
 BASE_KEY = "base"                    # a config file this one extends (deep-merged; this file wins)
 
 

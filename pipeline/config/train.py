@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import typing
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
 import yaml
@@ -42,11 +43,11 @@ def check_train(chk: Checker, loc: Located, body: Any) -> "TrainConfig":
     return _validated(chk.dataclass(body, train_config_class(loc), TRAIN), loc)
 
 
-def _validated(train: "TrainConfig", loc: Location) -> "TrainConfig":
+def _validated(train: "TrainConfig", loc: Location, section: tuple = TRAIN) -> "TrainConfig":
     try:
         train.validate()
     except ValueError as err:
-        raise field_error(loc, TRAIN, str(err), type(train)) from None
+        raise field_error(loc, section, str(err), type(train)) from None
     return train
 
 
@@ -73,24 +74,27 @@ def parse_overrides(args: Sequence[str], names: Sequence[str]) -> dict[str, str]
     return out
 
 
-def with_overrides(train: "TrainConfig", args: Sequence[str]) -> "TrainConfig":
+def with_overrides(train: "TrainConfig", args: Sequence[str], section: str = "train") -> "TrainConfig":
     """``train`` with the command-line overrides ``args`` (``--key value`` / ``--key=value``).
 
     Each value is read as YAML (``2``, ``0.5``, ``false``, ``null``), a string field's as the
     text itself, and checked against the field's type by the same checker as stages.yaml; an
-    error names the key (``command line: train.epochs: expected an integer, got 'two'``)."""
+    error names the key (``command line: train.epochs: expected an integer, got 'two'``).
+    ``section`` names the config section the dataclass is (``segmenter`` for SegmenterConfig);
+    a relative path given here resolves against the current directory."""
     cls = type(train)
     hints = typing.get_type_hints(cls)
     where = CommandLine()
-    chk = Checker(where, base_dir=where.dir_of(TRAIN))
+    top = (section,)
+    chk = Checker(where, base_dir=where.dir_of(top))
     values = {}
     for key, text in parse_overrides(args, [f.name for f in dataclasses.fields(cls)]).items():
-        if hints[key] is str:
+        if hints[key] in (str, Path):
             value = text
         else:
             try:
                 value = yaml.safe_load(text)
             except yaml.YAMLError:
-                raise where.error(TRAIN + (key,), f"not a YAML value: {text!r}") from None
-        values[key] = chk.value(value, hints[key], TRAIN + (key,))
-    return _validated(dataclasses.replace(train, **values), where) if values else train
+                raise where.error(top + (key,), f"not a YAML value: {text!r}") from None
+        values[key] = chk.value(value, hints[key], top + (key,))
+    return _validated(dataclasses.replace(train, **values), where, top) if values else train
