@@ -22,12 +22,12 @@ segmenter:                           # python -m model.segmenter train | export 
   seconds: 12                        # per drive (~34 s of one core each at full camera size)
   preset: default                    # full-size cameras (1280 x 960 stereo, 1024 x 1024 mono)
   frame_stride: 4                    # every 4th image of each of the four cameras: ~590 train images
-  heldout_frame_stride: 8            # ~150 held-out images, scored at full size through the torchscript backend
+  heldout_frame_stride: 12           # ~100 held-out images, scored at full size through the torchscript backend
   input_size: [240, 320]             # what the network sees (a quarter of the stereo image's side)
   width: 0.5                         # MobileNetV2 x0.5 backbone, 128-channel ASPP / decoder: 0.71 M parameters
-  steps: 600                         # batches of 8 images (~1 s each on this 2-core CPU)
+  steps: 450                         # batches of 8 images
   batch_size: 8
   lr: 0.004
-  threads: 2
+  threads: 1                         # 2 threads collapse on a shared 2-core CPU when another process takes a core
   out: data/models/deeplab_sim.ts
   run_dir: data/runs/segmenter

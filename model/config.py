@@ -87,10 +87,10 @@ class SegmenterConfig:
     workers: int = 2                         # drives simulated at once (one process each)
     cameras: tuple[str, ...] = ALL_CAMERAS
     frame_stride: int = 4                    # every n-th image of each camera of the train drives
-    heldout_frame_stride: int = 8            # ... of the held-out drives (scored at full image size)
+    heldout_frame_stride: int = 12           # ... of the held-out drives (scored at full image size)
     input_size: tuple[int, int] = (240, 320)  # [H, W] the network sees (stages.segment.input_size)
     width: float = 0.5                       # MobileNetV2 / head width multiplier
-    steps: int = 600                         # updates of batch_size images
+    steps: int = 450                         # updates of batch_size images
     batch_size: int = 8
     lr: float = 0.004                        # AdamW peak; 5 % warm-up, cosine decay to 5 %
     weight_decay: float = 0.0001
@@ -99,7 +99,9 @@ class SegmenterConfig:
     scale_range: tuple[float, float] = (0.75, 1.5)   # random rescale of each image, then crop / pad
     flips: bool = True                       # random horizontal flips
     color_jitter: float = 0.2                # random brightness / contrast change of up to this fraction
-    threads: int = 2                         # torch CPU threads while training (0 = torch's default)
+    threads: int = 1                         # torch CPU threads while training (0 = torch's default); 1: on a
+                                             # shared 2-core CPU, 2 threads collapse (5x slower) when another
+                                             # process takes a core, 1 thread does not
     device: Literal["auto", "cpu", "cuda"] = "auto"
     amp: bool = True                         # CUDA only: bf16 autocast (fp16 + GradScaler where bf16 is missing)
     seed: int = 0

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -71,12 +72,22 @@ def run_evaluate(cfg: SegmenterConfig, segment_params: Any, *, progress: bool, t
     return result
 
 
+def cpu_seconds() -> float:
+    """CPU time (user + system) of this process and of its finished children."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def timed(timings: dict, name: str, fn: Callable[[], Any]) -> Any:
-    """``fn()``, its wall time added to ``timings[name]`` (seconds) and printed."""
-    t0 = time.perf_counter()
+    """``fn()``, its wall time added to ``timings[name]`` and its CPU time (this process and
+    the simulator's) to ``timings["cpu"][name]`` (seconds; on a shared machine the CPU time
+    says what the phase costs, the wall time what it took), both printed."""
+    t0, c0 = time.perf_counter(), cpu_seconds()
     out = fn()
+    cpu = timings.setdefault("cpu", {})
     timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
-    print(f"[{name}: {timings[name]:.1f} s]", flush=True)
+    cpu[name] = cpu.get(name, 0.0) + cpu_seconds() - c0
+    print(f"[{name}: {timings[name]:.1f} s wall, {cpu[name]:.1f} s CPU]", flush=True)
     return out
 
 
@@ -90,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args, overrides = parser.parse_known_args(argv)
     cfg, segment_params = load_segmenter_config(args.config, overrides)
-    progress, timings, t0 = not args.no_progress, {}, time.perf_counter()
+    progress, timings, t0, c0 = not args.no_progress, {"cpu": {}}, time.perf_counter(), cpu_seconds()
     if args.phase == "all":      # every drive at once: the held-out ones simulate beside the others
         from model.segmenter_data import ensure_drives
         timed(timings, "simulate", lambda: ensure_drives(cfg, cfg.train_seeds + cfg.heldout_seeds, progress=progress))
@@ -102,10 +113,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.phase in ("evaluate", "all"):
         run_evaluate(cfg, segment_params, progress=progress, timings=timings)
     timings["total"] = time.perf_counter() - t0
+    timings["cpu"]["total"] = cpu_seconds() - c0
     if args.phase == "all":
         from model.train import save_json
         save_json(Path(cfg.run_dir) / TIMINGS_JSON, timings)
-    print("wall time: " + json.dumps({k: round(v, 1) for k, v in timings.items()}))
+    print("wall time: " + json.dumps({k: round(v, 1) for k, v in timings.items() if k != "cpu"}))
+    print("CPU time: " + json.dumps({k: round(v, 1) for k, v in timings["cpu"].items()}))
     return 0
 
 
