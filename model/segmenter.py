@@ -53,7 +53,8 @@ def run_train(cfg: SegmenterConfig, *, fresh: bool, progress: bool, timings: dic
     from model import segmenter_data as data
     from model.segmenter_train import train
 
-    drives = timed(timings, "simulate_train_drives", lambda: data.ensure_drives(cfg, cfg.train_seeds, progress=progress))
+    drives = timed(timings, "simulate_train_drives",
+                   lambda: data.ensure_drives(cfg, cfg.train_seeds, progress=progress))
     frames = data.train_frames(cfg, drives)
     arrays = timed(timings, "cache_images", lambda: data.cached_arrays(cfg, frames, progress=progress))
     return timed(timings, "train", lambda: train(cfg, arrays, fresh=fresh, progress=progress))

@@ -141,7 +141,8 @@ def load_frame(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
     return rgb, truth
 
 
-def heldout_frames(cfg: SegmenterConfig, drives: Sequence[Path] | None = None) -> Iterator[tuple[np.ndarray, np.ndarray, dict]]:
+def heldout_frames(cfg: SegmenterConfig,
+                   drives: Sequence[Path] | None = None) -> Iterator[tuple[np.ndarray, np.ndarray, dict]]:
     """(rgb, truth, meta) of every held-out frame at full size: what evaluation scores, for any
     tool that wants the same images (an oracle calibration). ``drives`` default: the held-out
     seeds' drives (simulated where missing). ``meta`` also names the ``image`` and ``truth`` files."""

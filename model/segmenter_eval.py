@@ -96,8 +96,8 @@ def table(result: dict[str, Any]) -> str:
             continue
         row = f"| {i} | {name} | {100 * net['pixels'][name] / total:.2f} % | {fmt(net['iou'][name])} |"
         lines.append(row + (f" {fmt(oracle['iou'][name])} |" if oracle else ""))
-    lines.append(f"| | **mIoU** (present classes) | | **{fmt(net['miou'])}** |" + (f" {fmt(oracle['miou'])} |" if oracle else ""))
-    lines.append(f"| | pixel accuracy | | {fmt(net['pixel_accuracy'])} |" + (f" {fmt(oracle['pixel_accuracy'])} |" if oracle else ""))
+    for label, key in (("**mIoU** (present classes)", "miou"), ("pixel accuracy", "pixel_accuracy")):
+        lines.append(f"| | {label} | | {fmt(net[key])} |" + (f" {fmt(oracle[key])} |" if oracle else ""))
     return "\n".join(lines)
 
 

@@ -156,6 +156,9 @@ def train(cfg: SegmenterConfig, arrays: Arrays, *, fresh: bool = False, progress
         start, log = _resume(run_dir / LAST, cfg, arrays, model, optimizer, device)
     print(f"DeepLabv3+ width {cfg.width}: {count_parameters(model):,} parameters; {len(arrays.y)} images of "
           f"{arrays.y.shape[1]}x{arrays.y.shape[2]}; {cfg.steps} steps of {cfg.batch_size} on {device}", flush=True)
+    if start >= cfg.steps:
+        print(f"already trained for {start} steps (segmenter.steps = {cfg.steps}); nothing to do "
+              "(--fresh to start over)")
     model.train()
     bar = tqdm(range(start, cfg.steps), total=cfg.steps, initial=start, desc="train", disable=not progress,
                dynamic_ncols=True)
@@ -174,7 +177,8 @@ def train(cfg: SegmenterConfig, arrays: Arrays, *, fresh: bool = False, progress
         scaler.update()
         window.append(float(loss.detach()))
         done = step + 1 - start
-        bar.set_postfix(loss=f"{np.mean(window):.3f}", img_s=f"{done * cfg.batch_size / (time.perf_counter() - t0):.1f}")
+        rate = done * cfg.batch_size / (time.perf_counter() - t0)
+        bar.set_postfix(loss=f"{np.mean(window):.3f}", img_s=f"{rate:.1f}")
         if (step + 1) % 20 == 0 or step + 1 == cfg.steps:
             log.append({"step": step + 1, "loss": float(np.mean(window))})
             window = []
@@ -188,7 +192,8 @@ def train(cfg: SegmenterConfig, arrays: Arrays, *, fresh: bool = False, progress
                "class_pixels": dict(zip(CITYSCAPES_TRAIN_IDS, pixels.tolist())),
                "class_weights": dict(zip(CITYSCAPES_TRAIN_IDS, map(float, weights))), "loss": log,
                "data_key": arrays.key}
-    save_json(run_dir / TRAIN_JSON, summary)
+    if start < cfg.steps or not (run_dir / TRAIN_JSON).exists():   # a rerun with nothing to do keeps the record
+        save_json(run_dir / TRAIN_JSON, summary)
     return summary
 
 
