@@ -140,3 +140,18 @@ def test_oracle_is_deterministic_per_item_and_differs_across_items(tiny_seq, tmp
                            oracle_edge_noise=0.0, oracle_bloat_px=0, oracle_swap_prob=0.0)
     segment.run(items[0], clean, _ctx(tiny_seq, tmp_path / "c.png"))
     assert np.array_equal(read_label_png(tmp_path / "c.png"), truth)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_argmax_channels_equals_torch_argmax_with_ties(seed):
+    """The running-maximum argmax of the network backends picks what torch.argmax picks, the
+    first channel on ties included (logits drawn from a few values, so ties are common)."""
+    from pipeline.stages.segmenters import argmax_channels
+
+    rng = np.random.default_rng(seed)
+    c = int(rng.integers(2, 20))
+    logits = torch.from_numpy(rng.integers(-3, 3, (c, 37, 53)).astype(np.float32))
+    want = torch.argmax(logits, dim=0).to(torch.uint8)
+    assert torch.equal(argmax_channels(logits), want)
+    smooth = torch.from_numpy(rng.normal(size=(c, 20, 30)).astype(np.float32))
+    assert torch.equal(argmax_channels(smooth), torch.argmax(smooth, dim=0).to(torch.uint8))
