@@ -9,6 +9,19 @@ PIP    := $(VENV)/bin/pip
 # whose dataset.simulate drives `pipeline run` simulates itself, on its Dask cluster
 # (e.g. `make labels DATASET=town`: 16 drives labelled as one dataset).
 DATASET ?= default
+# SEGMENTER=deeplab: stage 1 runs our own DeepLab (stages.deeplab.yaml, the default drive) instead
+# of the oracle; the model is trained and exported first (`make segmenter`) where it is missing.
+SEGMENTER ?= oracle
+SEGMENTER_MODEL := data/models/deeplab_sim.ts
+ifeq ($(SEGMENTER),deeplab)
+ifneq ($(DATASET),default)
+$(error SEGMENTER=deeplab labels the default drive (stages.deeplab.yaml); for DATASET=$(DATASET) write a config with base: stages.$(DATASET).yaml and stages.deeplab.yaml's stages.segment)
+endif
+CONFIG ?= stages.deeplab.yaml
+MODEL := $(SEGMENTER_MODEL)
+else
+MODEL :=
+endif
 SIM    ?= data/raw/sim-default
 SIM_SECONDS ?= 40
 SIM_SEED    ?= 0
@@ -20,7 +33,7 @@ CONFIG ?= stages.$(DATASET).yaml
 DRIVES :=
 endif
 
-.PHONY: setup labels simulate test bench train evaluate status dag verify push pull datasets clean
+.PHONY: setup labels simulate segmenter test bench train evaluate status dag verify push pull datasets clean
 
 setup: $(VENV)/.installed
 
@@ -41,8 +54,16 @@ ifneq ($(DATASET),default)
 	$(PY) -m pipeline simulate --config $(CONFIG)
 endif
 
-labels: setup $(DRIVES)
+labels: setup $(DRIVES) $(MODEL)
 	$(PY) -m pipeline run --config $(CONFIG)
+
+# stage 1's own DeepLab: simulate the reserved drives, train, export data/models/deeplab_sim.ts,
+# score it on held-out drives (data/runs/segmenter/); a finished run is not retrained
+segmenter: setup
+	$(PY) -m model.segmenter all --config stages.deeplab.yaml
+
+$(SEGMENTER_MODEL): | setup
+	$(PY) -m model.segmenter all --config stages.deeplab.yaml
 
 # verbs that take only the config: `make status` is `python -m pipeline status --config $(CONFIG)`
 CONFIG_VERBS := status dag push pull datasets
@@ -65,4 +86,4 @@ evaluate: setup
 	$(PY) -m model.evaluate --config $(CONFIG)
 
 clean:
-	rm -rf data/work data/shards data/runs
+	rm -rf data/work data/work-deeplab data/shards data/runs

@@ -8,6 +8,9 @@ base: stages.yaml
 dataset:
   name: sim-default-deeplab          # shards go to <paths.shards>/sim-default-deeplab/
 
+paths:
+  work: data/work-deeplab            # its own stage outputs: the oracle's in data/work stay valid
+
 stages:
   segment:
     backend: torchscript
