@@ -43,7 +43,7 @@ def test_fill_poly_is_cv2_fillpoly(kind: int):
         # drawn at an offset into a larger image, nothing may land outside the w x h window
         code = np.zeros((h + 5, w + 7), np.uint8)
         zbuf = np.ones(code.shape, np.float32)
-        fill_poly(zbuf, code, pts.astype(np.int64), len(pts), w, h, 3, 2, 0, f0, f0, f0, np.uint8(1), uu, uu,
+        fill_poly(zbuf, code, pts.astype(np.int64), len(pts), w, h, 3, 2, 0, f0, f0, f0, np.uint8(1), np.uint8(1), uu, uu,
                   *scratch)
         np.testing.assert_array_equal(code[2:2 + h, 3:3 + w], ref, err_msg=str(pts.tolist()))
         assert code.sum() == ref.sum()

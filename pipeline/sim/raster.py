@@ -26,10 +26,13 @@ def _tdiv(a, b):
 
 
 @_jit_inline
-def _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, uu, vv):
+def _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, mt, uu, vv):
     gx, gy = x + ox, y + oy
     if mode == 0:                              # ground: paint the code where the ground is (not sky)
         if zbuf[gy, gx] != 0.0:
+            code[gy, gx] = fc
+    elif mode == 2:                            # decal: paint the code over the pixels showing mt
+        if code[gy, gx] == mt:
             code[gy, gx] = fc
     else:                                      # face: z-test against the inverse depth a u + b v + c
         inv = a * uu[gx] + b * vv[gy]
@@ -40,7 +43,7 @@ def _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, uu, vv):
 
 
 @_jit_inline
-def _span(zbuf, code, y, xa, xb, ox, oy, mode, a, b, c, fc, uu, vv):
+def _span(zbuf, code, y, xa, xb, ox, oy, mode, a, b, c, fc, mt, uu, vv):
     """_put over the pixels xa..xb of row y, written without branches (every pixel stored, with
     its old or new value) so that the loop vectorises."""
     gy = y + oy
@@ -48,6 +51,9 @@ def _span(zbuf, code, y, xa, xb, ox, oy, mode, a, b, c, fc, uu, vv):
     if mode == 0:
         for gx in range(xa + ox, xb + ox + 1):
             cr[gx] = fc if zr[gx] != 0.0 else cr[gx]
+    elif mode == 2:
+        for gx in range(xa + ox, xb + ox + 1):
+            cr[gx] = fc if cr[gx] == mt else cr[gx]
     else:
         bv = b * vv[gy]
         for gx in range(xa + ox, xb + ox + 1):
@@ -96,7 +102,7 @@ def _outside(w, h, x1, y1, x2, y2):
 
 
 @jit
-def _line(zbuf, code, x1, y1, x2, y2, w, h, ox, oy, mode, a, b, c, fc, uu, vv):
+def _line(zbuf, code, x1, y1, x2, y2, w, h, ox, oy, mode, a, b, c, fc, mt, uu, vv):
     """cv::Line (LineIterator, 8-connected, left to right, clipped to w x h)."""
     if _outside(w, h, x1, y1, x2, y2):
         x1, y1, x2, y2, inside = _clip_line(w, h, x1, y1, x2, y2)
@@ -114,26 +120,37 @@ def _line(zbuf, code, x1, y1, x2, y2, w, h, ox, oy, mode, a, b, c, fc, uu, vv):
         dx, dy = dy, dx
     err = dx - (dy + dy)
     x, y = x1, y1
+    if vert:
+        for _ in range(dx + 1):
+            _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, mt, uu, vv)
+            minor = err < 0
+            err -= dy + dy
+            if minor:
+                err += dx + dx
+                x += 1
+            y += sy
+        return
+    # mostly horizontal: the pixels come in runs along a row, each drawn as one span (the same
+    # pixels as one _put each; 400 wide thin quads, like window bands, filled ~20 % faster)
+    run = x
     for _ in range(dx + 1):
-        _put(zbuf, code, x, y, ox, oy, mode, a, b, c, fc, uu, vv)
         minor = err < 0
         err -= dy + dy
         if minor:
             err += dx + dx
-        if vert:
+            _span(zbuf, code, y, run, x, ox, oy, mode, a, b, c, fc, mt, uu, vv)
             y += sy
-            if minor:
-                x += 1
-        else:
-            x += 1
-            if minor:
-                y += sy
+            run = x + 1
+        x += 1
+    if run < x:
+        _span(zbuf, code, y, run, x - 1, ox, oy, mode, a, b, c, fc, mt, uu, vv)
 
 
 @jit
-def fill_poly(zbuf, code, pts, n, w, h, ox, oy, mode, a, b, c, fc, uu, vv, ey0, ey1, ex, edx, xs):
+def fill_poly(zbuf, code, pts, n, w, h, ox, oy, mode, a, b, c, fc, mt, uu, vv, ey0, ey1, ex, edx, xs):
     """cv::fillPoly of the polygon pts[:n] (fixed point, SHIFT bits, coordinates relative to
-    a w x h image placed at (ox, oy) of zbuf / code), each covered pixel passed to _put.
+    a w x h image placed at (ox, oy) of zbuf / code), each covered pixel passed to _put (mode
+    0 ground, 1 z-tested face, 2 decal over the pixels of code mt).
     ey0, ey1, ex, edx, xs: scratch arrays of at least n entries."""
     sh = _XY - SHIFT
     half = (1 << SHIFT) >> 1
@@ -144,7 +161,7 @@ def fill_poly(zbuf, code, pts, n, w, h, ox, oy, mode, a, b, c, fc, uu, vv, ey0, 
         qx = np.int64(pts[i, 0]) << sh
         qy = (np.int64(pts[i, 1]) + half) >> SHIFT
         tx0, tx1 = (px + (1 << (_XY - 1))) >> _XY, (qx + (1 << (_XY - 1))) >> _XY
-        _line(zbuf, code, tx0, py, tx1, qy, w, h, ox, oy, mode, a, b, c, fc, uu, vv)
+        _line(zbuf, code, tx0, py, tx1, qy, w, h, ox, oy, mode, a, b, c, fc, mt, uu, vv)
         # OpenCV >= 4.9: the edge runs through the (clipped) rounded outline end points
         cy0, cy1 = py, qy
         if _outside(w, h, tx0, py, tx1, qy):
@@ -182,7 +199,7 @@ def fill_poly(zbuf, code, pts, n, w, h, ox, oy, mode, a, b, c, fc, uu, vv, ey0, 
             x1 = (xs[k] + (1 << _XY) - 1) >> _XY
             x2 = xs[k + 1] >> _XY
             if x1 < w and x2 >= 0:
-                _span(zbuf, code, y, max(x1, 0), min(x2, w - 1), ox, oy, mode, a, b, c, fc, uu, vv)
+                _span(zbuf, code, y, max(x1, 0), min(x2, w - 1), ox, oy, mode, a, b, c, fc, mt, uu, vv)
 
 
 @jit
@@ -215,7 +232,7 @@ def faces_kernel(zbuf, code, X0, X1, Y0, Y1, cm, A, B, C, pts, start, count, ord
         for i in range(n):
             loc[i, 0] = np.int64(pts[s + i, 0]) - (x0 << SHIFT)
             loc[i, 1] = np.int64(pts[s + i, 1]) - (y0 << SHIFT)
-        fill_poly(zbuf, code, loc, n, x1 - x0, y1 - y0, x0, y0, 1, A[q], B[q], C[q], fcode[q], uu, vv,
+        fill_poly(zbuf, code, loc, n, x1 - x0, y1 - y0, x0, y0, 1, A[q], B[q], C[q], fcode[q], fcode[q], uu, vv,
                    ey0, ey1, ex, edx, xs)
 
 
@@ -243,6 +260,24 @@ def ground_kernel(zbuf, code, ga, gb, gc, thr, road, sky, pts, start, count, ord
     ex, edx, xs = np.empty(nmax, np.int64), np.empty(nmax, np.int64), np.empty(nmax, np.int64)
     for j in range(len(order)):
         s, n = start[order[j]], count[order[j]]
-        fill_poly(zbuf, code, pts[s:s + n], n, W, H, 0, 0, 0, f0, f0, f0, gcode[j], uu, vv,
+        fill_poly(zbuf, code, pts[s:s + n], n, W, H, 0, 0, 0, f0, f0, f0, gcode[j], gcode[j], uu, vv,
+                   ey0, ey1, ex, edx, xs)
+
+
+@jit
+def decals_kernel(zbuf, code, pts, start, count, match, dcode):
+    """Decal j (polygon pts[start[j]:][:count[j]]) paints dcode[j] over its pixels that show
+    match[j] (its face), in order; zbuf is not read or written."""
+    H, W = code.shape
+    uu = np.zeros(1, np.float32)
+    f0 = np.float32(0.0)
+    nmax = 1
+    for k in range(len(count)):
+        nmax = max(nmax, count[k])
+    ey0, ey1 = np.empty(nmax, np.int64), np.empty(nmax, np.int64)
+    ex, edx, xs = np.empty(nmax, np.int64), np.empty(nmax, np.int64), np.empty(nmax, np.int64)
+    for j in range(len(count)):
+        s, n = start[j], count[j]
+        fill_poly(zbuf, code, pts[s:s + n], n, W, H, 0, 0, 2, f0, f0, f0, dcode[j], match[j], uu, uu,
                    ey0, ey1, ex, edx, xs)
 
