@@ -1,7 +1,7 @@
 """The camera's numba rasteriser against cv2.fillPoly (which it reproduces pixel for pixel, so
-the default drive's images do not depend on which one drew them) and the pair look-ups of the
-label / Bayer images against cv2.LUT. A failure here after an OpenCV upgrade means its polygon
-edge rules changed: the kernel (pipeline/sim/raster.py, fill_poly) must follow them."""
+the default drive's images do not depend on which one drew them; the frame look-ups are in
+test_sim_fast.py). A failure here after an OpenCV upgrade means its polygon edge rules
+changed: the kernel (pipeline/sim/raster.py, fill_poly) must follow them."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.sim import camera
 from pipeline.sim.raster import SHIFT, fill_poly
 
 
@@ -47,9 +46,3 @@ def test_fill_poly_is_cv2_fillpoly(kind: int):
                   *scratch)
         np.testing.assert_array_equal(code[2:2 + h, 3:3 + w], ref, err_msg=str(pts.tolist()))
         assert code.sum() == ref.sum()
-
-
-@pytest.mark.parametrize("shape", [(960, 1280), (7, 6), (7, 5), (1, 1)])
-def test_label_from_code_is_the_lut(shape: tuple[int, int]):
-    code = np.random.default_rng(1).integers(0, 256, size=shape, dtype=np.uint8)
-    np.testing.assert_array_equal(camera.label_from_code(code), cv2.LUT(code, camera._CODE_LABEL))

@@ -1,7 +1,8 @@
 """The simulator's fast paths against the plain computations they replace, on random inputs:
-the Bayer mosaic looked up from the render code (vs mosaicking the 3-channel colour image) and
-the per-face z-buffer loop (vs the numpy loop it replaced). Both must agree bit for bit, since
-the default drive's files must not change."""
+the Bayer mosaic looked up from the render's slot image (vs mosaicking the 3-channel colour
+image), the label look-up, the per-face z-buffer loop (vs the numpy loop it replaced) and the
+window decals (vs cv2.fillPoly masks). All must agree bit for bit, since the drives' files must
+not depend on which path made them (RSS_NUMBA=0 runs the references)."""
 
 from __future__ import annotations
 
@@ -10,18 +11,41 @@ import numpy as np
 import pytest
 
 from pipeline.robotcar.camera import mosaic
-from pipeline.sim import camera
-from pipeline.sim.camera import _CODE_RGB, _draw_faces, bayer_from_code
-from pipeline.sim.raster import SHIFT
+from pipeline.sim import camera, frame as sim_frame, look
+from pipeline.sim.camera import _draw_faces, bayer_from_code
+from pipeline.sim.raster import SHIFT, decals_kernel
+
+
+def _random_frame(rng: np.random.Generator, shape: tuple[int, int]) -> sim_frame.Frame:
+    """A frame of random slots, colours, ground fade and sky rows (the sky slot among the ground)."""
+    H, W = shape
+    n = int(rng.integers(3, 3000))
+    ground = int(rng.integers(2, min(n, 60) + 1))
+    return sim_frame.Frame(code=rng.integers(0, n, size=shape).astype(np.uint16),
+                      label=rng.integers(0, 19, n).astype(np.uint8),
+                      colour=rng.integers(0, 256, (n, 3)).astype(np.uint8), ground=ground,
+                      fade=np.sort(rng.integers(0, 257, H)), horizon=rng.integers(0, 256, 3).astype(np.uint8),
+                      sky_slot=int(rng.integers(0, ground)), sky=rng.integers(0, 256, (H, 3)).astype(np.uint8))
 
 
 @pytest.mark.parametrize("pattern", ["gbrg", "rggb", "grbg", "bggr"])
 @pytest.mark.parametrize("shape", [(960, 1280), (7, 5), (1, 1), (2, 3)])
 def test_bayer_from_code_equals_mosaic_of_the_colour_image(pattern: str, shape: tuple[int, int]):
-    rng = np.random.default_rng(hash((pattern, shape)) % 2**32)
-    code = rng.integers(0, 256, size=shape, dtype=np.uint8)
-    rgb = cv2.LUT(cv2.merge([code, code, code]), _CODE_RGB)
-    np.testing.assert_array_equal(bayer_from_code(code, pattern), mosaic(rgb, pattern))
+    rng = np.random.default_rng(sum(map(ord, pattern)) * 1000 + shape[0] * 7 + shape[1])
+    frame = _random_frame(rng, shape)
+    tile = np.clip(np.round(rng.normal(0, 3, (int(rng.integers(1, 4)), int(rng.integers(1, 70))))), -8, 8).astype(np.int8)
+    for noise in (sim_frame.NO_NOISE, sim_frame.Noise(tile, int(rng.integers(0, tile.shape[0])), int(rng.integers(0, tile.shape[1])))):
+        ref = mosaic(sim_frame.rgb_from_code(frame, noise), pattern)
+        np.testing.assert_array_equal(bayer_from_code(frame, pattern, noise, kernel=True), ref)
+        np.testing.assert_array_equal(bayer_from_code(frame, pattern, noise, kernel=False), ref)
+
+
+@pytest.mark.parametrize("shape", [(960, 1280), (7, 5), (1, 1)])
+def test_label_from_code_is_the_table(shape: tuple[int, int]):
+    frame = _random_frame(np.random.default_rng(shape[0]), shape)
+    ref = frame.label[frame.code]
+    np.testing.assert_array_equal(camera.label_from_code(frame, kernel=True), ref)
+    np.testing.assert_array_equal(camera.label_from_code(frame, kernel=False), ref)
 
 
 def _draw_faces_reference(zbuf, code, box, cmax, coeffs, polys, fcode, ok) -> None:
@@ -70,24 +94,51 @@ def _random_faces(rng: np.random.Generator, n: int, W: int, H: int):
     return (X0, X1, Y0, Y1), cmax, (A, B, C), polys, rng.integers(0, 256, n).astype(np.uint8)
 
 
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 @pytest.mark.parametrize("seed", range(6))
-def test_draw_faces_equals_the_numpy_loop(seed: int):
+def test_draw_faces_equals_the_numpy_loop(seed: int, dtype):
     rng = np.random.default_rng(seed)
     W, H = 97, 64
     box, cmax, coeffs, polys, fcode = _random_faces(rng, 120, W, H)
+    fcode = (fcode.astype(np.int64) * (1 if dtype == np.uint8 else 251)).astype(dtype)
     z0 = rng.uniform(0.0, 0.6, (H, W)).astype(np.float32)
     z0[rng.random((H, W)) < 0.2] = 0.0
     ok = (box[1] > box[0]) & (box[3] > box[2])
     # some bounds exactly on the z-buffer's minimum over their box (the skip test's edge)
     for q in np.nonzero(ok)[0][::7]:
         cmax[q] = float(z0[box[2][q]:box[3][q], box[0][q]:box[1][q]].min())
-    c0 = rng.integers(0, 256, (H, W), dtype=np.uint8)
+    c0 = rng.integers(0, 256, (H, W)).astype(dtype)
     z_ref, c_ref, z_new, c_new = z0.copy(), c0.copy(), z0.copy(), c0.copy()
     _draw_faces_reference(z_ref, c_ref, box, cmax, coeffs, polys, fcode, ok)
     _draw_faces(z_new, c_new, box, cmax, coeffs, polys, fcode, ok)
     assert not np.array_equal(c_ref, c0)                      # the faces did draw something
     np.testing.assert_array_equal(z_new, z_ref)
     np.testing.assert_array_equal(c_new, c_ref)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_decals_kernel_equals_cv2_masks(seed: int):
+    """Decal j paints dcode[j] over the pixels of its cv2.fillPoly mask that show match[j], in
+    order (so a later decal can paint over an earlier one's slot: the facades' piers)."""
+    rng = np.random.default_rng(seed)
+    W, H = 97, 64
+    code0 = rng.integers(0, 6, (H, W)).astype(np.uint16)
+    _, _, _, polys, _ = _random_faces(rng, 80, W, H)
+    match = rng.integers(0, 9, len(polys)).astype(np.uint16)
+    dcode = rng.integers(0, 9, len(polys)).astype(np.uint16)
+    ref = code0.copy()
+    for p, m, d in zip(polys, match, dcode):
+        mask = np.zeros((H, W), np.uint8)
+        cv2.fillPoly(mask, [p], 1, lineType=cv2.LINE_8, shift=SHIFT)
+        ref[(mask == 1) & (ref == m)] = d
+    got = code0.copy()
+    count = np.array([len(p) for p in polys], np.int64)
+    start = np.r_[0, np.cumsum(count)[:-1]].astype(np.int64)
+    zbuf = np.zeros((H, W), np.float32)
+    decals_kernel(zbuf, got, np.concatenate(polys).astype(np.int32), start, count, match, dcode)
+    assert not np.array_equal(ref, code0)
+    np.testing.assert_array_equal(got, ref)
+    assert not zbuf.any()
 
 
 def test_render_is_its_code_image():
@@ -98,8 +149,9 @@ def test_render_is_its_code_image():
     model, pattern, stem, *_ = calib.CAMERA_RIG["mono_left"]
     cam = camera.Pinhole(*calib.camera_intrinsics(model, 0.25), 256, 256)
     T_wc = route.poses(np.array([T0_US]))[0] @ calib.T_vehicle_sensor(stem)
-    label, rgb = camera.render(world, T_wc, T0_US, cam)
-    code = camera.render_code(world, T_wc, T0_US, cam)
-    np.testing.assert_array_equal(label, camera.label_from_code(code))
-    np.testing.assert_array_equal(mosaic(rgb, pattern), bayer_from_code(code, pattern))
+    noise = look.sensor_noise(0, "mono_left", T0_US)
+    label, rgb = camera.render(world, T_wc, T0_US, cam, noise=noise)
+    frame = camera.render_code(world, T_wc, T0_US, cam)
+    np.testing.assert_array_equal(label, camera.label_from_code(frame))
+    np.testing.assert_array_equal(mosaic(rgb, pattern), bayer_from_code(frame, pattern, noise))
     assert len(np.unique(label)) > 3

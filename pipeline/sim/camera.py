@@ -1,42 +1,38 @@
 """Pinhole cameras with the real intrinsics and extrinsics: the world's prism faces (back faces
 culled, clipped to the near plane, near to far) and the analytic ground plane (road / sidewalk /
 terrain polygons) and sky, drawn z-buffered by raster.py's kernels into one code image per frame
-(trainId and shade level per pixel), and that image's look-ups: the trainId label image a
-perfect segmenter would output, the shaded colour image and its Bayer mosaic.
+(a slot per pixel: every drawn face, ground square and face's windows has its own, with its
+trainId and its colour from look.py; windows from decals.py are painted over their face only),
+and that image's look-ups (frame.py): the trainId label image a perfect segmenter would
+output, the shaded colour image and its noisy Bayer mosaic. The labels are those of the faces
+and ground alone: materials, shading, haze, windows and noise change colours, never slots'
+trainIds or which face a pixel shows.
 Pixel (row i, column j) shows the ray through u = j, v = i (u = fx·y/x + cx, v = fy·z/x + cy
 in the camera frame x fwd, y right, z down)."""
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from pipeline.classes import TRAIN_ID
-from pipeline.sim.raster import SHIFT, faces_kernel, ground_kernel, jit
+from pipeline.sim import decals, look
+from pipeline.sim.frame import NO_NOISE, Frame, Noise, bayer_from_code, label_from_code, rgb_from_code
+from pipeline.sim.raster import SHIFT, decals_kernel, faces_kernel, ground_kernel
 from pipeline.sim.world import FRONT, P, ROAD_HALF_M, World
+
+__all__ = ["Frame", "Noise", "Pinhole", "bayer_from_code", "label_from_code", "render", "render_code",
+           "rgb_from_code"]
 
 NEAR_M = 0.1
 FAR_M = 200.0
 SKY = TRAIN_ID["sky"]
-_COLOUR = np.zeros((256, 3))
-for _name, _c in {"road": (82, 82, 88), "sidewalk": (160, 150, 145), "building": (150, 110, 90),
-                  "wall": (170, 160, 140), "fence": (120, 110, 80), "pole": (90, 90, 90),
-                  "traffic light": (40, 40, 40), "traffic sign": (210, 200, 30), "vegetation": (50, 110, 40),
-                  "terrain": (110, 150, 70), "sky": (150, 190, 235), "person": (180, 60, 70),
-                  "rider": (200, 40, 40), "car": (40, 60, 150), "truck": (200, 200, 205), "bus": (200, 50, 40),
-                  "bicycle": (120, 20, 60)}.items():
-    _COLOUR[TRAIN_ID[_name]] = _c
-# Colour = class colour x shade, both in one uint8 code per pixel: code = trainId * 13 + level
-# (19 x 13 < 256), so one table look-up gives the label and one the colour.
-LEVELS = 13
-GROUND_LEVEL = 9                                   # factor 1.0
-_CODE_LABEL = np.array([c // LEVELS if c // LEVELS < 19 else 255 for c in range(256)], dtype=np.uint8)
-_CODE_RGB = np.clip(np.array([_COLOUR[min(c // LEVELS, 255)] * (0.4 + 0.8 * (c % LEVELS) / (LEVELS - 1))
-                              for c in range(256)]), 0, 255).astype(np.uint8)[:, None, :]
-_SUN = np.array([0.4, 0.3, -0.87]) / np.linalg.norm([0.4, 0.3, -0.87])
+# slots of the code image (uint16): the road beyond the ground squares, the sky, then the ground
+# squares and the faces a frame draws, each with its own trainId and colour (frame.Frame)
+ROAD_SLOT, SKY_SLOT, FIRST_SLOT = 0, 1, 2
+MAX_SLOTS = 1 << 16
+ROAD_KEY = 1 << 50                     # the road's key for look.materials (ground squares' keys are below)
 
 
 @dataclass(frozen=True)
@@ -115,8 +111,9 @@ def _faces(world: World, t_us: int, o_w: np.ndarray, reach: float, view: tuple |
 
 
 def _ground_polys(o_w: np.ndarray, reach: float):
-    """Sidewalk and terrain squares (z = 0) of the blocks near o_w; road is the background."""
-    polys, cls = [], []
+    """Sidewalk and terrain squares (z = 0) of the blocks near o_w (road is the background):
+    the polygons, their trainIds and keys (a number per block and class, the colour's hash)."""
+    polys, cls, keys = [], [], []
     i0, i1 = int(np.floor((o_w[0] - reach) / P)), int(np.floor((o_w[0] + reach) / P))
     j0, j1 = int(np.floor((o_w[1] - reach) / P)), int(np.floor((o_w[1] + reach) / P))
     for i in range(i0, i1 + 1):
@@ -125,7 +122,8 @@ def _ground_polys(o_w: np.ndarray, reach: float):
                 x0, x1, y0, y1 = i * P + m, (i + 1) * P - m, j * P + m, (j + 1) * P - m
                 polys.append(np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], dtype=np.float64))
                 cls.append(c)
-    return polys, cls
+                keys.append(((i & 0xFFFFF) << 24 | (j & 0xFFFFF) << 4) + c)
+    return polys, cls, keys
 
 
 def _fixed(uv: np.ndarray) -> np.ndarray:
@@ -173,82 +171,6 @@ def _screen_polys(faces_c: np.ndarray, cam: Pinhole):
             np.concatenate(pts), start, count)
 
 
-@jit
-def _pair_lut_kernel(c16, tables, out16):
-    H, W2 = c16.shape
-    for y in range(H):
-        t, cr, orow = tables[y & 1], c16[y], out16[y]
-        for x in range(W2):
-            orow[x] = t[cr[x]]
-
-
-@jit
-def _bayer_kernel(code, luts, out):
-    H, W = code.shape
-    for y in range(H):
-        la, lb = luts[2 * (y & 1)], luts[2 * (y & 1) + 1]
-        for x in range(0, W - 1, 2):
-            out[y, x] = la[code[y, x]]
-            out[y, x + 1] = lb[code[y, x + 1]]
-        if W & 1:
-            out[y, W - 1] = la[code[y, W - 1]]
-
-
-def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: int = 0):
-    """(label (H,W) uint8 trainIds, rgb (H,W,3) uint8) for a camera at pose T_wc (camera frame
-    x fwd, y right, z down) at time t_us."""
-    code = render_code(world, T_wc, t_us, cam, obj_seed)
-    return label_from_code(code), cv2.LUT(cv2.merge([code, code, code]), _CODE_RGB)
-
-
-def label_from_code(code: np.ndarray) -> np.ndarray:
-    """trainId image (H, W) uint8 from a render code image."""
-    if _pairs_ok(code):
-        return _pair_lut(code, _PAIR_LABEL)
-    return cv2.LUT(code, _CODE_LABEL)
-
-
-_BAYER_LUT = {c: np.ascontiguousarray(_CODE_RGB[:, 0, i]) for i, c in enumerate("rgb")}
-_LITTLE = sys.byteorder == "little"
-
-
-def _pair_table(left: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """Look-up of two neighbouring pixels at once: entry lo | hi << 8 (the uint16 of the pair
-    on a little-endian machine) is left[lo] | right[hi] << 8."""
-    return (left.astype(np.uint16)[None, :] | (right.astype(np.uint16)[:, None] << 8)).ravel()
-
-
-def _pairs_ok(code: np.ndarray) -> bool:
-    return _LITTLE and code.dtype == np.uint8 and code.ndim == 2 and code.shape[1] % 2 == 0
-
-
-_PAIR_LABEL = np.stack([_pair_table(_CODE_LABEL, _CODE_LABEL)] * 2)
-_PAIR_BAYER: dict[str, np.ndarray] = {}
-
-
-def _pair_lut(code: np.ndarray, tables: np.ndarray) -> np.ndarray:
-    """(H, W) uint8, W even: row y's pixel pairs looked up in tables[y % 2] (see _pair_table)."""
-    out = np.empty(code.shape, dtype=np.uint8)
-    _pair_lut_kernel(np.ascontiguousarray(code).view(np.uint16), tables, out.view(np.uint16))
-    return out
-
-
-def bayer_from_code(code: np.ndarray, pattern: str) -> np.ndarray:
-    """The Bayer mosaic (`pattern` names the top-left 2x2 block row by row, e.g. gbrg) of the
-    colour image of `code`, looked up only at the pixels each channel keeps: equal to
-    pipeline.robotcar.mosaic(render's rgb, pattern) without building the 3-channel image."""
-    pattern = pattern.lower()
-    if _pairs_ok(code):
-        if pattern not in _PAIR_BAYER:
-            _PAIR_BAYER[pattern] = np.stack([_pair_table(_BAYER_LUT[pattern[0]], _BAYER_LUT[pattern[1]]),
-                                             _pair_table(_BAYER_LUT[pattern[2]], _BAYER_LUT[pattern[3]])])
-        return _pair_lut(code, _PAIR_BAYER[pattern])
-    luts = np.stack([_BAYER_LUT[c] for c in pattern])
-    out = np.empty(code.shape, dtype=np.uint8)
-    _bayer_kernel(np.ascontiguousarray(code), luts, out)
-    return out
-
-
 def _draw_faces(zbuf: np.ndarray, code: np.ndarray, box: tuple, cmax: np.ndarray, coeffs: tuple,
                 polys: list, fcode: np.ndarray, ok: np.ndarray) -> None:
     """Z-buffered drawing of faces (near to far) into zbuf (inverse depth, float32) and code, in
@@ -263,38 +185,62 @@ def _draw_faces(zbuf: np.ndarray, code: np.ndarray, box: tuple, cmax: np.ndarray
                   np.arange(len(count), dtype=np.int64), fcode, ok)
 
 
-def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: int = 0) -> np.ndarray:
-    """The render's code image (H, W) uint8: trainId * LEVELS + shade level per pixel (see
-    label_from_code, bayer_from_code, render)."""
-    H, W = cam.height, cam.width
-    R_cw = T_wc[:3, :3].T
-    o_w = T_wc[:3, 3]
+def render(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: int = 0,
+           noise: Noise = NO_NOISE) -> tuple[np.ndarray, np.ndarray]:
+    """(label (H,W) uint8 trainIds, rgb (H,W,3) uint8 with `noise`) for a camera at pose T_wc
+    (camera frame x fwd, y right, z down) at time t_us."""
+    frame = render_code(world, T_wc, t_us, cam, obj_seed)
+    return label_from_code(frame), rgb_from_code(frame, noise)
+
+
+def _plane_coeffs(cam: Pinhole, n_c: np.ndarray, c: np.ndarray) -> tuple:
+    """Inverse depth (1/x) A u + B v + C on the plane n_c . X = c along the pixel ray (1, (u-cx)/fx, (v-cy)/fy)."""
+    A = n_c[..., 1] / cam.fx / c
+    B = n_c[..., 2] / cam.fy / c
+    C = (n_c[..., 0] - n_c[..., 1] * cam.cx / cam.fx - n_c[..., 2] * cam.cy / cam.fy) / c
+    return A, B, C
+
+
+def _draw_ground(zbuf: np.ndarray, code: np.ndarray, T_wc: np.ndarray, cam: Pinhole, obj_seed: int):
+    """The ground's inverse depth into zbuf (0 for sky) and the road / sky / ground square slots
+    into code; returns the trainIds and colours (float) of the squares drawn (slots FIRST_SLOT
+    on) and each row's haze share (look.haze of the depth of the row's nearest ground)."""
+    R_cw, o_w = T_wc[:3, :3].T, T_wc[:3, 3]
     t_cw = -R_cw @ o_w
+    gA, gB, gC = (np.float32(c) for c in _plane_coeffs(cam, T_wc[2, :3], np.array(-o_w[2])))
+    gpolys, gcls, gkeys = _ground_polys(o_w, FAR_M)
+    gi, _, _, _, pts, start, count = _screen_polys(np.array(gpolys) @ R_cw.T + t_cw, cam)
+    tid = np.asarray(gcls, np.int64)[gi]
+    slots = (FIRST_SLOT + np.arange(len(gi))).astype(np.uint16)
+    ground_kernel(zbuf, code, gA, gB, gC, np.float32(1.0 / 2000.0), np.uint16(ROAD_SLOT), np.uint16(SKY_SLOT),
+                  pts, start, count, np.arange(len(gi)), slots)
+    # the nearest ground in each row (inverse depth is affine along it: an end), so that a rolled
+    # camera's near ground does not take the haze of the far ground at the other end of its row
+    inv = np.maximum(gA * 0.0, gA * np.float64(cam.width - 1)) + gB * np.arange(cam.height, dtype=np.float64) + gC
+    fade = look.haze(np.where(inv > 1.0 / 2000.0, 1.0 / np.maximum(inv, 1e-9), 2000.0), obj_seed)
+    return tid, look.materials(np.asarray(gkeys, np.int64)[gi], tid, obj_seed), fade
 
-    def plane_coeffs(n_c: np.ndarray, c: np.ndarray):
-        # inverse depth (1/x) on plane n_c . X = c along the pixel ray (1, (u-cx)/fx, (v-cy)/fy)
-        A = n_c[..., 1] / cam.fx / c
-        B = n_c[..., 2] / cam.fy / c
-        C = (n_c[..., 0] - n_c[..., 1] * cam.cx / cam.fx - n_c[..., 2] * cam.cy / cam.fy) / c
-        return A, B, C
 
-    # ground: inverse depth of z = 0; road below the horizon, sidewalk / terrain squares, sky above
-    gA, gB, gC = (np.float32(c) for c in plane_coeffs(T_wc[2, :3], np.array(-o_w[2])))
-    zbuf = np.empty((H, W), np.float32)
-    code = np.empty((H, W), np.uint8)
-    gpolys, gcls = _ground_polys(o_w, FAR_M)
-    gfaces = np.array(gpolys) @ R_cw.T + t_cw
-    gi, _, _, _, gpts, gstart, gcount = _screen_polys(gfaces, cam)
-    gcode = (np.asarray(gcls, np.int64)[gi] * LEVELS + GROUND_LEVEL).astype(np.uint8)
-    ground_kernel(zbuf, code, gA, gB, gC, np.float32(1.0 / 2000.0), np.uint8(TRAIN_ID["road"] * LEVELS + GROUND_LEVEL),
-                   np.uint8(SKY * LEVELS + GROUND_LEVEL), gpts, gstart, gcount, np.arange(len(gi)), gcode)
+def _face_slots(first: int, tid: np.ndarray, rgb: np.ndarray, max_slots: int = MAX_SLOTS) -> tuple:
+    """Slots of the faces (first + draw position) with their trainIds and uint8 colours; when
+    they would not fit the uint16 code, one slot per distinct (trainId, colour) instead."""
+    if first + len(tid) <= max_slots:
+        return (first + np.arange(len(tid))).astype(np.uint16), tid, rgb
+    rows, inv = np.unique(np.c_[tid, rgb], axis=0, return_inverse=True)
+    if first + len(rows) > max_slots:
+        raise ValueError(f"{len(rows)} distinct face colours in one frame: more than the code image holds")
+    return (first + inv.ravel()).astype(np.uint16), rows[:, 0], rows[:, 1:].astype(np.uint8)
 
-    # objects: back-face culled faces, near-to-far, z-buffered; label and shade written per face
+
+def _draw_objects(zbuf: np.ndarray, code: np.ndarray, world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole,
+                  obj_seed: int, first: int) -> tuple:
+    """Back-face culled faces, near to far, z-buffered, each into its own slot (from `first`);
+    returns the slots' trainIds and uint8 colours (the object's material, shaded by the face's
+    normal and the drive's sun)."""
+    H, W = zbuf.shape
+    R_cw, o_w = T_wc[:3, :3].T, T_wc[:3, 3]
+    t_cw = -R_cw @ o_w
     (side, caps), n_w, tid, ids = _faces(world, t_us, o_w, FAR_M, (R_cw, t_cw, _view_planes(cam)))
-    shade = 0.55 + 0.45 * np.clip(n_w @ -_SUN, 0, 1)
-    tint = 0.8 + 0.4 * ((ids * 2654435761 + obj_seed) % 1000 / 1000.0)
-    level = np.clip(np.round((shade * tint - 0.4) / 0.8 * (LEVELS - 1)), 0, LEVELS - 1)
-    face_code = (tid.astype(np.int64) * LEVELS + level).astype(np.uint8)
     n_c = n_w @ R_cw.T
     parts = []
     nside = len(side)
@@ -303,21 +249,67 @@ def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_see
         if len(group):
             gc = group @ R_cw.T + t_cw
             fi, dm, lo, hi, pts, start, count = _screen_polys(gc, cam)
-            parts.append((fi + off, dm, lo, hi, pts, start + npts, count, gc[fi, 0]))
+            parts.append((fi + off, dm, lo, hi, pts, start + npts, count, gc[fi, 0], gc[fi, :, 0].mean(axis=1)))
             npts += len(pts)
-    if parts and sum(len(p[0]) for p in parts):
-        order, dm, lo, hi, pts, start, count, p0 = (np.concatenate([p[k] for p in parts]) for k in range(8))
-        srt = np.argsort(dm, kind="stable")                   # near to far
-        order, lo, hi, p0 = order[srt], lo[srt], hi[srt], p0[srt]
-        nn = n_c[order]
-        A, B, C = (c.astype(np.float32) for c in plane_coeffs(nn, np.einsum("ij,ij->i", nn, p0)))
-        X0 = np.maximum(np.floor(lo[:, 0]), 0).astype(np.int64)
-        X1 = np.minimum(np.ceil(hi[:, 0]) + 1, W).astype(np.int64)
-        Y0 = np.maximum(np.floor(lo[:, 1]), 0).astype(np.int64)
-        Y1 = np.minimum(np.ceil(hi[:, 1]) + 1, H).astype(np.int64)
-        # nearest point of each face's plane over its box (affine: a corner)
-        cmax = np.maximum.reduce([A * X0 + B * Y0, A * (X1 - 1) + B * Y0, A * X0 + B * (Y1 - 1),
-                                  A * (X1 - 1) + B * (Y1 - 1)]) + C
-        ok = (X1 > X0) & (Y1 > Y0)
-        faces_kernel(zbuf, code, X0, X1, Y0, Y1, cmax, A, B, C, pts, start, count, srt, face_code[order], ok)
-    return code
+    if not (parts and sum(len(p[0]) for p in parts)):
+        return np.zeros(0, np.int64), np.zeros((0, 3), np.uint8)
+    order, dm, lo, hi, pts, start, count, p0, depth = (np.concatenate([p[k] for p in parts]) for k in range(9))
+    srt = np.argsort(dm, kind="stable")                   # near to far
+    order, lo, hi, p0, depth = order[srt], lo[srt], hi[srt], p0[srt], depth[srt]
+    nn = n_c[order]
+    A, B, C = (c.astype(np.float32) for c in _plane_coeffs(cam, nn, np.einsum("ij,ij->i", nn, p0)))
+    X0 = np.maximum(np.floor(lo[:, 0]), 0).astype(np.int64)
+    X1 = np.minimum(np.ceil(hi[:, 0]) + 1, W).astype(np.int64)
+    Y0 = np.maximum(np.floor(lo[:, 1]), 0).astype(np.int64)
+    Y1 = np.minimum(np.ceil(hi[:, 1]) + 1, H).astype(np.int64)
+    # nearest point of each face's plane over its box (affine: a corner)
+    cmax = np.maximum.reduce([A * X0 + B * Y0, A * (X1 - 1) + B * Y0, A * X0 + B * (Y1 - 1),
+                              A * (X1 - 1) + B * (Y1 - 1)]) + C
+    ok = (X1 > X0) & (Y1 > Y0)
+    obj, ftid = ids[order], tid[order].astype(np.int64)
+    colour = look.object_colours(world, obj_seed)[obj] * look.shade(n_w[order], look.sun(obj_seed))[:, None]
+    haze = look.haze(depth, obj_seed)
+    slots, stid, srgb = _face_slots(first, ftid, look.hazed(look.to_rgb(colour), haze, obj_seed))
+    faces_kernel(zbuf, code, X0, X1, Y0, Y1, cmax, A, B, C, pts, start, count, srt, slots, ok)
+    if len(stid) == len(ftid):                          # one slot per face: its windows can find it
+        drawn = np.nonzero(ok & (order < nside))[0]
+        wtid, wrgb = _draw_windows(zbuf, code, world, cam, (R_cw, t_cw), side, order[drawn], slots[drawn], ftid[drawn],
+                                   obj[drawn], depth[drawn], haze[drawn], obj_seed, first + len(stid))
+        stid, srgb = np.r_[stid, wtid], np.concatenate([srgb, wrgb])
+    return stid, srgb
+
+
+def _draw_windows(zbuf: np.ndarray, code: np.ndarray, world: World, cam: Pinhole, pose: tuple, side: np.ndarray,
+                  face: np.ndarray, slots: np.ndarray, tid: np.ndarray, obj: np.ndarray, depth: np.ndarray,
+                  haze: np.ndarray, obj_seed: int, first: int) -> tuple:
+    """The windows (decals.windows) of the drawn side faces side[face] (slots, trainIds, object
+    ids, depths and haze shares per face): each face with windows gets a glass slot (from
+    `first`) that its windows paint over the face's slot. Returns the glass slots' trainIds
+    and uint8 colours."""
+    quads, parent, has, rgb = decals.windows(world, side, face, tid, obj, depth, cam.fy, obj_seed)
+    if not len(has) or first + len(has) > MAX_SLOTS:
+        return np.zeros(0, np.int64), np.zeros((0, 3), np.uint8)
+    wslot = np.zeros(len(face), np.int64)
+    wslot[has] = first + np.arange(len(has))
+    R_cw, t_cw = pose
+    wi, _, _, _, pts, start, count = _screen_polys(quads @ R_cw.T + t_cw, cam)
+    p = parent[wi]
+    decals_kernel(zbuf, code, pts, start, count, slots[p].astype(np.uint16), wslot[p].astype(np.uint16))
+    return tid[has], look.hazed(look.to_rgb(rgb), haze[has], obj_seed)
+
+
+def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: int = 0) -> Frame:
+    """The render as a frame.Frame: the code image (H, W) uint16 of slots and each slot's
+    trainId and colour (see label_from_code, bayer_from_code, render)."""
+    H, W = cam.height, cam.width
+    zbuf = np.empty((H, W), np.float32)
+    code = np.empty((H, W), np.uint16)
+    gtid, gcol, fade = _draw_ground(zbuf, code, T_wc, cam, obj_seed)
+    ground = FIRST_SLOT + len(gtid)
+    ftid, frgb = _draw_objects(zbuf, code, world, T_wc, t_us, cam, obj_seed, ground)
+    road = look.materials(np.array([ROAD_KEY]), np.array([TRAIN_ID["road"]]), obj_seed, jitter=0.0)   # one per drive
+    label = np.r_[TRAIN_ID["road"], SKY, gtid, ftid].astype(np.uint8)
+    colour = np.concatenate([look.to_rgb(road), np.zeros((1, 3), np.uint8), look.to_rgb(gcol), frgb])
+    sky = look.sky_rows(T_wc[:3, :3], cam.fy, cam.cy, H, obj_seed)
+    return Frame(code=code, label=label, colour=colour, ground=ground, fade=fade, horizon=look.horizon(obj_seed),
+                 sky_slot=SKY_SLOT, sky=sky)

@@ -21,7 +21,7 @@ from pipeline.robotcar import (CameraModel, RadarScan, VelodyneRaw, save_camera_
                                write_ins, write_radar_odometry, write_timestamps, write_vo)
 from pipeline.robotcar.radar import encode_radar
 from pipeline.seeding import rng_for
-from pipeline.sim import calib, camera, lidar, poses, radar, radar_power
+from pipeline.sim import calib, camera, lidar, look, poses, radar, radar_power
 from pipeline.sim.route import CAMERA_HEIGHT_M, Route, build_route
 from pipeline.sim.world import World, build_world
 
@@ -150,9 +150,10 @@ def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
             w, h = _camera_size(sensor, _CTX["scale"])
             fx, fy, cx, cy = calib.camera_intrinsics(model, _CTX["scale"])
             T_wc = route.poses(np.array([t]))[0] @ calib.T_vehicle_sensor(stem)
-            code = camera.render_code(world, T_wc, t, camera.Pinhole(fx, fy, cx, cy, w, h), obj_seed=seed)
-            _write_png(out / sensor / f"{t}.png", camera.bayer_from_code(code, pattern))
-            _write_png(out / "sim" / sensor / f"{t}.png", camera.label_from_code(code))
+            frame = camera.render_code(world, T_wc, t, camera.Pinhole(fx, fy, cx, cy, w, h), obj_seed=seed)
+            noise = look.sensor_noise(seed, sensor, t)
+            _write_png(out / sensor / f"{t}.png", camera.bayer_from_code(frame, pattern, noise))
+            _write_png(out / "sim" / sensor / f"{t}.png", camera.label_from_code(frame))
             names.append(int(t))
     return sensor, names
 

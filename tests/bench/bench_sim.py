@@ -19,7 +19,7 @@ from common import Row, median_time
 def run() -> list[Row]:
     from pipeline.robotcar import RadarScan, save_bayer_image, save_radar, save_velodyne_bin
     from pipeline.seeding import rng_for
-    from pipeline.sim import calib, camera, lidar, radar
+    from pipeline.sim import calib, camera, lidar, look, radar
     from pipeline.sim.drive import T0_US, _write_png, build_scene, simulate
 
     rows: list[Row] = []
@@ -61,9 +61,9 @@ def run() -> list[Row]:
                 "save_bayer_image of the frame", 1e3 * median_time(lambda: save_bayer_image(tmp / "c.png", rgb, pattern), repeat=5)))
 
             def drive_frame() -> None:                  # what drive.py does per camera frame
-                code = camera.render_code(world, T_wc, t, pin)
-                _write_png(tmp / "b.png", camera.bayer_from_code(code, pattern))
-                _write_png(tmp / "l.png", camera.label_from_code(code))
+                frame = camera.render_code(world, T_wc, t, pin)
+                _write_png(tmp / "b.png", camera.bayer_from_code(frame, pattern, look.sensor_noise(0, cam_dir, t)))
+                _write_png(tmp / "l.png", camera.label_from_code(frame))
 
             def head_frame() -> None:                   # the same before render_code / unfiltered PNGs
                 label, rgb = camera.render(world, T_wc, t, pin)
