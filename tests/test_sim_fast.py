@@ -1,7 +1,7 @@
 """The simulator's fast paths against the plain computations they replace, on random inputs:
 the Bayer mosaic looked up from the render's slot image (vs mosaicking the 3-channel colour
 image), the label look-up, the per-face z-buffer loop (vs the numpy loop it replaced) and the
-window decals (vs cv2.fillPoly masks). All must agree bit for bit, since the drives' files must
+windows (vs cv2.fillPoly masks of their projected quads). All must agree bit for bit, since the drives' files must
 not depend on which path made them (RSS_NUMBA=0 runs the references)."""
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from pipeline.robotcar.camera import mosaic
-from pipeline.sim import camera, frame as sim_frame, look
+from pipeline.sim import camera, decals, frame as sim_frame, look
 from pipeline.sim.camera import _draw_faces, bayer_from_code
-from pipeline.sim.raster import SHIFT, decals_kernel
+from pipeline.sim.raster import SHIFT, windows_kernel
 
 
 def _random_frame(rng: np.random.Generator, shape: tuple[int, int]) -> sim_frame.Frame:
@@ -116,27 +116,52 @@ def test_draw_faces_equals_the_numpy_loop(seed: int, dtype):
     np.testing.assert_array_equal(c_new, c_ref)
 
 
+def _random_windows(rng: np.random.Generator, n: int) -> decals.Windows:
+    """Window grids on random vertical faces 1-40 m in front of a camera at the origin looking
+    along +x (some reaching behind the near plane), slots 1..n."""
+    a = np.c_[rng.uniform(-3, 40, n), rng.uniform(-15, 15, n)]
+    ang = rng.uniform(0, 2 * np.pi, n)
+    L = rng.uniform(1.5, 25, n)
+    b = a + L[:, None] * np.c_[np.cos(ang), np.sin(ang)]
+    facade = rng.random(n) < 0.6
+    n_col = np.where(facade, rng.integers(1, 8, n), 1)
+    return decals.Windows(face=np.arange(n), a=a, b=b, zb=rng.uniform(-0.5, 0.5, n) + 1.7, n_col=n_col,
+                          n_row=np.where(facade, rng.integers(1, 5, n), 1), du=L / n_col, dh=rng.uniform(1.0, 3.5, n),
+                          frac=np.where(facade[:, None], [0.25, 0.75, 0.3, 0.8], np.sort(rng.random((n, 4)), axis=1)),
+                          glass=np.zeros((n, 3)))
+
+
 @pytest.mark.parametrize("seed", range(4))
-def test_decals_kernel_equals_cv2_masks(seed: int):
-    """Decal j paints dcode[j] over the pixels of its cv2.fillPoly mask that show match[j], in
-    order (so a later decal can paint over an earlier one's slot: the facades' piers)."""
+def test_windows_kernel_equals_cv2_masks(seed: int):
+    """Each window of decals.window_quads, taken to the camera and projected with the same
+    operations, filled by cv2.fillPoly: its face's glass slot over the pixels showing the face
+    (windows reaching in front of the near plane left out); zbuf untouched."""
     rng = np.random.default_rng(seed)
-    W, H = 97, 64
-    code0 = rng.integers(0, 6, (H, W)).astype(np.uint16)
-    _, _, _, polys, _ = _random_faces(rng, 80, W, H)
-    match = rng.integers(0, 9, len(polys)).astype(np.uint16)
-    dcode = rng.integers(0, 9, len(polys)).astype(np.uint16)
+    W, H, n = 160, 120, 60
+    cam = camera.Pinhole(80.0, 80.0, 79.5, 59.5, W, H)
+    w = _random_windows(rng, n)
+    c, s = np.cos(0.3 * seed), np.sin(0.3 * seed)          # world -> camera: a turn about the vertical
+    R = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    t = rng.uniform(-1, 1, 3)
+    code0 = rng.integers(0, n + 1, (H, W)).astype(np.uint16)
+    match, paint = np.arange(1, n + 1).astype(np.uint16), np.arange(n + 1, 2 * n + 1).astype(np.uint16)
     ref = code0.copy()
-    for p, m, d in zip(polys, match, dcode):
+    quads, f = decals.window_quads(w)
+    X, Y, Z = quads[..., 0], quads[..., 1], quads[..., 2]
+    x = R[0, 0] * X + R[0, 1] * Y + R[0, 2] * Z + t[0]
+    y = R[1, 0] * X + R[1, 1] * Y + R[1, 2] * Z + t[1]
+    z = R[2, 0] * X + R[2, 1] * Y + R[2, 2] * Z + t[2]
+    uv = np.stack([(cam.fx * y / x + cam.cx), (cam.fy * z / x + cam.cy)], axis=-1)
+    fixed = np.clip(np.rint(uv * float(1 << SHIFT)), -(1 << 26), 1 << 26).astype(np.int32)
+    inside = (x >= camera.NEAR_M).all(axis=1)
+    for q in np.nonzero(inside)[0]:
         mask = np.zeros((H, W), np.uint8)
-        cv2.fillPoly(mask, [p], 1, lineType=cv2.LINE_8, shift=SHIFT)
-        ref[(mask == 1) & (ref == m)] = d
-    got = code0.copy()
-    count = np.array([len(p) for p in polys], np.int64)
-    start = np.r_[0, np.cumsum(count)[:-1]].astype(np.int64)
-    zbuf = np.zeros((H, W), np.float32)
-    decals_kernel(zbuf, got, np.concatenate(polys).astype(np.int32), start, count, match, dcode)
-    assert not np.array_equal(ref, code0)
+        cv2.fillPoly(mask, [fixed[q]], 1, lineType=cv2.LINE_8, shift=SHIFT)
+        ref[(mask == 1) & (ref == match[f[q]])] = paint[f[q]]
+    got, zbuf = code0.copy(), np.zeros((H, W), np.float32)
+    windows_kernel(zbuf, got, R, t, cam.fx, cam.fy, cam.cx, cam.cy, camera.NEAR_M, w.a, w.b, w.zb, w.n_col, w.n_row,
+                   w.du, w.dh, w.frac, match, paint)
+    assert (~inside).any() and not np.array_equal(ref, code0)
     np.testing.assert_array_equal(got, ref)
     assert not zbuf.any()
 

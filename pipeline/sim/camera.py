@@ -19,7 +19,7 @@ import numpy as np
 from pipeline.classes import TRAIN_ID
 from pipeline.sim import decals, look
 from pipeline.sim.frame import NO_NOISE, Frame, Noise, bayer_from_code, label_from_code, rgb_from_code
-from pipeline.sim.raster import SHIFT, decals_kernel, faces_kernel, ground_kernel
+from pipeline.sim.raster import SHIFT, faces_kernel, ground_kernel, windows_kernel
 from pipeline.sim.world import FRONT, P, ROAD_HALF_M, World
 
 __all__ = ["Frame", "Noise", "Pinhole", "bayer_from_code", "label_from_code", "render", "render_code",
@@ -218,7 +218,8 @@ def _draw_ground(zbuf: np.ndarray, code: np.ndarray, T_wc: np.ndarray, cam: Pinh
     # camera's near ground does not take the haze of the far ground at the other end of its row
     inv = np.maximum(gA * 0.0, gA * np.float64(cam.width - 1)) + gB * np.arange(cam.height, dtype=np.float64) + gC
     fade = look.haze(np.where(inv > 1.0 / 2000.0, 1.0 / np.maximum(inv, 1e-9), 2000.0), obj_seed)
-    return tid, look.materials(np.asarray(gkeys, np.int64)[gi], tid, obj_seed), fade
+    keys = tuple(np.asarray(gkeys, np.int64)[gi].tolist())
+    return tid, look.ground_colours(keys, tuple(tid.tolist()), int(obj_seed)), fade
 
 
 def _face_slots(first: int, tid: np.ndarray, rgb: np.ndarray, max_slots: int = MAX_SLOTS) -> tuple:
@@ -284,18 +285,15 @@ def _draw_windows(zbuf: np.ndarray, code: np.ndarray, world: World, cam: Pinhole
                   haze: np.ndarray, obj_seed: int, first: int) -> tuple:
     """The windows (decals.windows) of the drawn side faces side[face] (slots, trainIds, object
     ids, depths and haze shares per face): each face with windows gets a glass slot (from
-    `first`) that its windows paint over the face's slot. Returns the glass slots' trainIds
-    and uint8 colours."""
-    quads, parent, has, rgb = decals.windows(world, side, face, tid, obj, depth, cam.fy, obj_seed)
-    if not len(has) or first + len(has) > MAX_SLOTS:
+    `first`) that raster.windows_kernel paints over the face's slot. Returns the glass slots'
+    trainIds and uint8 colours."""
+    w = decals.windows(world, side, face, tid, obj, depth, cam.fy, obj_seed)
+    if not len(w.face) or first + len(w.face) > MAX_SLOTS:
         return np.zeros(0, np.int64), np.zeros((0, 3), np.uint8)
-    wslot = np.zeros(len(face), np.int64)
-    wslot[has] = first + np.arange(len(has))
     R_cw, t_cw = pose
-    wi, _, _, _, pts, start, count = _screen_polys(quads @ R_cw.T + t_cw, cam)
-    p = parent[wi]
-    decals_kernel(zbuf, code, pts, start, count, slots[p].astype(np.uint16), wslot[p].astype(np.uint16))
-    return tid[has], look.hazed(look.to_rgb(rgb), haze[has], obj_seed)
+    windows_kernel(zbuf, code, R_cw, t_cw, cam.fx, cam.fy, cam.cx, cam.cy, NEAR_M, w.a, w.b, w.zb, w.n_col, w.n_row,
+                   w.du, w.dh, w.frac, slots[w.face].astype(np.uint16), (first + np.arange(len(w.face))).astype(np.uint16))
+    return tid[w.face], look.hazed(look.to_rgb(w.glass), haze[w.face], obj_seed)
 
 
 def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: int = 0) -> Frame:

@@ -1,12 +1,17 @@
 """Windows painted onto the faces the camera drew, without touching depth or labels: vehicle
 windows (side windows and windscreens, a bus's window band, a truck's cab) and a grid of
-windows on building facades. Every window is a rectangle in its face's plane that
-raster.decals_kernel paints, in the face's glass slot (with the face's trainId), over the
-pixels that show the face's own slot, so a window never leaks past its face. Faces nearest the
-camera get windows first, as long as the frame's windows fit MAX_DECALS (each window costs
-about a microsecond and a half; facades beyond have none)."""
+windows on building facades. Each face with windows gets a glass slot (with the face's
+trainId); raster.windows_kernel paints it over the pixels that show the face's own slot, so a
+window never leaks past its face. Faces nearest the camera get windows first, as long as the
+frame's windows fit MAX_DECALS; facades beyond have none.
+
+A face's windows are a grid (Windows): window (i, k) of face f spans [(i + ua) du, (i + ub) du]
+metres along the face from a towards b and [(k + ha) dh, (k + hb) dh] metres above its foot
+zb; a vehicle face has one window (du, dh: the face's length and height, ua..hb fractions)."""
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
@@ -28,22 +33,25 @@ _VEHICLE = np.zeros((256, 2, 4))
 for _cls, _spec in VEHICLE_WINDOWS.items():
     _VEHICLE[_cls] = _spec
 LONG_M = 2.6
-MAX_DECALS = 300               # per frame, nearest faces first; beyond, facades and vehicles have none
+MAX_DECALS = 200               # windows per frame, nearest faces first
 WINDOW_MIN_PX = 3.0            # facades whose windows would be less tall than this on screen get none
 _DARK = np.array([34.0, 38.0, 46.0])
+_FACADE = np.array([0.25, 0.75, 0.3, 0.8])   # a facade window: the middle half of its cell, 0.3-0.8 of its storey
 
 
-def _rects(a: np.ndarray, b: np.ndarray, zb: np.ndarray, u: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """World quads (n, 4, 3) on the vertical faces from a to b (n, 2) standing on z = zb:
-    along [u0, u1] metres from a, heights [h0, h1] metres above zb (u, h: (n, 2))."""
-    d = b - a
-    t = d / np.sqrt(d[:, :1] ** 2 + d[:, 1:] ** 2)
-    out = np.empty((len(a), 4, 3))
-    out[:, 0, :2] = out[:, 3, :2] = a + u[:, :1] * t
-    out[:, 1, :2] = out[:, 2, :2] = a + u[:, 1:] * t
-    out[:, :2, 2] = (zb - h[:, 1])[:, None]
-    out[:, 2:, 2] = (zb - h[:, 0])[:, None]
-    return out
+class Windows(NamedTuple):
+    """The window grids of some faces (see the module docstring), one entry per face."""
+
+    face: np.ndarray           # (n,) index into the faces given to windows()
+    a: np.ndarray              # (n, 2) world
+    b: np.ndarray              # (n, 2)
+    zb: np.ndarray             # (n,) z of the face's foot (NED)
+    n_col: np.ndarray          # (n,) int64
+    n_row: np.ndarray          # (n,) int64
+    du: np.ndarray             # (n,) m
+    dh: np.ndarray             # (n,) m
+    frac: np.ndarray           # (n, 4) ua, ub, ha, hb
+    glass: np.ndarray          # (n, 3) float colour
 
 
 def _object_windows(world, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -55,34 +63,13 @@ def _object_windows(world, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return storey, pitch, glass(k, kind, seed)
 
 
-def _grid(L: np.ndarray, Hh: np.ndarray, storey: np.ndarray, pitch: np.ndarray, depth: np.ndarray, fy: float):
-    """Facade grids: (columns, storeys, column width, storey height) per face, none where a
-    window (half a storey) would be less than WINDOW_MIN_PX tall on screen."""
-    ok = 0.5 * storey * fy / np.maximum(depth, 1e-6) >= WINDOW_MIN_PX
-    nc = np.where(ok, np.floor(L / pitch), 0).astype(np.int64)
-    nr = np.where(ok & (nc > 0), np.floor((Hh - 0.6) / storey), 0).astype(np.int64)
-    return nc, np.maximum(nr, 0), L / np.maximum(nc, 1), storey
-
-
-def _facades(a: np.ndarray, b: np.ndarray, zb: np.ndarray, grid: tuple):
-    """A facade's windows: in each of its cells (column x storey) the middle half of the
-    width, from 0.3 to 0.8 of the storey up. (quads, face index of each)."""
-    nc, nr, cell, storey = grid
-    n = nc * nr
-    f = np.repeat(np.arange(len(nc)), n)
-    k = np.arange(len(f)) - np.repeat(np.cumsum(n) - n, n)            # window number within its face
-    col, row = k % np.maximum(nc[f], 1), k // np.maximum(nc[f], 1)
-    u = (col[:, None] + np.array([0.25, 0.75])) * cell[f, None]
-    h = (row[:, None] + np.array([0.3, 0.8])) * storey[f, None]
-    return _rects(a[f], b[f], zb[f], u, h), f
-
-
 def windows(world, side: np.ndarray, face: np.ndarray, tid: np.ndarray, ids: np.ndarray, depth: np.ndarray,
-            fy: float, seed: int):
-    """The windows of the drawn side faces side[face] (side: world quads (F, 4, 3) as
+            fy: float, seed: int) -> Windows:
+    """The window grids of the drawn side faces side[face] (side: world quads (F, 4, 3) as
     camera._faces gives them: a at z top, b at z top, b at z bottom, a at z bottom; tid, ids,
-    depth of the face's centre per drawn face) of `world`'s objects: (quads (m, 4, 3), index
-    into face of each, the faces with windows (sorted), their glass colours (float))."""
+    depth of the face's centre per drawn face) of `world`'s objects, nearest faces first while
+    their windows fit MAX_DECALS; facade storeys and columns per building, none where a window
+    (half a storey) would be less than WINDOW_MIN_PX tall on screen."""
     cand = np.nonzero(_HAS_WINDOWS[tid])[0]
     obj = ids[cand]
     q = side[face[cand]]
@@ -92,19 +79,38 @@ def windows(world, side: np.ndarray, face: np.ndarray, tid: np.ndarray, ids: np.
     frac = _VEHICLE[tid[cand], (L <= LONG_M).astype(np.int64)]
     vehicle = frac[:, 1] > frac[:, 0]
     storey, pitch, colour = look.per_world(world, seed, "windows", _object_windows)
-    grid = _grid(L, Hh, storey[obj], pitch[obj], depth[cand], fy)
-    building = tid[cand] == T["building"]
-    n = np.where(vehicle, 1, np.where(building, grid[0] * grid[1], 0))
-    near = np.argsort(depth[cand], kind="stable")          # whole faces, nearest first, while they fit
+    storey, pitch = storey[obj], pitch[obj]
+    tall = 0.5 * storey * fy / np.maximum(depth[cand], 1e-6) >= WINDOW_MIN_PX
+    building = (tid[cand] == T["building"]) & tall
+    n_col = np.where(vehicle, 1, np.where(building, np.floor(L / pitch), 0)).astype(np.int64)
+    n_row = np.where(vehicle, 1, np.where(n_col > 0, np.maximum(np.floor((Hh - 0.6) / storey), 0), 0)).astype(np.int64)
+    n = n_col * n_row
+    near = np.argsort(depth[cand], kind="stable")
     chosen = np.zeros(len(cand), bool)
     chosen[near[np.cumsum(n[near]) <= MAX_DECALS]] = True
-    chosen &= n > 0
-    v = np.nonzero(vehicle & chosen)[0]
-    vq = _rects(a[v], b[v], zb[v], frac[v, :2] * L[v, None], frac[v, 2:] * Hh[v, None])
-    k = np.nonzero(building & chosen)[0]
-    bq, bf = _facades(a[k], b[k], zb[k], tuple(g[k] for g in grid))
-    has = np.nonzero(chosen)[0]
-    return np.concatenate([vq, bq]), cand[np.concatenate([v, k[bf]])], cand[has], colour[obj[has]]
+    k = np.nonzero(chosen & (n > 0))[0]
+    veh = vehicle[k]
+    return Windows(face=cand[k], a=a[k], b=b[k], zb=zb[k], n_col=n_col[k], n_row=n_row[k],
+                   du=np.where(veh, L[k], L[k] / np.maximum(n_col[k], 1)), dh=np.where(veh, Hh[k], storey[k]),
+                   frac=np.where(veh[:, None], frac[k], _FACADE), glass=colour[obj[k]])
+
+
+def window_quads(w: Windows) -> tuple[np.ndarray, np.ndarray]:
+    """Every window of w as a world quad (m, 4, 3) (its a-side top, b-side top, b-side bottom,
+    a-side bottom corners) with the index of its face entry, computed with the operations of
+    raster.windows_kernel (the kernel's reference in the tests)."""
+    n = w.n_col * w.n_row
+    f = np.repeat(np.arange(len(n)), n)
+    j = np.arange(len(f)) - np.repeat(np.cumsum(n) - n, n)
+    i, k = j % np.maximum(w.n_col[f], 1), j // np.maximum(w.n_col[f], 1)
+    d = w.b[f] - w.a[f]
+    nrm = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+    t = np.stack([d[:, 0] / nrm, d[:, 1] / nrm], axis=1)
+    u0, u1 = (i + w.frac[f, 0]) * w.du[f], (i + w.frac[f, 1]) * w.du[f]
+    z_top, z_foot = w.zb[f] - (k + w.frac[f, 3]) * w.dh[f], w.zb[f] - (k + w.frac[f, 2]) * w.dh[f]
+    p0, p1 = w.a[f] + u0[:, None] * t, w.a[f] + u1[:, None] * t
+    quads = np.stack([np.c_[p0, z_top], np.c_[p1, z_top], np.c_[p1, z_foot], np.c_[p0, z_foot]], axis=1)
+    return quads, f
 
 
 def glass(ids: np.ndarray, kind: np.ndarray, seed: int) -> np.ndarray:

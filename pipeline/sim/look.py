@@ -124,6 +124,13 @@ def per_world(world, seed: int, name: str, make):
     return hit[1]
 
 
+@lru_cache(maxsize=256)
+def ground_colours(keys: tuple[int, ...], train_ids: tuple[int, ...], seed: int) -> np.ndarray:
+    """materials of ground squares (keys, trainIds), cached: consecutive frames see the same
+    blocks."""
+    return _fixed(materials(np.array(keys, np.int64), np.array(train_ids, np.int64), seed))
+
+
 def _object_colours(world, seed: int) -> np.ndarray:
     k = np.arange(len(world.train_id))
     tid = world.train_id.astype(np.int64)
@@ -178,10 +185,9 @@ def sky_rows(R_wc: np.ndarray, fy: float, cy: float, height: int, seed: int) -> 
     zenith colour by the elevation of the row's ray through the image's centre column (lighter
     near the horizon)."""
     zenith, horizon, _ = sky_colours(seed)
-    d_c = np.stack([np.ones(height), np.zeros(height), (np.arange(height) - cy) / fy], axis=1)
-    d_w = d_c @ R_wc.T
-    elev = np.arctan2(-d_w[:, 2], np.hypot(d_w[:, 0], d_w[:, 1]))
-    t = np.clip(elev / np.radians(35.0), 0.0, 1.0) ** 0.7
+    v = (np.arange(height) - cy) / fy                      # the ray (1, 0, v) in the camera frame
+    x, y, z = (R_wc[i, 0] + R_wc[i, 2] * v for i in range(3))
+    t = np.clip(np.arctan2(-z, np.hypot(x, y)) / np.radians(35.0), 0.0, 1.0) ** 0.7
     return to_rgb(horizon + t[:, None] * (zenith - horizon))
 
 

@@ -265,19 +265,43 @@ def ground_kernel(zbuf, code, ga, gb, gc, thr, road, sky, pts, start, count, ord
 
 
 @jit
-def decals_kernel(zbuf, code, pts, start, count, match, dcode):
-    """Decal j (polygon pts[start[j]:][:count[j]]) paints dcode[j] over its pixels that show
-    match[j] (its face), in order; zbuf is not read or written."""
+def windows_kernel(zbuf, code, R, t, fx, fy, cx, cy, near, a, b, zb, n_col, n_row, du, dh, frac, match, paint):
+    """Paint the windows of decals.Windows (a, b, zb, n_col, n_row, du, dh, frac per face) in
+    paint[f] over the pixels that show match[f]: window (i, k) of face f is the quad of
+    decals.window_quads, taken to the camera frame (R, t: world -> camera), projected by the
+    pinhole (fx, fy, cx, cy), rounded to fixed point like camera._fixed and filled like
+    cv2.fillPoly; a window reaching in front of `near` is left out. zbuf is not used."""
     H, W = code.shape
     uu = np.zeros(1, np.float32)
     f0 = np.float32(0.0)
-    nmax = 1
-    for k in range(len(count)):
-        nmax = max(nmax, count[k])
-    ey0, ey1 = np.empty(nmax, np.int64), np.empty(nmax, np.int64)
-    ex, edx, xs = np.empty(nmax, np.int64), np.empty(nmax, np.int64), np.empty(nmax, np.int64)
-    for j in range(len(count)):
-        s, n = start[j], count[j]
-        fill_poly(zbuf, code, pts[s:s + n], n, W, H, 0, 0, 2, f0, f0, f0, dcode[j], match[j], uu, uu,
-                   ey0, ey1, ex, edx, xs)
-
+    pts = np.empty((4, 2), np.int64)
+    ey0, ey1 = np.empty(4, np.int64), np.empty(4, np.int64)
+    ex, edx, xs = np.empty(4, np.int64), np.empty(4, np.int64), np.empty(4, np.int64)
+    corner = np.empty((4, 3))
+    lim, scale = np.float64(1 << 26), np.float64(1 << SHIFT)
+    for f in range(len(a)):
+        d0, d1 = b[f, 0] - a[f, 0], b[f, 1] - a[f, 1]
+        nrm = np.sqrt(d0 * d0 + d1 * d1)
+        t0, t1 = d0 / nrm, d1 / nrm
+        for k in range(n_row[f]):
+            z_top, z_foot = zb[f] - (k + frac[f, 3]) * dh[f], zb[f] - (k + frac[f, 2]) * dh[f]
+            for i in range(n_col[f]):
+                u0, u1 = (i + frac[f, 0]) * du[f], (i + frac[f, 1]) * du[f]
+                corner[0, 0], corner[0, 1], corner[0, 2] = a[f, 0] + u0 * t0, a[f, 1] + u0 * t1, z_top
+                corner[1, 0], corner[1, 1], corner[1, 2] = a[f, 0] + u1 * t0, a[f, 1] + u1 * t1, z_top
+                corner[2, 0], corner[2, 1], corner[2, 2] = corner[1, 0], corner[1, 1], z_foot
+                corner[3, 0], corner[3, 1], corner[3, 2] = corner[0, 0], corner[0, 1], z_foot
+                ok = True
+                for c in range(4):
+                    X, Y, Z = corner[c, 0], corner[c, 1], corner[c, 2]
+                    x = R[0, 0] * X + R[0, 1] * Y + R[0, 2] * Z + t[0]
+                    y = R[1, 0] * X + R[1, 1] * Y + R[1, 2] * Z + t[1]
+                    z = R[2, 0] * X + R[2, 1] * Y + R[2, 2] * Z + t[2]
+                    if not x >= near:
+                        ok = False
+                        break
+                    pts[c, 0] = np.int64(min(max(np.rint((fx * y / x + cx) * scale), -lim), lim))
+                    pts[c, 1] = np.int64(min(max(np.rint((fy * z / x + cy) * scale), -lim), lim))
+                if ok:
+                    fill_poly(zbuf, code, pts, 4, W, H, 0, 0, 2, f0, f0, f0, paint[f], match[f], uu, uu,
+                              ey0, ey1, ex, edx, xs)
