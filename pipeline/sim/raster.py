@@ -3,9 +3,10 @@ shift=SHIFT) pixel for pixel (OpenCV's CollectPolyEdges: the 8-connected outline
 rounded vertices, then FillEdgeCollection: the scanline spans between the sorted edge crossings
 of each row, in 16-bit fixed point), so that one kernel call draws every face of a frame without
 a mask image per face. Each covered pixel is z-tested against the face's inverse depth (affine
-in the pixel coordinates) or, for the ground, painted where the ground is; the update is
-idempotent, so a pixel met twice (outline and span) is updated once. camera.py prepares the
-faces and calls faces_kernel / ground_kernel."""
+in the pixel coordinates), or, for the ground, painted where the ground is, or, for a window,
+painted where the code shows its face; the update is idempotent, so a pixel met twice (outline
+and span) is updated once. camera.py prepares the faces and calls faces_kernel / ground_kernel
+/ windows_kernel."""
 
 from __future__ import annotations
 
