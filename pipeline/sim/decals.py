@@ -11,13 +11,16 @@ zb; a vehicle face has one window (du, dh: the face's length and height, ua..hb 
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
 from pipeline.classes import TRAIN_ID
 from pipeline.sim import look
 from pipeline.sim.look import sky_colours, unit_hash
+
+if TYPE_CHECKING:
+    from pipeline.sim.world import World
 
 T = TRAIN_ID
 # vehicle windows: (along from, along to) as fractions of the face's width and (from, to) of
@@ -54,7 +57,7 @@ class Windows(NamedTuple):
     glass: np.ndarray          # (n, 3) float colour
 
 
-def _object_windows(world, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _object_windows(world: World, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per object of `world`: storey height (2.9-3.6 m) and window column pitch (2.6-4 m) of a
     building, and its glass colour (vehicles: kind 0, buildings: one of kinds 1-3)."""
     k = np.arange(len(world.train_id))
@@ -63,7 +66,7 @@ def _object_windows(world, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return storey, pitch, glass(k, kind, seed)
 
 
-def windows(world, side: np.ndarray, face: np.ndarray, tid: np.ndarray, ids: np.ndarray, depth: np.ndarray,
+def windows(world: World, side: np.ndarray, face: np.ndarray, tid: np.ndarray, ids: np.ndarray, depth: np.ndarray,
             fy: float, seed: int) -> Windows:
     """The window grids of the drawn side faces side[face] (side: world quads (F, 4, 3) as
     camera._faces gives them: a at z top, b at z top, b at z bottom, a at z bottom; tid, ids,

@@ -15,12 +15,16 @@ from __future__ import annotations
 
 import weakref
 from functools import lru_cache
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from pipeline.classes import TRAIN_ID
 from pipeline.seeding import rng_for
 from pipeline.sim.frame import Noise
+
+if TYPE_CHECKING:
+    from pipeline.sim.world import World
 
 # The town's paints and surfaces (sRGB 0-255). Classes draw from shared ones, so that in one
 # frame a grey car, a concrete wall and the road, or a white van, a rendered house and an
@@ -109,7 +113,7 @@ def materials(ids: np.ndarray, train_id: np.ndarray, seed: int, trunk: np.ndarra
 _PER_WORLD: dict[tuple[int, int, str], tuple[weakref.ref, object]] = {}
 
 
-def per_world(world, seed: int, name: str, make):
+def per_world(world: World, seed: int, name: str, make: Callable[[World, int], object]):
     """make(world, seed), computed once per (world object, seed, name) in a process: the
     objects' materials and windows do not change from frame to frame (the entry goes when the
     world does)."""
@@ -118,7 +122,7 @@ def per_world(world, seed: int, name: str, make):
     if hit is None or hit[0]() is not world:
         hit = (weakref.ref(world), make(world, seed))
         for a in hit[1] if isinstance(hit[1], tuple) else (hit[1],):
-            _fixed(a)
+            _frozen(a)
         _PER_WORLD[key] = hit
         weakref.finalize(world, _PER_WORLD.pop, key, None)
     return hit[1]
@@ -128,22 +132,22 @@ def per_world(world, seed: int, name: str, make):
 def ground_colours(keys: tuple[int, ...], train_ids: tuple[int, ...], seed: int) -> np.ndarray:
     """materials of ground squares (keys, trainIds), cached: consecutive frames see the same
     blocks."""
-    return _fixed(materials(np.array(keys, np.int64), np.array(train_ids, np.int64), seed))
+    return _frozen(materials(np.array(keys, np.int64), np.array(train_ids, np.int64), seed))
 
 
-def _object_colours(world, seed: int) -> np.ndarray:
+def _object_colours(world: World, seed: int) -> np.ndarray:
     k = np.arange(len(world.train_id))
     tid = world.train_id.astype(np.int64)
     return materials(k, tid, seed, (tid == TRAIN_ID["vegetation"]) & (world.radius < TRUNK_RADIUS_M))
 
 
-def object_colours(world, seed: int) -> np.ndarray:
+def object_colours(world: World, seed: int) -> np.ndarray:
     """Base colour (K, 3) float of every object of `world` (materials; trunks: vegetation
     thinner than TRUNK_RADIUS_M), computed once per world and seed."""
     return per_world(world, seed, "colours", _object_colours)
 
 
-def _fixed(a: np.ndarray) -> np.ndarray:
+def _frozen(a: np.ndarray) -> np.ndarray:
     """a, read-only (cached arrays are shared by every frame)."""
     a.setflags(write=False)
     return a
@@ -154,7 +158,7 @@ def sun(seed: int) -> np.ndarray:
     """Unit vector (world NED) towards the drive's sun: any azimuth, 25-55 degrees up."""
     u = unit_hash(np.zeros(2, np.int64), seed, np.array([10, 11]))
     az, el = 2 * np.pi * u[0], np.radians(25 + 30 * u[1])
-    return _fixed(np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), -np.sin(el)]))
+    return _frozen(np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), -np.sin(el)]))
 
 
 def shade(n_w: np.ndarray, to_sun: np.ndarray) -> np.ndarray:
@@ -176,7 +180,7 @@ def sky_colours(seed: int) -> tuple[np.ndarray, np.ndarray, float]:
     """The drive's (zenith, horizon) colours (clear, hazy or overcast) and haze distance (m)."""
     u = unit_hash(np.zeros(2, np.int64), seed, np.array([12, 13]))
     k = int(u[0] * len(SKIES))
-    zenith, horizon = (_fixed(np.array(c, np.float64)) for c in SKIES[k])
+    zenith, horizon = (_frozen(np.array(c, np.float64)) for c in SKIES[k])
     return zenith, horizon, HAZE_M[k] * (0.8 + 0.4 * u[1])
 
 
@@ -221,7 +225,7 @@ NOISE_DN = 1.6
 @lru_cache(maxsize=16)
 def _tile(seed: int, camera: str) -> np.ndarray:
     z = rng_for(seed, "sim", "camera noise", camera).normal(0.0, NOISE_DN, NOISE_TILE)
-    return _fixed(np.clip(np.round(z), -8, 8).astype(np.int8))
+    return _frozen(np.clip(np.round(z), -8, 8).astype(np.int8))
 
 
 def sensor_noise(seed: int, camera: str, t_us: int) -> Noise:
