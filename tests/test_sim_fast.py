@@ -35,7 +35,9 @@ def test_bayer_from_code_equals_mosaic_of_the_colour_image(pattern: str, shape: 
     frame = _random_frame(rng, shape)
     tile = np.clip(np.round(rng.normal(0, 3, (int(rng.integers(1, 4)), int(rng.integers(1, 70))))), -8, 8).astype(np.int8)
     for noise in (sim_frame.NO_NOISE, sim_frame.Noise(tile, int(rng.integers(0, tile.shape[0])), int(rng.integers(0, tile.shape[1])))):
-        ref = mosaic(sim_frame.rgb_from_code(frame, noise), pattern)
+        rgb = sim_frame.rgb_from_code(frame, noise, kernel=False)
+        np.testing.assert_array_equal(sim_frame.rgb_from_code(frame, noise, kernel=True), rgb)
+        ref = mosaic(rgb, pattern)
         np.testing.assert_array_equal(bayer_from_code(frame, pattern, noise, kernel=True), ref)
         np.testing.assert_array_equal(bayer_from_code(frame, pattern, noise, kernel=False), ref)
 

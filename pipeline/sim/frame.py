@@ -119,9 +119,7 @@ def label_from_code(frame: Frame, kernel: bool | None = None) -> np.ndarray:
     return out
 
 
-def rgb_from_code(frame: Frame, noise: Noise = NO_NOISE) -> np.ndarray:
-    """The colour image (H, W, 3) uint8 of a frame, the noise of pixel (i, j) added to each of
-    its channels: what the sensor would see through a colour filter at every pixel."""
+def _rgb_reference(frame: Frame, noise: Noise) -> np.ndarray:
     H, W = frame.code.shape
     rgb = frame.colour[frame.code]
     rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
@@ -130,16 +128,10 @@ def rgb_from_code(frame: Frame, noise: Noise = NO_NOISE) -> np.ndarray:
     return np.clip(rgb + noise.image(H, W)[..., None].astype(np.int16), 0, 255).astype(np.uint8)
 
 
-def bayer_from_code(frame: Frame, pattern: str, noise: Noise = NO_NOISE, kernel: bool | None = None) -> np.ndarray:
-    """The Bayer mosaic (`pattern` names the top-left 2x2 block row by row, e.g. gbrg) of a
-    frame with noise: pipeline.robotcar.mosaic(rgb_from_code(frame, noise), pattern), which it
-    is when the kernels are off; else the kernel looks up only the channel each pixel keeps and
-    OpenCV adds the noise."""
-    pattern = pattern.lower()
-    if not use_kernels(kernel):
-        return mosaic(rgb_from_code(frame, noise), pattern)
+def _looked_up(frame: Frame, chans: np.ndarray, noise: Noise) -> np.ndarray:
+    """(H, W) uint8: channel chans[2 (i & 1) + (j & 1)] of pixel (i, j)'s colour, plus its
+    noise (the kernel's gather, then OpenCV's saturating add and subtract)."""
     H, W = frame.code.shape
-    chans = np.array(["rgb".index(c) for c in pattern], np.int64)
     tab = np.ascontiguousarray(frame.colour[:, chans])                   # (n, 4), rows per Bayer position
     out = np.empty((H, W), np.uint8)
     _mosaic_kernel(np.ascontiguousarray(frame.code), tab.reshape(-1), chans, int(frame.ground), frame.colour,
@@ -150,3 +142,23 @@ def bayer_from_code(frame: Frame, pattern: str, noise: Noise = NO_NOISE, kernel:
         cv2.add(out, pos[noise.dy:noise.dy + H, noise.dx:noise.dx + W], dst=out)
         cv2.subtract(out, neg[noise.dy:noise.dy + H, noise.dx:noise.dx + W], dst=out)
     return out
+
+
+def rgb_from_code(frame: Frame, noise: Noise = NO_NOISE, kernel: bool | None = None) -> np.ndarray:
+    """The colour image (H, W, 3) uint8 of a frame, the noise of pixel (i, j) added to each of
+    its channels: what the sensor would see through a colour filter at every pixel (kernel
+    None = RSS_NUMBA; the kernel path looks up each channel like bayer_from_code)."""
+    if not use_kernels(kernel):
+        return _rgb_reference(frame, noise)
+    return cv2.merge([_looked_up(frame, np.full(4, c, np.int64), noise) for c in range(3)])
+
+
+def bayer_from_code(frame: Frame, pattern: str, noise: Noise = NO_NOISE, kernel: bool | None = None) -> np.ndarray:
+    """The Bayer mosaic (`pattern` names the top-left 2x2 block row by row, e.g. gbrg) of a
+    frame with noise: pipeline.robotcar.mosaic(rgb_from_code(frame, noise), pattern), which it
+    is when the kernels are off; else the kernel looks up only the channel each pixel keeps and
+    OpenCV adds the noise."""
+    pattern = pattern.lower()
+    if not use_kernels(kernel):
+        return mosaic(_rgb_reference(frame, noise), pattern)
+    return _looked_up(frame, np.array(["rgb".index(c) for c in pattern], np.int64), noise)
