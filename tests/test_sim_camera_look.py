@@ -5,7 +5,7 @@ Before issue 15 every class had one colour (times 13 shade levels). On the frame
 small preset's four cameras at three times), a colour look-up that maps each colour (16 levels
 per channel) to its majority trainId in the same frame was right for a median 0.994 of a
 frame's pixels (0.987 at worst); one fitted on drives 0 and 3 was right for a median 0.988 of
-drive 5's pixels. With the new look: 0.958 (0.942 at worst) and 0.343. A frame's own look-up
+drive 5's pixels. With the new look: 0.958 (0.942 at worst) and 0.342. A frame's own look-up
 stays high because its road and sky are large and each of one colour in that frame; across
 drives the road, sky and every object take other materials, so colour says little."""
 
@@ -61,7 +61,7 @@ def test_colour_alone_does_not_give_the_class(scenes):
     """Within a frame, the majority trainId of each colour is right for fewer pixels than with
     one colour per class (median 0.994, worst 0.987 before; 0.958 now); across drives, a colour
     look-up fitted on two drives is wrong on most of a third's pixels (0.988 right before,
-    0.343 now)."""
+    0.342 now)."""
     within = [c.max(axis=1).sum() / c.sum() for c in (_counts(*f) for f in _frames(scenes, 0))]
     assert np.median(within) < 0.98 and min(within) < 0.97
     fit = sum(_counts(*f) for seed in (0, 3) for f in _frames(scenes, seed))
