@@ -12,8 +12,11 @@ distance between the two rows (each class counts alike, so thin classes matter a
 
 from __future__ import annotations
 
+import argparse
 import itertools
+import json
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -22,8 +25,9 @@ from model.metrics import confusion_matrix, iou_per_class, row_normalised
 
 N_TRAIN_IDS = 19
 MIN_CLASS_PIXELS = 2000          # a true class with fewer pixels is too noisy to compare
-DEFAULT_GRID = {"bloat_px": (0, 1, 2, 3, 4, 6), "edge_noise": (0.0, 0.15, 0.3, 0.5, 0.75, 1.0),
-                "swap_prob": (0.0, 0.02, 0.05, 0.1, 0.2, 0.35)}
+DEFAULT_GRID = {"bloat_px": (0, 1, 2, 4, 6), "edge_noise": (0.0, 0.3, 0.6, 1.0),
+                "swap_prob": (0.0, 0.02, 0.1, 0.3)}
+FIT_JSON, FIT_MD = "oracle_fit.json", "oracle_fit.md"
 
 
 @dataclass(frozen=True)
@@ -112,3 +116,68 @@ def summary(scored: list[tuple[OracleSetting, float]], current: OracleSetting,
     return {"best": asdict(best), "best_distance": dist, "current": asdict(current),
             "current_distance": current_distance,
             "nearest": [dict(asdict(s), distance=d) for s, d in scored[:5]]}
+
+
+def heldout_truths(cfg) -> list[np.ndarray]:
+    """The truth of every held-out frame the segmenter's evaluation scored, as stage 1 sees it
+    (undistorted; the identity on simulated drives)."""
+    from model import segmenter_data as data
+    from pipeline.stages import segment
+
+    drives = data.ensure_drives(cfg, cfg.heldout_seeds, progress=False)
+    return [segment._undistorted_label(segment.read_truth(f.truth), f.meta)
+            for f in data.heldout_frame_list(cfg, drives)]
+
+
+def report(fit: dict, confusions: dict[str, np.ndarray]) -> str:
+    """The markdown of ``oracle_fit.md``: the settings and their distances, then per class."""
+    from pipeline.classes import CITYSCAPES_TRAIN_IDS
+
+    b, c = fit["best"], fit["current"]
+    lines = ["# The oracle calibrated against the segmenter (held-out images)", "",
+             f"distance = mean over true classes of the total-variation distance between "
+             f"row-normalised confusions (0 = the same errors)", "",
+             "| oracle setting | bloat_px | edge_noise | swap_prob | distance to the network |",
+             "|---|---:|---:|---:|---:|",
+             f"| current (stages.yaml) | {c['bloat_px']} | {c['edge_noise']} | {c['swap_prob']} | "
+             f"{fit['current_distance']:.3f} |",
+             f"| nearest of the grid | {b['bloat_px']} | {b['edge_noise']} | {b['swap_prob']} | "
+             f"{fit['best_distance']:.3f} |", ""]
+    classes = compared_classes(confusions["network"])
+    lines += per_class_table(confusions, CITYSCAPES_TRAIN_IDS, classes)
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m model.oracle_fit --config stages.deeplab.yaml``: after ``model.segmenter
+    evaluate``, fit the oracle to the network's confusion on the same held-out images."""
+    from model.segmenter import load_segmenter_config
+    from model.train import save_json, write_atomically
+
+    ap = argparse.ArgumentParser(prog="python -m model.oracle_fit", description=main.__doc__.split("\n")[0])
+    ap.add_argument("--config", default="stages.deeplab.yaml")
+    ap.add_argument("--seed", type=int, default=0, help="the oracle's random streams")
+    args = ap.parse_args(argv)
+    cfg, segment_params = load_segmenter_config(args.config)
+    run_dir = Path(cfg.run_dir)
+    eval_json = run_dir / "segmenter_eval.json"
+    if not eval_json.is_file():
+        raise SystemExit(f"{eval_json}: missing; run python -m model.segmenter evaluate --config {args.config} first")
+    network = np.array(json.loads(eval_json.read_text())["network"]["confusion"], np.int64)
+    truths = heldout_truths(cfg)
+    current = OracleSetting(int(segment_params.oracle_bloat_px), float(segment_params.oracle_edge_noise),
+                            float(segment_params.oracle_swap_prob))
+    scored = fit_oracle(truths, network, grid_settings(), seed=args.seed, progress=True)
+    current_conf = oracle_confusion(truths, current, args.seed)
+    fit = summary(scored, current, confusion_distance(current_conf, network, compared_classes(network)))
+    best_conf = oracle_confusion(truths, scored[0][0], args.seed)
+    text = report(fit, {"network": network, "oracle now": current_conf, "oracle fitted": best_conf})
+    save_json(run_dir / FIT_JSON, dict(fit, images=len(truths), grid=DEFAULT_GRID))
+    write_atomically(run_dir / FIT_MD, lambda p: p.write_text(text, encoding="utf-8"))
+    print(text)
+    print(f"written: {run_dir / FIT_MD}, {FIT_JSON}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -5,7 +5,9 @@ per worker, and the per-stage time breakdown (summed item time from the stage ma
 Runs only when the default drive exists at data/raw/sim-default (``make simulate``; or
 RSS_BENCH_DRIVE=<sequence dir>) or with RSS_BENCH_FULL=1 (which simulates it first). Target: >= 4 radar scans/s and < 2 GB per worker
 on a 2-core machine. Variants (one Dask task per item instead of the automatic packing, a
-single LiDAR) are measured beside the default so the options are numbers, not guesses; RSS_BENCH_VARIANTS=0 skips them (=only: only them).
+single LiDAR, and stage 1 with `make segmenter`'s DeepLab where data/models/deeplab_sim.ts or
+RSS_BENCH_SEGMENTER exists) are measured beside the default so the options are numbers, not
+guesses; RSS_BENCH_VARIANTS=0 skips them (=only: only them).
 RSS_BENCH_REPEATS (default 3) runs every variant that many times, interleaved; the table
 shows medians and the slowest run. RSS_BENCH_KEEP=<dir> keeps each variant's work dir and
 config there (for evaluate-labels).
@@ -33,6 +35,8 @@ from common import Row  # noqa: E402
 
 DRIVE = Path(os.environ.get("RSS_BENCH_DRIVE", REPO / "data" / "raw" / "sim-default"))
 STAGES = ("segment", "fuse", "accumulate", "stack")
+# `make segmenter`'s network: where it exists, stage 1 with it is one more variant
+SEGMENTER = Path(os.environ.get("RSS_BENCH_SEGMENTER", REPO / "data" / "models" / "deeplab_sim.ts"))
 
 
 def _ensure_drive() -> bool:
@@ -91,6 +95,9 @@ def run() -> list[Row]:
     if os.environ.get("RSS_BENCH_VARIANTS", "1") != "0":
         variants["default, one task per item (--batch 1)"] = ({}, 1)
         variants["1 LiDAR (velodyne_left)"] = ({"segment": {"lidars": ["velodyne_left"]}}, None)
+    if SEGMENTER.is_file() and os.environ.get("RSS_BENCH_VARIANTS", "1") != "0":
+        variants["DeepLab segmenter (torchscript, 240 x 320)"] = (
+            {"segment": {"backend": "torchscript", "checkpoint": str(SEGMENTER), "input_size": [240, 320]}}, None)
     # the machine is shared and its two cores do not always run two processes at full speed:
     # every variant runs RSS_BENCH_REPEATS times, interleaved, and the table shows medians
     repeats = max(1, int(os.environ.get("RSS_BENCH_REPEATS", "3")))
