@@ -11,21 +11,12 @@ from typing import TYPE_CHECKING, Any
 
 from pipeline.config.checker import Checker, field_error
 from pipeline.config.located import Located, got
+from pipeline.config.train import model_config_class
 
 if TYPE_CHECKING:
     from model.config import SegmenterConfig
 
 SEGMENTER = ("segmenter",)
-
-
-def segmenter_config_class(loc: Located) -> type:
-    """``model.config.SegmenterConfig``; a model module that fails to import is a ConfigError."""
-    try:
-        from model.config import SegmenterConfig
-    except Exception as err:
-        raise loc.error(SEGMENTER, f"cannot import model.config (the segmenter section's SegmenterConfig): "
-                                   f"{type(err).__name__}: {err}", key_line=True) from None
-    return SegmenterConfig
 
 
 def check_segmenter(chk: Checker, loc: Located, body: Any, *, dataset: Any = None,
@@ -37,7 +28,7 @@ def check_segmenter(chk: Checker, loc: Located, body: Any, *, dataset: Any = Non
         body = {}
     if not isinstance(body, dict):
         raise loc.error(SEGMENTER, f"expected a mapping, got {got(body)}")
-    cfg = chk.dataclass(body, segmenter_config_class(loc), SEGMENTER)
+    cfg = chk.dataclass(body, model_config_class(loc, SEGMENTER, "SegmenterConfig"), SEGMENTER)
     validated(cfg, loc)
     from pipeline.robotcar import CAMERAS
     for i, cam in enumerate(cfg.cameras):

@@ -24,14 +24,15 @@ if TYPE_CHECKING:
 TRAIN = ("train",)
 
 
-def train_config_class(loc: Located) -> type:
-    """``model.config.TrainConfig``; a model module that fails to import is a ConfigError."""
+def model_config_class(loc: Located, section: tuple, name: str) -> type:
+    """``model.config.<name>`` (the dataclass of config ``section``); a model module that fails
+    to import is a ConfigError naming the section."""
     try:
-        from model.config import TrainConfig
+        import model.config as model_config
     except Exception as err:
-        raise loc.error(TRAIN, f"cannot import model.config (the train section's TrainConfig): "
-                               f"{type(err).__name__}: {err}", key_line=True) from None
-    return TrainConfig
+        raise loc.error(section, f"cannot import model.config (the {section[0]} section's {name}): "
+                                 f"{type(err).__name__}: {err}", key_line=True) from None
+    return getattr(model_config, name)
 
 
 def check_train(chk: Checker, loc: Located, body: Any) -> "TrainConfig":
@@ -40,7 +41,7 @@ def check_train(chk: Checker, loc: Located, body: Any) -> "TrainConfig":
         body = {}
     if not isinstance(body, dict):
         raise loc.error(TRAIN, f"expected a mapping, got {got(body)}")
-    return _validated(chk.dataclass(body, train_config_class(loc), TRAIN), loc)
+    return _validated(chk.dataclass(body, model_config_class(loc, TRAIN, "TrainConfig"), TRAIN), loc)
 
 
 def _validated(train: "TrainConfig", loc: Location, section: tuple = TRAIN) -> "TrainConfig":
