@@ -25,8 +25,8 @@ from model.metrics import confusion_matrix, iou_per_class, row_normalised
 
 N_TRAIN_IDS = 19
 MIN_CLASS_PIXELS = 2000          # a true class with fewer pixels is too noisy to compare
-DEFAULT_GRID = {"bloat_px": (0, 1, 2, 4, 6), "edge_noise": (0.0, 0.3, 0.6, 1.0),
-                "swap_prob": (0.0, 0.02, 0.1, 0.3)}
+# 48 settings around stages.yaml's (2, 0.3, 0.02): each costs ~25 ms an image (104 held-out images)
+DEFAULT_GRID = {"bloat_px": (0, 1, 2, 4), "edge_noise": (0.0, 0.3, 1.0), "swap_prob": (0.0, 0.02, 0.1, 0.3)}
 FIT_JSON, FIT_MD = "oracle_fit.json", "oracle_fit.md"
 
 
