@@ -1,5 +1,6 @@
 """Segment backends on a tiny hand-built sequence: a TorchScript segmenter the test builds and
-exports itself, label maps from another tool (precomputed), and the oracle's determinism."""
+exports itself, label maps from another tool (precomputed), the oracle's determinism, its
+erasure noise and the checks on its settings."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import torch
 from pipeline.errors import FormatError
 from pipeline.robotcar import CameraModel, load_image, save_bayer_image, save_camera_model, write_timestamps
 from pipeline.stage_api import Item, PlanContext, RunContext
-from pipeline.stages import segment, segmenters
+from pipeline.stages import oracle, segment, segmenters
 from pipeline.stages._io import read_label_png, write_label_png
 
 W, H = 64, 64          # 1/16 of the mono cameras' native 1024 x 1024
@@ -155,3 +156,39 @@ def test_argmax_channels_equals_torch_argmax_with_ties(seed):
     assert torch.equal(argmax_channels(logits), want)
     smooth = torch.from_numpy(rng.normal(size=(c, 20, 30)).astype(np.float32))
     assert torch.equal(argmax_channels(smooth), torch.argmax(smooth, dim=0).to(torch.uint8))
+
+
+def test_oracle_erasure_reaches_the_stage_and_is_off_by_default(tiny_seq, tmp_path):
+    """oracle_erase_prob 1 takes the pole off the written label (into the building behind it);
+    the default (0) writes the same bytes as the oracle before erasure existed."""
+    truth_dir = tiny_seq / "sim" / "mono_left"
+    truth_dir.mkdir(parents=True)
+    truth = np.full((H, W), 2, np.uint8)                     # building
+    truth[40:] = 0                                           # road
+    truth[5:30, 30:32] = 5                                   # a pole
+    write_label_png(truth_dir / "1000000.png", truth)
+    base = dict(backend="oracle", cameras=("mono_left",), lidars=("velodyne_left",),
+                oracle_edge_noise=0.0, oracle_bloat_px=0, oracle_swap_prob=0.0)
+    erase = segment.Params(**base, oracle_erase_prob=1.0, oracle_erase_area_px=0)
+    item = _plan(tiny_seq, erase)[0]
+    segment.run(item, erase, _ctx(tiny_seq, tmp_path / "e.png"))
+    got = read_label_png(tmp_path / "e.png")
+    assert (got[5:30, 30:32] == 2).all() and np.array_equal(got[truth != 5], truth[truth != 5])
+    assert segment.Params().oracle_erase_prob == 0.0
+    noisy = dict(base, oracle_edge_noise=0.4, oracle_bloat_px=1, oracle_swap_prob=0.3)
+    rng = np.random.default_rng(3)
+    want = oracle.edge_noise(oracle.bloat_thin(oracle.swap_objects(truth, 0.3, rng), 1), 0.4, rng)
+    got = segment.oracle_label(truth_dir / "1000000.png", segment.Params(**noisy), np.random.default_rng(3))
+    assert np.array_equal(got, want)
+
+
+@pytest.mark.parametrize("key,value,what", [
+    ("oracle_erase_prob", 1.5, r"oracle_erase_prob: must be a fraction in \[0, 1\], got 1.5"),
+    ("oracle_erase_prob", -0.1, r"oracle_erase_prob: must be a fraction"),
+    ("oracle_erase_area_px", -3, r"oracle_erase_area_px: must be >= 0 pixels, got -3"),
+    ("oracle_bloat_px", -1, r"oracle_bloat_px: must be >= 0"),
+])
+def test_impossible_oracle_settings_are_refused_by_name(key, value, what):
+    with pytest.raises(ValueError, match=what):
+        segment.validate(segment.Params(**{key: value}))
+    segment.validate(segment.Params(oracle_erase_prob=0.5, oracle_erase_area_px=2000))

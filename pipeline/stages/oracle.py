@@ -1,9 +1,10 @@
 """Realistic weak-label noise for the oracle segmenter (synthetic drives only).
 
-A real Cityscapes network errs in three ways, each reproduced here on the simulator's true
+A real Cityscapes network errs in four ways, each reproduced here on the simulator's true
 trainId image, seeded: thin objects bleed into their surroundings (boundary bloat), labels
-along object edges are unreliable (edge noise), and whole objects get a confusable class
-(class swaps, oracle_swaps.py). All operations are numpy/OpenCV passes over the image, or
+along object edges are unreliable (edge noise), whole objects get a confusable class (class
+swaps, oracle_swaps.py), and small or thin objects are lost into the class behind them
+(erasure, oracle_erase.py). All operations are numpy/OpenCV passes over the image, or
 over the bounding box of the pixels that can change (same result, less work), with numba
 kernels where those are faster (RSS_NUMBA; the same pixels and random draws).
 """
@@ -18,6 +19,7 @@ from pipeline.classes import TRAIN_ID
 from pipeline.numba_kernels import jit, use_kernels
 
 from ._words import load8
+from .oracle_erase import erase_objects
 from .oracle_swaps import padded_box, swap_objects
 
 # Thin structures that a network's coarse output stride tends to fatten.
@@ -257,12 +259,14 @@ def _flip_to_neighbours(label, rc, flip, nb, offsets) -> None:
 
 
 def corrupt(label: np.ndarray, *, bloat_px: int, edge_fraction: float, swap_prob: float,
-            rng: np.random.Generator) -> np.ndarray:
-    """Apply swaps, then bloat, then edge noise (the order a network's errors compound in).
-    Returns a new array (``label`` is never written); bloat and edge noise work in place on
-    the one copy."""
+            rng: np.random.Generator, erase_prob: float = 0.0, erase_area_px: int = 0) -> np.ndarray:
+    """Apply swaps, then erasure (oracle_erase.py), then bloat, then edge noise (the order a
+    network's errors compound in). Returns a new array (``label`` is never written); erasure,
+    bloat and edge noise work in place on the one copy. ``erase_prob`` 0 draws nothing, so the
+    other noise is what it was before erasure existed (the same pixels, the same draws)."""
     out = swap_objects(label, swap_prob, rng)
     if out is label:
         out = label.copy()
+    out = erase_objects(out, erase_prob, rng, area_px=erase_area_px, inplace=True)
     out = bloat_thin(out, bloat_px, inplace=True)
     return edge_noise(out, edge_fraction, rng, inplace=True)

@@ -5,6 +5,13 @@ Items: per sequence and camera (``params.cameras``), the image nearest in time t
 Backends: torchscript | onnx (a Cityscapes network, ``checkpoint``), precomputed (label PNGs
 at ``<precomputed_dir>/<camera dir>/<ts>.png``), oracle (synthetic drives: the simulator's
 ``<seq>/sim/<camera dir>/<ts>.png`` with seeded noise, see ``oracle.py``).
+
+Oracle noise (``oracle_*``): ``swap_prob`` (a whole object takes a confusable class),
+``erase_prob`` / ``erase_area_px`` (an object of a small or thin class is lost into its
+surroundings: chance erase_prob up to erase_area_px pixels, falling as 1 / area above; area 0:
+any size alike; 0 = off, the default, and then the other noise draws exactly what it drew
+before erasure existed), ``bloat_px`` (thin classes grow into their surroundings),
+``edge_noise`` (that fraction of boundary pixels takes a neighbour's label).
 """
 
 from __future__ import annotations
@@ -42,6 +49,8 @@ class Params:
     oracle_bloat_px: int = 2
     oracle_edge_noise: float = 0.3
     oracle_swap_prob: float = 0.02
+    oracle_erase_prob: float = 0.0
+    oracle_erase_area_px: int = 0
 
 
 LIDARS = ("velodyne_left", "velodyne_right")
@@ -59,12 +68,13 @@ def validate(params: Params) -> None:
                 raise ValueError(f"{name}: unknown {name[:-1]} {v!r} (entry {i}; one of {', '.join(known)})")
             if v in values[:i]:
                 raise ValueError(f"{name}: {v!r} is listed twice")
-    for name in ("oracle_edge_noise", "oracle_swap_prob"):
+    for name in ("oracle_edge_noise", "oracle_swap_prob", "oracle_erase_prob"):
         v = float(getattr(params, name))
         if not 0.0 <= v <= 1.0:
             raise ValueError(f"{name}: must be a fraction in [0, 1], got {v:g}")
-    if int(params.oracle_bloat_px) < 0:
-        raise ValueError(f"oracle_bloat_px: must be >= 0, got {params.oracle_bloat_px}")
+    for name in ("oracle_bloat_px", "oracle_erase_area_px"):
+        if int(getattr(params, name)) < 0:
+            raise ValueError(f"{name}: must be >= 0 pixels, got {getattr(params, name)}")
     if int(params.batch_size) < 1:
         raise ValueError(f"batch_size: must be at least 1, got {params.batch_size}")
     if params.input_size is not None and min(params.input_size) < 1:
@@ -152,7 +162,9 @@ def oracle_label(path: Path, params: Params, rng: np.random.Generator) -> np.nda
     truth = read_truth(path)
     return oracle.corrupt(truth, bloat_px=int(params.oracle_bloat_px),
                           edge_fraction=float(params.oracle_edge_noise),
-                          swap_prob=float(params.oracle_swap_prob), rng=rng)
+                          swap_prob=float(params.oracle_swap_prob), rng=rng,
+                          erase_prob=float(params.oracle_erase_prob),
+                          erase_area_px=int(params.oracle_erase_area_px))
 
 
 def run(item: Item, params: Params, ctx: RunContext) -> dict:
