@@ -32,11 +32,11 @@ from pipeline.stages._words import load8
 
 N_TRAIN_IDS = 19
 MIN_CLASS_PIXELS = 2000          # a true class with fewer pixels is too noisy to compare
-# 288 settings around stages.yaml's (2, 0.3, 0.02, no erasure); the fit shares the work of
-# settings that differ only in their last steps (bloat, edge noise): ~1 s a setting on the
-# 104 held-out images, one core
-DEFAULT_GRID = {"bloat_px": (0, 1, 2), "edge_noise": (0.0, 0.3, 1.0), "swap_prob": (0.0, 0.02, 0.1, 0.3),
-                "erase_prob": (0.0, 0.3, 0.6, 0.9), "erase_area_px": (0, 3000, 30000)}
+# 432 settings around stages.yaml's (2, 0.3, 0.02, no erasure); the fit shares the work of
+# settings that differ only in their last steps (bloat, edge noise): ~0.25 s a setting on the
+# 104 held-out images, one core. Erase chances step finely where a real network's level lies.
+DEFAULT_GRID = {"bloat_px": (0, 1, 2), "edge_noise": (0.0, 0.3, 1.0), "swap_prob": (0.0, 0.02, 0.1),
+                "erase_prob": (0.0, 0.15, 0.3, 0.45, 0.6, 0.9), "erase_area_px": (0, 3000, 30000)}
 LEVEL_MIOU, LEVEL_TOL = 0.79, 0.02   # a Cityscapes DeepLabv3+: ~0.78-0.80 val mIoU published
 FIT_JSON, FIT_MD = "oracle_fit.json", "oracle_fit.md"
 

@@ -23,11 +23,13 @@ from pipeline.numba_kernels import jit
 from ._words import load8
 
 # What a network loses into its surroundings: thin structures and small objects. The
-# surroundings themselves (road, building, vegetation, sky) and the large vehicles (which a
-# network confuses with each other rather than loses: swaps) are never erased.
+# surroundings themselves (road, sidewalk, building, vegetation, terrain, sky) and the large
+# vehicles (which a network confuses with each other rather than loses: swaps) are never
+# erased. Sidewalk and terrain erased alike with the thin classes fit the network worse
+# (model/oracle_fit.py: 0.338 against 0.315 without them, at the nearest setting of each).
 ERASE_CLASSES: tuple[int, ...] = tuple(TRAIN_ID[n] for n in (
-    "sidewalk", "wall", "fence", "pole", "traffic light", "traffic sign", "terrain", "person",
-    "rider", "bus", "train", "motorcycle", "bicycle"))
+    "wall", "fence", "pole", "traffic light", "traffic sign", "person", "rider", "bus", "train",
+    "motorcycle", "bicycle"))
 
 
 def erasable_table(classes: tuple[int, ...] = ERASE_CLASSES) -> np.ndarray:
