@@ -8,7 +8,9 @@ building below and sky above, as a network's prediction does).
 Objects are the 8-connected components of each erasable class at full resolution (thin things
 vanish on a coarser grid), found by one numba pass over row runs; one draw per object in the
 raster order of its first pixel. The fill is a breadth-first search from the erased pixels'
-4-neighbours inwards (city-block nearest; ties go to the neighbour found first).
+4-neighbours inwards (city-block nearest; ties go to the neighbour found first). Numba only,
+whatever RSS_NUMBA says (there is no numpy twin to switch to; the tests check the objects
+against cv2's components and the fill against a shortest-path property).
 """
 
 from __future__ import annotations
