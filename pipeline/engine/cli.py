@@ -28,18 +28,28 @@ def run_main(argv: list[str]) -> int:
     ap.add_argument("--batch", type=int, default=None,
                     help="items per Dask task (default: per stage, up to 8 consecutive items while "
                          "every worker keeps at least 4 tasks of the stage; 1 = one task per item)")
+    ap.add_argument("--chunk-items", type=int, default=None, metavar="N",
+                    help="items per submitted chunk (default 16384; 0: plan everything first, then one graph)")
+    ap.add_argument("--max-tasks", type=int, default=None, metavar="N",
+                    help="tasks in the scheduler at once (default 20000)")
     ap.add_argument("--no-remote", action="store_true", help="do not pull a matching dataset from remote.url")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     ap.add_argument("--verify", action="store_true",
                     help="before calling the dataset up to date, check every shard's sha256 too (not only its size)")
     args = ap.parse_args(argv)
+    from pipeline.engine.feed import CHUNK_ITEMS, MAX_TASKS
     from pipeline.engine.runner import run_pipeline
 
     cfg = load_config(args.config)
+    chunk = CHUNK_ITEMS if args.chunk_items is None else args.chunk_items
+    max_tasks = MAX_TASKS if args.max_tasks is None else args.max_tasks
+    if chunk < 0 or max_tasks < 1:
+        raise PipelineError("--chunk-items: expected 0 or more; --max-tasks: expected at least 1")
     return run_pipeline(cfg, stages=args.stages, force=tuple(s for f in args.force for s in _csv(f)),
                         dry_run=args.dry_run, scheduler=args.scheduler, workers=args.workers,
                         remote=not args.no_remote, batch=args.batch, verify=args.verify,
-                        progress=not args.no_progress and sys.stderr.isatty())
+                        progress=not args.no_progress and sys.stderr.isatty(),
+                        chunk_items=chunk, max_tasks=max_tasks)
 
 
 def status_main(argv: list[str]) -> int:

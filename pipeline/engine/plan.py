@@ -1,225 +1,194 @@
 """Planning: every stage's items, their output paths, fingerprints and state against the
-stage manifests. Imports neither dask nor torch (``status`` and ``dag`` use it)."""
+stage manifests. Imports neither dask nor torch (``status`` and ``dag`` use it).
+
+``Planner`` prepares what every piece of planning shares (the stage modules and code hashes,
+the file-hash cache, the calibration digests, the portable paths, each stage's params) once;
+``build_plan`` then plans every stage over every sequence at once, ``plan_pieces`` one
+sequence at a time for the leading stages that say they may be (``PLAN_PER_SEQUENCE``), so a
+run can start on the first drive while it plans the next. ``Selector`` decides what runs."""
 
 from __future__ import annotations
 
 import dataclasses
 import os
-from collections import Counter
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 from pipeline.config import Config, to_plain
-from pipeline.engine.fingerprint import (FileHashCache, canonical_json, code_hash, dataset_fingerprint,
-                                         fingerprint_of, PortablePaths, item_parts, short_hash, why_changed)
 from pipeline.engine.calibration import CalibrationDigests, param_files
+from pipeline.engine.fingerprint import (FileHashCache, PortablePaths, canonical_json, code_hash, fingerprint_of,
+                                         item_parts, short_hash)
 from pipeline.engine.item_filter import ItemFilter, needed_only
+from pipeline.engine.items import (PART_NAMES, SCHEMA_VERSION_DEFAULT, Plan, PlannedItem, classify, compact_items,
+                                   relative_output, schema_version)
 from pipeline.engine.manifest import StageManifest
 from pipeline.errors import ConfigError, PipelineError
 from pipeline.stage_api import Item, PlanContext
 
-SCHEMA_VERSION_DEFAULT = 1
+__all__ = ["PART_NAMES", "SCHEMA_VERSION_DEFAULT", "Plan", "PlannedItem", "Planner", "Selector", "build_plan",
+           "check_pose_files", "classify", "compact_items", "plan_pieces", "relative_output", "schema_version",
+           "select_runs", "split_stages"]
+
 FILEHASHES = ".filehashes.json"
 
 
-@dataclass(slots=True)
-class PlannedItem:
-    """One item with everything the engine decided about it. Compact (a million of them fit a
-    client): slots, no per-item Path or output string (both derived from the key), and the
-    fingerprint parts as a tuple of values in ``PART_NAMES`` order."""
+class Planner:
+    """What planning prepares once and every piece of it shares; ``plan`` plans some stages
+    over some sequences. A stage module with ``PLAN_PER_SEQUENCE = True`` promises that its
+    ``plan`` over one sequence returns exactly that sequence's items of a plan over all of
+    them, in the same order, and that a plan over all returns them sequence after sequence."""
 
-    stage: str
-    item: Item
-    work: Path              # <work> (one object shared by every item)
-    ext: str                # the stage's OUTPUT_EXT
-    part_values: tuple
-    fingerprint: str
-    state: str = "new"      # done | new | stale | failed | skipped | missing
-    reason: str = "new"
-    record: dict[str, Any] | None = None
+    def __init__(self, config: Config, *, hash_progress: bool = False):
+        self.config = config
+        self.stages = list(config.stage_names)
+        self.modules = {s: config.stage_module_name(s) for s in self.stages}
+        self.exts: dict[str, str] = {}
+        self.upstream: dict[str, tuple[str, ...]] = {}
+        self.code: dict[str, str] = {}
+        self.per_sequence: dict[str, bool] = {}
+        for s in self.stages:
+            mod = config.stage_module(s)
+            self.exts[s] = str(mod.OUTPUT_EXT)
+            self.upstream[s] = tuple(mod.UPSTREAM)
+            self.code[s] = code_hash(self.modules[s])
+            self.per_sequence[s] = getattr(mod, "PLAN_PER_SEQUENCE", False) is True
+        self.hash_progress = hash_progress
+        self.cache = FileHashCache(config.work_dir / FILEHASHES)
+        self.calib = CalibrationDigests(config.sequences, config.calibration(), self.cache)
+        roots = [(str(Path(config.path).resolve().parent), "@config")]
+        roots += [(str(Path(s).resolve()), f"@seq/{Path(s).name}") for s in config.sequences]
+        roots += [(str(Path(c).resolve()), f"@calib/{n}") for n, c in config.calibration().items()]
+        self.portable = PortablePaths(roots)
+        self._params: dict[str, tuple[str, str]] = {}
+        self._records: dict[str, dict[str, dict]] = {}
 
-    @property
-    def key(self) -> str:
-        return self.item.key
+    def new_plan(self, stages: list[str]) -> Plan:
+        return Plan(config=self.config, stages=list(stages), modules=self.modules, exts=self.exts,
+                    upstream=self.upstream, code=self.code)
 
-    @property
-    def rel_output(self) -> str:
-        """The output path relative to <work>: ``<sequence>/<stage>/<sub/path><ext>``."""
-        return relative_output(self.stage, self.item.key, self.ext)
+    def plan(self, sequences: list[Path], stages: list[str], *, item_filter: ItemFilter | None = None,
+             upstream: dict[str, list[Item]] | None = None,
+             index: dict[tuple[str, str], PlannedItem] | None = None) -> Plan:
+        """``stages`` over ``sequences``; ``upstream`` / ``index``: the items (and planned
+        items) of earlier stages planned in an earlier piece that these stages read."""
+        plan = self.new_plan(stages)
+        plan.index.update(index or {})
+        planned = self._plan_items(list(sequences), stages, item_filter, dict(upstream or {}))
+        # a missing input fails only its item (and what depends on it) when it runs, not the plan
+        digests = self.cache.digests((p for items in planned.values() for it in items for p in it.inputs),
+                                     progress=self.hash_progress, missing_ok=True)
+        for stage in stages:
+            plan.items[stage] = self._fingerprint(plan, stage, planned[stage], digests)
+        return plan
 
-    @property
-    def output(self) -> Path:
-        """The final output path (absolute)."""
-        return self.work / self.rel_output
+    def _stage_params(self, stage: str) -> tuple[str, str]:
+        """(params as portable canonical JSON, the param_files part) of one stage, made once."""
+        if stage not in self._params:
+            plain = to_plain(self.config.stage_params(stage))
+            self._params[stage] = (canonical_json(self.portable(plain)),
+                                   _param_files_part(plain, self.portable, self.cache))
+        return self._params[stage]
 
-    @property
-    def parts(self) -> dict[str, Any]:
-        """The parts of the fingerprint (what ``item_parts`` made), as kept in the manifest."""
-        return dict(zip(PART_NAMES, self.part_values))
-
-
-PART_NAMES = tuple(item_parts(stage="", key="", params_json="", code="", input_digests=[], upstream=[], meta=None,
-                              seed=0))
-
-
-@dataclass
-class Plan:
-    config: Config
-    stages: list[str]
-    modules: dict[str, str]
-    exts: dict[str, str]
-    upstream: dict[str, tuple[str, ...]]
-    code: dict[str, str]
-    items: dict[str, list[PlannedItem]] = field(default_factory=dict)
-    index: dict[tuple[str, str], PlannedItem] = field(default_factory=dict)
-
-    @property
-    def work(self) -> Path:
-        return self.config.work_dir
-
-    @property
-    def last_stage(self) -> str:
-        return self.stages[-1]
-
-    def counts(self, stage: str) -> Counter:
-        return Counter(pi.state for pi in self.items[stage])
-
-    def dataset_fingerprint(self) -> str:
-        s = self.config.shards
-        return dataset_fingerprint(((pi.key, pi.fingerprint) for pi in self.items[self.last_stage]),
-                                   schema_version=schema_version(), samples_per_shard=s.samples_per_shard,
-                                   compression=s.compression, compression_level=s.compression_level)
-
-
-def schema_version() -> int:
-    """The shard schema version (pipeline.shards.SCHEMA_VERSION when that module is there)."""
-    try:
-        from pipeline import shards
-    except Exception:
-        return SCHEMA_VERSION_DEFAULT
-    return int(getattr(shards, "SCHEMA_VERSION", SCHEMA_VERSION_DEFAULT))
-
-
-def relative_output(stage: str, key: str, ext: str) -> str:
-    """``<sequence>/<stage>/<sub/path><ext>``, the output path relative to <work>; a key not of
-    the form ``<sequence>/<sub/path>`` (or with ``..`` or empty parts) is an error."""
-    seq, sep, sub = key.partition("/")
-    names = key.split("/")
-    if not sep or not sub or key.startswith("/") or ".." in names or "" in names:
-        raise PipelineError(f"stage {stage}: bad item key {key!r} (expected '<sequence>/<sub/path>')")
-    return f"{seq}/{stage}/{sub}{ext}"
-
-
-def build_plan(config: Config, *, hash_progress: bool = False, item_filter: ItemFilter | None = None) -> Plan:
-    """Plan all stages in order and classify each item against its stage manifest
-    (``item_filter``: only some items, see ``item_filter.needed_only``)."""
-    modules = {s: config.stage_module_name(s) for s in config.stage_names}
-    plan = Plan(config=config, stages=list(config.stage_names), modules=modules, exts={}, upstream={}, code={})
-    check_pose_files(config)
-    planned = _plan_items(config, plan, item_filter)
-
-    cache = FileHashCache(config.work_dir / FILEHASHES)
-    # a missing input fails only its item (and what depends on it) when it runs, not the plan
-    digests = cache.digests((p for items in planned.values() for it in items for p in it.inputs),
-                            progress=hash_progress, missing_ok=True)
-    calib = CalibrationDigests(config.sequences, config.calibration(), cache)
-
-    roots = [(str(Path(config.path).resolve().parent), "@config")]
-    roots += [(str(Path(s).resolve()), f"@seq/{Path(s).name}") for s in config.sequences]
-    roots += [(str(Path(c).resolve()), f"@calib/{n}") for n, c in config.calibration().items()]
-    portable = PortablePaths(roots)
-    work = Path(config.work_dir)
-    for stage in plan.stages:
-        plain_params = to_plain(config.stage_params(stage))
-        params_json = canonical_json(portable(plain_params))
-        files_part = _param_files_part(plain_params, portable, cache)
-        records = StageManifest(config.work_dir, stage).load()
+    def _fingerprint(self, plan: Plan, stage: str, items: list[Item], digests: dict[str, str]) -> list[PlannedItem]:
+        """Each item's fingerprint and state (its manifest record is used once, then dropped)."""
+        params_json, files_part = self._stage_params(stage)
+        if stage not in self._records:
+            self._records[stage] = StageManifest(self.config.work_dir, stage).load()
+        records, portable, calib = self._records[stage], self.portable, self.calib
+        work, ext, code, seed = Path(self.config.work_dir), self.exts[stage], self.code[stage], self.config.seed
         out = []
-        for it in planned[stage]:
+        for it in items:
             meta = to_plain(dict(it.meta))
             try:
                 meta_json = canonical_json(portable(meta))
             except PipelineError:
                 raise PipelineError(f"stage {stage}: item {it.key}: meta is not JSON-able: {dict(it.meta)!r}") from None
             cal_part, pose_part = calib.parts(it.key, meta)
-            parts = item_parts(stage=stage, key=it.key, params_json=params_json, code=plan.code[stage],
+            parts = item_parts(stage=stage, key=it.key, params_json=params_json, code=code,
                                input_digests=[digests[p] for p in it.inputs],
                                upstream=[(s, k, plan.index[(s, k)].fingerprint) for s, k in it.deps],
-                               meta=None, meta_json=meta_json, seed=config.seed,
+                               meta=None, meta_json=meta_json, seed=seed,
                                calibration=cal_part, poses=pose_part, param_files=files_part)
-            relative_output(stage, it.key, plan.exts[stage])   # a bad key fails the plan
-            pi = PlannedItem(stage=stage, item=it, work=work, ext=plan.exts[stage], part_values=tuple(parts.values()),
-                             fingerprint=fingerprint_of(parts), record=records.get(it.key))
+            relative_output(stage, it.key, ext)   # a bad key fails the plan
+            pi = PlannedItem(stage=stage, item=it, work=work, ext=ext, part_values=tuple(parts.values()),
+                             fingerprint=fingerprint_of(parts), record=records.pop(it.key, None))
             pi.state, pi.reason = classify(pi)
             plan.index[(stage, it.key)] = pi
             out.append(pi)
-        plan.items[stage] = out
-    cache.save()
+        return out
+
+    def _plan_items(self, sequences: list[Path], stages: list[str], item_filter: ItemFilter | None,
+                    given: dict[str, list[Item]]) -> dict[str, list[Item]]:
+        """Every stage's items from its ``plan`` (checked, and compacted: see ``compact_items``)."""
+        config = self.config
+        planned: dict[str, list[Item]] = {}
+        shared: dict[type, dict] = {int: {}, str: {}}
+        for stage in stages:
+            mod = config.stage_module(stage)
+            upstream = {u: planned[u] if u in planned else given.get(u, []) for u in self.upstream[stage]}
+            ctx = PlanContext(sequences=sequences, calibration=config.calibration(), poses=config.dataset.poses,
+                              seed=config.seed, upstream=upstream, stage_params=config.params_by_stage)
+            try:
+                items = list(mod.plan(ctx, config.stage_params(stage)))
+            except ConfigError as err:        # "stages.<stage>.<key>: ...": name the file and line
+                raise config.located(err) from None
+            except PipelineError:
+                raise
+            except Exception as err:
+                raise PipelineError(f"stage {stage}: plan failed: {type(err).__name__}: {err}") from err
+            if item_filter is not None:
+                items = list(item_filter(stage, items))
+            _check_items(stage, items, self.upstream[stage], upstream)
+            planned[stage] = compact_items(items, shared)
+        if item_filter is not None:
+            planned = needed_only(planned, stages)
+        return planned
+
+    def save(self) -> None:
+        """Keep the input hashes made so far (the next run hashes only what changed)."""
+        self.cache.save()
+
+
+def build_plan(config: Config, *, hash_progress: bool = False, item_filter: ItemFilter | None = None) -> Plan:
+    """Plan all stages in order and classify each item against its stage manifest
+    (``item_filter``: only some items, see ``item_filter.needed_only``)."""
+    check_pose_files(config)
+    planner = Planner(config, hash_progress=hash_progress)
+    plan = planner.plan(config.sequences, planner.stages, item_filter=item_filter)
+    planner.save()
     return plan
 
 
-def _plan_items(config: Config, plan: Plan, item_filter: ItemFilter | None) -> dict[str, list[Item]]:
-    """Every stage's items from its ``plan`` (checked, and compacted: see ``compact_items``)."""
-    planned: dict[str, list[Item]] = {}
-    shared: dict[type, dict] = {int: {}, str: {}}
-    for stage in plan.stages:
-        mod = config.stage_module(stage)
-        plan.exts[stage] = str(mod.OUTPUT_EXT)
-        plan.upstream[stage] = tuple(mod.UPSTREAM)
-        plan.code[stage] = code_hash(plan.modules[stage])
-        ctx = PlanContext(sequences=config.sequences, calibration=config.calibration(), poses=config.dataset.poses,
-                          seed=config.seed, upstream={u: planned[u] for u in plan.upstream[stage]},
-                          stage_params=config.params_by_stage)
-        try:
-            items = list(mod.plan(ctx, config.stage_params(stage)))
-        except ConfigError as err:        # "stages.<stage>.<key>: ...": name the file and line
-            raise config.located(err) from None
-        except PipelineError:
-            raise
-        except Exception as err:
-            raise PipelineError(f"stage {stage}: plan failed: {type(err).__name__}: {err}") from err
-        if item_filter is not None:
-            items = list(item_filter(stage, items))
-        _check_items(stage, items, plan.upstream[stage], planned)
-        planned[stage] = compact_items(items, shared)
-    if item_filter is not None:
-        planned = needed_only(planned, plan.stages)
-    return planned
+def split_stages(planner: Planner) -> tuple[list[str], list[str], set[str]]:
+    """(the leading stages that plan per sequence, the others, the former the latter read)."""
+    stages = planner.stages
+    n = 0
+    while n < len(stages) and planner.per_sequence[stages[n]]:
+        n += 1
+    head, tail = stages[:n], stages[n:]
+    return head, tail, {u for s in tail for u in planner.upstream[s] if u in head}
 
 
-def compact_items(items: list[Item], shared: dict[type, dict]) -> list[Item]:
-    """``items`` with equal ints and strings in their inputs, deps and meta (and equal dep
-    tuples) made one object each, from ``shared`` (type -> {value: value}, kept across stages).
-    Accumulate's items list ~100 LiDAR scans each, and each scan is in ~60 windows: without
-    this, every item held its own copies (most of the client's memory per item). Values and
-    types stay as they were (only exact ints and strings are shared), so fingerprints do too."""
-    int_of, str_of = shared[int].setdefault, shared[str].setdefault
-    deps_of = shared.setdefault(tuple, {})
-    dep_of = deps_of.get
-
-    def one(v: Any) -> Any:
-        t = type(v)
-        if t is int:
-            return int_of(v, v)
-        if t is str:
-            return str_of(v, v)
-        if t is list or t is tuple:
-            return t([int_of(x, x) if type(x) is int else str_of(x, x) if type(x) is str else one(x) for x in v])
-        return v
-
-    def new_dep(d: Any) -> Any:
-        return deps_of.setdefault(d, one(d)) if type(d) is tuple else d
-
-    out = []
-    for it in items:
-        if type(it) is not Item or type(it.meta) is not dict:
-            out.append(it)
-            continue
-        out.append(Item(key=str_of(it.key, it.key), inputs=one(it.inputs),
-                        deps=tuple([dep_of(d) or new_dep(d) for d in it.deps]),
-                        meta={k: one(v) for k, v in it.meta.items()}))
-    return out
+def plan_pieces(planner: Planner) -> Iterator[tuple[Plan, bool]]:
+    """The plan in pieces, in order, each with whether it is the last: per sequence, the
+    leading stages that plan per sequence (``PLAN_PER_SEQUENCE``); then the other stages over
+    all sequences at once (they see every upstream item they read, kept from the pieces
+    before, in their ``index``). No such leading stage: one piece, the whole plan."""
+    head, tail, kept = split_stages(planner)
+    sequences = list(planner.config.sequences)
+    if not head or not sequences:
+        yield planner.plan(sequences, planner.stages), True
+        return
+    items: dict[str, list[Item]] = {u: [] for u in kept}
+    index: dict[tuple[str, str], PlannedItem] = {}
+    for n, seq in enumerate(sequences):
+        piece = planner.plan([seq], head)
+        for u in kept:
+            items[u] += [pi.item for pi in piece.items[u]]
+            index.update(((u, pi.key), pi) for pi in piece.items[u])
+        yield piece, not tail and n == len(sequences) - 1
+    if tail:
+        yield planner.plan(sequences, tail, upstream=items, index=index), True
 
 
 def check_pose_files(config: Config) -> None:
@@ -280,57 +249,53 @@ def _check_items(stage: str, items: list, upstream: tuple[str, ...], planned: di
                 raise PipelineError(f"stage {stage}: item {it.key}: input {p!r} is not an absolute path")
 
 
-def classify(pi: PlannedItem) -> tuple[str, str]:
-    """(state, reason) of one item from its manifest record and its output on disk."""
-    rec = pi.record
-    if rec is None:
-        return "new", "new"
-    if rec["status"] == "failed":
-        return "failed", f"failed before: {rec.get('error', '')}"
-    if rec["status"] == "skipped":
-        return "skipped", f"skipped before: {rec.get('error', 'upstream failed')}"
-    if rec.get("fingerprint") != pi.fingerprint:
-        return "stale", "stale: " + why_changed(rec.get("parts"), pi.parts)
-    try:
-        size = pi.output.stat().st_size
-    except FileNotFoundError:
-        return "missing", "output missing"
-    if size != rec.get("bytes"):
-        return "missing", "output size changed"
-    return "done", "done"
+class Selector:
+    """Which items run, piece after piece of a plan. An item runs when it is not done, its
+    stage is forced, or an item it depends on runs (so --force and re-runs propagate
+    downstream). ``stages`` limits which stages run; an item whose upstream is not done in a
+    stage not selected is blocked. What later pieces may depend on is kept (``keep``)."""
+
+    def __init__(self, stages: list[str] | None = None, force: tuple[str, ...] = (), all_stages: list[str] = ()):
+        self.selected = set(stages) if stages else set(all_stages)
+        self.force = tuple(force)
+        self.runs: set[tuple[str, str]] = set()
+        self.blocked: set[tuple[str, str]] = set()
+
+    def select(self, plan: Plan, keep: set[str] | None = None) -> tuple[list[PlannedItem], list[PlannedItem]]:
+        """(items of ``plan`` to run in stage order, items blocked); then only the run and
+        blocked keys of the stages in ``keep`` are remembered (None: all of them)."""
+        runs, blocked = self.runs, self.blocked
+        out: list[PlannedItem] = []
+        blocked_items: list[PlannedItem] = []
+        for stage in plan.stages:
+            for pi in plan.items[stage]:
+                reason = None
+                if any(d in blocked for d in pi.item.deps):
+                    reason = "blocked"
+                elif stage in self.force:
+                    reason = "forced"
+                elif pi.state != "done":
+                    reason = pi.reason
+                elif any(d in runs for d in pi.item.deps):
+                    reason = "upstream reruns"
+                if reason is None:
+                    continue
+                key = (stage, pi.key)
+                if stage not in self.selected or reason == "blocked":
+                    blocked.add(key)
+                    if stage in self.selected:
+                        blocked_items.append(dataclasses.replace(pi, reason="upstream not done (stage not selected)"))
+                    continue
+                runs.add(key)
+                out.append(dataclasses.replace(pi, reason=reason))
+        if keep is not None:
+            self.runs = {k for k in runs if k[0] in keep}
+            self.blocked = {k for k in blocked if k[0] in keep}
+        return out, blocked_items
 
 
 def select_runs(plan: Plan, *, stages: list[str] | None = None, force: tuple[str, ...] = ()) -> tuple[
         list[PlannedItem], list[PlannedItem]]:
-    """(items to run in stage order, items blocked because an unselected upstream is not done).
-
-    An item runs when it is not done, its stage is forced, or an item it depends on runs
-    (so --force and re-runs propagate downstream). ``stages`` limits which stages run.
-    """
-    selected = set(plan.stages if not stages else stages)
-    runs: set[tuple[str, str]] = set()
-    blocked: set[tuple[str, str]] = set()
-    out: list[PlannedItem] = []
-    blocked_items: list[PlannedItem] = []
-    for stage in plan.stages:
-        for pi in plan.items[stage]:
-            reason = None
-            if any(d in blocked for d in pi.item.deps):
-                reason = "blocked"
-            elif stage in force:
-                reason = "forced"
-            elif pi.state != "done":
-                reason = pi.reason
-            elif any(d in runs for d in pi.item.deps):
-                reason = "upstream reruns"
-            if reason is None:
-                continue
-            key = (stage, pi.key)
-            if stage not in selected or reason == "blocked":
-                blocked.add(key)
-                if stage in selected:
-                    blocked_items.append(dataclasses.replace(pi, reason="upstream not done (stage not selected)"))
-                continue
-            runs.add(key)
-            out.append(dataclasses.replace(pi, reason=reason))
-    return out, blocked_items
+    """(items to run in stage order, items blocked because an unselected upstream is not done);
+    see ``Selector``."""
+    return Selector(stages, force, plan.stages).select(plan)

@@ -73,22 +73,40 @@ def check_free_space(plan: Plan) -> None:
     """The shards' disk has room for the dataset, estimated from the last stage's outputs on
     disk (the missing ones counted at their median size; none yet: no estimate, checked again
     before writing). A PipelineError naming the folder, the free and the needed bytes."""
-    sizes = []
-    for pi in plan.items[plan.last_stage]:
-        try:
-            sizes.append(pi.output.stat().st_size)
-        except OSError:
-            pass
-    n = len(plan.items[plan.last_stage])
-    if not sizes:
-        return
-    sizes.sort()
-    samples = sum(sizes) + sizes[len(sizes) // 2] * (n - len(sizes))
-    need = int(samples * SHARDS_PER_SAMPLE_BYTE) + SHARDS_SPARE_BYTES
-    shards_dir = plan.config.shards_dir
-    free = shutil.disk_usage(shards_dir).free
-    if free < need:
-        raise PipelineError(f"{shards_dir}: not enough free space for the dataset: {free / 1e6:.1f} MB free, "
-                            f"about {need / 1e6:.1f} MB needed (estimated from {len(sizes)} of {n} "
-                            f"{plan.last_stage} outputs, {samples / 1e6:.1f} MB); free some space or "
-                            f"set paths.shards elsewhere")
+    space = FreeSpace(plan.config, plan.last_stage)
+    space.add(plan.items[plan.last_stage])
+    space.check()
+
+
+class FreeSpace:
+    """``check_free_space`` piece by piece of a streamed plan: ``add`` the last stage's items
+    of each piece (their outputs are looked at once), ``check`` against what is known so far
+    (a lower bound of the whole dataset's need, so a failing check is never premature)."""
+
+    def __init__(self, config: Config, stage: str):
+        self.config, self.stage = config, stage
+        self.sizes: list[int] = []
+        self.n = 0
+
+    def add(self, items) -> None:
+        for pi in items:
+            self.n += 1
+            try:
+                self.sizes.append(pi.output.stat().st_size)
+            except OSError:
+                pass
+
+    def check(self) -> None:
+        sizes, n = self.sizes, self.n
+        if not sizes:
+            return
+        sizes.sort()
+        samples = sum(sizes) + sizes[len(sizes) // 2] * (n - len(sizes))
+        need = int(samples * SHARDS_PER_SAMPLE_BYTE) + SHARDS_SPARE_BYTES
+        shards_dir = self.config.shards_dir
+        free = shutil.disk_usage(shards_dir).free
+        if free < need:
+            raise PipelineError(f"{shards_dir}: not enough free space for the dataset: {free / 1e6:.1f} MB free, "
+                                f"about {need / 1e6:.1f} MB needed (estimated from {len(sizes)} of {n} "
+                                f"{self.stage} outputs, {samples / 1e6:.1f} MB); free some space or "
+                                f"set paths.shards elsewhere")

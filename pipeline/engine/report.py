@@ -8,7 +8,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 from pipeline.engine.dataset_check import check_dataset
 from pipeline.engine.plan import Plan, PlannedItem
@@ -84,20 +84,28 @@ def _node(stage: str) -> str:
 def describe_runs(plan: Plan, runs: list[PlannedItem], blocked: list[PlannedItem],
                   verb: str = "to run") -> list[str]:
     """Per stage: how many items would run, and why."""
+    reasons: dict[str, Counter] = {s: Counter() for s in plan.stages}
+    for pi in runs:
+        reasons[pi.stage][reason_head(pi.reason)] += 1
+    totals = {s: len(plan.items[s]) for s in plan.stages}
+    return describe_counts(plan.stages, totals, reasons, Counter(pi.stage for pi in blocked), verb)
+
+
+def describe_counts(stages: list[str], totals: Mapping[str, int], reasons: Mapping[str, Counter],
+                    blocked: Mapping[str, int], verb: str = "to run") -> list[str]:
+    """``describe_runs`` from counts: per stage its items, those that run by reason, those blocked."""
     lines = []
-    for stage in plan.stages:
-        mine = [pi for pi in runs if pi.stage == stage]
-        total = len(plan.items[stage])
-        why = Counter(_reason_head(pi.reason) for pi in mine)
+    for stage in stages:
+        why = reasons.get(stage, Counter())
         detail = ", ".join(f"{n} {r}" for r, n in why.most_common())
-        lines.append(f"{stage}: {len(mine)} of {total} items {verb}" + (f" ({detail})" if detail else ""))
-        nb = sum(1 for pi in blocked if pi.stage == stage)
-        if nb:
-            lines.append(f"{stage}: {nb} items blocked: upstream not done and its stage not selected")
+        lines.append(f"{stage}: {sum(why.values())} of {totals.get(stage, 0)} items {verb}"
+                     + (f" ({detail})" if detail else ""))
+        if blocked.get(stage):
+            lines.append(f"{stage}: {blocked[stage]} items blocked: upstream not done and its stage not selected")
     return lines
 
 
-def _reason_head(reason: str) -> str:
+def reason_head(reason: str) -> str:
     return reason.split(":", 1)[0] if reason.startswith(("failed before", "skipped before")) else reason
 
 

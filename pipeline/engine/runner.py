@@ -1,14 +1,17 @@
-"""``run``: plan, skip what is up to date, build ONE Dask graph over the items of all stages
-(so stages overlap), record every result in the stage manifests, then write and verify the
-dataset of shards from the last stage's outputs.
+"""``run``: plan, skip what is up to date, submit the items of all stages in bounded chunks
+(stages overlap; the next chunk is planned while the earlier ones run), record every result
+in the stage manifests as it comes, then write and verify the dataset of shards from the
+last stage's outputs.
 
 The parts, one module each: ``preflight`` (checks before anything runs), ``cluster`` (the
-executor), ``simulate`` (missing ``dataset.simulate`` drives), ``graph`` (items -> tasks),
-``recorder`` (results -> manifests), ``dataset_output`` (the shards), ``report`` (what it says)."""
+executor), ``simulate`` (missing ``dataset.simulate`` drives), ``plan`` (items, by piece),
+``feed`` (pieces -> chunks), ``graph`` (chunk -> tasks), ``recorder`` (results -> manifests),
+``dataset_output`` (the shards), ``report`` (what it says)."""
 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import time
 from types import ModuleType
 from typing import Any, Callable
@@ -16,10 +19,12 @@ from typing import Any, Callable
 from pipeline.config import Config
 from pipeline.engine.cluster import Cluster, start_cluster_early
 from pipeline.engine.dataset_output import dataset_up_to_date, pull_dataset, shards_module, write_and_verify
-from pipeline.engine.graph import build_graph
+from pipeline.engine.feed import CHUNK_ITEMS, MAX_TASKS, ChunkFeed
+from pipeline.engine.graph import chunk_graph, stage_specs
 from pipeline.engine.item_filter import ItemFilter
-from pipeline.engine.plan import Plan, PlannedItem, build_plan, select_runs
-from pipeline.engine.preflight import check_free_space, check_output_dirs, work_lock
+from pipeline.engine.plan import (Plan, PlannedItem, Planner, Selector, build_plan, check_pose_files, plan_pieces,
+                                  select_runs, split_stages)
+from pipeline.engine.preflight import FreeSpace, check_free_space, check_output_dirs, work_lock
 from pipeline.engine.recorder import Recorder
 from pipeline.engine.report import describe_runs, print_failures
 from pipeline.engine.simulate import describe_drives, simulate_drives
@@ -32,14 +37,17 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
                  remote: bool = True, progress: bool = True, batch: int | None = None,
                  shards: str | ModuleType = "pipeline.shards",
                  out: Callable[[str], None] = print, timings: dict[str, float] | None = None,
-                 verify: bool = False, item_filter: ItemFilter | None = None) -> int:
+                 verify: bool = False, item_filter: ItemFilter | None = None,
+                 chunk_items: int = CHUNK_ITEMS, max_tasks: int = MAX_TASKS) -> int:
     """Run the pipeline of ``config``; returns the exit code (0 = dataset written and verified).
     An existing dataset counts as up to date when its fingerprint matches and every file its
     manifest lists is there with its size (``verify``: and its sha256); otherwise it is rewritten.
     ``timings`` (optional) receives seconds spent in plan / startup / graph / dataset.
     ``batch`` = items per Dask task (None: chosen per stage by ``auto_batch``).
     ``scheduler``: local | synchronous (in this process) | tcp://host:port.
-    ``item_filter``: run only some items (see ``item_filter``)."""
+    ``item_filter``: run only some items (see ``item_filter``).
+    ``chunk_items``: items per submitted chunk (0: plan everything, then one graph);
+    ``max_tasks``: tasks in the scheduler at once (see ``_plan_first``, ``feed``)."""
     timings = {} if timings is None else timings
     for s in list(stages or []) + list(force):
         if s not in config.stage_names:
@@ -62,29 +70,53 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
             if n_bad:
                 return 1
         t0 = time.perf_counter()
-        plan = build_plan(config, hash_progress=progress, item_filter=item_filter)
-        fp = plan.dataset_fingerprint()
-        timings["plan"] = time.perf_counter() - t0
-        whole = not stages or plan.last_stage in stages
-        if whole and not force and _have_dataset(config, fp, remote=remote, verify=verify, out=out):
-            return 0
-        runs, blocked = select_runs(plan, stages=stages, force=force)
-        if whole:
-            check_free_space(plan)
-        for line in describe_runs(plan, runs, blocked):
-            out(line)
-        results: dict = {}
-        ex = None
-        if runs:
-            ex = cluster.get()
-            results = _execute(plan, runs, ex, stack, pin_threads=scheduler != "synchronous", batch=batch,
-                               progress=progress, timings=timings)
-        elif cluster.started:                       # started early: write the shards there
+        check_pose_files(config)
+        planner = Planner(config, hash_progress=progress)
+        whole = not stages or planner.stages[-1] in stages
+        selector = Selector(stages, force, planner.stages)
+        keep = None
+        if _plan_first(config, whole, force, remote, chunk_items, item_filter):
+            plan = planner.plan(config.sequences, planner.stages, item_filter=item_filter)
+            timings["plan"] = time.perf_counter() - t0
+            if whole and not force and _have_dataset(config, plan.dataset_fingerprint(), remote=remote,
+                                                     verify=verify, out=out):
+                planner.save()
+                return 0
+            if whole:
+                check_free_space(plan)
+            pieces: Any = [(plan, True)]
+        else:                                   # no dataset to find: plan while the first chunks run
+            pieces = plan_pieces(planner)
+            keep = split_stages(planner)[2]
+            timings["plan"] = time.perf_counter() - t0
+        space = FreeSpace(config, planner.stages[-1]) if whole and keep is not None else None
+        feed = ChunkFeed(planner, pieces, selector, keep=keep, chunk_items=chunk_items, batch=batch,
+                         n_workers=lambda: cluster.get().n_workers, out=out, timings=timings, space=space)
+        rec = Recorder(config.work_dir, planner.stages, progress=progress)
+        try:
+            ex = _execute(feed, rec, cluster, planner, pin_threads=scheduler != "synchronous",
+                          max_tasks=max_tasks, timings=timings)
+        finally:    # the manifests are compacted in the background while the shards are written
+            stack.callback(rec.close_later().join)
+        if ex is None and cluster.started:      # started early: write the shards there
             with contextlib.suppress(PipelineError):   # (a bad --workers: in this process)
                 ex = cluster.get()
         # the shards are written by the workers too, while they are still up
-        return _finish(plan, fp, results, blocked, whole, stages, shards, progress, out, timings,
-                       _map_of(ex), cluster.release)
+        return _finish(feed.dataset, feed.dataset.dataset_fingerprint(), rec.failures, feed.blocked, whole, stages,
+                       shards, progress, out, timings, _map_of(ex), cluster.release)
+
+
+def _plan_first(config: Config, whole: bool, force: tuple[str, ...], remote: bool, chunk_items: int,
+                item_filter: ItemFilter | None) -> bool:
+    """Whether to plan everything before anything runs: where a dataset may already be there
+    (at ``paths.shards``, or to pull from ``remote.url``), its fingerprint, which needs every
+    item's, decides whether anything runs at all; also with one graph (``chunk_items`` 0) and
+    with an item filter (it keeps what the last stage needs, over the whole plan)."""
+    if not chunk_items or item_filter is not None:
+        return True
+    if not whole or force:
+        return False
+    return config.dataset_dir.exists() or bool(remote and config.remote.url and config.remote.reuse)
 
 
 def _remove_leftovers(config: Config, out: Callable[[str], None]) -> None:
@@ -110,21 +142,34 @@ def _have_dataset(config: Config, fp: str, *, remote: bool, verify: bool, out: C
     return False
 
 
-def _execute(plan: Plan, runs: list[PlannedItem], ex: Any, stack: contextlib.ExitStack, *, pin_threads: bool,
-             batch: int | None, progress: bool, timings: dict) -> dict:
-    """Run the graph of ``runs`` on ``ex``, recording each result; the results by (stage, key).
-    The manifests are compacted in the background until ``stack`` closes."""
-    graph, keys, members = build_graph(plan, runs, pin_threads=pin_threads, batch=batch, n_workers=ex.n_workers)
-    rec = Recorder(plan, members, progress)
+def _execute(feed: ChunkFeed, rec: Recorder, cluster: Cluster, planner: Planner, *, pin_threads: bool,
+             max_tasks: int, timings: dict) -> Any:
+    """Plan and run the chunks of ``feed`` on the cluster (opened once a chunk is ready),
+    recording each result; the executor, or None where nothing ran."""
+    chunks = iter(feed)
+    first = next(chunks, None)                  # (plans the first piece)
+    if first is None:
+        return None
+    ex = cluster.get()
     t0 = time.perf_counter()
+    specs = stage_specs(planner.new_plan(planner.stages), planner.stages, pin_threads=pin_threads)
+
+    def build(chunk: Any, ref: Callable[[str], Any]) -> tuple[dict, list[str]]:
+        graph, keys, members = chunk_graph(chunk, specs, rec.running, rec.failed, ref)
+        rec.expect(members)
+        return graph, keys
+
     try:
-        ex.execute(graph, keys, rec)
+        ex.stream(itertools.chain([first], chunks), build, rec, max_tasks)
     finally:
-        stack.callback(rec.close_later().join)
         timings["graph"] = time.perf_counter() - t0
         timings["n_workers"] = ex.n_workers
-        timings["task_s"] = sum(r.get("duration_s", 0.0) for r in rec.results.values())
-    return rec.results
+        timings["task_s"] = rec.task_s
+        timings["n_chunks"], timings["n_tasks"] = feed.n_chunks, feed.n_tasks
+        timings["max_in_flight"] = ex.max_in_flight
+        if rec.first_result is not None:
+            timings["first_result"] = rec.first_result - t0
+    return ex
 
 
 def _map_of(ex: Any) -> Callable[[Callable, list], list] | None:
@@ -132,12 +177,11 @@ def _map_of(ex: Any) -> Callable[[Callable, list], list] | None:
     return ex.map if ex is not None and ex.n_workers > 1 else None
 
 
-def _finish(plan: Plan, fp: str, results: dict, blocked: list[PlannedItem], whole: bool, stages,
+def _finish(plan: Plan, fp: str, failures: list[dict], blocked: list[PlannedItem], whole: bool, stages,
             shards: str | ModuleType, progress: bool, out, timings: dict, map_fn,
             release: Callable[[], None] = lambda: None) -> int:
     """After the graph: report failures, or write and verify the dataset (``release`` is called
     once the executor has no more work: after the shards are written)."""
-    failures = [r for r in results.values() if r["status"] != "done"]
     if failures or blocked:
         print_failures(plan, failures, blocked, out)
         return 1

@@ -14,6 +14,9 @@ from pipeline.engine.tasks import THREAD_ENV, pin_threads, warm_imports
 from pipeline.errors import PipelineError
 
 OnResult = Callable[[str, Any], None]
+# build(chunk, ref) -> (graph, task keys): called just before the chunk is submitted; ``ref(task
+# key)`` is what stands in the graph for a task of an earlier chunk that is still running
+Build = Callable[[Any, Callable[[str], Any]], tuple[dict, list[str]]]
 
 # glibc malloc settings for our own worker processes, set before they start (pre-spawn). Dask's
 # default, MALLOC_TRIM_THRESHOLD_=65536, hands freed memory straight back to the kernel and also
@@ -29,6 +32,7 @@ class SyncExecutor:
 
     name = "synchronous"
     n_workers = 1
+    max_in_flight = 0           # the most tasks submitted and not yet reported (``stream``)
 
     def execute(self, graph: dict, keys: list[str], on_result: OnResult) -> None:
         from dask.callbacks import Callback
@@ -43,6 +47,16 @@ class SyncExecutor:
 
         with _Record():
             get_sync(graph, keys)
+
+    def stream(self, chunks: Iterator[Any], build: Build, on_result: OnResult, max_tasks: int) -> None:
+        """Each chunk's graph in turn (an earlier chunk is over before the next is built)."""
+        def no_ref(tk: str) -> Any:
+            raise RuntimeError(f"task {tk} of an earlier chunk is still running")
+
+        for chunk in chunks:
+            graph, keys = build(chunk, no_ref)
+            self.max_in_flight = max(self.max_in_flight, len(keys))
+            self.execute(graph, keys, on_result)
 
     def warm(self, modules: list[str]) -> None:
         """Nothing to warm: this process imports the modules when it plans."""
@@ -63,6 +77,7 @@ class DistributedExecutor:
         self.client = client
         self.name = name
         self.n_workers = len(client.scheduler_info().get("workers", {})) or 1
+        self.max_in_flight = 0      # the most tasks submitted and not yet reported (``stream``)
 
     def warm(self, modules: list[str]) -> None:
         """Start importing ``modules`` on every worker and return at once (see ``warm_imports``)."""
@@ -81,6 +96,38 @@ class DistributedExecutor:
                 if f.status != "finished":
                     on_result(f.key, f.exception())
         del futures
+
+    def stream(self, chunks: Iterator[Any], build: Build, on_result: OnResult, max_tasks: int) -> None:
+        """Submit chunk after chunk (``build`` makes each graph just before), at most
+        ``max_tasks`` tasks in the scheduler at once (a bigger chunk goes alone), and report
+        results as they come. The next chunk is taken from ``chunks`` (planned) while the
+        tasks already submitted run; a chunk's graph may hold earlier chunks' futures."""
+        from distributed import as_completed
+
+        live: dict[str, Any] = {}
+        done = as_completed(with_results=False)
+        it = iter(chunks)
+        nxt = next(it, None)
+        while nxt is not None or live:
+            while nxt is not None and (not live or len(live) + nxt.n_tasks <= max_tasks):
+                graph, keys = build(nxt, live.__getitem__)
+                futures = self.client.get(graph, keys, sync=False)
+                for f in futures:
+                    live[f.key] = f
+                done.update(futures)
+                self.max_in_flight = max(self.max_in_flight, len(live))
+                nxt = next(it, None)      # plans the next chunk while these run
+            if not live:
+                continue
+            batch = done.next_batch(block=True)
+            finished = [f for f in batch if f.status == "finished"]
+            results = self.client.gather(finished) if finished else []
+            for f, res in zip(finished, results):
+                on_result(f.key, res)
+            for f in batch:
+                if f.status != "finished":
+                    on_result(f.key, f.exception())
+                live.pop(f.key, None)
 
     def each(self, fn: Callable, jobs: list, names: list[str] | None = None) -> Iterator[tuple[int, Any]]:
         """fn over independent jobs on the workers (one task each, spread over them; ``names``

@@ -58,6 +58,17 @@ class ItemTask:
         return self.item.key, self.rel_output
 
 
+@dataclass(frozen=True)
+class Finished:
+    """Results of upstream items that ended in an earlier chunk without their output (failed
+    or skipped; an opaque object, so the graph never mistakes its strings for keys)."""
+
+    results: tuple[dict, ...] = ()
+
+    def __dask_tokenize__(self) -> tuple:
+        return tuple((r["stage"], r["key"], r["status"]) for r in self.results)
+
+
 def pin_threads() -> None:
     """One thread per worker process: BLAS pools via env, OpenCV, and torch if already imported."""
     global _pinned
@@ -166,10 +177,13 @@ def run_item(spec: StageSpec, task: ItemTask, upstream: list[dict]) -> dict:
                    "duration_s": round(time.perf_counter() - t0, 6)}
 
 
-def run_batch(spec: StageSpec, tasks: list[ItemTask], upstream: list[list[dict]]) -> list[dict]:
+def run_batch(spec: StageSpec, tasks: list[ItemTask], upstream: list[list[dict]],
+              finished: Finished = Finished()) -> list[dict]:
     """One graph task: a few items of one stage in a row (``--batch``; usually one). ``upstream``
-    = the result lists of the tasks holding the items they depend on."""
+    = the result lists of the tasks holding the items they depend on; ``finished``: those of
+    upstream items that failed in an earlier chunk."""
     results = {(r["stage"], r["key"]): r for batch in upstream for r in batch}
+    results.update(((r["stage"], r["key"]), r) for r in finished.results)
     return [run_item(spec, t, [results[d] for d in t.item.deps if d in results]) for t in tasks]
 
 

@@ -67,7 +67,7 @@ def engine_code_ms() -> tuple[float, float]:
         runs, _ = select_runs(plan, stages=["source"])
         graph, keys, members = build_graph(plan, runs)
         spec = graph[keys[0]][1]
-        rec = Recorder(plan, members, progress=False)
+        rec = Recorder(plan.work, plan.stages, members, progress=False)
         t0 = time.perf_counter()
         results = []
         for k in keys:

@@ -12,6 +12,7 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 NAME = "sample"
 OUTPUT_EXT = ".npz"
 UPSTREAM = ("window",)
+PLAN_PER_SEQUENCE = True        # plan(one sequence) = that sequence's items of plan(all)
 SPLITS = ("train", "val", "test")
 
 

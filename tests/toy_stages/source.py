@@ -16,6 +16,7 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 NAME = "source"
 OUTPUT_EXT = ".npy"
 UPSTREAM: tuple[str, ...] = ()
+PLAN_PER_SEQUENCE = True        # plan(one sequence) = that sequence's items of plan(all)
 
 
 @dataclass(frozen=True)

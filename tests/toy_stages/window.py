@@ -12,6 +12,7 @@ from pipeline.stage_api import Item, PlanContext, RunContext
 NAME = "window"
 OUTPUT_EXT = ".npz"
 UPSTREAM = ("source",)
+PLAN_PER_SEQUENCE = True        # plan(one sequence) = that sequence's items of plan(all)
 
 
 @dataclass(frozen=True)
