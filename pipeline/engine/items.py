@@ -12,6 +12,7 @@ from typing import Any
 
 from pipeline.config import Config
 from pipeline.engine.fingerprint import dataset_fingerprint, item_parts, why_changed
+from pipeline.engine.manifest import RecordRef
 from pipeline.errors import PipelineError
 from pipeline.stage_api import Item
 
@@ -32,7 +33,7 @@ class PlannedItem:
     fingerprint: str
     state: str = "new"      # done | new | stale | failed | skipped | missing
     reason: str = "new"
-    record: dict[str, Any] | None = None
+    record: dict[str, Any] | RecordRef | None = None    # its manifest record (or where it is)
 
     @property
     def key(self) -> str:
@@ -47,6 +48,12 @@ class PlannedItem:
     def output(self) -> Path:
         """The final output path (absolute)."""
         return self.work / self.rel_output
+
+    def full_record(self) -> dict[str, Any] | None:
+        """The whole manifest record (read from the manifest the first time it is asked for)."""
+        if isinstance(self.record, RecordRef):
+            self.record = self.record.load()
+        return self.record
 
     @property
     def parts(self) -> dict[str, Any]:
@@ -144,20 +151,23 @@ def compact_items(items: list[Item], shared: dict[type, dict]) -> list[Item]:
 
 
 def classify(pi: PlannedItem) -> tuple[str, str]:
-    """(state, reason) of one item from its manifest record and its output on disk."""
+    """(state, reason) of one item from its manifest record and its output on disk (the
+    whole record is read only for an item that is not done: its error, or why it is stale)."""
     rec = pi.record
     if rec is None:
         return "new", "new"
-    if rec["status"] == "failed":
-        return "failed", f"failed before: {rec.get('error', '')}"
-    if rec["status"] == "skipped":
-        return "skipped", f"skipped before: {rec.get('error', 'upstream failed')}"
-    if rec.get("fingerprint") != pi.fingerprint:
-        return "stale", "stale: " + why_changed(rec.get("parts"), pi.parts)
+    ref = isinstance(rec, RecordRef)
+    status = rec.status if ref else rec["status"]
+    if status == "failed":
+        return "failed", f"failed before: {pi.full_record().get('error', '')}"
+    if status == "skipped":
+        return "skipped", f"skipped before: {pi.full_record().get('error', 'upstream failed')}"
+    if (rec.fingerprint if ref else rec.get("fingerprint")) != pi.fingerprint:
+        return "stale", "stale: " + why_changed(pi.full_record().get("parts"), pi.parts)
     try:
         size = pi.output.stat().st_size
     except FileNotFoundError:
         return "missing", "output missing"
-    if size != rec.get("bytes"):
+    if size != (rec.bytes if ref else rec.get("bytes")):
         return "missing", "output size changed"
     return "done", "done"

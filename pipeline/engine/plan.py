@@ -21,7 +21,7 @@ from pipeline.engine.fingerprint import (FileHashCache, PortablePaths, canonical
 from pipeline.engine.item_filter import ItemFilter, needed_only
 from pipeline.engine.items import (PART_NAMES, SCHEMA_VERSION_DEFAULT, Plan, PlannedItem, classify, compact_items,
                                    relative_output, schema_version)
-from pipeline.engine.manifest import StageManifest
+from pipeline.engine.manifest import Entries, StageManifest
 from pipeline.errors import ConfigError, PipelineError
 from pipeline.stage_api import Item, PlanContext
 
@@ -60,7 +60,7 @@ class Planner:
         roots += [(str(Path(c).resolve()), f"@calib/{n}") for n, c in config.calibration().items()]
         self.portable = PortablePaths(roots)
         self._params: dict[str, tuple[str, str]] = {}
-        self._records: dict[str, dict[str, dict]] = {}
+        self._records: dict[str, Entries] = {}
 
     def new_plan(self, stages: list[str]) -> Plan:
         return Plan(config=self.config, stages=list(stages), modules=self.modules, exts=self.exts,
@@ -90,14 +90,15 @@ class Planner:
         return self._params[stage]
 
     def _fingerprint(self, plan: Plan, stage: str, items: list[Item], digests: dict[str, str]) -> list[PlannedItem]:
-        """Each item's fingerprint and state (its manifest record is used once, then dropped)."""
+        """Each item's fingerprint and state against its manifest record (``manifest.Entries``)."""
         params_json, files_part = self._stage_params(stage)
         if stage not in self._records:
-            self._records[stage] = StageManifest(self.config.work_dir, stage).load()
-        records, portable, calib = self._records[stage], self.portable, self.calib
+            self._records[stage] = StageManifest(self.config.work_dir, stage).entries()
+        records = self._records[stage].get_many([it.key for it in items])
+        portable, calib = self.portable, self.calib
         work, ext, code, seed = Path(self.config.work_dir), self.exts[stage], self.code[stage], self.config.seed
         out = []
-        for it in items:
+        for it, rec in zip(items, records):
             meta = to_plain(dict(it.meta))
             try:
                 meta_json = canonical_json(portable(meta))
@@ -111,7 +112,7 @@ class Planner:
                                calibration=cal_part, poses=pose_part, param_files=files_part)
             relative_output(stage, it.key, ext)   # a bad key fails the plan
             pi = PlannedItem(stage=stage, item=it, work=work, ext=ext, part_values=tuple(parts.values()),
-                             fingerprint=fingerprint_of(parts), record=records.pop(it.key, None))
+                             fingerprint=fingerprint_of(parts), record=rec)
             pi.state, pi.reason = classify(pi)
             plan.index[(stage, it.key)] = pi
             out.append(pi)

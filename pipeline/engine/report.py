@@ -31,7 +31,7 @@ def status_dict(plan: Plan, *, verify: bool = False) -> dict[str, Any]:
             "total": len(items),
             **{s: c.get(s, 0) for s in STATE_ORDER},
             "stale_reasons": dict(Counter(pi.reason.removeprefix("stale: ") for pi in items if pi.state == "stale")),
-            "failures": [{"key": pi.key, "error": (pi.record or {}).get("error", "")}
+            "failures": [{"key": pi.key, "error": (pi.full_record() or {}).get("error", "")}
                          for pi in items if pi.state == "failed"],
         }
     out["dataset_fingerprint"] = fp = plan.dataset_fingerprint()
@@ -146,9 +146,9 @@ def stage_outcomes(plan: Plan) -> dict[str, StageOutcome]:
     out = {}
     for stage in plan.stages:
         items = plan.items[stage]
-        errors = {pi.key: (pi.record or {}).get("error", "") if pi.state in ("failed", "skipped") else pi.reason
+        errors = {pi.key: (pi.full_record() or {}).get("error", "") if pi.state in ("failed", "skipped") else pi.reason
                   for pi in items if pi.state != "done"}
         out[stage] = StageOutcome(items=[pi.item for pi in items], outputs={pi.key: pi.output for pi in items},
-                                  results={pi.key: pi.record.get("info", {}) for pi in items if pi.state == "done"},
+                                  results={pi.key: pi.full_record().get("info", {}) for pi in items if pi.state == "done"},
                                   errors=errors)
     return out
