@@ -7,6 +7,7 @@ import asyncio
 import importlib
 import json
 import os
+import stat
 import sys
 import time
 import traceback
@@ -107,9 +108,16 @@ async def warm_imports(modules: list[str]) -> None:
     await asyncio.get_running_loop().run_in_executor(None, import_quietly, list(modules))
 
 
-def tmp_output_path(final: Path) -> Path:
-    """``<dir>/.tmp-<uuid>-<name><ext>``: same directory (so os.replace is atomic), same ext."""
-    return final.with_name(f"{TMP_PREFIX}{uuid.uuid4().hex}-{final.name}")
+_calibration_of: dict[str, dict[str, Path]] = {}
+
+
+def _calibration(spec: StageSpec) -> dict[str, Path]:
+    """The spec's calibration dirs as Paths, made once per spec in a worker (not per item:
+    a dataset of many drives has one entry each)."""
+    cal = _calibration_of.get(spec.token)
+    if cal is None:
+        cal = _calibration_of[spec.token] = {k: Path(v) for k, v in spec.calibration.items()}
+    return cal
 
 
 def one_line(err: BaseException, item: Item) -> str:
@@ -143,16 +151,18 @@ def run_item(spec: StageSpec, task: ItemTask, upstream: list[dict]) -> dict:
     if spec.pin_threads:
         pin_threads()
     work = Path(spec.work)
-    final = work / task.rel_output
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_output_path(final)
+    final = os.path.join(spec.work, task.rel_output)
+    parent, name = os.path.split(final)
+    if not os.path.isdir(parent):           # one stat an item, not mkdir's two and an exception
+        os.makedirs(parent, exist_ok=True)
+    tmp = Path(parent, f"{TMP_PREFIX}{uuid.uuid4().hex}-{name}")   # same dir: os.replace is atomic
 
     def upstream_output(stage: str, key: str) -> Path:
         seq, _, sub = key.partition("/")
         return work / seq / stage / f"{sub}{spec.exts[stage]}"
 
     ctx = RunContext(output_path=tmp, seed=spec.seed, upstream_output=upstream_output,
-                     calibration={k: Path(v) for k, v in spec.calibration.items()}, stage_params=spec.stage_params)
+                     calibration=_calibration(spec), stage_params=spec.stage_params)
     t0 = time.perf_counter()
     try:
         module = importlib.import_module(spec.module)
@@ -161,10 +171,14 @@ def run_item(spec: StageSpec, task: ItemTask, upstream: list[dict]) -> dict:
         if not isinstance(info, dict):
             raise TypeError(f"{spec.module}.run returned {type(info).__name__}, expected a dict")
         info = json.loads(json.dumps(info, default=_json_default))
-        if not tmp.is_file():
+        try:
+            st = os.stat(tmp)
+        except FileNotFoundError:
+            st = None
+        if st is None or not stat.S_ISREG(st.st_mode):
             raise RuntimeError(f"{spec.module}.run wrote no output at ctx.output_path ({tmp.name})")
         digest = file_digest(tmp)
-        size = tmp.stat().st_size
+        size = st.st_size
         os.replace(tmp, final)
     except Exception as err:
         try:
