@@ -148,3 +148,22 @@ def test_a_run_killed_between_chunks_resumes_with_only_the_rest(tmp_path):
     assert checksums(root) == checksums(ref)
     assert_same_shards(ref / "shards/toy", root / "shards/toy")
     assert not os.path.exists(root / "shards/toy.partial")
+
+
+def test_status_and_dry_run_counted_piece_by_piece_say_what_the_whole_plan_says(tmp_path):
+    from pipeline.engine.plan import pieces_of
+    from pipeline.engine.report import status_dict, status_of
+
+    make_project(tmp_path, n_items=5, sequences=("a", "b", "c"))
+    (tmp_path / "raw/b/toy/1020.txt").write_text("oops")
+    assert run(tmp_path)[0] == 1
+    (tmp_path / "raw/c/toy/1000.txt").write_text("9\n")          # stale: one source, two windows, two samples
+    cfg = load_config(tmp_path / "stages.yaml")
+    st = status_of(cfg, cfg.stage_names, (p for p, _ in pieces_of(cfg)))
+    assert st == status_dict(build_plan(cfg))
+    assert st["stages"]["source"]["failed"] == 1 and st["stages"]["window"]["stale"] == 2
+    rc, out, _ = run(tmp_path, dry_run=True)
+    assert out == ["source: 2 of 15 items would run (1 failed before, 1 stale: inputs changed)",
+                   "window: 5 of 15 items would run (3 skipped before, 2 stale: upstream changed)",
+                   "sample: 5 of 15 items would run (3 skipped before, 2 stale: upstream changed)",
+                   f"then write dataset {st['dataset_fingerprint']} to {tmp_path / 'shards/toy'}"]

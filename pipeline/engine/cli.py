@@ -59,9 +59,12 @@ def status_main(argv: list[str]) -> int:
     ap.add_argument("--json", action="store_true", help="machine-readable output")
     ap.add_argument("--verify", action="store_true", help="check the dataset's shards by sha256 too (not only size)")
     args = ap.parse_args(argv)
-    from pipeline.engine.plan import build_plan
-    from pipeline.engine.report import status_dict, status_lines
+    from pipeline.engine.plan import pieces_of
+    from pipeline.engine.report import status_lines, status_of
     from pipeline.engine.simulate import describe_drives
+
+    def status(c):   # planned and counted one piece (sequence) at a time
+        return status_of(c, c.stage_names, (p for p, _ in pieces_of(c)), verify=args.verify)
 
     cfg = load_config(args.config)
     todo = [d for _, d in cfg.drives_to_simulate()]
@@ -69,7 +72,7 @@ def status_main(argv: list[str]) -> int:
     if todo:  # plan the drives already there; the others are "to simulate"
         have = cfg.without_sequences(todo)
         if have.sequences:
-            st = status_dict(build_plan(have), verify=args.verify)
+            st = status(have)
             head.append(f"(stages and dataset below: the {len(have.sequences)} sequences there so far)")
         else:
             st = {"config": str(cfg.path), "work": str(cfg.work_dir), "stages": {}}
@@ -77,7 +80,7 @@ def status_main(argv: list[str]) -> int:
                         f"`python -m pipeline simulate --config {args.config}` only simulates)")
         st["to_simulate"] = [str(d) for d in todo]
     else:
-        st = status_dict(build_plan(cfg), verify=args.verify)
+        st = status(cfg)
     if args.json:
         print(json.dumps(st, indent=2))
     else:
@@ -100,11 +103,14 @@ def dag_main(argv: list[str]) -> int:
     if todo and not args.no_counts:
         print(f"(no item counts: {len(todo)} of {len(cfg.simulated)} drives to simulate)", file=sys.stderr)
     if not args.no_counts and all(p.is_dir() for p in cfg.sequences):
-        from pipeline.engine.plan import build_plan
+        from pipeline.engine.plan import pieces_of
         try:
-            plan = build_plan(cfg)
-            counts = {s: len(plan.items[s]) for s in stages}
+            counts = dict.fromkeys(stages, 0)
+            for piece, _ in pieces_of(cfg):
+                for s in piece.stages:
+                    counts[s] += len(piece.items[s])
         except PipelineError as err:
+            counts = None
             print(f"(no item counts: {err})", file=sys.stderr)
     print(mermaid(stages, upstream, counts))
     return 0

@@ -28,15 +28,17 @@ MAX_TASKS = 20_000
 class ChunkFeed:
     """Iterating plans piece after piece and yields its chunks; ``n_workers()`` is asked (and
     so the cluster waited for) only once there is something to run. With ``space``, the
-    shards' disk is checked for room after each piece (``preflight.FreeSpace``)."""
+    shards' disk is checked for room after each piece (``preflight.FreeSpace``); with
+    ``count_only``, nothing is yielded (``drain`` plans and counts: ``--dry-run``)."""
 
     def __init__(self, planner: Planner, pieces: Iterable[tuple[Plan, bool]], selector: Selector, *,
                  keep: set[str] | None, chunk_items: int, batch: int | None, n_workers: Callable[[], int],
                  out: Callable[[str], None], timings: dict[str, Any], space: FreeSpace | None = None,
-                 verb: str = "to run"):
+                 verb: str = "to run", count_only: bool = False):
         self.planner, self.pieces, self.selector, self.keep = planner, pieces, selector, keep
         self.chunk_items, self.batch, self.n_workers = chunk_items, batch, n_workers
         self.out, self.timings, self.verb, self.space = out, timings, verb, space
+        self.count_only = count_only
         self.dataset = planner.new_plan(planner.stages)     # the last stage's items, for the dataset
         self.dataset.items[planner.stages[-1]] = []
         self.totals: Counter = Counter()
@@ -59,7 +61,7 @@ class ChunkFeed:
             if self.space is not None and self.planner.stages[-1] in piece.items:
                 self.space.add(piece.items[self.planner.stages[-1]])
                 self.space.check()            # room for what is planned so far
-            chunks = split_chunks(runs, self.chunk_items)
+            chunks = [] if self.count_only else split_chunks(runs, self.chunk_items)
             self.timings["plan"] += time.perf_counter() - t0
             if last:
                 self.planned = True
@@ -95,6 +97,6 @@ class ChunkFeed:
         return describe_counts(self.planner.stages, self.totals, self.reasons, nb, self.verb)
 
     def drain(self) -> None:
-        """Plan what is left without running it (nothing to run was found)."""
+        """Plan and count every piece (``count_only``: ``--dry-run``)."""
         for _ in self:
-            raise AssertionError("drain: a chunk to run")
+            pass

@@ -8,7 +8,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 from pipeline.config import Config
 from pipeline.engine.fingerprint import dataset_fingerprint, item_parts, why_changed
@@ -91,10 +91,14 @@ class Plan:
         return Counter(pi.state for pi in self.items[stage])
 
     def dataset_fingerprint(self) -> str:
-        s = self.config.shards
-        return dataset_fingerprint(((pi.key, pi.fingerprint) for pi in self.items[self.last_stage]),
-                                   schema_version=schema_version(), samples_per_shard=s.samples_per_shard,
-                                   compression=s.compression, compression_level=s.compression_level)
+        return dataset_fingerprint_of(self.config, ((pi.key, pi.fingerprint) for pi in self.items[self.last_stage]))
+
+
+def dataset_fingerprint_of(config: Config, items: Iterable[tuple[str, str]]) -> str:
+    """The dataset's fingerprint from the last stage's (key, fingerprint) pairs and ``config``'s shard settings."""
+    s = config.shards
+    return dataset_fingerprint(items, schema_version=schema_version(), samples_per_shard=s.samples_per_shard,
+                               compression=s.compression, compression_level=s.compression_level)
 
 
 def schema_version() -> int:

@@ -26,7 +26,7 @@ from pipeline.errors import ConfigError, PipelineError
 from pipeline.stage_api import Item, PlanContext
 
 __all__ = ["PART_NAMES", "SCHEMA_VERSION_DEFAULT", "Plan", "PlannedItem", "Planner", "Selector", "build_plan",
-           "check_pose_files", "classify", "compact_items", "plan_pieces", "relative_output", "schema_version",
+           "check_pose_files", "classify", "compact_items", "pieces_of", "plan_pieces", "relative_output", "schema_version",
            "select_runs", "split_stages"]
 
 FILEHASHES = ".filehashes.json"
@@ -190,6 +190,15 @@ def plan_pieces(planner: Planner) -> Iterator[tuple[Plan, bool]]:
         yield piece, not tail and n == len(sequences) - 1
     if tail:
         yield planner.plan(sequences, tail, upstream=items, index=index), True
+
+
+def pieces_of(config: Config, *, hash_progress: bool = False) -> Iterator[tuple[Plan, bool]]:
+    """``plan_pieces`` of a new ``Planner`` (the pose files checked first; the input hashes
+    kept once the last piece is planned): ``status`` and ``--dry-run`` count piece by piece."""
+    check_pose_files(config)
+    planner = Planner(config, hash_progress=hash_progress)
+    yield from plan_pieces(planner)
+    planner.save()
 
 
 def check_pose_files(config: Config) -> None:

@@ -8,10 +8,11 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
+from pipeline.config import Config
 from pipeline.engine.dataset_check import check_dataset
-from pipeline.engine.plan import Plan, PlannedItem
+from pipeline.engine.items import Plan, PlannedItem, dataset_fingerprint_of
 from pipeline.stage_api import Item
 
 STATE_ORDER = ("done", "stale", "failed", "skipped", "missing")
@@ -23,20 +24,32 @@ def status_dict(plan: Plan, *, verify: bool = False) -> dict[str, Any]:
     """JSON-able status: {"stages": {stage: {"total", "done", ..., "failures": [...], "stale_reasons": {...}}},
     "dataset": "up to date" | "missing" | "stale (has X)" | "damaged: ...", "dataset_problems": [...]}.
     The dataset's listed files are checked by size (``verify``: and sha256), not just its manifest."""
-    out: dict[str, Any] = {"config": str(plan.config.path), "work": str(plan.work), "stages": {}}
-    for stage in plan.stages:
-        items = plan.items[stage]
-        c = Counter("missing" if pi.state == "new" else pi.state for pi in items)
-        out["stages"][stage] = {
-            "total": len(items),
-            **{s: c.get(s, 0) for s in STATE_ORDER},
-            "stale_reasons": dict(Counter(pi.reason.removeprefix("stale: ") for pi in items if pi.state == "stale")),
-            "failures": [{"key": pi.key, "error": (pi.full_record() or {}).get("error", "")}
-                         for pi in items if pi.state == "failed"],
-        }
-    out["dataset_fingerprint"] = fp = plan.dataset_fingerprint()
-    out["dataset_dir"] = str(plan.config.dataset_dir)
-    state = check_dataset(plan.config.dataset_dir, fp, hashes=verify)
+    return status_of(plan.config, plan.stages, [plan], verify=verify)
+
+
+def status_of(config: Config, stages: list[str], pieces: Iterable[Plan], *, verify: bool = False) -> dict[str, Any]:
+    """``status_dict`` of a plan in pieces (``plan.plan_pieces``): each piece is counted and let
+    go, so the memory is one piece's and the last stage's (key, fingerprint) pairs."""
+    count: dict[str, Counter] = {s: Counter() for s in stages}
+    stale: dict[str, Counter] = {s: Counter() for s in stages}
+    failures: dict[str, list] = {s: [] for s in stages}
+    pairs: list[tuple[str, str]] = []
+    for piece in pieces:
+        for stage in piece.stages:
+            for pi in piece.items[stage]:
+                count[stage]["missing" if pi.state == "new" else pi.state] += 1
+                if pi.state == "stale":
+                    stale[stage][pi.reason.removeprefix("stale: ")] += 1
+                elif pi.state == "failed":
+                    failures[stage].append({"key": pi.key, "error": (pi.full_record() or {}).get("error", "")})
+        pairs += [(pi.key, pi.fingerprint) for pi in piece.items.get(stages[-1], [])]
+    out: dict[str, Any] = {"config": str(config.path), "work": str(config.work_dir), "stages": {}}
+    for stage in stages:
+        out["stages"][stage] = {"total": sum(count[stage].values()), **{s: count[stage].get(s, 0) for s in STATE_ORDER},
+                                "stale_reasons": dict(stale[stage]), "failures": failures[stage]}
+    out["dataset_fingerprint"] = fp = dataset_fingerprint_of(config, pairs)
+    out["dataset_dir"] = str(config.dataset_dir)
+    state = check_dataset(config.dataset_dir, fp, hashes=verify)
     out["dataset"] = state.describe(fp)
     out["dataset_problems"] = list(state.problems)
     return out

@@ -22,11 +22,10 @@ from pipeline.engine.dataset_output import dataset_up_to_date, pull_dataset, sha
 from pipeline.engine.feed import CHUNK_ITEMS, MAX_TASKS, ChunkFeed
 from pipeline.engine.graph import chunk_graph, stage_specs
 from pipeline.engine.item_filter import ItemFilter
-from pipeline.engine.plan import (Plan, PlannedItem, Planner, Selector, build_plan, check_pose_files, plan_pieces,
-                                  select_runs, split_stages)
+from pipeline.engine.plan import Plan, PlannedItem, Planner, Selector, check_pose_files, plan_pieces, split_stages
 from pipeline.engine.preflight import FreeSpace, check_free_space, check_output_dirs, work_lock
 from pipeline.engine.recorder import Recorder
-from pipeline.engine.report import describe_runs, print_failures
+from pipeline.engine.report import print_failures
 from pipeline.engine.simulate import describe_drives, simulate_drives
 from pipeline.engine.tasks import clean_stale_tmp
 from pipeline.errors import PipelineError
@@ -196,23 +195,31 @@ def _finish(plan: Plan, fp: str, failures: list[dict], blocked: list[PlannedItem
 
 def _dry_run(config: Config, *, stages, force, remote, out, verify: bool = False,
              item_filter: ItemFilter | None = None) -> int:
-    """What ``run`` would do, said and not done."""
+    """What ``run`` would do, said and not done (planned piece by piece, as ``status``)."""
     if config.drives_to_simulate():
         for line in describe_drives(config, verb="would be simulated first"):
             out(line)
         out("the stages are planned once those drives exist")
         return 0
-    plan = build_plan(config, item_filter=item_filter)
-    fp = plan.dataset_fingerprint()
-    whole = not stages or plan.last_stage in stages
+    check_pose_files(config)
+    planner = Planner(config)
+    if item_filter is not None:
+        pieces, keep = [(planner.plan(config.sequences, planner.stages, item_filter=item_filter), True)], None
+    else:
+        pieces, keep = plan_pieces(planner), split_stages(planner)[2]
+    feed = ChunkFeed(planner, pieces, Selector(stages, force, planner.stages), keep=keep, chunk_items=0,
+                     batch=None, n_workers=lambda: 1, out=lambda line: None, timings={}, verb="would run",
+                     count_only=True)
+    feed.drain()
+    fp = feed.dataset.dataset_fingerprint()
+    whole = not stages or planner.stages[-1] in stages
     if whole and not force:
         if dataset_up_to_date(config.dataset_dir, fp, verify, out):
             out(f"dataset {fp} is up to date at {config.dataset_dir}; nothing would run")
             return 0
         if remote and config.remote.url and config.remote.reuse:
             out(f"would first try to pull dataset {fp} from {config.remote.url}")
-    runs, blocked = select_runs(plan, stages=stages, force=force)
-    for line in describe_runs(plan, runs, blocked, verb="would run"):
+    for line in feed.describe():
         out(line)
     if whole:
         out(f"then write dataset {fp} to {config.dataset_dir}")
