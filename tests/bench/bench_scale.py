@@ -16,7 +16,8 @@ Per tree (this one, and RSS_BENCH_SCALE_BASELINE=<tree> beside it, in the same l
 - resume: the same run killed (SIGKILL, with its workers) once half the items are recorded,
   then run again: how many items the second run runs, and its wall time.
 
-RSS_BENCH_SCALE_WORKERS (2) workers, RSS_BENCH_SCALE_REPEATS (1) rounds, medians.
+RSS_BENCH_SCALE_WORKERS (2) workers, RSS_BENCH_SCALE_REPEATS (1) rounds, medians;
+RSS_BENCH_SCALE_RESUME=0 leaves the kill and resume out.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ ITEMS = int(os.environ.get("RSS_BENCH_SCALE_ITEMS", 200_000))
 SEQ_SCANS = int(os.environ.get("RSS_BENCH_SCALE_SEQ_SCANS", 2000))
 WORKERS = int(os.environ.get("RSS_BENCH_SCALE_WORKERS", 2))
 REPEATS = int(os.environ.get("RSS_BENCH_SCALE_REPEATS", 1))
+RESUME = os.environ.get("RSS_BENCH_SCALE_RESUME", "1") != "0"
 ITEMS_PER_TASK = 8
 
 RUNNER = r"""
@@ -55,7 +57,8 @@ from tests.toy_stages import null_shards
 lines, timings = [], {}
 rc = run_pipeline(load_config(sys.argv[1]), scheduler="local", workers=int(sys.argv[2]), progress=False,
                   remote=False, shards=null_shards, out=lines.append, timings=timings)
-print(json.dumps({"rc": rc, "t_start": t_start, "wall": time.time() - t_start, "lines": lines,
+import pipeline
+print(json.dumps({"rc": rc, "t_start": t_start, "wall": time.time() - t_start, "lines": lines, "pipeline": pipeline.__file__,
                   "timings": {k: v for k, v in timings.items() if isinstance(v, (int, float))}}))
 """
 
@@ -88,14 +91,15 @@ def child_env(tree: Path, tmp: Path) -> dict:
 
 
 def spawn(code: str, args: list[str], env: dict, cwd: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", code, *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, start_new_session=True)   # its own group: killpg
+    """``code`` in a child of its own process group (killpg ends it and its workers); ``-P``
+    and ``cwd``: its ``pipeline`` is the tree's on PYTHONPATH, not this one's."""
+    return subprocess.Popen([sys.executable, "-P", "-c", code, *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True)
 
 
 def run_child(code: str, args: list[str], env: dict, cwd: Path) -> tuple[dict, float]:
     """Run a child to its end: (the JSON it printed last, its peak RSS in MB)."""
-    proc = subprocess.Popen([sys.executable, "-c", code, *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, start_new_session=True)
+    proc = spawn(code, args, env, cwd)
     _, status, usage = os.wait4(proc.pid, 0)
     out, err = proc.stdout.read(), proc.stderr.read()
     rc = os.waitstatus_to_exitcode(status)
@@ -107,7 +111,7 @@ def run_child(code: str, args: list[str], env: dict, cwd: Path) -> tuple[dict, f
 
 def manifest_lines(work: Path) -> int:
     n = 0
-    for p in work.rglob("*.manifest.jsonl") if work.is_dir() else []:
+    for p in work.glob("*.manifest.jsonl") if work.is_dir() else []:
         try:
             with open(p, "rb") as f:
                 n += sum(chunk.count(b"\n") for chunk in iter(lambda: f.read(1 << 20), b""))
@@ -120,7 +124,7 @@ def first_task_start(work: Path) -> float:
     """The earliest start time a task recorded (the scale stages' ``info.t``)."""
     best = float("inf")
     pat = re.compile(rb'"info":\{"t":([0-9.]+)')
-    for p in work.rglob("*.manifest.jsonl"):
+    for p in work.glob("*.manifest.jsonl"):
         with open(p, "rb") as f:
             for line in f:
                 m = pat.search(line)
@@ -142,8 +146,9 @@ def fresh_run(tree: Path, tmp: Path, n_scans: int) -> dict:
     root = tmp / "fresh"
     shutil.rmtree(root, ignore_errors=True)
     cfg = make_scale_project(root, n_scans, SEQ_SCANS)
-    res, rss = run_child(RUNNER, [str(cfg), str(WORKERS)], child_env(tree, tmp), REPO)
+    res, rss = run_child(RUNNER, [str(cfg), str(WORKERS)], child_env(tree, tmp), tree)
     assert res["rc"] == 0, res["lines"][-10:]
+    assert Path(res["pipeline"]).resolve().is_relative_to(tree.resolve()), (res["pipeline"], tree)
     todo, total = items_to_run(res["lines"])
     first = first_task_start(root / "work") - res["t_start"]
     return {"wall": res["wall"], "rss": rss, "first": first, "items": total, "plan": res["timings"].get("plan"),
@@ -158,7 +163,7 @@ def killed_and_resumed(tree: Path, tmp: Path, n_scans: int, total: int) -> dict:
     shutil.rmtree(root, ignore_errors=True)
     cfg = make_scale_project(root, n_scans, SEQ_SCANS)
     env = child_env(tree, tmp)
-    proc = spawn(RUNNER, [str(cfg), str(WORKERS)], env, REPO)
+    proc = spawn(RUNNER, [str(cfg), str(WORKERS)], env, tree)
     while proc.poll() is None and manifest_lines(root / "work") < total // 2:
         time.sleep(0.2)
     if proc.poll() is None:
@@ -166,7 +171,7 @@ def killed_and_resumed(tree: Path, tmp: Path, n_scans: int, total: int) -> dict:
     proc.wait()
     done_at_kill = manifest_lines(root / "work")
     time.sleep(1.0)
-    res, rss = run_child(RUNNER, [str(cfg), str(WORKERS)], env, REPO)
+    res, rss = run_child(RUNNER, [str(cfg), str(WORKERS)], env, tree)
     assert res["rc"] == 0, res["lines"][-10:]
     todo, planned = items_to_run(res["lines"])
     return {"wall": res["wall"], "rss": rss, "ran": todo, "planned": planned, "at_kill": done_at_kill}
@@ -193,8 +198,9 @@ def run() -> list[Row]:
                 print(f"bench_scale: {t}: fresh run of ~{ITEMS:,} items", file=sys.stderr, flush=True)
                 res[t].append(fresh_run(tree, tmp, n_scans))
                 items = res[t][-1]["items"]
-                print(f"bench_scale: {t}: kill at 50 % and resume", file=sys.stderr, flush=True)
-                resumed[t].append(killed_and_resumed(tree, tmp, n_scans, items))
+                if RESUME:
+                    print(f"bench_scale: {t}: kill at 50 % and resume", file=sys.stderr, flush=True)
+                    resumed[t].append(killed_and_resumed(tree, tmp, n_scans, items))
             noop.append(noop_baseline(tmp, -(-items // ITEMS_PER_TASK)))
     return rows(res, resumed, noop, items)
 
@@ -220,6 +226,8 @@ def rows(res: dict, resumed: dict, noop: list[float], items: int) -> list[Row]:
         out.append(Row("scale", f"engine overhead/item beyond the no-op baseline ({t} tree)",
                        (med[t]["wall"] - noop_s) / items * 1e3, "ms/item", target="<= 1 ms/item"))
     for t, runs in resumed.items():
+        if not runs:
+            continue
         ran = statistics.median(r["ran"] for r in runs)
         at_kill = statistics.median(r["at_kill"] for r in runs)
         out.append(Row("scale", f"resume after a kill at {at_kill / items:.0%}: items run again ({t} tree)", ran,
