@@ -13,6 +13,8 @@ Per tree (this one, and RSS_BENCH_SCALE_BASELINE=<tree> beside it, in the same l
   items a task) of a function that does nothing, mapped straight onto the same kind of
   LocalCluster and gathered as they complete, wall time from the cluster start to the end;
   the engine's overhead per item = (engine wall - baseline wall) / items;
+- the same tasks and dependencies as the engine's graph of those items, with no-op functions
+  (one graph; planning left out): what Dask itself costs for that shape;
 - resume: the same run killed (SIGKILL, with its workers) once half the items are recorded,
   then run again: how many items the second run runs, and its wall time.
 
@@ -77,6 +79,35 @@ with LocalCluster(n_workers=int(sys.argv[2]), threads_per_worker=1, processes=Tr
         client.gather(batch)
     del futures
 print(json.dumps({"wall": time.time() - t0}))
+"""
+
+
+SHAPE = r"""
+import json, logging, sys, time
+from distributed import Client, LocalCluster, as_completed
+from pipeline.config import load_config
+from pipeline.engine.graph import build_graph
+from pipeline.engine.plan import build_plan, select_runs
+
+def noop(*deps):
+    return []
+
+def main():
+    plan = build_plan(load_config(sys.argv[1]))
+    runs, _ = select_runs(plan, force=tuple(plan.stages))
+    graph, keys, _ = build_graph(plan, runs, batch=None, n_workers=int(sys.argv[2]))
+    shape = {k: (noop, *task[3]) for k, task in graph.items()}     # the same tasks and edges, no work
+    t0 = time.time()
+    with LocalCluster(n_workers=int(sys.argv[2]), threads_per_worker=1, processes=True, dashboard_address=":0",
+                      silence_logs=logging.CRITICAL) as cl, Client(cl) as client:
+        futures = client.get(shape, keys, sync=False)
+        for batch in as_completed(futures).batches():
+            client.gather(batch)
+        del futures
+    print(json.dumps({"wall": time.time() - t0, "tasks": len(keys)}))
+
+if __name__ == "__main__":
+    main()
 """
 
 
@@ -182,6 +213,20 @@ def noop_baseline(tmp: Path, n_tasks: int) -> float:
     return res["wall"]
 
 
+def shape_baseline(tmp: Path) -> float:
+    """No-op tasks in the graph this tree's engine makes of the fresh run's items (the same
+    tasks and dependencies, one graph), on the same kind of LocalCluster: Dask's own cost of
+    the shape, planning left out."""
+    script = tmp / "shape.py"
+    script.write_text(SHAPE)
+    env = child_env(REPO, tmp)
+    proc = subprocess.run([sys.executable, "-P", str(script), str(tmp / "fresh" / "stages.yaml"), str(WORKERS)],
+                          cwd=REPO, env=env, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"shape baseline failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])["wall"]
+
+
 def run() -> list[Row]:
     from tests.toy_stages.scale import scans_for
 
@@ -191,6 +236,7 @@ def run() -> list[Row]:
     res: dict[str, list[dict]] = {t: [] for t in trees}
     resumed: dict[str, list[dict]] = {t: [] for t in trees}
     noop: list[float] = []
+    shape: list[float] = []
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp:
         tmp = Path(tmp)
         for _ in range(REPEATS):
@@ -202,10 +248,11 @@ def run() -> list[Row]:
                     print(f"bench_scale: {t}: kill at 50 % and resume", file=sys.stderr, flush=True)
                     resumed[t].append(killed_and_resumed(tree, tmp, n_scans, items))
             noop.append(noop_baseline(tmp, -(-items // ITEMS_PER_TASK)))
-    return rows(res, resumed, noop, items)
+            shape.append(shape_baseline(tmp))
+    return rows(res, resumed, noop, shape, items)
 
 
-def rows(res: dict, resumed: dict, noop: list[float], items: int) -> list[Row]:
+def rows(res: dict, resumed: dict, noop: list[float], shape: list[float], items: int) -> list[Row]:
     med = {t: {k: statistics.median(r[k] for r in runs) for k in ("wall", "rss", "first", "plan")}
            for t, runs in res.items() if all(r.get("plan") is not None for r in runs)}
     noop_s = statistics.median(noop)
@@ -222,9 +269,13 @@ def rows(res: dict, resumed: dict, noop: list[float], items: int) -> list[Row]:
     row("process start -> first task start", "first", "s", target="<= 30 s at 3 M items")
     row("end to end, LocalCluster", "wall", "s")
     out.append(Row("scale", f"no-op Dask baseline, {-(-items // ITEMS_PER_TASK):,} tasks (items / 8)", noop_s, "s"))
+    shape_s = statistics.median(shape)
+    out.append(Row("scale", "no-op tasks in the engine's graph shape (same tasks and edges, one graph)", shape_s, "s"))
     for t in med:
         out.append(Row("scale", f"engine overhead/item beyond the no-op baseline ({t} tree)",
                        (med[t]["wall"] - noop_s) / items * 1e3, "ms/item", target="<= 1 ms/item"))
+        out.append(Row("scale", f"engine overhead/item beyond the no-op graph of its shape ({t} tree)",
+                       (med[t]["wall"] - shape_s) / items * 1e3, "ms/item"))
     for t, runs in resumed.items():
         if not runs:
             continue
