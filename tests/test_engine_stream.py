@@ -1,4 +1,4 @@
-"""Chunked, streamed submission (issue 16): the plan in pieces (one sequence at a time) gives
+"""Chunked, streamed submission (issue 16): the plan in pieces (one stage of one sequence at a time) gives
 the same items and fingerprints as the whole plan; chunks are closed under "depends on"; a
 run in many small chunks (several in the scheduler at once, bounded) gives the same outputs,
 records and shards as one graph; failures cross chunk borders; a run killed between chunks
@@ -50,9 +50,11 @@ def test_planning_in_pieces_gives_the_whole_plan(tmp_path, whole_last_stage):
     cfg = load_config(tmp_path / "stages.yaml")
     whole = build_plan(cfg)
     pieces = list(plan_pieces(Planner(cfg)))
-    assert len(pieces) == 3 + whole_last_stage and [last for _, last in pieces][-1] and \
-        not any(last for _, last in pieces[:-1])
-    got = {s: [(pi.key, pi.fingerprint) for p, _ in pieces for pi in p.items.get(s, [])] for s in whole.stages}
+    per_sequence = 2 if whole_last_stage else 3          # a piece per sequence and stage
+    assert len(pieces) == 3 * per_sequence + whole_last_stage
+    assert [last for _, last, _ in pieces] == [False] * (len(pieces) - 1) + [True]
+    assert [p.stages for p, *_ in pieces[:per_sequence]] == [[s] for s in whole.stages[:per_sequence]]
+    got = {s: [(pi.key, pi.fingerprint) for p, *_ in pieces for pi in p.items.get(s, [])] for s in whole.stages}
     assert got == {s: [(pi.key, pi.fingerprint) for pi in whole.items[s]] for s in whole.stages}
     if whole_last_stage:       # planned once, over every sequence
         assert pieces[-1][0].stages == ["sample"] and len(pieces[-1][0].items["sample"]) == 15
@@ -159,7 +161,7 @@ def test_status_and_dry_run_counted_piece_by_piece_say_what_the_whole_plan_says(
     assert run(tmp_path)[0] == 1
     (tmp_path / "raw/c/toy/1000.txt").write_text("9\n")          # stale: one source, two windows, two samples
     cfg = load_config(tmp_path / "stages.yaml")
-    st = status_of(cfg, cfg.stage_names, (p for p, _ in pieces_of(cfg)))
+    st = status_of(cfg, cfg.stage_names, (p for p, *_ in pieces_of(cfg)))
     assert st == status_dict(build_plan(cfg))
     assert st["stages"]["source"]["failed"] == 1 and st["stages"]["window"]["stale"] == 2
     rc, out, _ = run(tmp_path, dry_run=True)

@@ -64,7 +64,7 @@ def status_main(argv: list[str]) -> int:
     from pipeline.engine.simulate import describe_drives
 
     def status(c):   # planned and counted one piece (sequence) at a time
-        return status_of(c, c.stage_names, (p for p, _ in pieces_of(c)), verify=args.verify)
+        return status_of(c, c.stage_names, (p for p, *_ in pieces_of(c)), verify=args.verify)
 
     cfg = load_config(args.config)
     todo = [d for _, d in cfg.drives_to_simulate()]
@@ -106,7 +106,7 @@ def dag_main(argv: list[str]) -> int:
         from pipeline.engine.plan import pieces_of
         try:
             counts = dict.fromkeys(stages, 0)
-            for piece, _ in pieces_of(cfg):
+            for piece, *_ in pieces_of(cfg):
                 for s in piece.stages:
                     counts[s] += len(piece.items[s])
         except PipelineError as err:

@@ -1,5 +1,5 @@
 """The chunks of a run, planned as they are asked for (``ChunkFeed``): each piece of the plan
-(``plan.plan_pieces``: one sequence at a time, or the whole plan) is selected (what runs),
+(``plan.plan_pieces``: one stage of one sequence at a time, or the whole plan) is selected (what runs),
 split into bounded chunks (``graph.split_chunks``) and each chunk grouped into tasks; the
 executor takes the next chunk while the earlier ones run. What was planned is summed up on
 the way: the lines ``run`` prints, the items blocked and the last stage's items (the dataset)."""
@@ -13,7 +13,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 from pipeline.engine.graph import Chunk, batch_sizes, split_chunks, task_groups
 from pipeline.engine.items import Plan, PlannedItem
-from pipeline.engine.plan import Planner, Selector
+from pipeline.engine.plan import Piece, Planner, Selector
 from pipeline.engine.preflight import FreeSpace
 from pipeline.engine.report import describe_counts, reason_head
 from pipeline.stage_api import Item
@@ -31,11 +31,11 @@ class ChunkFeed:
     shards' disk is checked for room after each piece (``preflight.FreeSpace``); with
     ``count_only``, nothing is yielded (``drain`` plans and counts: ``--dry-run``)."""
 
-    def __init__(self, planner: Planner, pieces: Iterable[tuple[Plan, bool]], selector: Selector, *,
-                 keep: set[str] | None, chunk_items: int, batch: int | None, n_workers: Callable[[], int],
+    def __init__(self, planner: Planner, pieces: Iterable[Piece], selector: Selector, *,
+                 chunk_items: int, batch: int | None, n_workers: Callable[[], int],
                  out: Callable[[str], None], timings: dict[str, Any], space: FreeSpace | None = None,
                  verb: str = "to run", count_only: bool = False):
-        self.planner, self.pieces, self.selector, self.keep = planner, pieces, selector, keep
+        self.planner, self.pieces, self.selector = planner, pieces, selector
         self.chunk_items, self.batch, self.n_workers = chunk_items, batch, n_workers
         self.out, self.timings, self.verb, self.space = out, timings, verb, space
         self.count_only = count_only
@@ -45,7 +45,6 @@ class ChunkFeed:
         self.reasons: dict[str, Counter] = {s: Counter() for s in planner.stages}
         self.blocked: list[PlannedItem] = []
         self.n_chunks = self.n_tasks = 0
-        self.planned = False
         timings.setdefault("plan", 0.0)
 
     def __iter__(self) -> Iterator[Chunk]:
@@ -55,8 +54,8 @@ class ChunkFeed:
             got = next(it, None)
             if got is None:
                 break
-            piece, last = got
-            runs, blocked = self.selector.select(piece, keep=self.keep)
+            piece, last, keep = got
+            runs, blocked = self.selector.select(piece, keep=keep)
             self._count(piece, runs, blocked)
             if self.space is not None and self.planner.stages[-1] in piece.items:
                 self.space.add(piece.items[self.planner.stages[-1]])
@@ -64,7 +63,6 @@ class ChunkFeed:
             chunks = [] if self.count_only else split_chunks(runs, self.chunk_items)
             self.timings["plan"] += time.perf_counter() - t0
             if last:
-                self.planned = True
                 self.planner.save()
                 for line in self.describe():
                     self.out(line)

@@ -170,29 +170,40 @@ def split_stages(planner: Planner) -> tuple[list[str], list[str], set[str]]:
     return head, tail, {u for s in tail for u in planner.upstream[s] if u in head}
 
 
-def plan_pieces(planner: Planner) -> Iterator[tuple[Plan, bool]]:
-    """The plan in pieces, in order, each with whether it is the last: per sequence, the
-    leading stages that plan per sequence (``PLAN_PER_SEQUENCE``); then the other stages over
+Piece = tuple[Plan, bool, "set[str] | None"]
+
+
+def plan_pieces(planner: Planner) -> Iterator[Piece]:
+    """The plan in pieces, in order, each as (plan, whether it is the last, the stages whose
+    selection later pieces need: ``Selector.select``'s ``keep``, None for all): per sequence
+    and stage, the leading stages that plan per sequence (``PLAN_PER_SEQUENCE``), so the first
+    drive's first stage runs while its next stages are planned; then the other stages over
     all sequences at once (they see every upstream item they read, kept from the pieces
     before, in their ``index``). No such leading stage: one piece, the whole plan."""
     head, tail, kept = split_stages(planner)
     sequences = list(planner.config.sequences)
     if not head or not sequences:
-        yield planner.plan(sequences, planner.stages), True
+        yield planner.plan(sequences, planner.stages), True, None
         return
     items: dict[str, list[Item]] = {u: [] for u in kept}
     index: dict[tuple[str, str], PlannedItem] = {}
     for n, seq in enumerate(sequences):
-        piece = planner.plan([seq], head)
-        for u in kept:
-            items[u] += [pi.item for pi in piece.items[u]]
-            index.update(((u, pi.key), pi) for pi in piece.items[u])
-        yield piece, not tail and n == len(sequences) - 1
+        mine: dict[str, list[Item]] = {}          # this sequence's items so far, by stage
+        known: dict[tuple[str, str], PlannedItem] = {}
+        for j, stage in enumerate(head):
+            piece = planner.plan([seq], [stage], upstream=mine, index=known)
+            mine[stage] = [pi.item for pi in piece.items[stage]]
+            known.update(((stage, pi.key), pi) for pi in piece.items[stage])
+            if stage in kept:
+                items[stage] += mine[stage]
+                index.update(((stage, pi.key), pi) for pi in piece.items[stage])
+            end = j == len(head) - 1
+            yield piece, not tail and end and n == len(sequences) - 1, kept if end else kept | set(head)
     if tail:
-        yield planner.plan(sequences, tail, upstream=items, index=index), True
+        yield planner.plan(sequences, tail, upstream=items, index=index), True, None
 
 
-def pieces_of(config: Config, *, hash_progress: bool = False) -> Iterator[tuple[Plan, bool]]:
+def pieces_of(config: Config, *, hash_progress: bool = False) -> Iterator[Piece]:
     """``plan_pieces`` of a new ``Planner`` (the pose files checked first; the input hashes
     kept once the last piece is planned): ``status`` and ``--dry-run`` count piece by piece."""
     check_pose_files(config)

@@ -22,7 +22,7 @@ from pipeline.engine.dataset_output import dataset_up_to_date, pull_dataset, sha
 from pipeline.engine.feed import CHUNK_ITEMS, MAX_TASKS, ChunkFeed
 from pipeline.engine.graph import chunk_graph, stage_specs
 from pipeline.engine.item_filter import ItemFilter
-from pipeline.engine.plan import Plan, PlannedItem, Planner, Selector, check_pose_files, plan_pieces, split_stages
+from pipeline.engine.plan import Plan, PlannedItem, Planner, Selector, check_pose_files, plan_pieces
 from pipeline.engine.preflight import FreeSpace, check_free_space, check_output_dirs, work_lock
 from pipeline.engine.recorder import Recorder
 from pipeline.engine.report import print_failures
@@ -73,8 +73,8 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
         planner = Planner(config, hash_progress=progress)
         whole = not stages or planner.stages[-1] in stages
         selector = Selector(stages, force, planner.stages)
-        keep = None
-        if _plan_first(config, whole, force, remote, chunk_items, item_filter):
+        streamed = not _plan_first(config, whole, force, remote, chunk_items, item_filter)
+        if not streamed:
             plan = planner.plan(config.sequences, planner.stages, item_filter=item_filter)
             timings["plan"] = time.perf_counter() - t0
             if whole and not force and _have_dataset(config, plan.dataset_fingerprint(), remote=remote,
@@ -83,13 +83,12 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
                 return 0
             if whole:
                 check_free_space(plan)
-            pieces: Any = [(plan, True)]
+            pieces: Any = [(plan, True, None)]
         else:                                   # no dataset to find: plan while the first chunks run
             pieces = plan_pieces(planner)
-            keep = split_stages(planner)[2]
             timings["plan"] = time.perf_counter() - t0
-        space = FreeSpace(config, planner.stages[-1]) if whole and keep is not None else None
-        feed = ChunkFeed(planner, pieces, selector, keep=keep, chunk_items=chunk_items, batch=batch,
+        space = FreeSpace(config, planner.stages[-1]) if whole and streamed else None
+        feed = ChunkFeed(planner, pieces, selector, chunk_items=chunk_items, batch=batch,
                          n_workers=lambda: cluster.get().n_workers, out=out, timings=timings, space=space)
         rec = Recorder(config.work_dir, planner.stages, progress=progress)
         try:
@@ -204,10 +203,10 @@ def _dry_run(config: Config, *, stages, force, remote, out, verify: bool = False
     check_pose_files(config)
     planner = Planner(config)
     if item_filter is not None:
-        pieces, keep = [(planner.plan(config.sequences, planner.stages, item_filter=item_filter), True)], None
+        pieces: Any = [(planner.plan(config.sequences, planner.stages, item_filter=item_filter), True, None)]
     else:
-        pieces, keep = plan_pieces(planner), split_stages(planner)[2]
-    feed = ChunkFeed(planner, pieces, Selector(stages, force, planner.stages), keep=keep, chunk_items=0,
+        pieces = plan_pieces(planner)
+    feed = ChunkFeed(planner, pieces, Selector(stages, force, planner.stages), chunk_items=0,
                      batch=None, n_workers=lambda: 1, out=lambda line: None, timings={}, verb="would run",
                      count_only=True)
     feed.drain()
