@@ -57,3 +57,51 @@ def test_real_stages_through_the_engine(small_drive, tmp_path):
     changed = {s: sum(pi.state != "done" for pi in plan.items[s]) for s in plan.stages}
     assert changed["segment"] == 0 and changed["fuse"] == 0
     assert changed["accumulate"] == len(plan.items["accumulate"]) and changed["stack"] == len(plan.items["stack"])
+
+
+def test_real_stages_planned_in_pieces_give_the_whole_plan(small_drive, tmp_path):
+    """segment, fuse and accumulate say PLAN_PER_SEQUENCE: planned one drive and stage at a
+    time (what a streamed run does), two drives give the whole plan's items and fingerprints,
+    stack planned last over both."""
+    from pipeline.engine.plan import Planner, plan_pieces
+
+    drives = []
+    for name in ("drive-a", "drive-b"):
+        d = tmp_path / "raw" / name
+        d.mkdir(parents=True)
+        for entry in small_drive.iterdir():
+            (d / entry.name).symlink_to(entry.resolve())
+        drives.append(str(d))
+    doc = yaml.safe_load((REPO / "stages.yaml").read_text())
+    doc["dataset"].update(name="two", sequences=drives, calibration=str(small_drive.parent))
+    doc["paths"] = {"work": str(tmp_path / "work"), "shards": str(tmp_path / "shards"), "runs": str(tmp_path / "runs")}
+    doc["stages"]["segment"].update(cameras=["stereo/centre"], lidars=["velodyne_left"])
+    cfg_path = tmp_path / "stages.yaml"
+    cfg_path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    cfg = load_config(cfg_path)
+
+    whole = build_plan(cfg)
+    pieces = list(plan_pieces(Planner(cfg)))
+    assert [p.stages for p, *_ in pieces] == [["segment"], ["fuse"], ["accumulate"]] * 2 + [["stack"]]
+    got = {s: [(pi.key, pi.fingerprint) for p, *_ in pieces for pi in p.items.get(s, [])] for s in whole.stages}
+    assert got == {s: [(pi.key, pi.fingerprint) for pi in whole.items[s]] for s in whole.stages}
+    assert all(len(whole.items[s]) > 0 for s in whole.stages)
+    assert {pi.item.sequence for pi in whole.items["accumulate"]} == {"drive-a", "drive-b"}
+
+    # run streamed in small chunks (planned piece by piece) and as one graph: the same outputs
+    digests, fingerprints = [], []
+    for name, chunk_items in (("one", 0), ("chunked", 40)):
+        doc["paths"] = {k: str(tmp_path / name / k) for k in ("work", "shards", "runs")}
+        cfg_path.write_text(yaml.safe_dump(doc, sort_keys=False))
+        lines: list[str] = []
+        timings: dict = {}
+        rc = run_pipeline(load_config(cfg_path), scheduler="synchronous", progress=False, out=lines.append,
+                          chunk_items=chunk_items, timings=timings)
+        assert rc == 0, "\n".join(lines)
+        assert (timings["n_chunks"] == 1) == (chunk_items == 0), timings
+        digests.append({(s, k): r["blake2b"] for s in whole.stages
+                        for k, r in StageManifest(tmp_path / name / "work", s).load().items()})
+        manifest = json.loads((tmp_path / name / "shards/two/manifest.json").read_text())
+        fingerprints.append((manifest["fingerprint"], manifest["splits"]))
+    assert digests[0] == digests[1] and len(digests[0]) == sum(len(v) for v in whole.items.values())
+    assert fingerprints[0] == fingerprints[1] and fingerprints[0][0] == whole.dataset_fingerprint()

@@ -61,6 +61,9 @@ from .scan_cache import SCAN_CACHE, CachedScan, RaySetup, load_scan, origin_knot
 NAME = "accumulate"
 OUTPUT_EXT = ".npz"
 UPSTREAM: tuple[str, ...] = ("fuse",)
+# plan([one sequence]) is that sequence's items of plan(all) given its fuse items (engine/plan.py);
+# stack is not: it assigns splits jointly over every sequence
+PLAN_PER_SEQUENCE = True
 
 
 @dataclass(frozen=True)

@@ -60,6 +60,8 @@ from .projection import (NO_LABEL, borrowed_label, camera_labels, choose_labels,
 NAME = "fuse"
 OUTPUT_EXT = ".npz"
 UPSTREAM: tuple[str, ...] = ("segment",)
+# plan([one sequence]) is that sequence's items of plan(all) given its segment items (engine/plan.py)
+PLAN_PER_SEQUENCE = True
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,8 @@ from ._io import peak_rss_mb, read_label_png, write_label_png
 NAME = "segment"
 OUTPUT_EXT = ".png"
 UPSTREAM: tuple[str, ...] = ()
+# plan([one sequence]) is that sequence's items of plan(all), in order (engine/plan.py's Planner)
+PLAN_PER_SEQUENCE = True
 BACKENDS = ("torchscript", "onnx", "precomputed", "oracle")
 
 
