@@ -30,6 +30,8 @@ stages:                              # run in this order; each item writes one f
     oracle_bloat_px: 2               # oracle noise: grow thin objects into their surroundings
     oracle_edge_noise: 0.3           # oracle noise: fraction of boundary pixels that flip
     oracle_swap_prob: 0.02           # oracle noise: chance a whole object takes a confusable class
+    oracle_erase_prob: 0.0           # oracle noise: chance a thin/small object (pole, sign, person...) is lost into its surroundings
+    oracle_erase_area_px: 0          # oracle noise: objects larger than this are erased less (chance x area_px / area); 0 = any size alike
   fuse:                              # LiDAR scan -> labelled points
     zbuffer: true                    # a point behind the nearest surface in its pixel takes no label
     zbuffer_tolerance_m: 0.5
