@@ -10,7 +10,8 @@ A dataset is a folder of ``<split>-<i:05d>-of-<n:05d>.h5`` shards, ``index.parqu
 - ``samples``  the stack stage's .npz samples, as the writer reads them.
 - ``folders``  folders written whole or not at all: ``holding``, ``install_directory``,
                ``remove_leftovers`` (the writer and pulls).
-- ``writer``   ``write_dataset``: samples -> shards, index and manifest, deterministic bytes.
+- ``writer``   ``write_dataset``: samples -> shards, index and manifest, deterministic bytes;
+               ``StreamedWrite``: the same, shard by shard as the samples appear (the engine).
 - ``verify``   ``verify_dataset`` and ``python -m pipeline verify``.
 
 Schema 2 adds the simulator's *visible* radar truth: a ``truth`` dataset (like ``label``) in every
@@ -29,12 +30,13 @@ from pipeline.shards.format import (
 )
 from pipeline.shards.reader import ShardReader, read_shard, read_shard_attrs
 from pipeline.shards.verify import deep_problems, verify_dataset, verify_main
-from pipeline.shards.writer import created_time, write_dataset
+from pipeline.shards.writer import (NotStreamable, PlannedSample, StreamedWrite, StreamJob, created_time,
+                                    planned_sample, write_dataset)
 
 __all__ = [
-    "MANIFEST", "READABLE_SCHEMAS", "SCHEMA_VERSION", "SPLITS", "DatasetManifest", "IndexEntry", "ShardEntry",
-    "ShardReader", "check_layout", "created_time", "deep_problems", "holding", "install_directory",
+    "MANIFEST", "READABLE_SCHEMAS", "SCHEMA_VERSION", "SPLITS", "DatasetManifest", "IndexEntry", "NotStreamable",
+    "PlannedSample", "ShardEntry", "ShardReader", "StreamJob", "StreamedWrite", "check_layout", "created_time", "deep_problems", "holding", "install_directory",
     "is_safe_component", "is_safe_name", "manifest_from_dict", "open_dataset", "parse_manifest_bytes",
-    "read_index", "read_shard", "read_shard_attrs", "remove_leftovers", "sha256_of", "verify_dataset",
+    "planned_sample", "read_index", "read_shard", "read_shard_attrs", "remove_leftovers", "sha256_of", "verify_dataset",
     "verify_main", "write_dataset",
 ]

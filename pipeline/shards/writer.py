@@ -10,6 +10,7 @@ exactly when every written sample carries it; a mix is written without truth, wi
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno as _errno
 import json
@@ -77,11 +78,14 @@ def _write_failure(out_dir: Path, err: OSError) -> PipelineError:
 @dataclass(frozen=True)
 class _ShardResult:
     """What writing one shard found (picklable: it comes back from parallel writers): the class
-    pixels of label and of truth (None without truth), and the shard's index rows."""
+    pixels of label and of truth (None without truth), the shard's index rows, and the file's
+    sha256 and size (hashed where it was written, while its bytes are still in the page cache)."""
 
     counts: np.ndarray
     truth_counts: np.ndarray | None
     rows: dict[str, np.ndarray]
+    sha256: str = ""
+    bytes: int = 0
 
 
 def _write_shard(path: Path, metas: Sequence[SampleMeta], *, split: str, fingerprint: str,
@@ -134,7 +138,8 @@ def _write_shard(path: Path, metas: Sequence[SampleMeta], *, split: str, fingerp
         os.fsync(fh.fileno())
     rows = sample_index.shard_rows(split=split, shard=path.name, sequences=sequences, timestamps=timestamps,
                                    poses=poses, near=near, far=far, has_truth=with_truth)
-    return _ShardResult(near.sum(axis=0) + far.sum(axis=0), truth_counts, rows)
+    return _ShardResult(near.sum(axis=0) + far.sum(axis=0), truth_counts, rows, sha256_of(path),
+                        path.stat().st_size)
 
 
 class _NoBar:
@@ -163,14 +168,61 @@ def _decide_truth(kept: Sequence[SampleMeta], warn: Callable[[str], None]) -> bo
     drives in one dataset) gives False and a warning naming one sample of each kind: truth is
     for scoring only, so the weak labels still make a good dataset, but half a truth would make
     truth scores silently cover a different set of samples than the label scores."""
-    having = [m for m in kept if m.has_truth]
-    if not having or len(having) == len(kept):
-        return bool(having)
-    lacking = next(m for m in kept if not m.has_truth)
-    warn(f"warning: {len(having)} of {len(kept)} samples carry truth (e.g. {having[0].path}) but "
-         f"{len(kept) - len(having)} do not (e.g. {lacking.path}): writing the dataset WITHOUT truth "
+    having = next((m.path for m in kept if m.has_truth), None)
+    lacking = next((m.path for m in kept if not m.has_truth), None)
+    return _truth_decision(sum(m.has_truth for m in kept), len(kept), having, lacking, warn)
+
+
+def _truth_decision(n_having: int, n_kept: int, having: Any, lacking: Any, warn: Callable[[str], None]) -> bool:
+    """``_decide_truth`` from counts and the first sample with (``having``) and without truth."""
+    if not n_having or n_having == n_kept:
+        return bool(n_having)
+    warn(f"warning: {n_having} of {n_kept} samples carry truth (e.g. {having}) but "
+         f"{n_kept - n_having} do not (e.g. {lacking}): writing the dataset WITHOUT truth "
          f"(has_truth false); evaluate will score against the weak labels only")
     return False
+
+
+def _check_options(name: str, fingerprint: str, samples_per_shard: Any, compression: str,
+                   compression_level: Any) -> None:
+    """ValueError for a dataset name, fingerprint or shard setting write_dataset cannot use."""
+    if not is_safe_name(name):
+        raise ValueError(f"dataset name {name!r} must be a plain folder name (no / or \\, not starting with .)")
+    if not is_safe_component(fingerprint):
+        raise ValueError(f"fingerprint {fingerprint!r} must be a plain folder name (letters, digits, . _ + -)")
+    if isinstance(samples_per_shard, bool) or not isinstance(samples_per_shard, (int, np.integer)) \
+            or samples_per_shard < 1:
+        raise ValueError(f"samples_per_shard must be a positive integer, not {samples_per_shard!r}")
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"compression {compression!r} is not one of {COMPRESSIONS}")
+    if compression == "gzip" and not (0 <= int(compression_level) <= 9):
+        raise ValueError(f"gzip compression_level must be 0..9, not {compression_level!r}")
+
+
+def _check_alike(metas: Sequence[SampleMeta]) -> SampleMeta:
+    """The first sample; FormatError naming a sample whose radar shape or resolution differs from it."""
+    first = metas[0]
+    for m in metas[1:]:
+        if m.radar_shape != first.radar_shape:
+            raise FormatError(m.path, f"sample radar shape {m.radar_shape} differs from {first.radar_shape} of {first.path}")
+        if m.resolution_m != first.resolution_m:
+            raise FormatError(m.path, f"sample resolution_m {m.resolution_m} differs from {first.resolution_m} of {first.path}")
+    return first
+
+
+def _order(m: Any) -> tuple[int, str, int]:
+    """Where a sample goes in the dataset: by split, then sequence name, then timestamp."""
+    return SPLITS.index(m.split), m.sequence, m.timestamp
+
+
+def _duplicate(kept: Sequence[Any]) -> tuple[Any, Any] | None:
+    """The first two of ``kept`` (in order) with the same sequence and timestamp, or None."""
+    seen: dict[tuple[str, int], Any] = {}
+    for m in kept:
+        other = seen.setdefault((m.sequence, m.timestamp), m)
+        if other is not m:
+            return other, m
+    return None
 
 
 def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.PathLike, *,
@@ -192,17 +244,7 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
-    if not is_safe_name(name):
-        raise ValueError(f"dataset name {name!r} must be a plain folder name (no / or \\, not starting with .)")
-    if not is_safe_component(fingerprint):
-        raise ValueError(f"fingerprint {fingerprint!r} must be a plain folder name (letters, digits, . _ + -)")
-    if isinstance(samples_per_shard, bool) or not isinstance(samples_per_shard, (int, np.integer)) \
-            or samples_per_shard < 1:
-        raise ValueError(f"samples_per_shard must be a positive integer, not {samples_per_shard!r}")
-    if compression not in COMPRESSIONS:
-        raise ValueError(f"compression {compression!r} is not one of {COMPRESSIONS}")
-    if compression == "gzip" and not (0 <= int(compression_level) <= 9):
-        raise ValueError(f"gzip compression_level must be 0..9, not {compression_level!r}")
+    _check_options(name, fingerprint, samples_per_shard, compression, compression_level)
     config_json = _jsonable(config)
 
     paths = [Path(p) for p in sample_paths]
@@ -210,29 +252,15 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
         raise ValueError(f"no samples to write into {out_dir}")
     metas = [read_sample_meta(p) for p in tqdm(paths, desc="shards: index samples", unit="sample",
                                                  disable=not progress, leave=False)]
-    first = metas[0]
-    for m in metas[1:]:
-        if m.radar_shape != first.radar_shape:
-            raise FormatError(m.path, f"sample radar shape {m.radar_shape} differs from {first.radar_shape} of {first.path}")
-        if m.resolution_m != first.resolution_m:
-            raise FormatError(m.path, f"sample resolution_m {m.resolution_m} differs from {first.resolution_m} of {first.path}")
-    kept = sorted((m for m in metas if m.split != LEFT_OUT_SPLIT),
-                  key=lambda m: (SPLITS.index(m.split), m.sequence, m.timestamp))
-    seen: dict[tuple[str, int], SampleMeta] = {}
-    for m in kept:
-        other = seen.setdefault((m.sequence, m.timestamp), m)
-        if other is not m:
-            raise FormatError(m.path, f"duplicate sample: {other.path} has the same sequence and timestamp (splits {other.split}, {m.split})")
+    first = _check_alike(metas)
+    kept = sorted((m for m in metas if m.split != LEFT_OUT_SPLIT), key=_order)
+    dup = _duplicate(kept)
+    if dup is not None:
+        other, m = dup
+        raise FormatError(m.path, f"duplicate sample: {other.path} has the same sequence and timestamp (splits {other.split}, {m.split})")
     has_truth = _decide_truth(kept, warn or _print_warning)
 
-    try:
-        out_dir.parent.mkdir(parents=True, exist_ok=True)
-        # leftovers of killed writers, and a pull of this very dataset that it makes obsolete
-        remove_leftovers(out_dir, pulls=(fingerprint,))
-        tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
-        tmp.mkdir()
-    except OSError as err:
-        raise _write_failure(out_dir, err) from None
+    tmp = _make_tmp(out_dir, fingerprint)
     try:
         with holding(tmp):
             manifest = _write_into(tmp, out_dir, kept, first, name=name, fingerprint=fingerprint,
@@ -246,6 +274,20 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest
+
+
+def _make_tmp(out_dir: Path, fingerprint: str) -> Path:
+    """A new temporary sibling folder of ``out_dir`` to write the dataset into, once the
+    leftovers of killed writers (and a pull of this very dataset, which it makes obsolete) are
+    removed."""
+    try:
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        remove_leftovers(out_dir, pulls=(fingerprint,))
+        tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
+        tmp.mkdir()
+    except OSError as err:
+        raise _write_failure(out_dir, err) from None
+    return tmp
 
 
 def created_time() -> str:
@@ -277,22 +319,38 @@ def _write_into(tmp: Path, out_dir: Path, kept, first, *, name, fingerprint, con
                 results.append(_write_shard(tmp / file, part, split=split, progress_bar=bar, **opts))
     else:                                      # shards are independent: one task each
         results = map_fn(_ShardJob(tmp, opts), jobs)
-    entries = [_manifest_entry(tmp / file, split, len(part), r.counts, r.truth_counts)
-               for (file, split, part), r in zip(jobs, results)]
-    manifest = {
+    manifest = _manifest_of(tmp, [(file, split, len(part)) for file, split, part in jobs], results,
+                            name=name, fingerprint=fingerprint, config_json=config_json,
+                            resolution_m=first.resolution_m, width_px=int(first.radar_shape[2]),
+                            has_truth=has_truth, splits=splits)
+    _install(tmp, out_dir, manifest)
+    return manifest
+
+
+def _manifest_of(tmp: Path, shards: Sequence[tuple[str, str, int]], results: Sequence[_ShardResult], *,
+                 name: str, fingerprint: str, config_json: Any, resolution_m: float, width_px: int,
+                 has_truth: bool, splits: dict[str, int]) -> dict:
+    """The manifest of the shards (file, split, samples) written into ``tmp`` (in manifest
+    order, with their ``results``); writes index.parquet on the way."""
+    entries = [_manifest_entry(file, split, n, r) for (file, split, n), r in zip(shards, results)]
+    return {
         "schema_version": SCHEMA_VERSION,
         "name": name,
         "fingerprint": fingerprint,
         "created": created_time(),
         "config": config_json,
         "class_names": list(RADAR_CLASSES),
-        "resolution_m": first.resolution_m,
-        "width_px": int(first.radar_shape[2]),
+        "resolution_m": resolution_m,
+        "width_px": width_px,
         "has_truth": has_truth,
         "splits": splits,
         "index": _write_index(tmp / INDEX_FILE, [r.rows for r in results]),
         "shards": entries,
     }
+
+
+def _install(tmp: Path, out_dir: Path, manifest: dict) -> None:
+    """manifest.json into ``tmp``, everything flushed to disk, then ``tmp`` renamed to ``out_dir``."""
     with open(tmp / MANIFEST, "w", encoding="utf-8") as fh:
         json.dump(manifest, fh, indent=2, allow_nan=False)
         fh.write("\n")
@@ -300,11 +358,11 @@ def _write_into(tmp: Path, out_dir: Path, kept, first, *, name, fingerprint, con
         os.fsync(fh.fileno())
     fsync_dir(tmp)
     install_directory(tmp, out_dir)
-    return manifest
 
 
-def _shard_jobs(kept: Sequence[SampleMeta], samples_per_shard: int) -> tuple[list[tuple], dict[str, int]]:
-    """(file, split, samples) of every shard in manifest order, and the samples per split."""
+def _shard_jobs(kept: Sequence[Any], samples_per_shard: int) -> tuple[list[tuple], dict[str, int]]:
+    """(file, split, samples) of every shard in manifest order, and the samples per split
+    (``kept``: samples in dataset order, anything with a ``split``)."""
     splits = {s: 0 for s in SPLITS}
     jobs = []
     for split in SPLITS:
@@ -323,11 +381,205 @@ def _write_index(path: Path, parts: Sequence[dict[str, np.ndarray]]) -> dict:
     return {"file": path.name, "sha256": sha256_of(path), "bytes": path.stat().st_size, "rows": rows}
 
 
-def _manifest_entry(path: Path, split: str, samples: int, counts: np.ndarray,
-                    truth_counts: np.ndarray | None) -> dict:
+def _manifest_entry(file: str, split: str, samples: int, r: _ShardResult) -> dict:
     """The manifest's record of one written shard (``truth_class_pixels`` only with truth)."""
-    entry = {"file": path.name, "split": split, "samples": samples, "sha256": sha256_of(path),
-             "bytes": path.stat().st_size, "class_pixels": [int(x) for x in counts]}
-    if truth_counts is not None:
-        entry["truth_class_pixels"] = [int(x) for x in truth_counts]
+    entry = {"file": file, "split": split, "samples": samples, "sha256": r.sha256,
+             "bytes": r.bytes, "class_pixels": [int(x) for x in r.counts]}
+    if r.truth_counts is not None:
+        entry["truth_class_pixels"] = [int(x) for x in r.truth_counts]
     return entry
+
+
+# --- Writing shard by shard as the samples appear (the engine's streamed run) ---------------------
+
+
+@dataclass(frozen=True)
+class PlannedSample:
+    """A sample as its planned item says it will be: its file and what orders it in the dataset."""
+
+    path: str
+    split: str
+    sequence: str
+    timestamp: int
+
+
+def planned_sample(path: str | os.PathLike, meta: Mapping[str, Any]) -> PlannedSample | None:
+    """What a stack-stage sample will say of its split, sequence and timestamp, read off its
+    planned item's meta (pipeline/stages/stack.py: ``split``; the ``sequence`` folder, whose
+    name it writes; ``timestamps``, newest first, whose first it writes); None where the meta
+    does not say. Only a forecast: ``StreamedWrite`` checks it against each sample's header."""
+    try:
+        split, sequence = meta["split"], Path(meta["sequence"]).name
+        timestamp = meta["timestamps"][0]
+    except (KeyError, IndexError, TypeError):
+        return None
+    if split not in SPLITS + (LEFT_OUT_SPLIT,) or type(timestamp) is not int:
+        return None
+    return PlannedSample(os.fspath(path), sys.intern(split), sys.intern(sequence), timestamp)
+
+
+class NotStreamable(PipelineError):
+    """The samples are not what was planned, or not one dataset as planned: write it with
+    ``write_dataset`` instead (which says what is wrong, or writes what is right)."""
+
+
+@dataclass(frozen=True)
+class StreamJob:
+    """One shard to write (``file``), or for split ``none`` (``file`` None) samples to check only."""
+
+    file: str | None
+    split: str
+    samples: tuple[PlannedSample, ...]
+    with_truth: bool | None = None      # None: exactly when each of its samples carries truth
+
+
+@dataclass(frozen=True)
+class StreamResult:
+    """What a ``StreamJob`` found: its shard (None for a check), whether written with truth,
+    and what the checks of the whole dataset need of its samples."""
+
+    shard: _ShardResult | None
+    with_truth: bool
+    n_truth: int
+    having: str | None              # its first sample with truth
+    lacking: str | None             # its first sample without
+    radar_shape: tuple[int, ...]
+    resolution_m: float
+    first: str                      # its first sample
+
+
+@dataclass(frozen=True)
+class _StreamShardJob:
+    """Does one ``StreamJob`` (picklable: a task on a worker): reads its samples' headers,
+    checks them against the plan and writes its shard."""
+
+    tmp: Path
+    opts: dict
+
+    def __call__(self, job: StreamJob) -> StreamResult:
+        metas = [read_sample_meta(Path(s.path)) for s in job.samples]
+        for s, m in zip(job.samples, metas):
+            if (m.split, m.sequence, m.timestamp) != (s.split, s.sequence, s.timestamp):
+                raise NotStreamable(f"{m.path}: the sample says split {m.split!r}, sequence {m.sequence!r}, "
+                                    f"timestamp {m.timestamp}; its planned item said {s.split!r}, "
+                                    f"{s.sequence!r}, {s.timestamp}")
+        first = _check_alike(metas)
+        n_truth = sum(m.has_truth for m in metas)
+        with_truth = (n_truth == len(metas)) if job.with_truth is None else job.with_truth
+        shard = None
+        if job.file is not None:
+            shard = _write_shard(self.tmp / job.file, metas, split=job.split, resolution_m=first.resolution_m,
+                                 with_truth=with_truth, progress_bar=_NoBar(), **self.opts)
+        having = next((str(m.path) for m in metas if m.has_truth), None)
+        lacking = next((str(m.path) for m in metas if not m.has_truth), None)
+        return StreamResult(shard, with_truth and job.file is not None, n_truth, having, lacking,
+                            first.radar_shape, first.resolution_m, str(first.path))
+
+
+class StreamedWrite:
+    """``write_dataset`` in parts, for a caller that knows the samples before they exist (the
+    engine, from the planned items): ``jobs`` are the shards in manifest order (then checks of
+    the split-``none`` samples), each done by ``task`` once its samples are there (anywhere:
+    on a cluster's workers) into a temporary folder this process holds (``open``). ``finish``
+    does the jobs not done yet, checks the whole as write_dataset does, rewrites the shards
+    whose truth the whole's decision changes, then writes the index and manifest and installs
+    the folder: the bytes write_dataset writes of the same samples. ``NotStreamable`` where
+    the samples are not what was planned: ``abort``, then write_dataset."""
+
+    def __init__(self, samples: Sequence[PlannedSample], out_dir: str | os.PathLike, *, name: str,
+                 fingerprint: str, config: Mapping[str, Any] | Any, samples_per_shard: int,
+                 compression: str = "gzip", compression_level: int = 1):
+        _check_options(name, fingerprint, samples_per_shard, compression, compression_level)
+        self.out_dir, self.name, self.fingerprint = Path(out_dir), name, fingerprint
+        self.config_json = _jsonable(config)
+        if not samples:
+            raise NotStreamable(f"no samples to write into {out_dir}")
+        kept = sorted((s for s in samples if s.split != LEFT_OUT_SPLIT), key=_order)
+        if (dup := _duplicate(kept)) is not None:
+            raise NotStreamable(f"{dup[1].path}: planned with the same sequence and timestamp as {dup[0].path}")
+        shards, self.splits = _shard_jobs(kept, samples_per_shard)
+        left_out = [s for s in samples if s.split == LEFT_OUT_SPLIT]
+        n = samples_per_shard
+        self.jobs = [StreamJob(file, split, tuple(part)) for file, split, part in shards]
+        self.jobs += [StreamJob(None, LEFT_OUT_SPLIT, tuple(left_out[i:i + n])) for i in range(0, len(left_out), n)]
+        self.opts = dict(fingerprint=fingerprint, compression=compression, compression_level=int(compression_level))
+        self.tmp: Path | None = None
+        self._hold = contextlib.ExitStack()
+
+    def open(self) -> Path:
+        """Make the temporary folder and hold it (so no other run removes it as a leftover)."""
+        tmp = _make_tmp(self.out_dir, self.fingerprint)
+        try:
+            self._hold.enter_context(holding(tmp))
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        self.tmp = tmp
+        return tmp
+
+    @property
+    def task(self) -> Callable[[StreamJob], StreamResult]:
+        """What does one job (picklable; ``open`` first)."""
+        assert self.tmp is not None, "StreamedWrite.open() first"
+        return _StreamShardJob(self.tmp, self.opts)
+
+    def _run(self, jobs: list[StreamJob], map_fn: Callable[[Callable, list], list] | None) -> list[StreamResult]:
+        """``jobs`` done (through ``map_fn`` where given); NotStreamable where one fails."""
+        if not jobs:
+            return []
+        try:
+            return list(map_fn(self.task, jobs)) if map_fn is not None else [self.task(j) for j in jobs]
+        except Exception as err:
+            raise NotStreamable(f"writing a shard failed: {type(err).__name__}: {err}") from err
+
+    def finish(self, results: Sequence[StreamResult | None], *, map_fn: Callable[[Callable, list], list] | None = None,
+               warn: Callable[[str], None] | None = None) -> tuple[dict, int]:
+        """The dataset installed at ``out_dir`` from the jobs' ``results`` (None: not done yet,
+        done now); (its manifest, how many shards were written or rewritten here)."""
+        results = list(results)
+        todo = [i for i, r in enumerate(results) if r is None]
+        for i, r in zip(todo, self._run([self.jobs[i] for i in todo], map_fn)):
+            results[i] = r
+        first = self._check_alike(results)
+        has_truth = self._decide_truth(results, warn or _print_warning)
+        redo = [i for i, (j, r) in enumerate(zip(self.jobs, results)) if j.file is not None and r.with_truth != has_truth]
+        for i, r in zip(redo, self._run([dataclasses.replace(self.jobs[i], with_truth=has_truth) for i in redo], map_fn)):
+            results[i] = r
+        written = [(j, r) for j, r in zip(self.jobs, results) if j.file is not None]
+        try:
+            manifest = _manifest_of(self.tmp, [(j.file, j.split, len(j.samples)) for j, _ in written],
+                                    [r.shard for _, r in written], name=self.name, fingerprint=self.fingerprint,
+                                    config_json=self.config_json, resolution_m=first.resolution_m,
+                                    width_px=int(first.radar_shape[2]), has_truth=has_truth, splits=self.splits)
+            _install(self.tmp, self.out_dir, manifest)
+        except OSError as err:
+            self.abort()
+            raise _write_failure(self.out_dir, err) from None
+        self._hold.close()
+        self.tmp = None
+        return manifest, sum(self.jobs[i].file is not None for i in todo + redo)
+
+    def _check_alike(self, results: Sequence[StreamResult]) -> StreamResult:
+        """The first job's result; NotStreamable where another's samples differ in radar shape
+        or resolution (write_dataset then names them)."""
+        first = results[0]
+        for r in results[1:]:
+            if (r.radar_shape, r.resolution_m) != (first.radar_shape, first.resolution_m):
+                raise NotStreamable(f"{r.first}: radar shape {r.radar_shape} at {r.resolution_m} m differs from "
+                                    f"{first.radar_shape} at {first.resolution_m} m of {first.first}")
+        return first
+
+    def _decide_truth(self, results: Sequence[StreamResult], warn: Callable[[str], None]) -> bool:
+        """``_decide_truth`` over the written samples, from the jobs' counts (in dataset order)."""
+        mine = [(j, r) for j, r in zip(self.jobs, results) if j.file is not None]
+        having = next((r.having for _, r in mine if r.having), None)
+        lacking = next((r.lacking for _, r in mine if r.lacking), None)
+        return _truth_decision(sum(r.n_truth for _, r in mine), sum(len(j.samples) for j, _ in mine),
+                               having, lacking, warn)
+
+    def abort(self) -> None:
+        """Remove the temporary folder (nothing is installed); again: nothing."""
+        self._hold.close()
+        if self.tmp is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            self.tmp = None
