@@ -116,13 +116,13 @@ from tests.toy_stages import fake_shards
 
 stream, built = scheduler.SyncExecutor.stream, []
 
-def killed(self, chunks, build, on_result, max_tasks):
+def killed(self, chunks, build, on_result, max_tasks, side=None):
     def build_or_die(chunk, ref):
         if len(built) == int(sys.argv[2]):          # the chunks before are over and recorded
             os.kill(os.getpid(), signal.SIGKILL)
         built.append(chunk.n_items)
         return build(chunk, ref)
-    return stream(self, chunks, build_or_die, on_result, max_tasks)
+    return stream(self, chunks, build_or_die, on_result, max_tasks, side)
 
 scheduler.SyncExecutor.stream = killed
 run_pipeline(load_config(sys.argv[1]), scheduler="synchronous", progress=False, shards=fake_shards, chunk_items=6)

@@ -57,16 +57,28 @@ def write_and_verify(plan: Plan, fp: str, shards: ModuleType, progress: bool, ou
     """Write the dataset ``fp`` of the last stage's outputs with the ``shards`` module (on the
     workers through ``map_fn``), call ``release`` (the cluster may close), verify it and say
     what it holds; 0, or 1 when it fails verification."""
+    manifest = write_dataset_of(plan, fp, shards, progress, out, map_fn)
+    release()                                    # the cluster closes while this process verifies
+    return verify_and_report(plan, fp, shards, manifest, out)
+
+
+def write_dataset_of(plan: Plan, fp: str, shards: ModuleType, progress: bool, out: Callable[[str], None],
+                     map_fn: Callable | None = None) -> dict:
+    """Write (and install) the dataset ``fp`` of the last stage's outputs with the ``shards``
+    module (on the workers through ``map_fn``); its manifest."""
     cfg = plan.config
     last = sorted(plan.items[plan.last_stage], key=lambda pi: pi.key)
-    out_dir = cfg.dataset_dir
     check_free_space(plan)                       # every output is there now: the full estimate
     s = cfg.shards
-    manifest = shards.write_dataset([pi.output for pi in last], out_dir, name=cfg.dataset.name, fingerprint=fp,
-                                    config=cfg.raw, samples_per_shard=s.samples_per_shard,
-                                    compression=s.compression, compression_level=s.compression_level,
-                                    progress=progress, map_fn=map_fn, warn=out)
-    release()                                    # the cluster closes while this process verifies
+    return shards.write_dataset([pi.output for pi in last], cfg.dataset_dir, name=cfg.dataset.name, fingerprint=fp,
+                                config=cfg.raw, samples_per_shard=s.samples_per_shard,
+                                compression=s.compression, compression_level=s.compression_level,
+                                progress=progress, map_fn=map_fn, warn=out)
+
+
+def verify_and_report(plan: Plan, fp: str, shards: ModuleType, manifest: dict, out: Callable[[str], None]) -> int:
+    """Verify the installed dataset ``fp`` and say what it holds; 0, or 1 when it fails verification."""
+    out_dir = plan.config.dataset_dir
     problems = shards.verify_dataset(out_dir)
     if problems:
         out(f"dataset at {out_dir} FAILED verification:")

@@ -28,17 +28,19 @@ MAX_TASKS = 20_000
 class ChunkFeed:
     """Iterating plans piece after piece and yields its chunks; ``n_workers()`` is asked (and
     so the cluster waited for) only once there is something to run. With ``space``, the
-    shards' disk is checked for room after each piece (``preflight.FreeSpace``); with
-    ``count_only``, nothing is yielded (``drain`` plans and counts: ``--dry-run``)."""
+    shards' disk is checked for room after each piece (``preflight.FreeSpace``); ``shards``
+    (``shard_stream.ShardStream``) is given the last stage's items of each piece (``add``)
+    and the dataset's fingerprint once the plan is whole (``planned``); with ``count_only``,
+    nothing is yielded (``drain`` plans and counts: ``--dry-run``)."""
 
     def __init__(self, planner: Planner, pieces: Iterable[Piece], selector: Selector, *,
                  chunk_items: int, batch: int | None, n_workers: Callable[[], int],
                  out: Callable[[str], None], timings: dict[str, Any], space: FreeSpace | None = None,
-                 verb: str = "to run", count_only: bool = False):
+                 verb: str = "to run", count_only: bool = False, shards: Any = None):
         self.planner, self.pieces, self.selector = planner, pieces, selector
         self.chunk_items, self.batch, self.n_workers = chunk_items, batch, n_workers
         self.out, self.timings, self.verb, self.space = out, timings, verb, space
-        self.count_only = count_only
+        self.count_only, self.shards = count_only, shards
         self.dataset = planner.new_plan(planner.stages)     # the last stage's items, for the dataset
         self.dataset.items[planner.stages[-1]] = []
         self.totals: Counter = Counter()
@@ -60,6 +62,7 @@ class ChunkFeed:
             if self.space is not None and self.planner.stages[-1] in piece.items:
                 self.space.add(piece.items[self.planner.stages[-1]])
                 self.space.check()            # room for what is planned so far
+            self._tell_shards(piece, runs, blocked, last)
             chunks = [] if self.count_only else split_chunks(runs, self.chunk_items)
             self.timings["plan"] += time.perf_counter() - t0
             if last:
@@ -88,6 +91,18 @@ class ChunkFeed:
         for pi in runs:
             self.reasons[pi.stage][reason_head(pi.reason)] += 1
         self.blocked += blocked
+
+    def _tell_shards(self, piece: Plan, runs: list[PlannedItem], blocked: list[PlannedItem], last: bool) -> None:
+        """``shards``: the last stage's items of this piece (which run, which are blocked), and
+        once it is the last piece, the dataset's fingerprint."""
+        if self.shards is None:
+            return
+        stage = self.planner.stages[-1]
+        if stage in piece.items:
+            self.shards.add(piece.items[stage], {pi.key for pi in runs if pi.stage == stage},
+                            {pi.key for pi in blocked if pi.stage == stage})
+        if last:
+            self.shards.planned(self.dataset.dataset_fingerprint())
 
     def describe(self) -> list[str]:
         """Per stage: how many items run, of how many, and why (``report.describe_runs``'s lines)."""

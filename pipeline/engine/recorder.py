@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from typing import Any
+from typing import Any, Callable
 
 from pipeline.engine.cluster import Background
 from pipeline.engine.items import PlannedItem
@@ -20,7 +20,7 @@ class Recorder:
     chunk before it is submitted."""
 
     def __init__(self, work: Any, stages: list[str], members: dict[str, list[PlannedItem]] | None = None,
-                 progress: bool = False):
+                 progress: bool = False, on_done: dict[str, Callable[[str], None]] | None = None):
         self.work = work
         self.stages = list(stages)
         self.manifests: dict[str, StageManifest] = {}
@@ -35,6 +35,8 @@ class Recorder:
         self.bars: dict[str, Any] = {}
         self.n_bad: Counter = Counter()
         self.first_result: float | None = None    # perf_counter() of the first result
+        self.last_result: float | None = None     # and of the last
+        self.on_done = dict(on_done or {})        # stage -> called with each key done, once recorded
         if members:
             self.expect(members)
 
@@ -61,8 +63,9 @@ class Recorder:
             self.bars[s].refresh()
 
     def __call__(self, tk: str, results: Any) -> None:
+        self.last_result = time.perf_counter()
         if self.first_result is None:
-            self.first_result = time.perf_counter()
+            self.first_result = self.last_result
         items = self.members.pop(tk)
         if isinstance(results, BaseException):  # the task itself died (worker lost, cancelled)
             results = [self._lost(pi, results) for pi in items]
@@ -94,6 +97,8 @@ class Recorder:
         self.touched.add(pi.stage)
         if result["status"] != "done":
             self.failures.append({k: rec[k] for k in ("key", "stage", "status", "error")})
+        elif pi.stage in self.on_done:
+            self.on_done[pi.stage](pi.key)
         bar = self.bars.get(pi.stage)
         if bar is not None:
             bar.update()

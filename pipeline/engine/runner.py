@@ -6,7 +6,8 @@ last stage's outputs.
 The parts, one module each: ``preflight`` (checks before anything runs), ``cluster`` (the
 executor), ``simulate`` (missing ``dataset.simulate`` drives), ``plan`` (items, by piece),
 ``feed`` (pieces -> chunks), ``graph`` (chunk -> tasks), ``recorder`` (results -> manifests),
-``dataset_output`` (the shards), ``report`` (what it says)."""
+``shard_stream`` (each shard written once its samples are done, in a streamed run),
+``dataset_output`` (the dataset at the end), ``report`` (what it says)."""
 
 from __future__ import annotations
 
@@ -18,7 +19,8 @@ from typing import Any, Callable
 
 from pipeline.config import Config
 from pipeline.engine.cluster import Cluster, start_cluster_early
-from pipeline.engine.dataset_output import dataset_up_to_date, pull_dataset, shards_module, write_and_verify
+from pipeline.engine.dataset_output import (dataset_up_to_date, pull_dataset, shards_module, verify_and_report,
+                                            write_dataset_of)
 from pipeline.engine.feed import CHUNK_ITEMS, MAX_TASKS, ChunkFeed
 from pipeline.engine.graph import chunk_graph, stage_specs
 from pipeline.engine.item_filter import ItemFilter
@@ -26,6 +28,7 @@ from pipeline.engine.plan import Plan, PlannedItem, Planner, Selector, check_pos
 from pipeline.engine.preflight import FreeSpace, check_free_space, check_output_dirs, work_lock
 from pipeline.engine.recorder import Recorder
 from pipeline.engine.report import print_failures
+from pipeline.engine.shard_stream import ShardStream
 from pipeline.engine.simulate import describe_drives, simulate_drives
 from pipeline.engine.tasks import clean_stale_tmp
 from pipeline.errors import PipelineError
@@ -41,7 +44,9 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
     """Run the pipeline of ``config``; returns the exit code (0 = dataset written and verified).
     An existing dataset counts as up to date when its fingerprint matches and every file its
     manifest lists is there with its size (``verify``: and its sha256); otherwise it is rewritten.
-    ``timings`` (optional) receives seconds spent in plan / startup / graph / dataset.
+    ``timings`` (optional) receives seconds spent in plan / startup / graph / dataset, and
+    ``dataset_wait`` (from the last task result to the dataset installed), ``shards_streamed``
+    (shards written while the graph ran) and ``shards_after`` (written or rewritten after it).
     ``batch`` = items per Dask task (None: chosen per stage by ``auto_batch``).
     ``scheduler``: local | synchronous (in this process) | tcp://host:port.
     ``item_filter``: run only some items (see ``item_filter``).
@@ -88,12 +93,18 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
             pieces = plan_pieces(planner)
             timings["plan"] = time.perf_counter() - t0
         space = FreeSpace(config, planner.stages[-1]) if whole and streamed else None
+        sharding = _shard_stream(config, shards, out) if whole and streamed else None
         feed = ChunkFeed(planner, pieces, selector, chunk_items=chunk_items, batch=batch,
-                         n_workers=lambda: cluster.get().n_workers, out=out, timings=timings, space=space)
-        rec = Recorder(config.work_dir, planner.stages, progress=progress)
+                         n_workers=lambda: cluster.get().n_workers, out=out, timings=timings, space=space,
+                         shards=sharding)
+        rec = Recorder(config.work_dir, planner.stages, progress=progress,
+                       on_done={planner.stages[-1]: sharding.done} if sharding else None)
+        if sharding is not None:               # a failure: no dataset this run, no more shards
+            sharding.stop = lambda: bool(rec.failures or feed.blocked)
+            stack.callback(sharding.abort)     # (nothing installed: its folder removed)
         try:
             ex = _execute(feed, rec, cluster, planner, pin_threads=scheduler != "synchronous",
-                          max_tasks=max_tasks, timings=timings)
+                          max_tasks=max_tasks, timings=timings, side=sharding)
         finally:    # the manifests are compacted in the background while the shards are written
             stack.callback(rec.close_later().join)
         if ex is None and cluster.started:      # started early: write the shards there
@@ -101,7 +112,7 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
                 ex = cluster.get()
         # the shards are written by the workers too, while they are still up
         return _finish(feed.dataset, feed.dataset.dataset_fingerprint(), rec.failures, feed.blocked, whole, stages,
-                       shards, progress, out, timings, _map_of(ex), cluster.release)
+                       shards, progress, out, timings, _map_of(ex), cluster.release, sharding, rec.last_result)
 
 
 def _plan_first(config: Config, whole: bool, force: tuple[str, ...], remote: bool, chunk_items: int,
@@ -115,6 +126,16 @@ def _plan_first(config: Config, whole: bool, force: tuple[str, ...], remote: boo
     if not whole or force:
         return False
     return config.dataset_dir.exists() or bool(remote and config.remote.url and config.remote.reuse)
+
+
+def _shard_stream(config: Config, shards: str | ModuleType, out: Callable[[str], None]) -> ShardStream | None:
+    """A ``ShardStream`` where the shards module can write shard by shard (``StreamedWrite``);
+    None where not (or it cannot be imported: the end of the run says so)."""
+    try:
+        mod = shards_module(shards)
+    except PipelineError:
+        return None
+    return ShardStream(config, mod, out) if hasattr(mod, "StreamedWrite") else None
 
 
 def _remove_leftovers(config: Config, out: Callable[[str], None]) -> None:
@@ -141,9 +162,10 @@ def _have_dataset(config: Config, fp: str, *, remote: bool, verify: bool, out: C
 
 
 def _execute(feed: ChunkFeed, rec: Recorder, cluster: Cluster, planner: Planner, *, pin_threads: bool,
-             max_tasks: int, timings: dict) -> Any:
+             max_tasks: int, timings: dict, side: ShardStream | None = None) -> Any:
     """Plan and run the chunks of ``feed`` on the cluster (opened once a chunk is ready),
-    recording each result; the executor, or None where nothing ran."""
+    recording each result, and the ``side`` tasks (shards) beside them; the executor, or None
+    where nothing ran."""
     chunks = iter(feed)
     first = next(chunks, None)                  # (plans the first piece)
     if first is None:
@@ -158,7 +180,7 @@ def _execute(feed: ChunkFeed, rec: Recorder, cluster: Cluster, planner: Planner,
         return graph, keys
 
     try:
-        ex.stream(itertools.chain([first], chunks), build, rec, max_tasks)
+        ex.stream(itertools.chain([first], chunks), build, rec, max_tasks, side=side)
     finally:
         timings["graph"] = time.perf_counter() - t0
         timings["n_workers"] = ex.n_workers
@@ -177,17 +199,30 @@ def _map_of(ex: Any) -> Callable[[Callable, list], list] | None:
 
 def _finish(plan: Plan, fp: str, failures: list[dict], blocked: list[PlannedItem], whole: bool, stages,
             shards: str | ModuleType, progress: bool, out, timings: dict, map_fn,
-            release: Callable[[], None] = lambda: None) -> int:
-    """After the graph: report failures, or write and verify the dataset (``release`` is called
-    once the executor has no more work: after the shards are written)."""
+            release: Callable[[], None] = lambda: None, sharding: ShardStream | None = None,
+            last_result: float | None = None) -> int:
+    """After the graph: report failures, or install (``sharding``: the shards written during
+    the graph) or write the dataset, then verify it (``release`` is called once the executor
+    has no more work: after the shards are written)."""
     if failures or blocked:
+        if sharding is not None:
+            sharding.abort()
         print_failures(plan, failures, blocked, out)
         return 1
     if not whole:
         out(f"stages {', '.join(stages)} done; the dataset is written when {plan.last_stage} runs")
         return 0
     t0 = time.perf_counter()
-    rc = write_and_verify(plan, fp, shards_module(shards), progress, out, map_fn, release)
+    mod = shards_module(shards)
+    manifest = sharding.finish(map_fn, out) if sharding is not None else None
+    if manifest is None:
+        manifest = write_dataset_of(plan, fp, mod, progress, out, map_fn)
+    timings["dataset_wait"] = time.perf_counter() - (t0 if last_result is None else last_result)
+    installed = sharding is not None and sharding.off is None
+    timings["shards_streamed"] = sharding.n_streamed if installed else 0
+    timings["shards_after"] = sharding.n_late if installed else len(manifest.get("shards", []))
+    release()                                    # the cluster closes while this process verifies
+    rc = verify_and_report(plan, fp, mod, manifest, out)
     timings["dataset"] = time.perf_counter() - t0
     return rc
 

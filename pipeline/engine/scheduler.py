@@ -8,7 +8,7 @@ import contextlib
 import logging
 import os
 import sys
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Protocol
 
 from pipeline.engine.tasks import THREAD_ENV, pin_threads, warm_imports
 from pipeline.errors import PipelineError
@@ -17,6 +17,18 @@ OnResult = Callable[[str, Any], None]
 # build(chunk, ref) -> (graph, task keys): called just before the chunk is submitted; ``ref(task
 # key)`` is what stands in the graph for a task of an earlier chunk that is still running
 Build = Callable[[Any, Callable[[str], Any]], tuple[dict, list[str]]]
+# Tasks beside the graph (the dataset's shards, ``shard_stream.ShardStream``): ``take()`` gives
+# (name, fn, arg) of those to submit now (asked after each batch of results), ``put(name,
+# result or the exception it ended with)`` takes each one's result; they do not count
+# against ``max_tasks`` and go before the graph's waiting tasks (each is a shard's worth of
+# samples the dataset's end waits for).
+SIDE_PRIORITY = 1
+
+
+class Side(Protocol):
+    def take(self) -> list[tuple[str, Callable, Any]]: ...
+
+    def put(self, name: str, result: Any) -> None: ...
 
 # glibc malloc settings for our own worker processes, set before they start (pre-spawn). Dask's
 # default, MALLOC_TRIM_THRESHOLD_=65536, hands freed memory straight back to the kernel and also
@@ -48,15 +60,19 @@ class SyncExecutor:
         with _Record():
             get_sync(graph, keys)
 
-    def stream(self, chunks: Iterator[Any], build: Build, on_result: OnResult, max_tasks: int) -> None:
-        """Each chunk's graph in turn (an earlier chunk is over before the next is built)."""
+    def stream(self, chunks: Iterator[Any], build: Build, on_result: OnResult, max_tasks: int,
+               side: Side | None = None) -> None:
+        """Each chunk's graph in turn (an earlier chunk is over before the next is built);
+        the ``side`` tasks ready before each chunk and after the last."""
         def no_ref(tk: str) -> Any:
             raise RuntimeError(f"task {tk} of an earlier chunk is still running")
 
         for chunk in chunks:
+            _run_side(side)
             graph, keys = build(chunk, no_ref)
             self.max_in_flight = max(self.max_in_flight, len(keys))
             self.execute(graph, keys, on_result)
+        _run_side(side)
 
     def warm(self, modules: list[str]) -> None:
         """Nothing to warm: this process imports the modules when it plans."""
@@ -68,6 +84,17 @@ class SyncExecutor:
                 yield i, fn(job)
             except Exception as err:
                 yield i, err
+
+
+def _run_side(side: Side | None) -> None:
+    """The ``side`` tasks ready now, and those they make ready, in this process."""
+    while side is not None and (ready := side.take()):
+        for name, fn, arg in ready:
+            try:
+                result = fn(arg)
+            except Exception as err:
+                result = err
+            side.put(name, result)
 
 
 class DistributedExecutor:
@@ -97,18 +124,24 @@ class DistributedExecutor:
                     on_result(f.key, f.exception())
         del futures
 
-    def stream(self, chunks: Iterator[Any], build: Build, on_result: OnResult, max_tasks: int) -> None:
+    def stream(self, chunks: Iterator[Any], build: Build, on_result: OnResult, max_tasks: int,
+               side: Side | None = None) -> None:
         """Submit chunk after chunk (``build`` makes each graph just before), at most
         ``max_tasks`` tasks in the scheduler at once (a bigger chunk goes alone), and report
         results as they come. The next chunk is taken from ``chunks`` (planned) while the
-        tasks already submitted run; a chunk's graph may hold earlier chunks' futures."""
+        tasks already submitted run; a chunk's graph may hold earlier chunks' futures. The
+        ``side`` tasks are submitted as they become ready, until all are over."""
+        import uuid
+
         from distributed import as_completed
 
         live: dict[str, Any] = {}
+        beside: dict[str, str] = {}         # side task key -> its name
+        token = uuid.uuid4().hex[:8]        # a cluster shared with other clients may hold older keys
         done = as_completed(with_results=False)
         it = iter(chunks)
         nxt = next(it, None)
-        while nxt is not None or live:
+        while True:
             while nxt is not None and (not live or len(live) + nxt.n_tasks <= max_tasks):
                 graph, keys = build(nxt, live.__getitem__)
                 futures = self.client.get(graph, keys, sync=False)
@@ -117,17 +150,30 @@ class DistributedExecutor:
                 done.update(futures)
                 self.max_in_flight = max(self.max_in_flight, len(live))
                 nxt = next(it, None)      # plans the next chunk while these run
-            if not live:
-                continue
+            for name, fn, arg in side.take() if side is not None else ():
+                f = self.client.submit(fn, arg, key=f"{name}-{token}", pure=False, priority=SIDE_PRIORITY)
+                beside[f.key] = name
+                done.add(f)
+            if not live and not beside:   # (nothing live: every chunk was submitted)
+                break
             batch = done.next_batch(block=True)
             finished = [f for f in batch if f.status == "finished"]
             results = self.client.gather(finished) if finished else []
             for f, res in zip(finished, results):
-                on_result(f.key, res)
+                self._report(f.key, res, beside, side, on_result)
             for f in batch:
                 if f.status != "finished":
-                    on_result(f.key, f.exception())
+                    self._report(f.key, f.exception(), beside, side, on_result)
                 live.pop(f.key, None)
+
+    @staticmethod
+    def _report(key: str, result: Any, beside: dict[str, str], side: Side | None, on_result: OnResult) -> None:
+        """A task's result to ``on_result``, or a side task's to ``side``."""
+        name = beside.pop(key, None)
+        if name is None:
+            on_result(key, result)
+        else:
+            side.put(name, result)
 
     def each(self, fn: Callable, jobs: list, names: list[str] | None = None) -> Iterator[tuple[int, Any]]:
         """fn over independent jobs on the workers (one task each, spread over them; ``names``
