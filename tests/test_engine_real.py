@@ -59,7 +59,7 @@ def test_real_stages_through_the_engine(small_drive, tmp_path):
     assert changed["accumulate"] == len(plan.items["accumulate"]) and changed["stack"] == len(plan.items["stack"])
 
 
-def test_real_stages_planned_in_pieces_give_the_whole_plan(small_drive, tmp_path):
+def test_real_stages_planned_in_pieces_give_the_whole_plan(small_drive, tmp_path, monkeypatch):
     """segment, fuse and accumulate say PLAN_PER_SEQUENCE: planned one drive and stage at a
     time (what a streamed run does), two drives give the whole plan's items and fingerprints,
     stack planned last over both."""
@@ -76,6 +76,7 @@ def test_real_stages_planned_in_pieces_give_the_whole_plan(small_drive, tmp_path
     doc["dataset"].update(name="two", sequences=drives, calibration=str(small_drive.parent))
     doc["paths"] = {"work": str(tmp_path / "work"), "shards": str(tmp_path / "shards"), "runs": str(tmp_path / "runs")}
     doc["stages"]["segment"].update(cameras=["stereo/centre"], lidars=["velodyne_left"])
+    doc["shards"]["samples_per_shard"] = 4                     # several shards
     cfg_path = tmp_path / "stages.yaml"
     cfg_path.write_text(yaml.safe_dump(doc, sort_keys=False))
     cfg = load_config(cfg_path)
@@ -88,20 +89,33 @@ def test_real_stages_planned_in_pieces_give_the_whole_plan(small_drive, tmp_path
     assert all(len(whole.items[s]) > 0 for s in whole.stages)
     assert {pi.item.sequence for pi in whole.items["accumulate"]} == {"drive-a", "drive-b"}
 
-    # run streamed in small chunks (planned piece by piece) and as one graph: the same outputs
-    digests, fingerprints = [], []
+    # run streamed in small chunks (planned piece by piece, each shard written as its samples
+    # are done) and as one graph (the shards written after it): the same outputs, and the very
+    # bytes of every shard, index.parquet and manifest.json (the same paths: the manifest
+    # holds the config)
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
+    doc["paths"] = {k: str(tmp_path / "run" / k) for k in ("work", "shards", "runs")}
+    cfg_path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    digests, fingerprints, datasets = [], [], []
     for name, chunk_items in (("one", 0), ("chunked", 40)):
-        doc["paths"] = {k: str(tmp_path / name / k) for k in ("work", "shards", "runs")}
-        cfg_path.write_text(yaml.safe_dump(doc, sort_keys=False))
         lines: list[str] = []
         timings: dict = {}
         rc = run_pipeline(load_config(cfg_path), scheduler="synchronous", progress=False, out=lines.append,
                           chunk_items=chunk_items, timings=timings)
         assert rc == 0, "\n".join(lines)
         assert (timings["n_chunks"] == 1) == (chunk_items == 0), timings
+        (tmp_path / "run").rename(tmp_path / name)
         digests.append({(s, k): r["blake2b"] for s in whole.stages
                         for k, r in StageManifest(tmp_path / name / "work", s).load().items()})
-        manifest = json.loads((tmp_path / name / "shards/two/manifest.json").read_text())
+        dataset = tmp_path / name / "shards/two"
+        manifest = json.loads((dataset / "manifest.json").read_text())
         fingerprints.append((manifest["fingerprint"], manifest["splits"]))
+        datasets.append({p.name: p.read_bytes() for p in sorted(dataset.iterdir())})
+        n_shards = len(manifest["shards"])
+        streamed = (0, n_shards) if chunk_items == 0 else (n_shards, 0)
+        assert (timings["shards_streamed"], timings["shards_after"]) == streamed, timings
+        assert n_shards > 3 and not [p for p in dataset.parent.iterdir() if p.name.startswith(".")]
     assert digests[0] == digests[1] and len(digests[0]) == sum(len(v) for v in whole.items.values())
     assert fingerprints[0] == fingerprints[1] and fingerprints[0][0] == whole.dataset_fingerprint()
+    assert datasets[0].keys() == datasets[1].keys() and {"index.parquet", "manifest.json"} <= datasets[0].keys()
+    assert [n for n in datasets[0] if datasets[0][n] != datasets[1][n]] == []

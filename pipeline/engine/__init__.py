@@ -17,6 +17,7 @@ clear failures.
 - ``simulate``:    the ``dataset.simulate`` drives, one task each on the cluster
 - ``graph``:       items -> chunks -> Dask tasks (batching; earlier chunks' running tasks)
 - ``recorder``:    task results -> manifest records and progress; what is still running
+- ``shard_stream``: a streamed run's shards, each written once its samples are done
 - ``dataset_output``: the dataset: up to date, pulled, or written and verified
 - ``variants``:    a config with some stage params overridden, in its own work dir
 - ``report``:      ``status``, ``dag`` (mermaid) and what ``run`` prints

@@ -10,8 +10,8 @@ A dataset is a folder of ``<split>-<i:05d>-of-<n:05d>.h5`` shards, ``index.parqu
 - ``samples``  the stack stage's .npz samples, as the writer reads them.
 - ``folders``  folders written whole or not at all: ``holding``, ``install_directory``,
                ``remove_leftovers`` (the writer and pulls).
-- ``writer``   ``write_dataset``: samples -> shards, index and manifest, deterministic bytes;
-               ``StreamedWrite``: the same, shard by shard as the samples appear (the engine).
+- ``writer``   ``write_dataset``: samples -> shards, index and manifest, deterministic bytes.
+- ``streamed`` ``StreamedWrite``: the same bytes, shard by shard as the samples appear (the engine).
 - ``verify``   ``verify_dataset`` and ``python -m pipeline verify``.
 
 Schema 2 adds the simulator's *visible* radar truth: a ``truth`` dataset (like ``label``) in every
@@ -30,8 +30,8 @@ from pipeline.shards.format import (
 )
 from pipeline.shards.reader import ShardReader, read_shard, read_shard_attrs
 from pipeline.shards.verify import deep_problems, verify_dataset, verify_main
-from pipeline.shards.writer import (NotStreamable, PlannedSample, StreamedWrite, StreamJob, created_time,
-                                    planned_sample, write_dataset)
+from pipeline.shards.streamed import NotStreamable, PlannedSample, StreamedWrite, StreamJob, planned_sample
+from pipeline.shards.writer import created_time, write_dataset
 
 __all__ = [
     "MANIFEST", "READABLE_SCHEMAS", "SCHEMA_VERSION", "SPLITS", "DatasetManifest", "IndexEntry", "NotStreamable",
