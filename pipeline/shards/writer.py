@@ -77,11 +77,14 @@ def _write_failure(out_dir: Path, err: OSError) -> PipelineError:
 @dataclass(frozen=True)
 class _ShardResult:
     """What writing one shard found (picklable: it comes back from parallel writers): the class
-    pixels of label and of truth (None without truth), and the shard's index rows."""
+    pixels of label and of truth (None without truth), the shard's index rows, and the file's
+    sha256 and size (hashed where it was written, while its bytes are still in the page cache)."""
 
     counts: np.ndarray
     truth_counts: np.ndarray | None
     rows: dict[str, np.ndarray]
+    sha256: str = ""
+    bytes: int = 0
 
 
 def _write_shard(path: Path, metas: Sequence[SampleMeta], *, split: str, fingerprint: str,
@@ -134,7 +137,8 @@ def _write_shard(path: Path, metas: Sequence[SampleMeta], *, split: str, fingerp
         os.fsync(fh.fileno())
     rows = sample_index.shard_rows(split=split, shard=path.name, sequences=sequences, timestamps=timestamps,
                                    poses=poses, near=near, far=far, has_truth=with_truth)
-    return _ShardResult(near.sum(axis=0) + far.sum(axis=0), truth_counts, rows)
+    return _ShardResult(near.sum(axis=0) + far.sum(axis=0), truth_counts, rows, sha256_of(path),
+                        path.stat().st_size)
 
 
 class _NoBar:
@@ -163,14 +167,61 @@ def _decide_truth(kept: Sequence[SampleMeta], warn: Callable[[str], None]) -> bo
     drives in one dataset) gives False and a warning naming one sample of each kind: truth is
     for scoring only, so the weak labels still make a good dataset, but half a truth would make
     truth scores silently cover a different set of samples than the label scores."""
-    having = [m for m in kept if m.has_truth]
-    if not having or len(having) == len(kept):
-        return bool(having)
-    lacking = next(m for m in kept if not m.has_truth)
-    warn(f"warning: {len(having)} of {len(kept)} samples carry truth (e.g. {having[0].path}) but "
-         f"{len(kept) - len(having)} do not (e.g. {lacking.path}): writing the dataset WITHOUT truth "
+    having = next((m.path for m in kept if m.has_truth), None)
+    lacking = next((m.path for m in kept if not m.has_truth), None)
+    return _truth_decision(sum(m.has_truth for m in kept), len(kept), having, lacking, warn)
+
+
+def _truth_decision(n_having: int, n_kept: int, having: Any, lacking: Any, warn: Callable[[str], None]) -> bool:
+    """``_decide_truth`` from counts and the first sample with (``having``) and without truth."""
+    if not n_having or n_having == n_kept:
+        return bool(n_having)
+    warn(f"warning: {n_having} of {n_kept} samples carry truth (e.g. {having}) but "
+         f"{n_kept - n_having} do not (e.g. {lacking}): writing the dataset WITHOUT truth "
          f"(has_truth false); evaluate will score against the weak labels only")
     return False
+
+
+def _check_options(name: str, fingerprint: str, samples_per_shard: Any, compression: str,
+                   compression_level: Any) -> None:
+    """ValueError for a dataset name, fingerprint or shard setting write_dataset cannot use."""
+    if not is_safe_name(name):
+        raise ValueError(f"dataset name {name!r} must be a plain folder name (no / or \\, not starting with .)")
+    if not is_safe_component(fingerprint):
+        raise ValueError(f"fingerprint {fingerprint!r} must be a plain folder name (letters, digits, . _ + -)")
+    if isinstance(samples_per_shard, bool) or not isinstance(samples_per_shard, (int, np.integer)) \
+            or samples_per_shard < 1:
+        raise ValueError(f"samples_per_shard must be a positive integer, not {samples_per_shard!r}")
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"compression {compression!r} is not one of {COMPRESSIONS}")
+    if compression == "gzip" and not (0 <= int(compression_level) <= 9):
+        raise ValueError(f"gzip compression_level must be 0..9, not {compression_level!r}")
+
+
+def _check_alike(metas: Sequence[SampleMeta]) -> SampleMeta:
+    """The first sample; FormatError naming a sample whose radar shape or resolution differs from it."""
+    first = metas[0]
+    for m in metas[1:]:
+        if m.radar_shape != first.radar_shape:
+            raise FormatError(m.path, f"sample radar shape {m.radar_shape} differs from {first.radar_shape} of {first.path}")
+        if m.resolution_m != first.resolution_m:
+            raise FormatError(m.path, f"sample resolution_m {m.resolution_m} differs from {first.resolution_m} of {first.path}")
+    return first
+
+
+def _order(m: Any) -> tuple[int, str, int]:
+    """Where a sample goes in the dataset: by split, then sequence name, then timestamp."""
+    return SPLITS.index(m.split), m.sequence, m.timestamp
+
+
+def _duplicate(kept: Sequence[Any]) -> tuple[Any, Any] | None:
+    """The first two of ``kept`` (in order) with the same sequence and timestamp, or None."""
+    seen: dict[tuple[str, int], Any] = {}
+    for m in kept:
+        other = seen.setdefault((m.sequence, m.timestamp), m)
+        if other is not m:
+            return other, m
+    return None
 
 
 def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.PathLike, *,
@@ -192,17 +243,7 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
-    if not is_safe_name(name):
-        raise ValueError(f"dataset name {name!r} must be a plain folder name (no / or \\, not starting with .)")
-    if not is_safe_component(fingerprint):
-        raise ValueError(f"fingerprint {fingerprint!r} must be a plain folder name (letters, digits, . _ + -)")
-    if isinstance(samples_per_shard, bool) or not isinstance(samples_per_shard, (int, np.integer)) \
-            or samples_per_shard < 1:
-        raise ValueError(f"samples_per_shard must be a positive integer, not {samples_per_shard!r}")
-    if compression not in COMPRESSIONS:
-        raise ValueError(f"compression {compression!r} is not one of {COMPRESSIONS}")
-    if compression == "gzip" and not (0 <= int(compression_level) <= 9):
-        raise ValueError(f"gzip compression_level must be 0..9, not {compression_level!r}")
+    _check_options(name, fingerprint, samples_per_shard, compression, compression_level)
     config_json = _jsonable(config)
 
     paths = [Path(p) for p in sample_paths]
@@ -210,29 +251,15 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
         raise ValueError(f"no samples to write into {out_dir}")
     metas = [read_sample_meta(p) for p in tqdm(paths, desc="shards: index samples", unit="sample",
                                                  disable=not progress, leave=False)]
-    first = metas[0]
-    for m in metas[1:]:
-        if m.radar_shape != first.radar_shape:
-            raise FormatError(m.path, f"sample radar shape {m.radar_shape} differs from {first.radar_shape} of {first.path}")
-        if m.resolution_m != first.resolution_m:
-            raise FormatError(m.path, f"sample resolution_m {m.resolution_m} differs from {first.resolution_m} of {first.path}")
-    kept = sorted((m for m in metas if m.split != LEFT_OUT_SPLIT),
-                  key=lambda m: (SPLITS.index(m.split), m.sequence, m.timestamp))
-    seen: dict[tuple[str, int], SampleMeta] = {}
-    for m in kept:
-        other = seen.setdefault((m.sequence, m.timestamp), m)
-        if other is not m:
-            raise FormatError(m.path, f"duplicate sample: {other.path} has the same sequence and timestamp (splits {other.split}, {m.split})")
+    first = _check_alike(metas)
+    kept = sorted((m for m in metas if m.split != LEFT_OUT_SPLIT), key=_order)
+    dup = _duplicate(kept)
+    if dup is not None:
+        other, m = dup
+        raise FormatError(m.path, f"duplicate sample: {other.path} has the same sequence and timestamp (splits {other.split}, {m.split})")
     has_truth = _decide_truth(kept, warn or _print_warning)
 
-    try:
-        out_dir.parent.mkdir(parents=True, exist_ok=True)
-        # leftovers of killed writers, and a pull of this very dataset that it makes obsolete
-        remove_leftovers(out_dir, pulls=(fingerprint,))
-        tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
-        tmp.mkdir()
-    except OSError as err:
-        raise _write_failure(out_dir, err) from None
+    tmp = _make_tmp(out_dir, fingerprint)
     try:
         with holding(tmp):
             manifest = _write_into(tmp, out_dir, kept, first, name=name, fingerprint=fingerprint,
@@ -246,6 +273,20 @@ def write_dataset(sample_paths: Iterable[str | os.PathLike], out_dir: str | os.P
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest
+
+
+def _make_tmp(out_dir: Path, fingerprint: str) -> Path:
+    """A new temporary sibling folder of ``out_dir`` to write the dataset into, once the
+    leftovers of killed writers (and a pull of this very dataset, which it makes obsolete) are
+    removed."""
+    try:
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        remove_leftovers(out_dir, pulls=(fingerprint,))
+        tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
+        tmp.mkdir()
+    except OSError as err:
+        raise _write_failure(out_dir, err) from None
+    return tmp
 
 
 def created_time() -> str:
@@ -277,22 +318,38 @@ def _write_into(tmp: Path, out_dir: Path, kept, first, *, name, fingerprint, con
                 results.append(_write_shard(tmp / file, part, split=split, progress_bar=bar, **opts))
     else:                                      # shards are independent: one task each
         results = map_fn(_ShardJob(tmp, opts), jobs)
-    entries = [_manifest_entry(tmp / file, split, len(part), r.counts, r.truth_counts)
-               for (file, split, part), r in zip(jobs, results)]
-    manifest = {
+    manifest = _manifest_of(tmp, [(file, split, len(part)) for file, split, part in jobs], results,
+                            name=name, fingerprint=fingerprint, config_json=config_json,
+                            resolution_m=first.resolution_m, width_px=int(first.radar_shape[2]),
+                            has_truth=has_truth, splits=splits)
+    _install(tmp, out_dir, manifest)
+    return manifest
+
+
+def _manifest_of(tmp: Path, shards: Sequence[tuple[str, str, int]], results: Sequence[_ShardResult], *,
+                 name: str, fingerprint: str, config_json: Any, resolution_m: float, width_px: int,
+                 has_truth: bool, splits: dict[str, int]) -> dict:
+    """The manifest of the shards (file, split, samples) written into ``tmp`` (in manifest
+    order, with their ``results``); writes index.parquet on the way."""
+    entries = [_manifest_entry(file, split, n, r) for (file, split, n), r in zip(shards, results)]
+    return {
         "schema_version": SCHEMA_VERSION,
         "name": name,
         "fingerprint": fingerprint,
         "created": created_time(),
         "config": config_json,
         "class_names": list(RADAR_CLASSES),
-        "resolution_m": first.resolution_m,
-        "width_px": int(first.radar_shape[2]),
+        "resolution_m": resolution_m,
+        "width_px": width_px,
         "has_truth": has_truth,
         "splits": splits,
         "index": _write_index(tmp / INDEX_FILE, [r.rows for r in results]),
         "shards": entries,
     }
+
+
+def _install(tmp: Path, out_dir: Path, manifest: dict) -> None:
+    """manifest.json into ``tmp``, everything flushed to disk, then ``tmp`` renamed to ``out_dir``."""
     with open(tmp / MANIFEST, "w", encoding="utf-8") as fh:
         json.dump(manifest, fh, indent=2, allow_nan=False)
         fh.write("\n")
@@ -300,11 +357,11 @@ def _write_into(tmp: Path, out_dir: Path, kept, first, *, name, fingerprint, con
         os.fsync(fh.fileno())
     fsync_dir(tmp)
     install_directory(tmp, out_dir)
-    return manifest
 
 
-def _shard_jobs(kept: Sequence[SampleMeta], samples_per_shard: int) -> tuple[list[tuple], dict[str, int]]:
-    """(file, split, samples) of every shard in manifest order, and the samples per split."""
+def _shard_jobs(kept: Sequence[Any], samples_per_shard: int) -> tuple[list[tuple], dict[str, int]]:
+    """(file, split, samples) of every shard in manifest order, and the samples per split
+    (``kept``: samples in dataset order, anything with a ``split``)."""
     splits = {s: 0 for s in SPLITS}
     jobs = []
     for split in SPLITS:
@@ -323,11 +380,11 @@ def _write_index(path: Path, parts: Sequence[dict[str, np.ndarray]]) -> dict:
     return {"file": path.name, "sha256": sha256_of(path), "bytes": path.stat().st_size, "rows": rows}
 
 
-def _manifest_entry(path: Path, split: str, samples: int, counts: np.ndarray,
-                    truth_counts: np.ndarray | None) -> dict:
+def _manifest_entry(file: str, split: str, samples: int, r: _ShardResult) -> dict:
     """The manifest's record of one written shard (``truth_class_pixels`` only with truth)."""
-    entry = {"file": path.name, "split": split, "samples": samples, "sha256": sha256_of(path),
-             "bytes": path.stat().st_size, "class_pixels": [int(x) for x in counts]}
-    if truth_counts is not None:
-        entry["truth_class_pixels"] = [int(x) for x in truth_counts]
+    entry = {"file": file, "split": split, "samples": samples, "sha256": r.sha256,
+             "bytes": r.bytes, "class_pixels": [int(x) for x in r.counts]}
+    if r.truth_counts is not None:
+        entry["truth_class_pixels"] = [int(x) for x in r.truth_counts]
     return entry
+
