@@ -17,7 +17,7 @@ def _csv(value: str) -> list[str]:
 
 def run_main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m pipeline run",
-                                 description="Run the stages of stages.yaml (one Dask graph) and write shards.")
+                                 description="Run the stages of stages.yaml on Dask (in bounded chunks) and write shards.")
     ap.add_argument("--config", default="stages.yaml")
     ap.add_argument("--stages", type=_csv, default=None, help="comma-separated stages to run (default: all)")
     ap.add_argument("--force", action="append", default=[], metavar="STAGE",
