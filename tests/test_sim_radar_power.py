@@ -43,13 +43,15 @@ def test_radar_pngs_round_trip(tmp_path):
     power = rng.integers(0, 256, (N_AZIMUTHS, N_BINS), dtype=np.uint8)
     ts = radar.azimuth_times(1_547_121_600_300_000)
     scan = RadarScan(timestamps=ts, encoder=radar.encoder_values(), valid=np.ones(N_AZIMUTHS, bool), power=power)
-    drive._write_png(tmp_path / "p.png", encode_radar(scan), drive._PNG_RADAR_POWER)
-    back = load_radar(tmp_path / "p.png")
-    assert np.array_equal(back.power, power) and np.array_equal(back.timestamps, ts)
-    truth = np.repeat(np.array([0, 3, 255], np.uint8), [1000, 40, N_BINS - 1040])[None].repeat(N_AZIMUTHS, 0)
-    drive._write_png(tmp_path / "t.png", truth, drive._PNG_RADAR_TRUTH)
     import cv2
-    assert np.array_equal(cv2.imread(str(tmp_path / "t.png"), cv2.IMREAD_UNCHANGED), truth)
+    truth = np.repeat(np.array([0, 3, 255], np.uint8), [1000, 40, N_BINS - 1040])[None].repeat(N_AZIMUTHS, 0)
+    for p_style, t_style in ((drive.PNG_RADAR_POWER, drive.PNG_RADAR_TRUTH),             # pipeline.sim.png
+                             (drive._PNG_RADAR_POWER, drive._PNG_RADAR_TRUTH)):          # the cv2 reference
+        drive._write_png(tmp_path / "p.png", encode_radar(scan), p_style)
+        back = load_radar(tmp_path / "p.png")
+        assert np.array_equal(back.power, power) and np.array_equal(back.timestamps, ts)
+        drive._write_png(tmp_path / "t.png", truth, t_style)
+        assert np.array_equal(cv2.imread(str(tmp_path / "t.png"), cv2.IMREAD_UNCHANGED), truth)
 
 
 def test_fill_truth_kernel_equals_reference():

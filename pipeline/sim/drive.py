@@ -21,7 +21,7 @@ from pipeline.robotcar import (CameraModel, RadarScan, VelodyneRaw, save_camera_
                                write_ins, write_radar_odometry, write_timestamps, write_vo)
 from pipeline.robotcar.radar import encode_radar
 from pipeline.seeding import rng_for
-from pipeline.sim import calib, camera, lidar, look, poses, radar, radar_power
+from pipeline.sim import calib, camera, lidar, look, png, poses, radar, radar_power
 from pipeline.sim.route import CAMERA_HEIGHT_M, Route, build_route
 from pipeline.sim.world import World, build_world
 
@@ -99,12 +99,42 @@ _PNG_RADAR_POWER = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv
                     cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
 
 
-def _write_png(path: Path, img: np.ndarray, params: list[int] = _PNG_TRUTH) -> None:
-    ok, buf = cv2.imencode(".png", img, params)
-    if not ok:
-        raise OSError(f"{path}: could not encode PNG")
+
+
+@dataclass(frozen=True)
+class PngStyle:
+    """How one kind of image is written: pipeline.sim.png's match distances (-k: k rows up) and
+    row filter, and the cv2.imencode settings of the reference path (RSS_NUMBA=0); both give
+    the same pixels."""
+
+    dists: tuple[int, ...]
+    filt: int
+    cv2_params: tuple[int, ...]
+
+
+# a Bayer frame repeats the noise tile: flat surfaces match NOISE_TILE columns back and
+# NOISE_TILE rows up (1.6 ms, 29 kB for a 1280x960 frame; zlib level 1: 4 ms, 34 kB)
+_TH, _TW = look.NOISE_TILE
+PNG_BAYER = PngStyle((_TW, -_TH, 2 * _TW, -2 * _TH), png.FILTER_NONE, tuple(_PNG_TRUTH))
+# label maps are runs along a row and rows like the one above (1 ms, 6 kB for a 1280x960 map
+# instead of 3.5 ms, 17 kB); radar truths runs alone, like zlib's RLE (~1.5 ms instead of 4.5,
+# the same 12 kB)
+PNG_LABEL = PngStyle((1, -1), png.FILTER_NONE, tuple(_PNG_TRUTH))
+PNG_RADAR_TRUTH = PngStyle((1,), png.FILTER_NONE, tuple(_PNG_RADAR_TRUTH))
+# the radar power image is noise along range: its SUB-filtered bytes Huffman coded alone
+# (9 ms, 749 kB) instead of zlib's RLE matching (28 ms, 717 kB)
+PNG_RADAR_POWER = PngStyle((), png.FILTER_SUB, tuple(_PNG_RADAR_POWER))
+
+
+def _write_png(path: Path, img: np.ndarray, style: PngStyle | list[int] = PNG_LABEL) -> None:
+    """img as a PNG at path (through a temporary name): pipeline.sim.png with the style's
+    settings, or cv2.imencode with its cv2 settings (RSS_NUMBA=0, or a cv2 parameter list)."""
+    if isinstance(style, PngStyle):
+        data = png.png_bytes(img, style.dists, style.filt, list(style.cv2_params))
+    else:
+        data = png.png_bytes(img, (), 0, list(style), kernel=False)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(buf.tobytes())
+    tmp.write_bytes(data)
     tmp.replace(path)
 
 
@@ -127,10 +157,10 @@ def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
             ts, enc, power, truth, visible, visible_beam = radar.simulate_scan(
                 world, route, calib.T_vehicle_sensor("radar"), t, rng)
             scan = RadarScan(timestamps=ts, encoder=enc, valid=np.ones(len(ts), bool), power=power)
-            _write_png(out / "radar" / f"{t}.png", encode_radar(scan), _PNG_RADAR_POWER)
-            _write_png(out / "sim" / "radar" / f"{t}.png", truth, _PNG_RADAR_TRUTH)
-            _write_png(out / "sim" / "radar_visible" / f"{t}.png", visible, _PNG_RADAR_TRUTH)
-            _write_png(out / "sim" / "radar_visible_beam" / f"{t}.png", visible_beam, _PNG_RADAR_TRUTH)
+            _write_png(out / "radar" / f"{t}.png", encode_radar(scan), PNG_RADAR_POWER)
+            _write_png(out / "sim" / "radar" / f"{t}.png", truth, PNG_RADAR_TRUTH)
+            _write_png(out / "sim" / "radar_visible" / f"{t}.png", visible, PNG_RADAR_TRUTH)
+            _write_png(out / "sim" / "radar_visible_beam" / f"{t}.png", visible_beam, PNG_RADAR_TRUTH)
             names.append(int(ts[0]))
         elif sensor.startswith("velodyne"):
             scan = lidar.simulate_scan(world, route, calib.T_vehicle_sensor(sensor), t, VELODYNE_AZ0, rng)
@@ -152,8 +182,8 @@ def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
             T_wc = route.poses(np.array([t]))[0] @ calib.T_vehicle_sensor(stem)
             frame = camera.render_code(world, T_wc, t, camera.Pinhole(fx, fy, cx, cy, w, h), obj_seed=seed)
             noise = look.sensor_noise(seed, sensor, t)
-            _write_png(out / sensor / f"{t}.png", camera.bayer_from_code(frame, pattern, noise))
-            _write_png(out / "sim" / sensor / f"{t}.png", camera.label_from_code(frame))
+            _write_png(out / sensor / f"{t}.png", camera.bayer_from_code(frame, pattern, noise), PNG_BAYER)
+            _write_png(out / "sim" / sensor / f"{t}.png", camera.label_from_code(frame), PNG_LABEL)
             names.append(int(t))
     return sensor, names
 
