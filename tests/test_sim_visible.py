@@ -248,3 +248,21 @@ def test_small_drive_writes_the_beam_truth_beside_the_visible_one(small_drive: P
         assert (beam[obj] == vis[obj]).all() and not (beam[vis == EMPTY] == IGNORE).any()
         more += int(((beam >= 1) & (beam <= 6) & (vis == EMPTY)).sum())
     assert more > 0
+
+
+def test_visible_truths_kernel_equals_reference():
+    """The run-combining kernel gives the sub-ray grids' beam-centre row and combination,
+    on random intervals (several per ray, every class, gains either side of the threshold)."""
+    S = len(radar.SUB_WEIGHTS)
+    rng = np.random.default_rng(11)
+    for n in (0, 1, 50, 4000):
+        r = rng.integers(0, radar.N_AZIMUTHS * S, n)
+        c = rng.integers(0, 8, n).astype(np.uint8)
+        s = rng.uniform(-2.0, radar.MAX_RANGE_M + 3.0, n)
+        g = rng.choice([0.0, 0.005, 0.01, 0.5, 1.0], n)
+        got = radar.visible_truths(r, c, s, g, kernel=True)
+        ref = radar.visible_truths(r, c, s, g, kernel=False)
+        per_sub = radar.sub_ray_truths(r, c, s, g)
+        np.testing.assert_array_equal(got[0], per_sub[:, S // 2])
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_array_equal(got[1], ref[1])

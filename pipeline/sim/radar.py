@@ -134,12 +134,11 @@ def _fill_runs(flat, start, stop, value):
         flat[start[i]:stop[i]] = value[i]
 
 
-def visible_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, el_gain: np.ndarray,
-                  n_rays: int = N_AZIMUTHS) -> np.ndarray:
-    """Visible class grid uint8 (n_rays, N_BINS) from intervals (ray in [0, n_rays): the azimuth
-    for the beam-centre intervals, azimuth * S + sub-ray for all sub-rays; radar class, entry
-    distance, elevation gain): Empty before the first seen surface, its class for
-    VISIBLE_DEPTH_M, IGNORE beyond; rays that see nothing are all Empty."""
+def _first_seen_runs(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, el_gain: np.ndarray,
+                     n_rays: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per ray: the bins k0 (first cell of the first seen object; N_BINS if none), k1 (first
+    cell beyond VISIBLE_DEPTH_M behind it) and its class (0 if none): each visible row is the
+    three runs Empty [0, k0), class [k0, k1), hidden [k1, N_BINS)."""
     seen = (el_gain >= VISIBLE_MIN_GAIN) & (cls > 0) & (cls < len(RADAR_CLASSES))
     a, c, s = ray[seen], cls[seen], s_in[seen]
     order = np.lexsort((-_RANK[c], s, a))                     # per ray: nearest first, then priority
@@ -152,10 +151,25 @@ def visible_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, el_gain: n
     # same cell-centre rule as _fill_truth: centre (k + 0.5) * RADAR_RESOLUTION_M inside [s_in, s_in + depth]
     k0 = np.clip(np.ceil(s_first / RADAR_RESOLUTION_M - 0.5), 0, N_BINS).astype(np.int64)
     k1 = np.clip(np.floor((s_first + VISIBLE_DEPTH_M) / RADAR_RESOLUTION_M - 0.5) + 1, 0, N_BINS).astype(np.int64)
-    # each row is three runs: Empty, the class, hidden (np.repeat: ~0.1 ms, a masked where ~5 ms)
-    vals = np.stack([np.zeros(n_rays, np.uint8), c_first, np.full(n_rays, IGNORE, np.uint8)], axis=1)
+    return k0, k1, c_first
+
+
+def _rows_from_runs(k0: np.ndarray, k1: np.ndarray, c_first: np.ndarray) -> np.ndarray:
+    """The visible rows uint8 (len(k0), N_BINS) of _first_seen_runs' runs (np.repeat: ~0.1 ms,
+    a masked where ~5 ms)."""
+    n = len(k0)
+    vals = np.stack([np.zeros(n, np.uint8), c_first, np.full(n, IGNORE, np.uint8)], axis=1)
     runs = np.stack([k0, k1 - k0, N_BINS - k1], axis=1)
-    return np.repeat(vals.ravel(), runs.ravel()).reshape(n_rays, N_BINS)
+    return np.repeat(vals.ravel(), runs.ravel()).reshape(n, N_BINS)
+
+
+def visible_truth(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, el_gain: np.ndarray,
+                  n_rays: int = N_AZIMUTHS) -> np.ndarray:
+    """Visible class grid uint8 (n_rays, N_BINS) from intervals (ray in [0, n_rays): the azimuth
+    for the beam-centre intervals, azimuth * S + sub-ray for all sub-rays; radar class, entry
+    distance, elevation gain): Empty before the first seen surface, its class for
+    VISIBLE_DEPTH_M, IGNORE beyond; rays that see nothing are all Empty."""
+    return _rows_from_runs(*_first_seen_runs(ray, cls, s_in, el_gain, n_rays))
 
 
 def _beam_keys() -> np.ndarray:
@@ -223,6 +237,53 @@ def _combine_sub_rays(per_sub, keys, value):
     return out
 
 
+def visible_truths(ray: np.ndarray, cls: np.ndarray, s_in: np.ndarray, el_gain: np.ndarray,
+                   kernel: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(beam-centre visible grid, beam-width visible grid), both uint8 (N_AZIMUTHS, N_BINS),
+    from the intervals of all sub-rays (ray = azimuth * S + sub-ray): sub_ray_truths' centre
+    row and combine_sub_rays of it. The kernel (unless kernel=False / RSS_NUMBA=0) combines
+    the sub-rays' runs, constant between their 2 S ends, instead of 5 full grids (~13 ms -> ~1)."""
+    S = len(SUB_WEIGHTS)
+    if not use_kernels(kernel):
+        per_sub = sub_ray_truths(ray, cls, s_in, el_gain)
+        return np.ascontiguousarray(per_sub[:, S // 2]), combine_sub_rays(per_sub, kernel)
+    k0, k1, c = (x.reshape(N_AZIMUTHS, S) for x in _first_seen_runs(ray, cls, s_in, el_gain, N_AZIMUTHS * S))
+    visible = _rows_from_runs(k0[:, S // 2], k1[:, S // 2], c[:, S // 2])
+    beam = np.empty((N_AZIMUTHS, N_BINS), np.uint8)
+    _combine_runs(k0, k1, c, _BEAM_KEYS, _BEAM_VALUE, beam)
+    return visible, beam
+
+
+@jit
+def _combine_runs(k0, k1, cls, keys, value, out):
+    """combine_sub_rays of the sub-rays' three-run rows (Empty [0, k0), cls [k0, k1), hidden
+    [k1, B) per (azimuth, sub-ray)): between consecutive run ends every sub-ray's value is
+    constant, so each such segment is one look-up and one fill."""
+    A, S = k0.shape
+    B = out.shape[1]
+    ends = np.empty(2 * S + 2, np.int64)
+    for a in range(A):
+        m = 0
+        ends[m] = 0
+        m += 1
+        for j in range(S):
+            ends[m] = k0[a, j]
+            ends[m + 1] = k1[a, j]
+            m += 2
+        ends[m] = B
+        m += 1
+        e = np.sort(ends[:m])
+        for q in range(m - 1):
+            lo, hi = e[q], e[q + 1]
+            if hi <= lo:
+                continue
+            best = 0
+            for j in range(S):
+                v = 0 if lo < k0[a, j] else (cls[a, j] if lo < k1[a, j] else IGNORE)
+                best = max(best, keys[j, v])
+            out[a, lo:hi] = value[best]
+
+
 def _elevation_gain(world: World, iv: Intervals, o_r: np.ndarray, slope: np.ndarray) -> np.ndarray:
     """exp(-0.5 (gap / sigma_el)^2) per interval: gap = angle between the object's vertical
     extent and the beam centre at its entry distance (0 when the beam centre meets it)."""
@@ -251,9 +312,7 @@ def simulate_scan(world: World, route: Route, T_vr: np.ndarray, t0_us: int, rng:
 
     # elevation gain of each object: angular gap between its vertical extent and the beam centre
     el_gain = _elevation_gain(world, iv, o_r, slope)
-    per_sub = sub_ray_truths(iv.ray, _TO_RADAR[tid], iv.s_in, el_gain)
-    visible = np.ascontiguousarray(per_sub[:, S // 2])      # the beam-centre sub-ray's
-    visible_beam = combine_sub_rays(per_sub)
+    visible, visible_beam = visible_truths(iv.ray, _TO_RADAR[tid], iv.s_in, el_gain)
     gain = el_gain + 0.002
     gain = np.minimum(gain, 1.0)
     veg = tid == TRAIN_ID["vegetation"]
