@@ -18,9 +18,10 @@ from common import Row, median_time
 
 def run() -> list[Row]:
     from pipeline.robotcar import RadarScan, save_bayer_image, save_radar, save_velodyne_bin
+    from pipeline.robotcar.radar import encode_radar
     from pipeline.seeding import rng_for
     from pipeline.sim import calib, camera, lidar, look, radar
-    from pipeline.sim.drive import T0_US, _write_png, build_scene, simulate
+    from pipeline.sim.drive import PNG_BAYER, PNG_LABEL, PNG_RADAR_POWER, T0_US, _write_png, build_scene, simulate
 
     rows: list[Row] = []
     tmp = Path(tempfile.mkdtemp(prefix="bench_sim_"))
@@ -45,6 +46,11 @@ def run() -> list[Row]:
         rows.append(Row("sim", "radar scan (400 x 3768) + truth", 1e3 * median_time(
             lambda: radar.simulate_scan(world, route, T_vr, t, rng_for(0, "b")), repeat=5), "ms/scan",
             "save_radar of the scan", 1e3 * median_time(lambda: save_radar(tmp / "r.png", scan, compression=1), repeat=5)))
+        raw = encode_radar(scan)
+        rows.append(Row("sim", "radar power PNG as the drive writes it (pipeline.sim.png)", 1e3 * median_time(
+            lambda: _write_png(tmp / "p.png", raw, PNG_RADAR_POWER), repeat=5), "ms/scan",
+            "cv2.imencode, the RSS_NUMBA=0 reference", 1e3 * median_time(
+                lambda: _write_png(tmp / "p.png", raw, list(PNG_RADAR_POWER.cv2_params)), repeat=5)))
         T_vl = calib.T_vehicle_sensor("velodyne_left")
         sc = lidar.simulate_scan(world, route, T_vl, t, np.pi, rng_for(0, "b"))
         pts, inten, _ = lidar.points_from_raw(sc.ranges, sc.azimuth, sc.intensity, sc.label)
@@ -62,13 +68,13 @@ def run() -> list[Row]:
 
             def drive_frame() -> None:                  # what drive.py does per camera frame
                 frame = camera.render_code(world, T_wc, t, pin)
-                _write_png(tmp / "b.png", camera.bayer_from_code(frame, pattern, look.sensor_noise(0, cam_dir, t)))
-                _write_png(tmp / "l.png", camera.label_from_code(frame))
+                _write_png(tmp / "b.png", camera.bayer_from_code(frame, pattern, look.sensor_noise(0, cam_dir, t)), PNG_BAYER)
+                _write_png(tmp / "l.png", camera.label_from_code(frame), PNG_LABEL)
 
             def head_frame() -> None:                   # the same before render_code / unfiltered PNGs
                 label, rgb = camera.render(world, T_wc, t, pin)
                 save_bayer_image(tmp / "b.png", rgb, pattern)
-                _write_png(tmp / "l.png", label)
+                _write_png(tmp / "l.png", label, list(PNG_LABEL.cv2_params))
 
             t_head = median_time(head_frame, repeat=5)
             rows.append(Row("sim", f"{cam_dir} frame as the drive writes it (code image, Bayer + label PNGs)",
