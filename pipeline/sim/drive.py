@@ -99,40 +99,36 @@ _PNG_RADAR_POWER = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv
                     cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
 
 
-
-
 @dataclass(frozen=True)
 class PngStyle:
-    """How one kind of image is written: pipeline.sim.png's match distances (-k: k rows up) and
-    row filter, and the cv2.imencode settings of the reference path (RSS_NUMBA=0); both give
-    the same pixels."""
+    """How one kind of image is written: pipeline.sim.png's row filter and isal level, and the
+    cv2.imencode settings of the reference path (RSS_ISAL=0); both give the same pixels."""
 
-    dists: tuple[int, ...]
     filt: int
+    level: int
     cv2_params: tuple[int, ...]
 
 
-# a Bayer frame repeats the noise tile: flat surfaces match NOISE_TILE columns back and
-# NOISE_TILE rows up (1.6 ms, 29 kB for a 1280x960 frame; zlib level 1: 4 ms, 34 kB)
-_TH, _TW = look.NOISE_TILE
-PNG_BAYER = PngStyle((_TW, -_TH, 2 * _TW, -2 * _TH), png.FILTER_NONE, tuple(_PNG_TRUTH))
-# label maps are runs along a row and rows like the one above (1 ms, 6 kB for a 1280x960 map
-# instead of 3.5 ms, 17 kB); radar truths runs alone, like zlib's RLE (~1.5 ms instead of 4.5,
-# the same 12 kB)
-PNG_LABEL = PngStyle((1, -1), png.FILTER_NONE, tuple(_PNG_TRUTH))
-PNG_RADAR_TRUTH = PngStyle((1,), png.FILTER_NONE, tuple(_PNG_RADAR_TRUTH))
-# the radar power image is noise along range: its SUB-filtered bytes Huffman coded alone
-# (9 ms, 749 kB) instead of zlib's RLE matching (28 ms, 717 kB)
-PNG_RADAR_POWER = PngStyle((), png.FILTER_SUB, tuple(_PNG_RADAR_POWER))
+# Measured on the default drive's images (median ms / kB per image, cv2 with the reference
+# settings -> isal): a 1280x960 Bayer frame 2.9 / 35 -> 0.3 / 35 (Sub rows: 30 kB but larger
+# on the mono cameras' frames); a label map 2.1 / 17 -> 0.25 / 11 (rows unfiltered, so
+# stages._inflate.read_plain_png reads them); a radar truth 3.9 / 12 -> 0.6 / 23 (ISA-L has no
+# RLE strategy: larger, still ~3% of the scan's power PNG); the radar power image 19 / 718 ->
+# 7 / 716 (Sub rows, which stack's reader unfilters; unfiltered: 5.6 ms but 782 kB). Level 0
+# is no faster than 1 and larger, 2 no smaller, 3 5-8x slower.
+PNG_BAYER = PngStyle(png.FILTER_NONE, 1, tuple(_PNG_TRUTH))
+PNG_LABEL = PngStyle(png.FILTER_NONE, 1, tuple(_PNG_TRUTH))
+PNG_RADAR_TRUTH = PngStyle(png.FILTER_NONE, 1, tuple(_PNG_RADAR_TRUTH))
+PNG_RADAR_POWER = PngStyle(png.FILTER_SUB, 1, tuple(_PNG_RADAR_POWER))
 
 
 def _write_png(path: Path, img: np.ndarray, style: PngStyle | list[int] = PNG_LABEL) -> None:
     """img as a PNG at path (through a temporary name): pipeline.sim.png with the style's
-    settings, or cv2.imencode with its cv2 settings (RSS_NUMBA=0, or a cv2 parameter list)."""
+    settings, or cv2.imencode with its cv2 settings (RSS_ISAL=0, or a cv2 parameter list)."""
     if isinstance(style, PngStyle):
-        data = png.png_bytes(img, style.dists, style.filt, list(style.cv2_params))
+        data = png.png_bytes(img, style.filt, style.level, list(style.cv2_params))
     else:
-        data = png.png_bytes(img, (), 0, list(style), kernel=False)
+        data = png.png_bytes(img, 0, 0, list(style), reference=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)
     tmp.replace(path)
@@ -366,6 +362,8 @@ def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | N
     """Write a complete synthetic drive at `out` (RobotCar layout + sim/ ground truth) and its
     calibration (extrinsics/, models/) in out's parent. Returns the sequence directory."""
     p, seconds, workers = resolve_args(preset, seconds, workers)
+    if not png.REFERENCE:
+        png.isal_zlib()                    # MissingIsal here, not in a worker
     out, seed = Path(out), int(seed)
     sched = schedule(seconds)
     out.parent.mkdir(parents=True, exist_ok=True)

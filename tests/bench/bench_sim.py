@@ -47,9 +47,9 @@ def run() -> list[Row]:
             lambda: radar.simulate_scan(world, route, T_vr, t, rng_for(0, "b")), repeat=5), "ms/scan",
             "save_radar of the scan", 1e3 * median_time(lambda: save_radar(tmp / "r.png", scan, compression=1), repeat=5)))
         raw = encode_radar(scan)
-        rows.append(Row("sim", "radar power PNG as the drive writes it (pipeline.sim.png)", 1e3 * median_time(
+        rows.append(Row("sim", "radar power PNG as the drive writes it (pipeline.sim.png, ISA-L)", 1e3 * median_time(
             lambda: _write_png(tmp / "p.png", raw, PNG_RADAR_POWER), repeat=5), "ms/scan",
-            "cv2.imencode, the RSS_NUMBA=0 reference", 1e3 * median_time(
+            "cv2.imencode, the RSS_ISAL=0 reference", 1e3 * median_time(
                 lambda: _write_png(tmp / "p.png", raw, list(PNG_RADAR_POWER.cv2_params)), repeat=5)))
         T_vl = calib.T_vehicle_sensor("velodyne_left")
         sc = lidar.simulate_scan(world, route, T_vl, t, np.pi, rng_for(0, "b"))
