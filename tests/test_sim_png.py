@@ -16,8 +16,6 @@ from pipeline.robotcar._io import read_png
 from pipeline.sim import drive, png
 from pipeline.stages._inflate import png_rows, read_plain_png
 
-pytest.importorskip("isal", reason="python-isal (pyproject dependency) is not installed")
-
 SIZES = [(1, 1), (1, 300), (300, 1), (7, 5), (33, 64), (120, 97), (2, 3779)]
 
 
