@@ -21,7 +21,7 @@ from pipeline.robotcar import (CameraModel, RadarScan, VelodyneRaw, save_camera_
                                write_ins, write_radar_odometry, write_timestamps, write_vo)
 from pipeline.robotcar.radar import encode_radar
 from pipeline.seeding import rng_for
-from pipeline.sim import calib, camera, lidar, look, poses, radar, radar_power
+from pipeline.sim import calib, camera, lidar, look, png, poses, radar, radar_power
 from pipeline.sim.route import CAMERA_HEIGHT_M, Route, build_route
 from pipeline.sim.world import World, build_world
 
@@ -99,12 +99,38 @@ _PNG_RADAR_POWER = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv
                     cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
 
 
-def _write_png(path: Path, img: np.ndarray, params: list[int] = _PNG_TRUTH) -> None:
-    ok, buf = cv2.imencode(".png", img, params)
-    if not ok:
-        raise OSError(f"{path}: could not encode PNG")
+@dataclass(frozen=True)
+class PngStyle:
+    """How one kind of image is written: pipeline.sim.png's row filter and isal level, and the
+    cv2.imencode settings of the reference path (RSS_ISAL=0); both give the same pixels."""
+
+    filt: int
+    level: int
+    cv2_params: tuple[int, ...]
+
+
+# Measured on the default drive's images (median ms / kB per image, cv2 with the reference
+# settings -> isal): a 1280x960 Bayer frame 2.9 / 35 -> 0.3 / 35 (Sub rows: 30 kB but larger
+# on the mono cameras' frames); a label map 2.1 / 17 -> 0.25 / 11 (rows unfiltered, so
+# stages._inflate.read_plain_png reads them); a radar truth 3.9 / 12 -> 0.6 / 23 (ISA-L has no
+# RLE strategy: larger, still ~3% of the scan's power PNG); the radar power image 19 / 718 ->
+# 7 / 716 (Sub rows, which stack's reader unfilters; unfiltered: 5.6 ms but 782 kB). Level 0
+# is no faster than 1 and larger, 2 no smaller, 3 5-8x slower.
+PNG_BAYER = PngStyle(png.FILTER_NONE, 1, tuple(_PNG_TRUTH))
+PNG_LABEL = PngStyle(png.FILTER_NONE, 1, tuple(_PNG_TRUTH))
+PNG_RADAR_TRUTH = PngStyle(png.FILTER_NONE, 1, tuple(_PNG_RADAR_TRUTH))
+PNG_RADAR_POWER = PngStyle(png.FILTER_SUB, 1, tuple(_PNG_RADAR_POWER))
+
+
+def _write_png(path: Path, img: np.ndarray, style: PngStyle | list[int] = PNG_LABEL) -> None:
+    """img as a PNG at path (through a temporary name): pipeline.sim.png with the style's
+    settings, or cv2.imencode with its cv2 settings (RSS_ISAL=0, or a cv2 parameter list)."""
+    if isinstance(style, PngStyle):
+        data = png.png_bytes(img, style.filt, style.level, list(style.cv2_params))
+    else:
+        data = png.png_bytes(img, 0, 0, list(style), reference=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(buf.tobytes())
+    tmp.write_bytes(data)
     tmp.replace(path)
 
 
@@ -127,10 +153,10 @@ def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
             ts, enc, power, truth, visible, visible_beam = radar.simulate_scan(
                 world, route, calib.T_vehicle_sensor("radar"), t, rng)
             scan = RadarScan(timestamps=ts, encoder=enc, valid=np.ones(len(ts), bool), power=power)
-            _write_png(out / "radar" / f"{t}.png", encode_radar(scan), _PNG_RADAR_POWER)
-            _write_png(out / "sim" / "radar" / f"{t}.png", truth, _PNG_RADAR_TRUTH)
-            _write_png(out / "sim" / "radar_visible" / f"{t}.png", visible, _PNG_RADAR_TRUTH)
-            _write_png(out / "sim" / "radar_visible_beam" / f"{t}.png", visible_beam, _PNG_RADAR_TRUTH)
+            _write_png(out / "radar" / f"{t}.png", encode_radar(scan), PNG_RADAR_POWER)
+            _write_png(out / "sim" / "radar" / f"{t}.png", truth, PNG_RADAR_TRUTH)
+            _write_png(out / "sim" / "radar_visible" / f"{t}.png", visible, PNG_RADAR_TRUTH)
+            _write_png(out / "sim" / "radar_visible_beam" / f"{t}.png", visible_beam, PNG_RADAR_TRUTH)
             names.append(int(ts[0]))
         elif sensor.startswith("velodyne"):
             scan = lidar.simulate_scan(world, route, calib.T_vehicle_sensor(sensor), t, VELODYNE_AZ0, rng)
@@ -152,8 +178,8 @@ def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
             T_wc = route.poses(np.array([t]))[0] @ calib.T_vehicle_sensor(stem)
             frame = camera.render_code(world, T_wc, t, camera.Pinhole(fx, fy, cx, cy, w, h), obj_seed=seed)
             noise = look.sensor_noise(seed, sensor, t)
-            _write_png(out / sensor / f"{t}.png", camera.bayer_from_code(frame, pattern, noise))
-            _write_png(out / "sim" / sensor / f"{t}.png", camera.label_from_code(frame))
+            _write_png(out / sensor / f"{t}.png", camera.bayer_from_code(frame, pattern, noise), PNG_BAYER)
+            _write_png(out / "sim" / sensor / f"{t}.png", camera.label_from_code(frame), PNG_LABEL)
             names.append(int(t))
     return sensor, names
 
@@ -336,6 +362,8 @@ def simulate(out: str | os.PathLike, preset: str = "default", seconds: float | N
     """Write a complete synthetic drive at `out` (RobotCar layout + sim/ ground truth) and its
     calibration (extrinsics/, models/) in out's parent. Returns the sequence directory."""
     p, seconds, workers = resolve_args(preset, seconds, workers)
+    if not png.REFERENCE:
+        png.isal_zlib()                    # MissingIsal here, not in a worker
     out, seed = Path(out), int(seed)
     sched = schedule(seconds)
     out.parent.mkdir(parents=True, exist_ok=True)
