@@ -23,6 +23,7 @@ from pipeline.classes import TRAIN_ID
 from pipeline.numba_kernels import jit
 
 from ._words import load8
+from .oracle_swaps import _find, join_touching_runs
 
 # What a network loses into its surroundings: thin structures and small objects. The
 # surroundings themselves (road, sidewalk, building, vegetation, terrain, sky) and the large
@@ -46,14 +47,6 @@ def erasable_table(classes: tuple[int, ...] = ERASE_CLASSES) -> np.ndarray:
 
 
 _ERASABLE = erasable_table()
-
-
-@jit
-def _find(parent, p):
-    while parent[p] != p:
-        parent[p] = parent[parent[p]]          # path halving
-        p = parent[p]
-    return p
 
 
 @jit
@@ -107,19 +100,7 @@ def _components(row, start, end, cls, first):
     (diagonals included: 8-connectivity) join by union-find; a root is its component's first run."""
     n = row.size
     parent = np.arange(n).astype(np.int64)
-    H = first.size - 1
-    for i in range(1, H):
-        a = first[i - 1]
-        for r in range(first[i], first[i + 1]):
-            while a < first[i] and end[a] < start[r]:    # ends left of column start - 1
-                a += 1
-            b = a
-            while b < first[i] and start[b] <= end[r]:   # starts by column end (the diagonal)
-                if cls[b] == cls[r]:
-                    x, y = _find(parent, b), _find(parent, r)
-                    if x != y:
-                        parent[max(x, y)] = min(x, y)
-                b += 1
+    join_touching_runs(first, start, end, cls, parent)
     comp = np.empty(n, np.int64)
     n_comp = 0
     for r in range(n):                                   # roots come before their runs

@@ -95,6 +95,26 @@ def _find(parent, p):
 
 
 @jit
+def join_touching_runs(first, start, end, cls, parent) -> None:
+    """Union-find over row runs (run r spans columns start[r]..end[r]-1 of its row, the runs of
+    row i are first[i]..first[i+1]-1): each run joins the same-class runs of the row above that
+    touch it, diagonals included (8-connectivity); a root is the smallest index of its set."""
+    H = first.size - 1
+    for i in range(1, H):
+        a = first[i - 1]
+        for r in range(first[i], first[i + 1]):
+            while a < first[i] and end[a] < start[r]:    # ends left of column start - 1
+                a += 1
+            b = a
+            while b < first[i] and start[b] <= end[r]:   # starts by column end (the diagonal)
+                if cls[b] == cls[r]:
+                    x, y = _find(parent, b), _find(parent, r)
+                    if x != y:
+                        parent[max(x, y)] = min(x, y)
+                b += 1
+
+
+@jit
 def _component_counts(small, counts) -> None:
     """counts[c] += the number of 8-connected components of the pixels of class c. Rows are
     cut into runs of one class; a run joins (union-find) the same-class runs of the row above
@@ -118,18 +138,7 @@ def _component_counts(small, counts) -> None:
             n += 1
             j = k
     first[H] = n
-    for i in range(1, H):
-        a = first[i - 1]
-        for r in range(first[i], first[i + 1]):
-            while a < first[i] and end[a] < start[r]:    # ends left of column start - 1
-                a += 1
-            b = a
-            while b < first[i] and start[b] <= end[r]:   # starts by column end (the diagonal)
-                if cls[b] == cls[r]:
-                    x, y = _find(parent, b), _find(parent, r)
-                    if x != y:
-                        parent[max(x, y)] = min(x, y)
-                b += 1
+    join_touching_runs(first, start, end, cls, parent)
     for r in range(n):
         if parent[r] == r:
             counts[cls[r]] += 1
