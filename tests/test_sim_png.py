@@ -157,7 +157,7 @@ def test_drive_styles_match_the_reference(tmp_path, style):
     img[:, 2000:] = 0
     for im in (img, img[:333, :1281]):
         drive._write_png(tmp_path / "new.png", im, st)
-        drive._write_png(tmp_path / "ref.png", im, list(st.cv2_params))
+        drive._write_png(tmp_path / "ref.png", im, st, reference=True)
         assert np.array_equal(png.png_bytes(im, st.filt, st.level, list(st.cv2_params), reference=True),
                               cv2.imencode(".png", im, list(st.cv2_params))[1].tobytes())
         new = cv2.imread(str(tmp_path / "new.png"), cv2.IMREAD_UNCHANGED)

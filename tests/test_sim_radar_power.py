@@ -45,12 +45,11 @@ def test_radar_pngs_round_trip(tmp_path):
     scan = RadarScan(timestamps=ts, encoder=radar.encoder_values(), valid=np.ones(N_AZIMUTHS, bool), power=power)
     import cv2
     truth = np.repeat(np.array([0, 3, 255], np.uint8), [1000, 40, N_BINS - 1040])[None].repeat(N_AZIMUTHS, 0)
-    for p_style, t_style in ((drive.PNG_RADAR_POWER, drive.PNG_RADAR_TRUTH),             # pipeline.sim.png
-                             (drive._PNG_RADAR_POWER, drive._PNG_RADAR_TRUTH)):          # the cv2 reference
-        drive._write_png(tmp_path / "p.png", encode_radar(scan), p_style)
+    for reference in (False, True):          # pipeline.sim.png, then the cv2 reference
+        drive._write_png(tmp_path / "p.png", encode_radar(scan), drive.PNG_RADAR_POWER, reference=reference)
         back = load_radar(tmp_path / "p.png")
         assert np.array_equal(back.power, power) and np.array_equal(back.timestamps, ts)
-        drive._write_png(tmp_path / "t.png", truth, t_style)
+        drive._write_png(tmp_path / "t.png", truth, drive.PNG_RADAR_TRUTH, reference=reference)
         assert np.array_equal(cv2.imread(str(tmp_path / "t.png"), cv2.IMREAD_UNCHANGED), truth)
 
 

@@ -122,13 +122,10 @@ PNG_RADAR_TRUTH = PngStyle(png.FILTER_NONE, 1, tuple(_PNG_RADAR_TRUTH))
 PNG_RADAR_POWER = PngStyle(png.FILTER_SUB, 1, tuple(_PNG_RADAR_POWER))
 
 
-def _write_png(path: Path, img: np.ndarray, style: PngStyle | list[int] = PNG_LABEL) -> None:
+def _write_png(path: Path, img: np.ndarray, style: PngStyle = PNG_LABEL, reference: bool | None = None) -> None:
     """img as a PNG at path (through a temporary name): pipeline.sim.png with the style's
-    settings, or cv2.imencode with its cv2 settings (RSS_ISAL=0, or a cv2 parameter list)."""
-    if isinstance(style, PngStyle):
-        data = png.png_bytes(img, style.filt, style.level, list(style.cv2_params))
-    else:
-        data = png.png_bytes(img, 0, 0, list(style), reference=True)
+    settings, or cv2.imencode with its cv2 settings (``reference``; None: RSS_ISAL=0)."""
+    data = png.png_bytes(img, style.filt, style.level, list(style.cv2_params), reference=reference)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)
     tmp.replace(path)

@@ -50,7 +50,7 @@ def run() -> list[Row]:
         rows.append(Row("sim", "radar power PNG as the drive writes it (pipeline.sim.png, ISA-L)", 1e3 * median_time(
             lambda: _write_png(tmp / "p.png", raw, PNG_RADAR_POWER), repeat=5), "ms/scan",
             "cv2.imencode, the RSS_ISAL=0 reference", 1e3 * median_time(
-                lambda: _write_png(tmp / "p.png", raw, list(PNG_RADAR_POWER.cv2_params)), repeat=5)))
+                lambda: _write_png(tmp / "p.png", raw, PNG_RADAR_POWER, reference=True), repeat=5)))
         T_vl = calib.T_vehicle_sensor("velodyne_left")
         sc = lidar.simulate_scan(world, route, T_vl, t, np.pi, rng_for(0, "b"))
         pts, inten, _ = lidar.points_from_raw(sc.ranges, sc.azimuth, sc.intensity, sc.label)
@@ -74,7 +74,7 @@ def run() -> list[Row]:
             def head_frame() -> None:                   # the same before render_code / unfiltered PNGs
                 label, rgb = camera.render(world, T_wc, t, pin)
                 save_bayer_image(tmp / "b.png", rgb, pattern)
-                _write_png(tmp / "l.png", label, list(PNG_LABEL.cv2_params))
+                _write_png(tmp / "l.png", label, PNG_LABEL, reference=True)
 
             t_head = median_time(head_frame, repeat=5)
             rows.append(Row("sim", f"{cam_dir} frame as the drive writes it (code image, Bayer + label PNGs)",
