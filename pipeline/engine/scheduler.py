@@ -8,6 +8,7 @@ import contextlib
 import logging
 import os
 import sys
+import uuid
 from typing import Any, Callable, Iterator, Protocol
 
 from pipeline.engine.tasks import THREAD_ENV, pin_threads, warm_imports
@@ -97,6 +98,11 @@ def _run_side(side: Side | None) -> None:
             side.put(name, result)
 
 
+def _fresh_token() -> str:
+    """A suffix for this call's task keys: a cluster shared with other clients may hold older keys."""
+    return uuid.uuid4().hex[:8]
+
+
 class DistributedExecutor:
     """Submits the whole graph at once to a distributed client and reports results as they come."""
 
@@ -131,13 +137,11 @@ class DistributedExecutor:
         results as they come. The next chunk is taken from ``chunks`` (planned) while the
         tasks already submitted run; a chunk's graph may hold earlier chunks' futures. The
         ``side`` tasks are submitted as they become ready, until all are over."""
-        import uuid
-
         from distributed import as_completed
 
         live: dict[str, Any] = {}
         beside: dict[str, str] = {}         # side task key -> its name
-        token = uuid.uuid4().hex[:8]        # a cluster shared with other clients may hold older keys
+        token = _fresh_token()
         done = as_completed(with_results=False)
         it = iter(chunks)
         nxt = next(it, None)
@@ -180,9 +184,7 @@ class DistributedExecutor:
         key the tasks), as they finish: (index, result or the exception the task ended with)."""
         from distributed import as_completed
 
-        import uuid
-
-        token = uuid.uuid4().hex[:8]    # a cluster shared with other clients may hold older keys
+        token = _fresh_token()
         keys = [f"{n}-{token}" for n in names] if names else None
         futures = self.client.map(fn, jobs, pure=False, key=keys) if keys else \
             self.client.map(fn, jobs, pure=False)
