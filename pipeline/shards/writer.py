@@ -83,8 +83,8 @@ class _ShardResult:
     counts: np.ndarray
     truth_counts: np.ndarray | None
     rows: dict[str, np.ndarray]
-    sha256: str = ""
-    bytes: int = 0
+    sha256: str
+    bytes: int
 
 
 def _write_shard(path: Path, metas: Sequence[SampleMeta], *, split: str, fingerprint: str,
