@@ -19,13 +19,14 @@ import numpy as np
 from pipeline.classes import TRAIN_ID
 from pipeline.sim import decals, look
 from pipeline.sim.frame import NO_NOISE, Frame, Noise, bayer_from_code, label_from_code, rgb_from_code
-from pipeline.sim.raster import SHIFT, faces_kernel, ground_kernel, windows_kernel
+from pipeline.sim.raster import faces_kernel, ground_kernel, windows_kernel
+from pipeline.sim.prisms import visible_faces
+from pipeline.sim.screen import NEAR_M, screen_polys
 from pipeline.sim.world import FRONT, P, ROAD_HALF_M, World
 
 __all__ = ["Frame", "Noise", "Pinhole", "bayer_from_code", "label_from_code", "render", "render_code",
            "rgb_from_code"]
 
-NEAR_M = 0.1
 FAR_M = 200.0
 SKY = TRAIN_ID["sky"]
 # slots of the code image (uint16): the road beyond the ground squares, the sky, then the ground
@@ -45,69 +46,16 @@ class Pinhole:
     height: int
 
 
-def _clip_near(poly: np.ndarray) -> np.ndarray:
-    """Sutherland-Hodgman clip of a camera-frame polygon (n,3) to x >= NEAR_M."""
-    out = []
-    n = len(poly)
-    for i in range(n):
-        a, b = poly[i], poly[(i + 1) % n]
-        ina, inb = a[0] >= NEAR_M, b[0] >= NEAR_M
-        if ina:
-            out.append(a)
-        if ina != inb:
-            f = (NEAR_M - a[0]) / (b[0] - a[0])
-            out.append(a + f * (b - a))
-    return np.array(out) if out else np.zeros((0, 3))
-
-
-def _project(pc: np.ndarray, cam: Pinhole) -> np.ndarray:
-    return np.stack([cam.fx * pc[..., 1] / pc[..., 0] + cam.cx, cam.fy * pc[..., 2] / pc[..., 0] + cam.cy], -1)
-
-
 def _view_planes(cam: Pinhole, margin_px: float = 4.0) -> np.ndarray:
     """Camera-frame half-spaces n . p >= d (rows n_x, n_y, n_z, d, |n| = 1) outside which no
     point projects into the image (or lies in front of the near plane): left, right, top and
-    bottom widened by margin_px pixels beyond the half pixel _screen_polys keeps, and the near
+    bottom widened by margin_px pixels beyond the half pixel screen.screen_polys keeps, and the near
     plane."""
     W, H = cam.width, cam.height
     n = np.array([[cam.cx + 0.5 + margin_px, cam.fx, 0.0], [W - 0.5 - cam.cx + margin_px, -cam.fx, 0.0],
                   [cam.cy + 0.5 + margin_px, 0.0, cam.fy], [H - 0.5 - cam.cy + margin_px, 0.0, -cam.fy]])
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     return np.r_[np.c_[n, np.zeros(4)], [[1.0, 0.0, 0.0, NEAR_M]]]
-
-
-def _faces(world: World, t_us: int, o_w: np.ndarray, reach: float, view: tuple | None = None):
-    """World-frame faces visible from o_w (back faces culled): list of (F, M, 3) vertex arrays,
-    world normals (F, 3), trainIds (F,), object ids (F,). view = (R_cw, t_cw, planes of
-    _view_planes) also drops the objects whose bounding sphere lies wholly outside one of the
-    planes (with 1 mm to spare): none of their faces would reach _screen_polys' output, and the
-    others keep their order."""
-    c = world.centres_at(t_us)
-    near = np.nonzero(np.linalg.norm(c - o_w[:2], axis=1) - world.radius < reach)[0]
-    if view is not None:
-        R_cw, t_cw, planes = view
-        m_c = np.c_[c[near], 0.5 * (world.z_top[near] + world.z_bot[near])] @ R_cw.T + t_cw
-        rho = np.hypot(world.radius[near], 0.5 * (world.z_top[near] - world.z_bot[near]))
-        out = (m_c @ planes[:, :3].T - planes[:, 3] < -(rho[:, None] + 1e-3)).any(axis=1)
-        near = near[~out]
-    V = world.verts_at(t_us, near)                                # (K, M, 2)
-    M = V.shape[1]
-    zt, zb = world.z_top[near], world.z_bot[near]
-    E = np.roll(V, -1, axis=1) - V
-    Nxy = np.stack([E[..., 1], -E[..., 0]], axis=-1)
-    # every edge of the padded polygon that has a length (the closing edge is the last one)
-    facing = ((o_w[None, None, :2] - V) * Nxy).sum(-1) > 1e-9
-    kk, jj = np.nonzero(facing & (np.linalg.norm(E, axis=-1) > 1e-6))
-    a, b = V[kk, jj], np.roll(V, -1, axis=1)[kk, jj]
-    side = np.stack([np.c_[a, zt[kk]], np.c_[b, zt[kk]], np.c_[b, zb[kk]], np.c_[a, zb[kk]]], axis=1)
-    n_side = np.c_[Nxy[kk, jj] / np.linalg.norm(Nxy[kk, jj], axis=1, keepdims=True), np.zeros(len(kk))]
-    top = np.nonzero(o_w[2] < zt)[0]
-    bot = np.nonzero(o_w[2] > zb)[0]
-    caps = np.concatenate([np.concatenate([V[top], zt[top, None, None].repeat(M, 1)], -1),
-                           np.concatenate([V[bot], zb[bot, None, None].repeat(M, 1)], -1)])
-    n_caps = np.r_[np.tile([0.0, 0.0, -1.0], (len(top), 1)), np.tile([0.0, 0.0, 1.0], (len(bot), 1))]
-    ids = np.r_[near[kk], near[top], near[bot]]
-    return [side, caps], np.r_[n_side, n_caps], world.train_id[ids], ids
 
 
 def _ground_polys(o_w: np.ndarray, reach: float):
@@ -124,51 +72,6 @@ def _ground_polys(o_w: np.ndarray, reach: float):
                 cls.append(c)
                 keys.append(((i & 0xFFFFF) << 24 | (j & 0xFFFFF) << 4) + c)
     return polys, cls, keys
-
-
-def _fixed(uv: np.ndarray) -> np.ndarray:
-    """Pixel coordinates -> cv2 fixed point (SHIFT fractional bits), int32, clamped."""
-    return np.clip(np.round(uv * float(1 << SHIFT)), -(1 << 26), 1 << 26).astype(np.int32)
-
-
-def _screen_polys(faces_c: np.ndarray, cam: Pinhole):
-    """Camera-frame faces (F, n, 3) -> face indices, min depths, pixel bounding boxes (lo, hi)
-    and pixel polygons (fixed point, all vertices in one (P, 2) int32 array; polygon j is
-    pts[start[j]:start[j] + count[j]]), for faces in front of the near plane whose box meets
-    the image (faces crossing the near plane are clipped)."""
-    x = faces_c[..., 0]
-    n = faces_c.shape[1]
-    xmin, xmax = x.min(axis=1), x.max(axis=1)
-    idx, dmin, los, his, pts, counts = [], [], [], [], [], []
-    inside = np.nonzero(xmin >= NEAR_M)[0]
-    if len(inside):
-        uv = _project(faces_c[inside], cam)
-        lo, hi = uv.min(axis=1), uv.max(axis=1)
-        vis = (hi[:, 0] >= -0.5) & (hi[:, 1] >= -0.5) & (lo[:, 0] <= cam.width - 0.5) & (lo[:, 1] <= cam.height - 0.5)
-        k = np.nonzero(vis)[0]
-        idx.append(inside[k])
-        dmin.append(xmin[inside[k]])
-        los.append(lo[k])
-        his.append(hi[k])
-        pts.append(_fixed(uv[k]).reshape(-1, 2))
-        counts.append(np.full(len(k), n, np.int64))
-    for i in np.nonzero((xmin < NEAR_M) & (xmax > NEAR_M))[0]:
-        pc = _clip_near(faces_c[i])
-        if len(pc) >= 3:
-            uv = _project(pc, cam)
-            idx.append(np.array([i]))
-            dmin.append(np.array([NEAR_M]))
-            los.append(uv.min(axis=0)[None])
-            his.append(uv.max(axis=0)[None])
-            pts.append(_fixed(uv))
-            counts.append(np.array([len(uv)], np.int64))
-    count = np.concatenate(counts) if counts else np.zeros(0, np.int64)
-    if not len(count):
-        return (np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)),
-                np.zeros((0, 2), np.int32), count, count)
-    start = np.r_[0, np.cumsum(count)[:-1]].astype(np.int64)
-    return (np.concatenate(idx), np.concatenate(dmin), np.concatenate(los), np.concatenate(his),
-            np.concatenate(pts), start, count)
 
 
 def _draw_faces(zbuf: np.ndarray, code: np.ndarray, box: tuple, cmax: np.ndarray, coeffs: tuple,
@@ -209,7 +112,7 @@ def _draw_ground(zbuf: np.ndarray, code: np.ndarray, T_wc: np.ndarray, cam: Pinh
     t_cw = -R_cw @ o_w
     gA, gB, gC = (np.float32(c) for c in _plane_coeffs(cam, T_wc[2, :3], np.array(-o_w[2])))
     gpolys, gcls, gkeys = _ground_polys(o_w, FAR_M)
-    gi, _, _, _, pts, start, count = _screen_polys(np.array(gpolys) @ R_cw.T + t_cw, cam)
+    gi, _, _, _, pts, start, count = screen_polys(np.array(gpolys) @ R_cw.T + t_cw, cam)
     tid = np.asarray(gcls, np.int64)[gi]
     slots = (FIRST_SLOT + np.arange(len(gi))).astype(np.uint16)
     ground_kernel(zbuf, code, gA, gB, gC, np.float32(1.0 / 2000.0), np.uint16(ROAD_SLOT), np.uint16(SKY_SLOT),
@@ -241,7 +144,7 @@ def _draw_objects(zbuf: np.ndarray, code: np.ndarray, world: World, T_wc: np.nda
     H, W = zbuf.shape
     R_cw, o_w = T_wc[:3, :3].T, T_wc[:3, 3]
     t_cw = -R_cw @ o_w
-    (side, caps), n_w, tid, ids = _faces(world, t_us, o_w, FAR_M, (R_cw, t_cw, _view_planes(cam)))
+    (side, caps), n_w, tid, ids = visible_faces(world, t_us, o_w, FAR_M, (R_cw, t_cw, _view_planes(cam)))
     n_c = n_w @ R_cw.T
     parts = []
     nside = len(side)
@@ -249,7 +152,7 @@ def _draw_objects(zbuf: np.ndarray, code: np.ndarray, world: World, T_wc: np.nda
     for off, group in ((0, side), (nside, caps)):
         if len(group):
             gc = group @ R_cw.T + t_cw
-            fi, dm, lo, hi, pts, start, count = _screen_polys(gc, cam)
+            fi, dm, lo, hi, pts, start, count = screen_polys(gc, cam)
             parts.append((fi + off, dm, lo, hi, pts, start + npts, count, gc[fi, 0], gc[fi, :, 0].mean(axis=1)))
             npts += len(pts)
     if not (parts and sum(len(p[0]) for p in parts)):

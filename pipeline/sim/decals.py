@@ -69,7 +69,7 @@ def _object_windows(world: World, seed: int) -> tuple[np.ndarray, np.ndarray, np
 def windows(world: World, side: np.ndarray, face: np.ndarray, tid: np.ndarray, ids: np.ndarray, depth: np.ndarray,
             fy: float, seed: int) -> Windows:
     """The window grids of the drawn side faces side[face] (side: world quads (F, 4, 3) as
-    camera._faces gives them: a at z top, b at z top, b at z bottom, a at z bottom; tid, ids,
+    prisms.visible_faces gives them: a at z top, b at z top, b at z bottom, a at z bottom; tid, ids,
     depth of the face's centre per drawn face) of `world`'s objects, nearest faces first while
     their windows fit MAX_DECALS; facade storeys and columns per building, none where a window
     (half a storey) would be less than WINDOW_MIN_PX tall on screen."""

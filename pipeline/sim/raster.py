@@ -48,22 +48,26 @@ def _span(zbuf, code, y, xa, xb, ox, oy, mode, a, b, c, fc, mt, uu, vv):
     """_put over the pixels xa..xb of row y, written without branches (every pixel stored, with
     its old or new value) so that the loop vectorises."""
     gy = y + oy
-    zr, cr = zbuf[gy], code[gy]
+    lo, hi = xa + ox, xb + ox + 1
+    # row slices indexed from 0: numba's wraparound of a possibly negative index (range from
+    # lo) kept the loops scalar, ~2.6 ns a pixel instead of ~0.4
+    zr, cr = zbuf[gy, lo:hi], code[gy, lo:hi]
     if mode == 0:
-        for gx in range(xa + ox, xb + ox + 1):
-            cr[gx] = fc if zr[gx] != 0.0 else cr[gx]
+        for k in range(hi - lo):
+            cr[k] = fc if zr[k] != 0.0 else cr[k]
     elif mode == 2:
-        for gx in range(xa + ox, xb + ox + 1):
-            cr[gx] = fc if cr[gx] == mt else cr[gx]
+        for k in range(hi - lo):
+            cr[k] = fc if cr[k] == mt else cr[k]
     else:
         bv = b * vv[gy]
-        for gx in range(xa + ox, xb + ox + 1):
-            inv = a * uu[gx] + bv
+        ur = uu[lo:hi]
+        for k in range(hi - lo):
+            inv = a * ur[k] + bv
             inv += c
-            z = zr[gx]
+            z = zr[k]
             m = inv > z
-            zr[gx] = inv if m else z
-            cr[gx] = fc if m else cr[gx]
+            zr[k] = inv if m else z
+            cr[k] = fc if m else cr[k]
 
 
 @_jit_inline
@@ -222,8 +226,8 @@ def faces_kernel(zbuf, code, X0, X1, Y0, Y1, cm, A, B, C, pts, start, count, ord
         c = cm[q]
         hit = False                             # not (cm <= min of the box): some pixel is farther
         for y in range(y0, y1):
-            zr = zbuf[y]
-            for x in range(x0, x1):
+            zr = zbuf[y, x0:x1]                 # indexed from 0: vectorises (see _span)
+            for x in range(x1 - x0):
                 hit |= not c <= zr[x]
             if hit:
                 break
@@ -270,7 +274,7 @@ def windows_kernel(zbuf, code, R, t, fx, fy, cx, cy, near, a, b, zb, n_col, n_ro
     """Paint the windows of decals.Windows (a, b, zb, n_col, n_row, du, dh, frac per face) in
     paint[f] over the pixels that show match[f]: window (i, k) of face f is the quad of
     decals.window_quads, taken to the camera frame (R, t: world -> camera), projected by the
-    pinhole (fx, fy, cx, cy), rounded to fixed point like camera._fixed and filled like
+    pinhole (fx, fy, cx, cy), rounded to fixed point like screen.fixed and filled like
     cv2.fillPoly; a window reaching in front of `near` is left out. zbuf is not used."""
     H, W = code.shape
     uu = np.zeros(1, np.float32)
