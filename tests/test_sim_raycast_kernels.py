@@ -149,3 +149,21 @@ def test_candidates_kernel_equals_reference(monkeypatch, scene):
             _use_kernels(monkeypatch, on)
             out[on] = raycast.candidates(world, origin, t, reach)
         np.testing.assert_array_equal(out[False], out[True])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_points_from_raw_kernel_equals_reference(seed: int):
+    """The .bin points of a raw scan: random ranges around the 1 m cut (raw 500), azimuths and
+    intensities; the same float32 bytes either way."""
+    rng = np.random.default_rng(seed)
+    N = int(rng.integers(1, 1200))
+    ranges = rng.integers(0, 65536, (32, N)).astype(np.uint16)
+    ranges[rng.random((32, N)) < 0.3] = 0
+    ranges[rng.random((32, N)) < 0.05] = rng.choice([499, 500, 501], 1)
+    azimuth = rng.integers(0, 36000, N).astype(np.uint16)
+    inten = rng.integers(0, 102, (32, N)).astype(np.uint8)
+    label = rng.integers(0, 256, (32, N)).astype(np.uint8)
+    got = lidar.points_from_raw(ranges, azimuth, inten, label, kernel=True)
+    ref = lidar.points_from_raw(ranges, azimuth, inten, label, kernel=False)
+    for a, b in zip(got, ref):
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()

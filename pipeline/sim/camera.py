@@ -13,6 +13,7 @@ in the camera frame x fwd, y right, z down)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -60,10 +61,18 @@ def _view_planes(cam: Pinhole, margin_px: float = 4.0) -> np.ndarray:
 
 def _ground_polys(o_w: np.ndarray, reach: float):
     """Sidewalk and terrain squares (z = 0) of the blocks near o_w (road is the background):
-    the polygons, their trainIds and keys (a number per block and class, the colour's hash)."""
-    polys, cls, keys = [], [], []
+    the polygons (n, 4, 3), their trainIds and keys (a number per block and class, the colour's
+    hash), read-only arrays."""
     i0, i1 = int(np.floor((o_w[0] - reach) / P)), int(np.floor((o_w[0] + reach) / P))
     j0, j1 = int(np.floor((o_w[1] - reach) / P)), int(np.floor((o_w[1] + reach) / P))
+    return _ground_squares(i0, i1, j0, j1)
+
+
+@lru_cache(maxsize=64)
+def _ground_squares(i0: int, i1: int, j0: int, j1: int) -> tuple:
+    """_ground_polys' squares of blocks i0..i1 x j0..j1 (the same for every frame of a stretch
+    of road: cached, ~0.35 ms a frame of Python loops before)."""
+    polys, cls, keys = [], [], []
     for i in range(i0, i1 + 1):
         for j in range(j0, j1 + 1):
             for m, c in ((ROAD_HALF_M, TRAIN_ID["sidewalk"]), (FRONT, TRAIN_ID["terrain"])):
@@ -71,7 +80,10 @@ def _ground_polys(o_w: np.ndarray, reach: float):
                 polys.append(np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], dtype=np.float64))
                 cls.append(c)
                 keys.append(((i & 0xFFFFF) << 24 | (j & 0xFFFFF) << 4) + c)
-    return polys, cls, keys
+    out = (np.array(polys), np.asarray(cls, np.int64), np.asarray(keys, np.int64))
+    for a in out:
+        a.setflags(write=False)
+    return out
 
 
 def _draw_faces(zbuf: np.ndarray, code: np.ndarray, box: tuple, cmax: np.ndarray, coeffs: tuple,
@@ -112,8 +124,8 @@ def _draw_ground(zbuf: np.ndarray, code: np.ndarray, T_wc: np.ndarray, cam: Pinh
     t_cw = -R_cw @ o_w
     gA, gB, gC = (np.float32(c) for c in _plane_coeffs(cam, T_wc[2, :3], np.array(-o_w[2])))
     gpolys, gcls, gkeys = _ground_polys(o_w, FAR_M)
-    gi, _, _, _, pts, start, count = screen_polys(np.array(gpolys) @ R_cw.T + t_cw, cam)
-    tid = np.asarray(gcls, np.int64)[gi]
+    gi, _, _, _, pts, start, count = screen_polys(gpolys @ R_cw.T + t_cw, cam)
+    tid = gcls[gi]
     slots = (FIRST_SLOT + np.arange(len(gi))).astype(np.uint16)
     ground_kernel(zbuf, code, gA, gB, gC, np.float32(1.0 / 2000.0), np.uint16(ROAD_SLOT), np.uint16(SKY_SLOT),
                   pts, start, count, np.arange(len(gi)), slots)
@@ -121,7 +133,7 @@ def _draw_ground(zbuf: np.ndarray, code: np.ndarray, T_wc: np.ndarray, cam: Pinh
     # camera's near ground does not take the haze of the far ground at the other end of its row
     inv = np.maximum(gA * 0.0, gA * np.float64(cam.width - 1)) + gB * np.arange(cam.height, dtype=np.float64) + gC
     fade = look.haze(np.where(inv > 1.0 / 2000.0, 1.0 / np.maximum(inv, 1e-9), 2000.0), obj_seed)
-    keys = tuple(np.asarray(gkeys, np.int64)[gi].tolist())
+    keys = tuple(gkeys[gi].tolist())
     return tid, look.ground_colours(keys, tuple(tid.tolist()), int(obj_seed)), fade
 
 

@@ -54,10 +54,22 @@ class LidarScan:
         return int(self.timestamps[len(self.timestamps) // 2])
 
 
-def points_from_raw(ranges: np.ndarray, azimuth: np.ndarray, intensity: np.ndarray, label: np.ndarray):
+def points_from_raw(ranges: np.ndarray, azimuth: np.ndarray, intensity: np.ndarray, label: np.ndarray,
+                    kernel: bool | None = None):
     """Points (M,3) float32 in the sensor frame, intensity (M,) float32, label (M,) for returns
     > 1 m in laser-major order (all firings of laser 0, then laser 1...): the real .bin order and
-    the SDK's raw-PNG maths, so the .bin equals velodyne_raw_to_points of the raw scan."""
+    the SDK's raw-PNG maths, so the .bin equals velodyne_raw_to_points of the raw scan. The
+    kernel (kernel None = RSS_NUMBA) takes numpy's sines and cosines per laser and firing and
+    does the reference's products per return (~1.1 -> ~0.2 ms a scan, the same bits)."""
+    if not (KERNELS if kernel is None else kernel):
+        return _points_reference(ranges, azimuth, intensity, label)
+    az = np.radians(azimuth.astype(np.float64) / 100.0)
+    el = HDL32E_ELEVATIONS
+    return _points_kernel(np.ascontiguousarray(ranges), np.ascontiguousarray(intensity), np.ascontiguousarray(label),
+                          np.cos(el), np.sin(el), np.sin(az), -np.cos(az), VELODYNE_Z_OFFSET)
+
+
+def _points_reference(ranges: np.ndarray, azimuth: np.ndarray, intensity: np.ndarray, label: np.ndarray):
     lz, col = np.nonzero(ranges > 500)          # raw range > 1 m (500 * 0.002 rounds to 1.0), laser-major
     r = ranges[lz, col].astype(np.float64) * 0.002
     az = np.radians(azimuth.astype(np.float64) / 100.0)
@@ -68,6 +80,32 @@ def points_from_raw(ranges: np.ndarray, azimuth: np.ndarray, intensity: np.ndarr
     pts[:, 1] = -np.cos(az)[col] * xy
     pts[:, 2] = np.sin(el)[lz] * r - VELODYNE_Z_OFFSET
     return pts, intensity[lz, col].astype(np.float32), label[lz, col]
+
+
+@jit
+def _points_kernel(ranges, intensity, label, cos_el, sin_el, sin_az, neg_cos_az, z_off):
+    """_points_reference return by return (laser-major), from its sine and cosine tables."""
+    L, N = ranges.shape
+    m = 0
+    for j in range(L):
+        for i in range(N):
+            m += ranges[j, i] > 500
+    pts = np.empty((m, 3), np.float32)
+    inten = np.empty(m, np.float32)
+    lab = np.empty(m, label.dtype)
+    q = 0
+    for j in range(L):
+        for i in range(N):
+            if ranges[j, i] > 500:
+                r = np.float64(ranges[j, i]) * 0.002
+                xy = cos_el[j] * r
+                pts[q, 0] = np.float32(sin_az[i] * xy)
+                pts[q, 1] = np.float32(neg_cos_az[i] * xy)
+                pts[q, 2] = np.float32(sin_el[j] * r - z_off)
+                inten[q] = np.float32(intensity[j, i])
+                lab[q] = label[j, i]
+                q += 1
+    return pts, inten, lab
 
 
 _EGO_CACHE: dict = {}
