@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.numba_kernels import jit, use_kernels
+from pipeline.sim.raycast import candidates
 from pipeline.sim.world import World
 
 
@@ -24,11 +25,11 @@ def visible_faces(world: World, t_us: int, o_w: np.ndarray, reach: float, view: 
     camera._view_planes) also drops the objects whose bounding sphere lies wholly outside one of
     the planes (with 1 mm to spare): none of their faces would reach screen.screen_polys'
     output, and the others keep their order. kernel None = RSS_NUMBA."""
-    c = world.centres_at(t_us)
-    near = np.nonzero(np.linalg.norm(c - o_w[:2], axis=1) - world.radius < reach)[0]
+    near = candidates(world, o_w, t_us, reach)          # |centres_at(t) - o_w| - radius < reach
     if view is not None:
         R_cw, t_cw, planes = view
-        m_c = np.c_[c[near], 0.5 * (world.z_top[near] + world.z_bot[near])] @ R_cw.T + t_cw
+        c = world.centre[near] + world.vel[near] * ((t_us - world.t0_us) / 1e6)      # centres_at(t)[near]
+        m_c = np.c_[c, 0.5 * (world.z_top[near] + world.z_bot[near])] @ R_cw.T + t_cw
         rho = np.hypot(world.radius[near], 0.5 * (world.z_top[near] - world.z_bot[near]))
         out = (m_c @ planes[:, :3].T - planes[:, 3] < -(rho[:, None] + 1e-3)).any(axis=1)
         near = near[~out]

@@ -151,12 +151,14 @@ def _blur_ground(signal, psf, ex, fade, rm2):
     row = np.empty(N, np.float32)
     for a in range(A):
         src = signal[a]
-        for i in range(N):
-            xp[c + i] = np.float32(src[i])
-        for b in range(nblk):
+        xr = xp[c:c + N]                         # slices indexed from 0, as below: a
+        for i in range(N):                       # computed index (c + i, b * B + m) may be
+            xr[i] = np.float32(src[i])           # negative to numba, which kept these
+        for b in range(nblk):                    # loops scalar (~1 ms a scan)
             f = False
+            blk = xp[b * B:(b + 1) * B]
             for m in range(B):
-                f |= xp[b * B + m] != 0
+                f |= blk[m] != 0
             nz[b] = f
         row[:] = 0.0
         b = 0
