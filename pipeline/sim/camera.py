@@ -47,6 +47,7 @@ class Pinhole:
     height: int
 
 
+@lru_cache(maxsize=16)
 def _view_planes(cam: Pinhole, margin_px: float = 4.0) -> np.ndarray:
     """Camera-frame half-spaces n . p >= d (rows n_x, n_y, n_z, d, |n| = 1) outside which no
     point projects into the image (or lies in front of the near plane): left, right, top and
@@ -56,7 +57,9 @@ def _view_planes(cam: Pinhole, margin_px: float = 4.0) -> np.ndarray:
     n = np.array([[cam.cx + 0.5 + margin_px, cam.fx, 0.0], [W - 0.5 - cam.cx + margin_px, -cam.fx, 0.0],
                   [cam.cy + 0.5 + margin_px, 0.0, cam.fy], [H - 0.5 - cam.cy + margin_px, 0.0, -cam.fy]])
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    return np.r_[np.c_[n, np.zeros(4)], [[1.0, 0.0, 0.0, NEAR_M]]]
+    planes = np.r_[np.c_[n, np.zeros(4)], [[1.0, 0.0, 0.0, NEAR_M]]]
+    planes.setflags(write=False)             # cached per camera: shared by its frames
+    return planes
 
 
 def _ground_polys(o_w: np.ndarray, reach: float):
@@ -211,6 +214,14 @@ def _draw_windows(zbuf: np.ndarray, code: np.ndarray, world: World, cam: Pinhole
     return tid[w.face], look.hazed(look.to_rgb(w.glass), haze[w.face], obj_seed)
 
 
+@lru_cache(maxsize=64)
+def _road_rgb(obj_seed: int) -> np.ndarray:
+    """The road's colour (1, 3) uint8: one per drive (read-only, cached)."""
+    road = look.to_rgb(look.materials(np.array([ROAD_KEY]), np.array([TRAIN_ID["road"]]), obj_seed, jitter=0.0))
+    road.setflags(write=False)
+    return road
+
+
 def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_seed: int = 0) -> Frame:
     """The render as a frame.Frame: the code image (H, W) uint16 of slots and each slot's
     trainId and colour (see label_from_code, bayer_from_code, render)."""
@@ -220,9 +231,8 @@ def render_code(world: World, T_wc: np.ndarray, t_us: int, cam: Pinhole, obj_see
     gtid, gcol, fade = _draw_ground(zbuf, code, T_wc, cam, obj_seed)
     ground = FIRST_SLOT + len(gtid)
     ftid, frgb = _draw_objects(zbuf, code, world, T_wc, t_us, cam, obj_seed, ground)
-    road = look.materials(np.array([ROAD_KEY]), np.array([TRAIN_ID["road"]]), obj_seed, jitter=0.0)   # one per drive
     label = np.r_[TRAIN_ID["road"], SKY, gtid, ftid].astype(np.uint8)
-    colour = np.concatenate([look.to_rgb(road), np.zeros((1, 3), np.uint8), look.to_rgb(gcol), frgb])
+    colour = np.concatenate([_road_rgb(int(obj_seed)), np.zeros((1, 3), np.uint8), look.to_rgb(gcol), frgb])
     sky = look.sky_rows(T_wc[:3, :3], cam.fy, cam.cy, H, obj_seed)
     return Frame(code=code, label=label, colour=colour, ground=ground, fade=fade, horizon=look.horizon(obj_seed),
                  sky_slot=SKY_SLOT, sky=sky)
