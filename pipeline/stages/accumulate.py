@@ -298,8 +298,8 @@ def _gather(item: Item, params: Params, ctx: RunContext, chain, T_vr: np.ndarray
     T_w_rscans = radar_poses_at(chain, T_vr, scan_ts, src) if scan_ts.size else np.zeros((0, 4, 4))
     parts, rays = [], []
     lut_key, origin_key = lut.tobytes(), tuple(origin)
-    for i, ((stage, key), ts, lidar, T_w_rs) in enumerate(zip(item.deps, scan_ts, m["scan_lidars"], T_w_rscans)):
-        path = ctx.upstream_output(stage, key)
+    paths = _upstream_paths(item.deps, ctx)
+    for i, (path, ts, lidar, T_w_rs) in enumerate(zip(paths, scan_ts, m["scan_lidars"], T_w_rscans)):
 
         def load(path=path, ts=int(ts), lidar=lidar, T_w_rs=T_w_rs) -> CachedScan:
             with_rays = None
@@ -307,15 +307,39 @@ def _gather(item: Item, params: Params, ctx: RunContext, chain, T_vr: np.ndarray
                 T_vl = _seq.extrinsics(m["sequence"], m["calibration"], lidar)
                 knots = origin_knots(chain, T_vl, ts, int(m["lidar_periods_us"].get(lidar, 0)), origin)
                 with_rays = dataclasses.replace(setup, knots=knots)
-            return load_scan(path, lut, origin, _shift(se3_inverse(T_w_rs), origin), with_rays)
+            return load_scan(Path(path), lut, origin, _shift(se3_inverse(T_w_rs), origin), with_rays)
 
-        c = SCAN_CACHE.get((str(path), os.path.getmtime(path), lut_key, origin_key, ray_key), load)
+        c = SCAN_CACHE.get((path, os.path.getmtime(path), lut_key, origin_key, ray_key), load)
         parts.append(c.static)
         if take_moving[i]:
             parts.append(c.moving)
         if take_rays[i]:
             rays.append(c.rays)
     return parts, rays
+
+
+_UPSTREAM_PATHS: dict[tuple[str, str], str] = {}
+
+
+def _upstream_paths(deps, ctx: RunContext) -> list[str]:
+    """``ctx.upstream_output`` of every dep, as strings, remembered per process: consecutive
+    radar scans share all but a few of their ~145 LiDAR scans, and each call builds a Path (7 ms
+    a radar scan in all). The engine's mapping is fixed for a run (its work dir and the stages'
+    extensions); the first dep is asked every time, and a different answer (another run in this
+    process) forgets the others, as does a long drive's 100 000th."""
+    if not deps:
+        return []
+    first = str(ctx.upstream_output(*deps[0]))
+    if _UPSTREAM_PATHS.get(deps[0]) != first or len(_UPSTREAM_PATHS) > 100_000:
+        _UPSTREAM_PATHS.clear()
+        _UPSTREAM_PATHS[deps[0]] = first
+    out = []
+    for dep in deps:
+        path = _UPSTREAM_PATHS.get(dep)
+        if path is None:
+            path = _UPSTREAM_PATHS[dep] = str(ctx.upstream_output(*dep))
+        out.append(path)
+    return out
 
 
 def window_masks(scan_ts: np.ndarray, t_radar: int, moving_window_s: float | None,

@@ -13,8 +13,8 @@ from . import freespace
 from pipeline.geometry.polar import azimuth_index, fast_azimuth_index, fast_cells, range_bin
 from pipeline.numba_kernels import use_kernels
 
-from .binning import azimuth_move_kernel, range_keep_kernel, resolve_cells, resolve_cells_fast
-from .point_gates import band_slack, centre_hits, centre_supported, in_beam, points_in_band
+from .binning import azimuth_move_kernel, keep_kernel, range_bin_kernel, resolve_cells, resolve_cells_fast
+from .point_gates import band_slack, centre_hits, centre_supported, points_in_band
 
 
 def _apply_rows(M, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> list[np.ndarray]:
@@ -61,9 +61,8 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     K = None if az_poses is None else mid_to_azimuth(T_mid, az_poses)
     slack = 0.0 if K is None else band_slack(K, height_band)
     fast = use_kernels(kernel)
-    q, cls = points_in_band(parts, np.asarray(T_mid, np.float64), lo - slack, hi + slack, fast)
-    if beam_elevation_deg is not None:
-        q, cls = in_beam(q, cls, float(beam_elevation_deg), fast)
+    q, cls = points_in_band(parts, np.asarray(T_mid, np.float64), lo - slack, hi + slack, fast,
+                            beam_deg=None if beam_elevation_deg is None else float(beam_elevation_deg))
     if fast:
         return _bin_fast(q, cls, azimuths, K, lo, hi, slack, rng, resolve, unlabelled, centre_support)
     x, y, z = q
@@ -106,22 +105,23 @@ def _bin_fast(q: np.ndarray, cls: np.ndarray, azimuths: np.ndarray, K: np.ndarra
               unlabelled: str, centre_support: tuple[float, int] | None = None
               ) -> tuple[np.ndarray, np.ndarray]:
     """The rest of ``accumulate_points`` with kernels for the per-point passes (azimuth pose,
-    exact band, range bin and compress, resolve); arctan2 and hypot stay numpy's."""
+    exact band; range bin; compress; resolve), each branch-free where it can be so that it
+    vectorises; arctan2 stays numpy's (its SIMD float32 arctan2 is the reference's bits)."""
     A = azimuths.size
     x, y, z = q
     n = x.size
     cls = np.array(cls, np.uint8)                 # compressed in place below
     if K is not None and n:
         a = fast_azimuth_index(x, y, azimuths)
-        x2, y2, in_band = np.empty_like(x), np.empty_like(y), np.empty(n, bool)
+        x2, y2, keep = np.empty_like(x), np.empty_like(y), np.empty(n, bool)
         # the same float32 thresholds as the reference's comparisons with Python floats
         azimuth_move_kernel(x, y, z, a, K.astype(np.float32), np.float32(-lo - slack),
-                            np.float32(-hi + slack), np.float32(-lo), np.float32(-hi), x2, y2, in_band)
+                            np.float32(-hi + slack), np.float32(-lo), np.float32(-hi), x2, y2, keep)
     else:
-        x2, y2, in_band = np.array(x), np.array(y), np.ones(n, bool)
+        x2, y2, keep = np.array(x), np.array(y), np.ones(n, bool)
     r = np.empty(n, np.int32)
-    k = range_keep_kernel(np.hypot(x2, y2), np.float32(1.0 / RADAR_RESOLUTION_M), in_band, N_BINS,
-                          x2, y2, cls, r)
+    range_bin_kernel(x2, y2, np.float32(1.0 / RADAR_RESOLUTION_M), N_BINS, keep, r)
+    k = keep_kernel(keep, x2, y2, cls, r)
     cell = fast_cells(x2[:k], y2[:k], r[:k], azimuths, N_BINS)
     label, count = resolve_cells_fast(cell, cls[:k], A * N_BINS, resolve, rng, unlabelled)
     return _supported(label.reshape(A, N_BINS), count.reshape(A, N_BINS), x2[:k], y2[:k], cell, cls[:k],

@@ -32,13 +32,15 @@ def band_slack(K: np.ndarray, height_band: tuple[float, float]) -> float:
     return float(np.max(tilt * q + np.abs(K[:, 2, 3]))) + 1e-3      # + float32 rounding
 
 
-def points_in_band(parts, T: np.ndarray, lo: float, hi: float, fast: bool = False
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def points_in_band(parts, T: np.ndarray, lo: float, hi: float, fast: bool = False,
+                   beam_deg: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Frame-T coordinates (3, n) float32 and classes of the points whose height in T
     (4x4: F -> frame) lies in [lo, hi], part by part (a matmul per part into cache-sized
     pieces is 3x faster than one over their concatenation, and only the survivors are ever
     concatenated). A PointGroup part is first cut to its height slice. ``fast``: the add, test
-    and compress after each matmul in one kernel pass (``binning.band_keep_kernel``)."""
+    and compress after each matmul in one kernel pass (``binning.band_keep_kernel``).
+    ``beam_deg``: only the points also ``in_beam`` of that angle (the kernel tests both in its
+    one pass)."""
     M = np.asarray(T, np.float32)
     R, t = M[:3, :3], M[:3, 3:4]
     groups = [p for p in parts if isinstance(p, PointGroup)]
@@ -46,7 +48,7 @@ def points_in_band(parts, T: np.ndarray, lo: float, hi: float, fast: bool = Fals
     pieces = [(part.xyz[:, cuts[id(part)]], part.cls[cuts[id(part)]]) if isinstance(part, PointGroup)
               else part for part in parts]
     if fast:
-        return _points_in_band_fast(pieces, R, t, lo, hi)
+        return _points_in_band_fast(pieces, R, t, lo, hi, beam_deg)
     qs, cs = [], []
     for xyz, cls in pieces:
         q = R @ np.asarray(xyz, np.float32)
@@ -55,22 +57,25 @@ def points_in_band(parts, T: np.ndarray, lo: float, hi: float, fast: bool = Fals
         qs.append(q[:, keep])
         cs.append(cls[keep])
     if not qs:
-        return np.zeros((3, 0), np.float32), np.zeros(0, np.uint8)
-    return np.concatenate(qs, axis=1), np.concatenate(cs)
+        q, cls = np.zeros((3, 0), np.float32), np.zeros(0, np.uint8)
+    else:
+        q, cls = np.concatenate(qs, axis=1), np.concatenate(cs)
+    return (q, cls) if beam_deg is None else in_beam(q, cls, beam_deg, False)
 
 
-def _points_in_band_fast(pieces, R: np.ndarray, t: np.ndarray, lo: float, hi: float
-                         ) -> tuple[np.ndarray, np.ndarray]:
+def _points_in_band_fast(pieces, R: np.ndarray, t: np.ndarray, lo: float, hi: float,
+                         beam_deg: float | None) -> tuple[np.ndarray, np.ndarray]:
     """``points_in_band``'s loop with the kernel: the same float32 add and comparisons (a Python
-    float compared with float32 is rounded to float32 first)."""
+    float compared with float32 is rounded to float32 first), and ``in_beam``'s float64 test."""
     n = sum(int(np.shape(cls)[0]) for _, cls in pieces)
     out, out_cls = np.empty((3, n), np.float32), np.empty(n, np.uint8)
     tt = np.ascontiguousarray(t.ravel())
     zmax, zmin = np.float32(-lo), np.float32(-hi)
+    beam, t2 = beam_deg is not None, _tan2(0.0 if beam_deg is None else beam_deg)
     k = 0
     for xyz, cls in pieces:
         q = R @ np.asarray(xyz, np.float32)
-        k = band_keep_kernel(q, tt, np.ascontiguousarray(cls, np.uint8), zmax, zmin, out, out_cls, k)
+        k = band_keep_kernel(q, tt, np.ascontiguousarray(cls, np.uint8), zmax, zmin, beam, t2, out, out_cls, k)
     return out[:, :k], out_cls[:k]
 
 
@@ -79,7 +84,7 @@ def in_beam(q: np.ndarray, cls: np.ndarray, max_deg: float, kernel: bool | None 
     """The points (3, n) float32 of a radar frame within ``max_deg`` of its beam centre (the
     x-y plane), with their classes: z^2 <= (x^2 + y^2) tan^2, in float64 (kernel and reference
     alike)."""
-    t2 = float(np.tan(np.radians(float(max_deg)))) ** 2
+    t2 = _tan2(max_deg)
     if use_kernels(kernel):
         out, out_cls = np.empty_like(q), np.empty_like(cls)
         k = _in_beam_kernel(q, cls, t2, out, out_cls)
@@ -87,6 +92,11 @@ def in_beam(q: np.ndarray, cls: np.ndarray, max_deg: float, kernel: bool | None 
     x, y, z = (np.asarray(c, np.float64) for c in q)
     keep = z * z <= (x * x + y * y) * t2
     return np.ascontiguousarray(q[:, keep]), cls[keep]
+
+
+def _tan2(max_deg: float) -> float:
+    """tan(max_deg)^2 as a Python float: the beam test's factor (kernel and reference alike)."""
+    return float(np.tan(np.radians(float(max_deg)))) ** 2
 
 
 @jit
