@@ -269,10 +269,17 @@ def _parse_lut(path: str, w: int, h: int, version) -> tuple[np.ndarray, bool]:
     if len(data) != 2 * w * h * 8:
         raise FormatError(path, f"distortion LUT has {len(data)} bytes; a {w}x{h} image "
                                 f"needs {2 * w * h * 8} (2 x H*W float64)")
-    # the SDK: np.fromfile(path, np.double).reshape([2, H*W]).transpose()
-    lut = np.frombuffer(data, dtype="<f8").reshape(2, w * h).T.copy()
-    lut.setflags(write=False)
-    return lut, _lut_is_identity(lut, w, h)
+    # the SDK: np.fromfile(path, np.double).reshape([2, H*W]).transpose(); kept as that
+    # transposed view of the file's bytes (read-only): a copy to row-major cost ~0.1 s a camera
+    # per process (16 MB of fresh pages), and every use reads a column (contiguous in the view)
+    raw = np.frombuffer(data, dtype="<f8").reshape(2, w * h)
+    return raw.T, _identity_rows(raw, w, h)
+
+
+def _identity_rows(raw: np.ndarray, w: int, h: int) -> bool:
+    """``_lut_is_identity`` of the table whose file layout (2, H*W) is ``raw``, on its rows."""
+    return bool((raw[0].reshape(h, w) == np.arange(w, dtype=np.float64)[None, :]).all()
+                and (raw[1].reshape(h, w) == np.arange(h, dtype=np.float64)[:, None]).all())
 
 
 def save_distortion_lut(models_dir: str | os.PathLike, name: str, lut: np.ndarray) -> Path:

@@ -46,7 +46,8 @@ from typing import Literal, NamedTuple
 import numpy as np
 
 from pipeline.errors import FormatError, PoseCoverageError
-from pipeline.geometry.se3 import se3_inverse, transform_points
+from pipeline.geometry.se3 import se3_inverse
+from pipeline.geometry.transform_fast import transform_points_fast
 from pipeline.seeding import rng_for
 from pipeline.stage_api import Item, PlanContext, RunContext
 
@@ -158,16 +159,16 @@ def points_to_world(chain, T_vl: np.ndarray, points: np.ndarray, t_scan: int, pe
     fraction f, so the points are moved with the poses at the revolution's start, middle and
     end and blended by the quadratic through them (a straight blend would be off by the
     chord, r·θ²/8: 1 cm at 90 m in a sharp turn; the quadratic is well under a millimetre):
-    three 4x4 transforms instead of one per point. ``kernel``: the blend in one numba pass (the
-    same bits; None = RSS_NUMBA, default on).
+    three 4x4 transforms instead of one per point. ``kernel``: the transforms and the blend by
+    numba kernels (``transform_points_fast``; the same bits; None = RSS_NUMBA, default on).
     """
     p = np.asarray(points, dtype=np.float64)
     if mode == "scan" or period_us <= 0 or p.shape[0] == 0:
-        return transform_points(chain.at(np.array([t_scan]))[0] @ T_vl, p)
+        return transform_points_fast(chain.at(np.array([t_scan]))[0] @ T_vl, p, kernel)
     frac = firing_fraction(points)
     knots = t_scan + np.rint(np.array([-0.5, 0.0, 0.5]) * period_us).astype(np.int64)
     T0, Tm, T1 = chain.at(knots) @ T_vl
-    a, b, c = transform_points(T0, p), transform_points(Tm, p), transform_points(T1, p)
+    a, b, c = (transform_points_fast(T, p, kernel) for T in (T0, Tm, T1))
     if use_kernels(kernel):
         out = np.empty_like(a)
         _blend_kernel(a, b, c, frac, out)
@@ -198,12 +199,12 @@ def label_points(points_world: np.ndarray, label_map: np.ndarray, model, T_cam_w
     (bloat, blur, a moving object's offset); ``depth_doubt_px``: a point of the same pixel
     label within about that many pixels is nearer (``projection.borrowed_label``), so the
     label belongs to that nearer surface. Both look only at the points' own pixels and
-    neighbourhoods: no pass over the image. ``kernel``: after the (BLAS) world -> camera
-    transform, one numba pass (``projection.camera_labels``) when the model only permutes axes
-    (the same labels; None = RSS_NUMBA, default on).
+    neighbourhoods: no pass over the image. ``kernel``: the world -> camera transform
+    (``transform_points_fast``), then one numba pass (``projection.camera_labels``) when the model
+    only permutes axes (the same labels; None = RSS_NUMBA, default on).
     """
     H, W = label_map.shape
-    p_cam = transform_points(T_cam_world, points_world)
+    p_cam = transform_points_fast(T_cam_world, points_world, kernel)
     if use_kernels(kernel):
         out = _label_points_fast(p_cam, label_map, model, params)
         if out is not None:
