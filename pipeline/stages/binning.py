@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 from pipeline.classes import EMPTY, IGNORE, RADAR_CLASSES
+from pipeline.geometry.scratch import scratch
 from pipeline.numba_kernels import jit
 
 N_CLASSES = len(RADAR_CLASSES)
@@ -77,7 +78,8 @@ def resolve_cells_fast(cell: np.ndarray, cls: np.ndarray, n_cells: int, rule: st
     u = rng.random(n_occ) if rule == "random" else np.zeros(0)
     label = np.full(n_cells, EMPTY if unlabelled == "empty" else IGNORE, np.uint8)
     count = np.zeros(n_cells, np.uint16)
-    _resolve_kernel(cell, cls, index, occ[:n_occ], u, rule == "random", label, count)
+    per = scratch("resolve.per", (n_occ, 8), np.int32)     # zeroed by the kernel; never leaves
+    _resolve_kernel(cell, cls, index, occ[:n_occ], u, rule == "random", label, count, per)
     return label, count
 
 
@@ -118,11 +120,12 @@ def _rank_kernel(cell, words, flags, index, occ) -> int:
 
 
 @jit
-def _resolve_kernel(cell, cls, index, occ, u, random, label, count) -> None:
+def _resolve_kernel(cell, cls, index, occ, u, random, label, count, per) -> None:
     """Per occupied cell its class counts (column 7: any class >= 7, counted in the total as
     the reference's bincount does), then the label: random = how many cumulative class
-    counts are <= u * n (the reference's comparison), vote = the first most frequent class."""
-    per = np.zeros((occ.size, 8), np.int32)
+    counts are <= u * n (the reference's comparison), vote = the first most frequent class.
+    per: (occ.size, 8) int32 scratch for the counts, zeroed here."""
+    per[:] = 0
     for i in range(cell.size):
         per[index[cell[i]] - 1, min(cls[i], 7)] += 1
     for j in range(occ.size):

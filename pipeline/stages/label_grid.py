@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M
+from pipeline.geometry.scratch import scratch
 from pipeline.geometry.se3 import se3_inverse
 
 from . import freespace
@@ -110,22 +111,32 @@ def _bin_fast(q: np.ndarray, cls: np.ndarray, azimuths: np.ndarray, K: np.ndarra
     A = azimuths.size
     x, y, z = q
     n = x.size
-    cls = np.array(cls, np.uint8)                 # compressed in place below
+    # the per-point temporaries on this thread's scratch (``geometry.scratch``): fresh ones
+    # faulted their pages in again every radar scan; none of them leaves this function
+    cls = _copy_to(scratch("bin.cls", n, np.uint8), cls)        # compressed in place below
+    x2, y2, keep = scratch("bin.x", n, np.float32), scratch("bin.y", n, np.float32), scratch("bin.keep", n, bool)
     if K is not None and n:
-        a = fast_azimuth_index(x, y, azimuths)
-        x2, y2, keep = np.empty_like(x), np.empty_like(y), np.empty(n, bool)
+        a = fast_azimuth_index(x, y, azimuths, out=scratch("bin.a", n, np.int32))
         # the same float32 thresholds as the reference's comparisons with Python floats
         azimuth_move_kernel(x, y, z, a, K.astype(np.float32), np.float32(-lo - slack),
                             np.float32(-hi + slack), np.float32(-lo), np.float32(-hi), x2, y2, keep)
     else:
-        x2, y2, keep = np.array(x), np.array(y), np.ones(n, bool)
-    r = np.empty(n, np.int32)
+        _copy_to(x2, x)
+        _copy_to(y2, y)
+        keep.fill(True)
+    r = scratch("bin.r", n, np.int32)
     range_bin_kernel(x2, y2, np.float32(1.0 / RADAR_RESOLUTION_M), N_BINS, keep, r)
     k = keep_kernel(keep, x2, y2, cls, r)
-    cell = fast_cells(x2[:k], y2[:k], r[:k], azimuths, N_BINS)
+    cell = fast_cells(x2[:k], y2[:k], r[:k], azimuths, N_BINS, out=scratch("bin.cell", k, np.int64))
     label, count = resolve_cells_fast(cell, cls[:k], A * N_BINS, resolve, rng, unlabelled)
     return _supported(label.reshape(A, N_BINS), count.reshape(A, N_BINS), x2[:k], y2[:k], cell, cls[:k],
                       azimuths, centre_support)
+
+
+def _copy_to(out: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """``out`` holding a copy of ``a`` (cast to out's dtype as np.array(a, dtype) does)."""
+    np.copyto(out, a, casting="unsafe")
+    return out
 
 
 def free_space_labels(label: np.ndarray, count: np.ndarray, rays: list, azimuths: np.ndarray,

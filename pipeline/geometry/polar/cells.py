@@ -17,6 +17,8 @@ import numpy as np
 
 from pipeline.numba_kernels import jit, jit_inline
 
+from ..scratch import scratch
+
 from .grid import N_BINS, RADAR_RESOLUTION_M, TWO_PI, azimuth_angle
 
 
@@ -86,29 +88,42 @@ def range_bin(x: np.ndarray, y: np.ndarray, range_resolution_m: float) -> np.nda
     return np.floor(r, out=r).astype(np.int32)
 
 
-def fast_azimuth_index(x: np.ndarray, y: np.ndarray, azimuths: np.ndarray) -> np.ndarray:
+def fast_azimuth_index(x: np.ndarray, y: np.ndarray, azimuths: np.ndarray,
+                       out: np.ndarray | None = None) -> np.ndarray:
     """``azimuth_index`` with the steps after numpy's arctan2 in one kernel pass (evenly spaced
-    azimuths; else the numpy function itself)."""
+    azimuths; else the numpy function itself). ``out``: an int32 array of x's size to fill and
+    return instead of a new one."""
     uni = uniform_azimuths(azimuths)
     if uni is None:
         return azimuth_index(x, y, azimuths)
-    ang = np.arctan2(y, x)
-    out = np.empty(ang.size, np.int32)
+    ang = _angles(x, y)
+    out = np.empty(ang.size, np.int32) if out is None else out
     _azimuth_kernel(ang, np.asarray(uni[0], ang.dtype), np.asarray(1.0 / uni[1], ang.dtype),
                     azimuths.size, out)
     return out
 
 
-def fast_cells(x: np.ndarray, y: np.ndarray, r: np.ndarray, azimuths: np.ndarray, n_bins: int) -> np.ndarray:
-    """Flat cells azimuth_index(x, y) * n_bins + r (int64), the azimuth as ``fast_azimuth_index``."""
+def fast_cells(x: np.ndarray, y: np.ndarray, r: np.ndarray, azimuths: np.ndarray, n_bins: int,
+               out: np.ndarray | None = None) -> np.ndarray:
+    """Flat cells azimuth_index(x, y) * n_bins + r (int64), the azimuth as ``fast_azimuth_index``
+    (``out``: an int64 array of x's size to fill and return instead of a new one)."""
     uni = uniform_azimuths(azimuths)
     if uni is None:
         return azimuth_index(x, y, azimuths).astype(np.intp) * n_bins + r
-    ang = np.arctan2(y, x)
-    out = np.empty(ang.size, np.int64)
+    ang = _angles(x, y)
+    out = np.empty(ang.size, np.int64) if out is None else out
     _cells_kernel(ang, r, np.asarray(uni[0], ang.dtype), np.asarray(1.0 / uni[1], ang.dtype),
                   azimuths.size, n_bins, out)
     return out
+
+
+def _angles(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """np.arctan2(y, x); for float32 arrays on this thread's scratch (``geometry.scratch``; the
+    angles never leave the fast functions that take them)."""
+    if isinstance(x, np.ndarray) and isinstance(y, np.ndarray) and x.dtype == y.dtype == np.float32 \
+            and x.shape == y.shape:
+        return np.arctan2(y, x, out=scratch("cells.angles", x.shape, np.float32))
+    return np.arctan2(y, x)
 
 
 @jit_inline

@@ -24,6 +24,7 @@ import numpy as np
 from pipeline.numba_kernels import use_kernels
 
 from ..footprint import CellPixels, cell_pixels
+from ..scratch import scratch
 from ..footprint_labels import Resolve, footprint_labels
 from .grid import RADAR_RESOLUTION_M, TWO_PI, static_grid
 from .search import compensated_polar, compensated_polar_at, compensated_rows
@@ -58,8 +59,13 @@ def _check_polar(polar: np.ndarray, n_azimuths: int) -> np.ndarray:
 
 
 def _seam_padded(polar: np.ndarray) -> np.ndarray:
-    """The polar grid with its last row copied in front and its first row behind (the seam)."""
-    return np.concatenate([polar[-1:], polar, polar[:1]], axis=0)
+    """The polar grid with its last row copied in front and its first row behind (the seam),
+    on this thread's scratch (``geometry.scratch``: a fresh 1.5 MB copy per grid faulted its
+    pages in each time); valid until the next call, as cv2.remap is done with it."""
+    A = polar.shape[0]
+    out = scratch("seam_padded", (A + 2,) + polar.shape[1:], polar.dtype)
+    out[0], out[1:A + 1], out[A + 1] = polar[-1], polar, polar[0]
+    return out
 
 
 class PolarResampler:
