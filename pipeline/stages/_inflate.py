@@ -13,22 +13,26 @@ import zlib
 
 import numpy as np
 
+from pipeline.geometry.scratch import scratch
+
 
 def read_plain_png(path) -> np.ndarray | None:
     """(H, W) uint8 of an 8-bit greyscale, non-interlaced PNG whose rows are all unfiltered
     (what ``_io.write_label_png`` writes), by ``inflate`` (libdeflate: 0.4 ms instead of cv2's
     1.3 for a 1280 x 960 label map); None for anything else or an unreadable file (the
     caller's reader then decodes it, or names the file in its error)."""
-    rows = png_rows(path)
+    rows = png_rows(path, scratch_name="png_rows")
     if rows is None or rows[:, 0].any():          # a filtered row: leave it to libpng
         return None
-    return np.ascontiguousarray(rows[:, 1:])
+    return np.ascontiguousarray(rows[:, 1:])       # a copy: the rows are scratch
 
 
-def png_rows(path, shape: tuple[int, int] | None = None) -> np.ndarray | None:
+def png_rows(path, shape: tuple[int, int] | None = None, scratch_name: str | None = None) -> np.ndarray | None:
     """(H, W + 1) uint8 of an 8-bit greyscale, non-interlaced PNG (of ``shape`` (H, W) if
     given): each row's filter byte, then its (still filtered) bytes; None for any other PNG or
-    an unreadable file."""
+    an unreadable file. ``scratch_name``: inflated into this thread's scratch buffer of that
+    name (``geometry.scratch``; valid until its next use), for a caller that copies what it
+    keeps: a fresh 1-2 MB buffer per image faulted its pages in each time."""
     try:
         with open(path, "rb") as f:
             data = f.read()
@@ -56,7 +60,8 @@ def png_rows(path, shape: tuple[int, int] | None = None) -> np.ndarray | None:
     if shape is not None and (H, W) != tuple(shape):
         return None
     try:
-        raw = inflate(b"".join(idat), H * (W + 1))
+        raw = inflate(b"".join(idat), H * (W + 1),
+                      None if scratch_name is None else scratch(scratch_name, H * (W + 1), np.uint8))
     except zlib.error:
         return None
     if raw is None or len(raw) != H * (W + 1):
@@ -64,16 +69,18 @@ def png_rows(path, shape: tuple[int, int] | None = None) -> np.ndarray | None:
     return np.frombuffer(raw, np.uint8).reshape(H, W + 1)
 
 
-def inflate(data: bytes, size: int) -> bytes | np.ndarray | None:
+def inflate(data: bytes, size: int, out: np.ndarray | None = None) -> bytes | np.ndarray | None:
     """The zlib stream ``data`` inflated, ``size`` bytes expected: by libdeflate when the system
     has it (3x faster than zlib on a radar scan: 4 ms instead of 11, the largest single cost of
     the stage), else zlib; the same bytes either way. None when libdeflate finds the stream
-    corrupt or of another size (zlib.error from zlib)."""
+    corrupt or of another size (zlib.error from zlib). ``out``: a uint8 array of ``size`` that
+    libdeflate fills and returns (zlib returns new bytes)."""
     dec = _libdeflate()
     if dec is None:
         return zlib.decompress(data)
     lib, handle = dec
-    out = np.empty(int(size), np.uint8)
+    if out is None or out.dtype != np.uint8 or out.size != int(size) or not out.flags.c_contiguous:
+        out = np.empty(int(size), np.uint8)
     n = ctypes.c_size_t(0)
     rc = lib.libdeflate_zlib_decompress(handle, data, len(data), out.ctypes.data, out.size, ctypes.byref(n))
     return out if rc == 0 and n.value == out.size else None

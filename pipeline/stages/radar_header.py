@@ -47,7 +47,7 @@ def read_radar_header(path: str | os.PathLike) -> RadarHeader:
 def _png_row_heads(path: str | os.PathLike, shape: tuple[int, int], n: int) -> np.ndarray | None:
     """The first ``n`` bytes of every row (H, n) uint8 of a plain 8-bit greyscale PNG of
     ``shape`` (H, W), or None when the file is anything else (or unreadable)."""
-    rows = png_rows(path, shape)
+    rows = png_rows(path, shape, scratch_name="png_rows")     # the heads are copied out
     if rows is None:
         return None
     out = np.empty((shape[0], n), np.uint8)

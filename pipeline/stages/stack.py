@@ -40,6 +40,7 @@ import numpy as np
 from pipeline.classes import IGNORE, RADAR_CLASSES
 from pipeline.errors import ConfigError, FormatError, PipelineError
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M, PolarResampler
+from pipeline.geometry.scratch import scratch
 from pipeline.geometry.se3 import se3_inverse
 from pipeline.seeding import rng_for
 from pipeline.stage_api import Item, PlanContext, RunContext
@@ -211,7 +212,9 @@ def _decode_grey_png(data: bytes) -> np.ndarray | None:
         return None
     size = height * (width + 1)
     try:                                            # libdeflate where present: 3x zlib
-        raw = inflate(b"".join(body for kind, body in chunks if kind == b"IDAT"), size)
+        # on this thread's scratch: the rows are unfiltered into a new image below
+        raw = inflate(b"".join(body for kind, body in chunks if kind == b"IDAT"), size,
+                      scratch("png_rows", size, np.uint8))
     except zlib.error:
         return None
     if raw is None or len(raw) != size:
