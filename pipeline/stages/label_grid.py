@@ -7,14 +7,15 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M
+from pipeline.geometry.scratch import scratch
 from pipeline.geometry.se3 import se3_inverse
 
 from . import freespace
 from pipeline.geometry.polar import azimuth_index, fast_azimuth_index, fast_cells, range_bin
 from pipeline.numba_kernels import use_kernels
 
-from .binning import azimuth_move_kernel, range_keep_kernel, resolve_cells, resolve_cells_fast
-from .point_gates import band_slack, centre_hits, centre_supported, in_beam, points_in_band
+from .binning import azimuth_move_kernel, keep_kernel, range_bin_kernel, resolve_cells, resolve_cells_fast
+from .point_gates import band_slack, centre_hits, centre_supported, points_in_band
 
 
 def _apply_rows(M, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> list[np.ndarray]:
@@ -61,9 +62,8 @@ def accumulate_points(parts, azimuths: np.ndarray, T_mid: np.ndarray,
     K = None if az_poses is None else mid_to_azimuth(T_mid, az_poses)
     slack = 0.0 if K is None else band_slack(K, height_band)
     fast = use_kernels(kernel)
-    q, cls = points_in_band(parts, np.asarray(T_mid, np.float64), lo - slack, hi + slack, fast)
-    if beam_elevation_deg is not None:
-        q, cls = in_beam(q, cls, float(beam_elevation_deg), fast)
+    q, cls = points_in_band(parts, np.asarray(T_mid, np.float64), lo - slack, hi + slack, fast,
+                            beam_deg=None if beam_elevation_deg is None else float(beam_elevation_deg))
     if fast:
         return _bin_fast(q, cls, azimuths, K, lo, hi, slack, rng, resolve, unlabelled, centre_support)
     x, y, z = q
@@ -106,26 +106,37 @@ def _bin_fast(q: np.ndarray, cls: np.ndarray, azimuths: np.ndarray, K: np.ndarra
               unlabelled: str, centre_support: tuple[float, int] | None = None
               ) -> tuple[np.ndarray, np.ndarray]:
     """The rest of ``accumulate_points`` with kernels for the per-point passes (azimuth pose,
-    exact band, range bin and compress, resolve); arctan2 and hypot stay numpy's."""
+    exact band; range bin; compress; resolve), each branch-free where it can be so that it
+    vectorises; arctan2 stays numpy's (its SIMD float32 arctan2 is the reference's bits)."""
     A = azimuths.size
     x, y, z = q
     n = x.size
-    cls = np.array(cls, np.uint8)                 # compressed in place below
+    # the per-point temporaries on this thread's scratch (``geometry.scratch``): fresh ones
+    # faulted their pages in again every radar scan; none of them leaves this function
+    cls = _copy_to(scratch("bin.cls", n, np.uint8), cls)        # compressed in place below
+    x2, y2, keep = scratch("bin.x", n, np.float32), scratch("bin.y", n, np.float32), scratch("bin.keep", n, bool)
     if K is not None and n:
-        a = fast_azimuth_index(x, y, azimuths)
-        x2, y2, in_band = np.empty_like(x), np.empty_like(y), np.empty(n, bool)
+        a = fast_azimuth_index(x, y, azimuths, out=scratch("bin.a", n, np.int32))
         # the same float32 thresholds as the reference's comparisons with Python floats
         azimuth_move_kernel(x, y, z, a, K.astype(np.float32), np.float32(-lo - slack),
-                            np.float32(-hi + slack), np.float32(-lo), np.float32(-hi), x2, y2, in_band)
+                            np.float32(-hi + slack), np.float32(-lo), np.float32(-hi), x2, y2, keep)
     else:
-        x2, y2, in_band = np.array(x), np.array(y), np.ones(n, bool)
-    r = np.empty(n, np.int32)
-    k = range_keep_kernel(np.hypot(x2, y2), np.float32(1.0 / RADAR_RESOLUTION_M), in_band, N_BINS,
-                          x2, y2, cls, r)
-    cell = fast_cells(x2[:k], y2[:k], r[:k], azimuths, N_BINS)
+        _copy_to(x2, x)
+        _copy_to(y2, y)
+        keep.fill(True)
+    r = scratch("bin.r", n, np.int32)
+    range_bin_kernel(x2, y2, np.float32(1.0 / RADAR_RESOLUTION_M), N_BINS, keep, r)
+    k = keep_kernel(keep, x2, y2, cls, r)
+    cell = fast_cells(x2[:k], y2[:k], r[:k], azimuths, N_BINS, out=scratch("bin.cell", k, np.int64))
     label, count = resolve_cells_fast(cell, cls[:k], A * N_BINS, resolve, rng, unlabelled)
     return _supported(label.reshape(A, N_BINS), count.reshape(A, N_BINS), x2[:k], y2[:k], cell, cls[:k],
                       azimuths, centre_support)
+
+
+def _copy_to(out: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """``out`` holding a copy of ``a`` (cast to out's dtype as np.array(a, dtype) does)."""
+    np.copyto(out, a, casting="unsafe")
+    return out
 
 
 def free_space_labels(label: np.ndarray, count: np.ndarray, rays: list, azimuths: np.ndarray,
