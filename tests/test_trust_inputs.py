@@ -272,6 +272,26 @@ def test_a_bad_pose_row_is_named_at_planning_before_anything_runs(drive, how, wh
         build_plan(load_config(drive))
 
 
+
+def test_a_pose_file_found_sound_before_is_read_again_once_changed(drive, monkeypatch):
+    """The plan cache remembers pose files it read whole (by content): one unchanged is not
+    read again, one edited since is, and its bad row named."""
+    from pipeline.engine.plan import Planner, check_pose_files
+    from pipeline.robotcar import Sequence
+
+    build_plan(load_config(drive))
+    reads: list[str] = []
+    real = Sequence.pose_chain
+    monkeypatch.setattr(Sequence, "pose_chain", lambda self, *a, **kw: reads.append(self.root) or real(self, *a, **kw))
+    cfg = load_config(drive)
+    check_pose_files(cfg, Planner(cfg))
+    assert reads == []
+    check_pose_files(cfg)                        # without the run's planner: read
+    assert len(reads) == 1
+    ins, n = _edit_ins(seq_dir(drive), lambda line: ",".join(line.split(",")[:-1]))
+    with pytest.raises(FormatError, match=f"{re.escape(str(ins))}: line {n}: 14 fields, the header has 15"):
+        build_plan(load_config(drive))
+
 # ------------------------------------------------------------------ 11. planar radar odometry
 def test_the_simulated_radar_odometry_is_planar_and_still_chains(small_drive):
     ro = read_radar_odometry(small_drive / "gt" / "radar_odometry.csv")

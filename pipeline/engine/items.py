@@ -120,6 +120,9 @@ def relative_output(stage: str, key: str, ext: str) -> str:
     return f"{seq}/{stage}/{sub}{ext}"
 
 
+_INT, _STR = {int}, {str}
+
+
 def compact_items(items: list[Item], shared: dict[type, dict]) -> list[Item]:
     """``items`` with equal ints and strings in their inputs, deps and meta (and equal dep
     tuples) made one object each, from ``shared`` (type -> {value: value}, kept across stages).
@@ -137,6 +140,11 @@ def compact_items(items: list[Item], shared: dict[type, dict]) -> list[Item]:
         if t is str:
             return str_of(v, v)
         if t is list or t is tuple:
+            kinds = set(map(type, v))
+            if kinds == _INT:                  # most lists: timestamps, or sensor names (one C loop)
+                return t(map(int_of, v, v))
+            if kinds == _STR:
+                return t(map(str_of, v, v))
             return t([int_of(x, x) if type(x) is int else str_of(x, x) if type(x) is str else one(x) for x in v])
         return v
 

@@ -5,23 +5,28 @@ stage manifests. Imports neither dask nor torch (``status`` and ``dag`` use it).
 the file-hash cache, the calibration digests, the portable paths, each stage's params) once;
 ``build_plan`` then plans every stage over every sequence at once, ``plan_pieces`` one
 sequence at a time for the leading stages that say they may be (``PLAN_PER_SEQUENCE``), so a
-run can start on the first drive while it plans the next. ``Selector`` decides what runs."""
+run can start on the first drive while it plans the next; one such stage's plan of one drive
+is kept in the plan cache (``plan_cache``), so an unchanged drive is neither planned from its
+files nor fingerprinted again. ``Selector`` (``selector``) decides what runs."""
 
 from __future__ import annotations
 
-import dataclasses
+import hashlib
 import os
 from pathlib import Path
 from typing import Any, Iterator
 
 from pipeline.config import Config, to_plain
 from pipeline.engine.calibration import CalibrationDigests, param_files
-from pipeline.engine.fingerprint import (FileHashCache, PortablePaths, canonical_json, code_hash, fingerprint_of,
-                                         item_parts, short_hash)
+from pipeline.engine.fingerprint import (FINGERPRINT_VERSION, FileHashCache, PortablePaths, canonical_json, code_hash,
+                                         fingerprint_of, item_parts, short_hash)
 from pipeline.engine.item_filter import ItemFilter, needed_only
 from pipeline.engine.items import (PART_NAMES, SCHEMA_VERSION_DEFAULT, Plan, PlannedItem, classify, compact_items,
                                    relative_output, schema_version)
 from pipeline.engine.manifest import Entries, StageManifest
+from pipeline.engine.plan_cache import CachedPiece, PlanCache, PoseChecks, cache_key, inputs_hash, piece_parts
+from pipeline.engine.plan_cache import enabled as plan_cache_enabled
+from pipeline.engine.selector import Selector, select_runs
 from pipeline.errors import ConfigError, PipelineError
 from pipeline.stage_api import Item, PlanContext
 
@@ -38,7 +43,7 @@ class Planner:
     ``plan`` over one sequence returns exactly that sequence's items of a plan over all of
     them, in the same order, and that a plan over all returns them sequence after sequence."""
 
-    def __init__(self, config: Config, *, hash_progress: bool = False):
+    def __init__(self, config: Config, *, hash_progress: bool = False, plan_cache: bool | None = None):
         self.config = config
         self.stages = list(config.stage_names)
         self.modules = {s: config.stage_module_name(s) for s in self.stages}
@@ -61,6 +66,11 @@ class Planner:
         self.portable = PortablePaths(roots)
         self._params: dict[str, tuple[str, str]] = {}
         self._records: dict[str, Entries] = {}
+        # one PLAN_PER_SEQUENCE stage's plan of one drive is kept (plan_cache.py; RSS_PLAN_CACHE=0: off)
+        self.plan_cache = PlanCache(config.work_dir) if plan_cache_enabled(plan_cache) else None
+        self._cache_base: dict[str, Any] | None = None
+        self._drive_parts: dict[Path, dict[str, Any]] = {}
+        self.pose_checks = PoseChecks(config.work_dir) if self.plan_cache is not None else None
 
     def new_plan(self, stages: list[str]) -> Plan:
         return Plan(config=self.config, stages=list(stages), modules=self.modules, exts=self.exts,
@@ -70,16 +80,109 @@ class Planner:
              upstream: dict[str, list[Item]] | None = None,
              index: dict[tuple[str, str], PlannedItem] | None = None) -> Plan:
         """``stages`` over ``sequences``; ``upstream`` / ``index``: the items (and planned
-        items) of earlier stages planned in an earlier piece that these stages read."""
+        items) of earlier stages planned in an earlier piece that these stages read. One
+        ``PLAN_PER_SEQUENCE`` stage over one drive comes from the plan cache when it holds it."""
+        if (self.plan_cache is not None and item_filter is None and not upstream and not index
+                and list(stages) == self.stages and list(sequences) == list(self.config.sequences)
+                and self.per_sequence[self.stages[0]] and sequences and (len(sequences) > 1 or len(stages) > 1)):
+            return self._whole(plan_pieces(self))     # the whole plan, from the cached pieces
         plan = self.new_plan(stages)
         plan.index.update(index or {})
+        cached = self._cache_slot(sequences, stages, item_filter, upstream or {}, plan.index)
+        if cached is not None and self._from_cache(plan, *cached, upstream or {}):
+            return plan
         planned = self._plan_items(list(sequences), stages, item_filter, dict(upstream or {}))
         # a missing input fails only its item (and what depends on it) when it runs, not the plan
         digests = self.cache.digests((p for items in planned.values() for it in items for p in it.inputs),
                                      progress=self.hash_progress, missing_ok=True)
         for stage in stages:
             plan.items[stage] = self._fingerprint(plan, stage, planned[stage], digests)
+        if cached is not None:
+            self._to_cache(plan, *cached, digests, upstream or {})
         return plan
+
+    def _whole(self, pieces: Iterator[Piece]) -> Plan:
+        """One plan of every stage over every drive from its pieces (``plan_pieces``): the
+        same items in the same order as a plan of everything at once (``PLAN_PER_SEQUENCE``'s
+        promise), with the drives' pieces the plan cache holds not planned again."""
+        plan = self.new_plan(self.stages)
+        for piece, *_ in pieces:
+            for stage, items in piece.items.items():
+                plan.items.setdefault(stage, []).extend(items)
+            plan.index.update(piece.index)
+        return plan
+
+    def _cache_slot(self, sequences: list[Path], stages: list[str], item_filter: ItemFilter | None,
+                    upstream: dict[str, list[Item]], index: dict[tuple[str, str], PlannedItem]
+                    ) -> tuple[str, str, str] | None:
+        """(stage, drive name, plan cache key) when this plan is one the cache keeps: the cache
+        on, one ``PLAN_PER_SEQUENCE`` stage, one drive, every item, and each upstream item
+        given planned (its fingerprint in ``index``)."""
+        if self.plan_cache is None or item_filter is not None or len(sequences) != 1 or len(stages) != 1:
+            return None
+        stage, seq = stages[0], Path(sequences[0])
+        if not self.per_sequence[stage]:
+            return None
+        chained = []
+        for u in self.upstream[stage]:
+            h = hashlib.blake2b(digest_size=16)
+            for it in upstream.get(u, []):
+                pi = index.get((u, it.key)) if isinstance(it, Item) else None
+                if pi is None or pi.item is not it:
+                    return None
+                h.update("\0".join((it.key, pi.fingerprint, *it.inputs)).encode() + b"\n")
+            chained.append([u, h.hexdigest()])
+        if self._cache_base is None:
+            params = to_plain(self.config.params_by_stage)
+            self._cache_base = {"params": canonical_json(params), "portable_params": canonical_json(self.portable(params)),
+                                "param_files": [self._stage_params(s)[1] for s in self.stages],
+                                "poses": str(self.config.dataset.poses), "seed": self.config.seed,
+                                "engine": FINGERPRINT_VERSION, "config_dir": str(Path(self.config.path).resolve().parent)}
+        if seq not in self._drive_parts:     # the drive's files: listed once per planner
+            self._drive_parts[seq] = piece_parts(seq, self.config.calibration().get(seq.name), self.portable)
+        parts = {"stage": stage, "code": self.code[stage], **self._drive_parts[seq]}
+        return stage, seq.name, cache_key({**self._cache_base, **parts, "upstream": chained})
+
+    def _from_cache(self, plan: Plan, stage: str, drive: str, key: str, upstream: dict[str, list[Item]]) -> bool:
+        """Fill ``plan`` with the cached piece: its items and fingerprints as stored, their
+        states against the manifest as now. False (nothing filled) on a miss, or when an
+        item's input files changed since (their content hashes, by size and mtime)."""
+        assert self.plan_cache is not None
+        piece = self.plan_cache.load(stage, drive, key, {u: upstream.get(u, []) for u in self.upstream[stage]})
+        if piece is None:
+            return False
+        digests = self.cache.digests((p for it in piece.items for p in it.inputs), progress=self.hash_progress,
+                                     missing_ok=True)
+        if inputs_hash(digests[p] for it in piece.items for p in it.inputs) != piece.inputs_hash:
+            return False
+        items = compact_items(piece.items, {int: {}, str: {}, tuple: {d: d for it in piece.items for d in it.deps}})
+        records = self._manifest(stage).get_many([it.key for it in items])
+        work, ext = Path(self.config.work_dir), self.exts[stage]
+        out = []
+        for it, parts, fp, rec in zip(items, piece.part_values, piece.fingerprints, records):
+            pi = PlannedItem(stage=stage, item=it, work=work, ext=ext, part_values=parts, fingerprint=fp, record=rec)
+            pi.state, pi.reason = classify(pi)
+            plan.index[(stage, it.key)] = pi
+            out.append(pi)
+        plan.items[stage] = out
+        return True
+
+    def _to_cache(self, plan: Plan, stage: str, drive: str, key: str, digests: dict[str, str],
+                  upstream: dict[str, list[Item]]) -> None:
+        """Keep the piece just planned (a piece the cache cannot store exactly is not kept)."""
+        assert self.plan_cache is not None
+        pis = plan.items[stage]
+        self.plan_cache.store(stage, drive, key, CachedPiece(
+            items=[pi.item for pi in pis], part_values=[pi.part_values for pi in pis],
+            fingerprints=[pi.fingerprint for pi in pis],
+            inputs_hash=inputs_hash(digests[p] for pi in pis for p in pi.item.inputs)),
+            {u: upstream.get(u, []) for u in self.upstream[stage]})
+
+    def _manifest(self, stage: str) -> Entries:
+        """The stage manifest's last record per key (read once per planner)."""
+        if stage not in self._records:
+            self._records[stage] = StageManifest(self.config.work_dir, stage).entries()
+        return self._records[stage]
 
     def _stage_params(self, stage: str) -> tuple[str, str]:
         """(params as portable canonical JSON, the param_files part) of one stage, made once."""
@@ -92,9 +195,7 @@ class Planner:
     def _fingerprint(self, plan: Plan, stage: str, items: list[Item], digests: dict[str, str]) -> list[PlannedItem]:
         """Each item's fingerprint and state against its manifest record (``manifest.Entries``)."""
         params_json, files_part = self._stage_params(stage)
-        if stage not in self._records:
-            self._records[stage] = StageManifest(self.config.work_dir, stage).entries()
-        records = self._records[stage].get_many([it.key for it in items])
+        records = self._manifest(stage).get_many([it.key for it in items])
         portable, calib = self.portable, self.calib
         work, ext, code, seed = Path(self.config.work_dir), self.exts[stage], self.code[stage], self.config.seed
         out = []
@@ -153,8 +254,8 @@ class Planner:
 def build_plan(config: Config, *, hash_progress: bool = False, item_filter: ItemFilter | None = None) -> Plan:
     """Plan all stages in order and classify each item against its stage manifest
     (``item_filter``: only some items, see ``item_filter.needed_only``)."""
-    check_pose_files(config)
     planner = Planner(config, hash_progress=hash_progress)
+    check_pose_files(config, planner)
     plan = planner.plan(config.sequences, planner.stages, item_filter=item_filter)
     planner.save()
     return plan
@@ -206,17 +307,19 @@ def plan_pieces(planner: Planner) -> Iterator[Piece]:
 def pieces_of(config: Config, *, hash_progress: bool = False) -> Iterator[Piece]:
     """``plan_pieces`` of a new ``Planner`` (the pose files checked first; the input hashes
     kept once the last piece is planned): ``status`` and ``--dry-run`` count piece by piece."""
-    check_pose_files(config)
     planner = Planner(config, hash_progress=hash_progress)
+    check_pose_files(config, planner)
     yield from plan_pieces(planner)
     planner.save()
 
 
-def check_pose_files(config: Config) -> None:
+def check_pose_files(config: Config, planner: Planner | None = None) -> None:
     """Read the pose file of ``dataset.poses`` of every sequence once, before anything runs: a
     short row, a NaN or a broken chain is a FormatError naming the file and line now, not a
     failure of every item that uses the poses after the stages before them ran. Sequences
-    without that file are left to the stages (not every project has poses)."""
+    without that file are left to the stages (not every project has poses). With the
+    ``planner`` of the run and its plan cache on, a pose file found sound before (the same
+    content and extrinsics) is not read again."""
     from pipeline.engine.calibration import POSE_FILES
 
     source = str(config.dataset.poses)
@@ -224,9 +327,13 @@ def check_pose_files(config: Config) -> None:
         return
     rel = POSE_FILES[source][0]
     cal = config.calibration()
+    known = planner.pose_checks if planner is not None else None
     for root in config.sequences:
         root = Path(root)
         if not (root / rel).is_file():
+            continue
+        mark = planner.calib.poses_part(root.name, source) if known is not None and planner is not None else None
+        if mark is not None and mark in known:
             continue
         from pipeline.robotcar import Sequence
         try:
@@ -236,6 +343,10 @@ def check_pose_files(config: Config) -> None:
         except Exception as err:
             raise PipelineError(f"{root / rel}: cannot build the {source} pose chain: "
                                 f"{type(err).__name__}: {err}") from None
+        if mark is not None and known is not None:
+            known.add(mark)
+    if known is not None:
+        known.save()
 
 
 def _param_files_part(plain_params: Any, portable: PortablePaths, cache: FileHashCache) -> str:
@@ -268,55 +379,3 @@ def _check_items(stage: str, items: list, upstream: tuple[str, ...], planned: di
         for p in it.inputs:
             if not os.path.isabs(p):
                 raise PipelineError(f"stage {stage}: item {it.key}: input {p!r} is not an absolute path")
-
-
-class Selector:
-    """Which items run, piece after piece of a plan. An item runs when it is not done, its
-    stage is forced, or an item it depends on runs (so --force and re-runs propagate
-    downstream). ``stages`` limits which stages run; an item whose upstream is not done in a
-    stage not selected is blocked. What later pieces may depend on is kept (``keep``)."""
-
-    def __init__(self, stages: list[str] | None = None, force: tuple[str, ...] = (), all_stages: list[str] = ()):
-        self.selected = set(stages) if stages else set(all_stages)
-        self.force = tuple(force)
-        self.runs: set[tuple[str, str]] = set()
-        self.blocked: set[tuple[str, str]] = set()
-
-    def select(self, plan: Plan, keep: set[str] | None = None) -> tuple[list[PlannedItem], list[PlannedItem]]:
-        """(items of ``plan`` to run in stage order, items blocked); then only the run and
-        blocked keys of the stages in ``keep`` are remembered (None: all of them)."""
-        runs, blocked = self.runs, self.blocked
-        out: list[PlannedItem] = []
-        blocked_items: list[PlannedItem] = []
-        for stage in plan.stages:
-            for pi in plan.items[stage]:
-                reason = None
-                if any(d in blocked for d in pi.item.deps):
-                    reason = "blocked"
-                elif stage in self.force:
-                    reason = "forced"
-                elif pi.state != "done":
-                    reason = pi.reason
-                elif any(d in runs for d in pi.item.deps):
-                    reason = "upstream reruns"
-                if reason is None:
-                    continue
-                key = (stage, pi.key)
-                if stage not in self.selected or reason == "blocked":
-                    blocked.add(key)
-                    if stage in self.selected:
-                        blocked_items.append(dataclasses.replace(pi, reason="upstream not done (stage not selected)"))
-                    continue
-                runs.add(key)
-                out.append(dataclasses.replace(pi, reason=reason))
-        if keep is not None:
-            self.runs = {k for k in runs if k[0] in keep}
-            self.blocked = {k for k in blocked if k[0] in keep}
-        return out, blocked_items
-
-
-def select_runs(plan: Plan, *, stages: list[str] | None = None, force: tuple[str, ...] = ()) -> tuple[
-        list[PlannedItem], list[PlannedItem]]:
-    """(items to run in stage order, items blocked because an unselected upstream is not done);
-    see ``Selector``."""
-    return Selector(stages, force, plan.stages).select(plan)

@@ -74,8 +74,8 @@ def run_pipeline(config: Config, *, stages: list[str] | None = None, force: tupl
             if n_bad:
                 return 1
         t0 = time.perf_counter()
-        check_pose_files(config)
         planner = Planner(config, hash_progress=progress)
+        check_pose_files(config, planner)
         whole = not stages or planner.stages[-1] in stages
         selector = Selector(stages, force, planner.stages)
         streamed = not _plan_first(config, whole, force, remote, chunk_items, item_filter)
@@ -235,8 +235,8 @@ def _dry_run(config: Config, *, stages, force, remote, out, verify: bool = False
             out(line)
         out("the stages are planned once those drives exist")
         return 0
-    check_pose_files(config)
     planner = Planner(config)
+    check_pose_files(config, planner)
     if item_filter is not None:
         pieces: Any = [(planner.plan(config.sequences, planner.stages, item_filter=item_filter), True, None)]
     else:

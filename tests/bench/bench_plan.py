@@ -3,7 +3,10 @@ of the default drive, each copy its own sequence (a directory of symlinks to the
 sensor folders, so paths, keys and fingerprints differ per copy while the data is shared).
 A row per copies count: wall time of the whole command (imports, planning of the four stages,
 fingerprints, the report) and the client's peak RSS, medians of RSS_BENCH_PLAN_REPEATS (3)
-interleaved runs, after one warm-up that hashes the inputs into the work dir's cache.
+interleaved runs, after one warm-up that hashes the inputs into the work dir's cache. Three
+variants of this tree side by side: the plan cache warm (every drive's pieces cached: the
+drives unchanged since the last plan), cold (its entries removed before each run: planned and
+stored) and off (``RSS_PLAN_CACHE=0``: planned, nothing stored).
 
 RSS_BENCH_PLAN_BASELINE=<tree> runs the same commands from another checkout (e.g. `git
 archive <commit>` unpacked) side by side, as the baseline column. Runs only when the default
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -60,9 +64,9 @@ def write_config(path: Path, sequences: list[Path], work: Path, calibration: Pat
     return path
 
 
-def dry_run(tree: Path, config: Path) -> tuple[float, float, int]:
+def dry_run(tree: Path, config: Path, env: dict[str, str] | None = None) -> tuple[float, float, int]:
     """(wall s, peak RSS MB, items planned) of one ``run --dry-run`` from ``tree``."""
-    env = dict(os.environ, PYTHONPATH=str(tree))
+    env = dict(os.environ, PYTHONPATH=str(tree), **(env or {}))
     t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "pipeline", "run", "--dry-run", "--config", str(config)],
                             cwd=tree, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -77,44 +81,86 @@ def dry_run(tree: Path, config: Path) -> tuple[float, float, int]:
     return wall, usage.ru_maxrss / 1024, items
 
 
+PLAN_ONLY = """
+import sys, time
+from pipeline.config import load_config
+from pipeline.engine.plan import Planner, check_pose_files, plan_pieces
+cfg = load_config(sys.argv[1])
+t0 = time.perf_counter()
+planner = Planner(cfg)
+check_pose_files(cfg, planner)
+n = sum(len(v) for p, *_ in plan_pieces(planner) for v in p.items.values())
+print(time.perf_counter() - t0, n)
+"""
+
+
+def plan_only(tree: Path, config: Path, env: dict[str, str] | None = None) -> float:
+    """Seconds of planning alone (the pose check, ``Planner`` and every piece, in one process
+    after its imports): what the plan cache saves, without the command's fixed costs."""
+    env = dict(os.environ, PYTHONPATH=str(tree), **(env or {}))
+    out = subprocess.run([sys.executable, "-c", PLAN_ONLY, str(config)], cwd=tree, env=env, check=True,
+                         capture_output=True, text=True).stdout.split()
+    return float(out[0])
+
+
 def run() -> list[Row]:
     if not (DRIVE / "radar.timestamps").exists():
         print(f"bench_plan: no drive at {DRIVE} (make simulate): skipped", file=sys.stderr)
         return []
     baseline = os.environ.get("RSS_BENCH_PLAN_BASELINE")
-    trees = {"now": REPO} | ({"baseline": Path(baseline).resolve()} if baseline else {})
+    off = {"RSS_PLAN_CACHE": "0"}
+    # name: (tree, environment, remove the plan cache first)
+    variants = {"warm": (REPO, {}, False), "cold": (REPO, {}, True), "off": (REPO, off, False)}
+    if baseline:
+        variants["baseline tree"] = (Path(baseline).resolve(), off, False)
     with tempfile.TemporaryDirectory(prefix="bench-plan-") as tmp:
         root = Path(tmp)
         seqs = make_copies(DRIVE, root / "drives", max(COPIES))
         configs = {n: write_config(root / f"copies-{n}.yaml", seqs[:n], root / "work", CALIBRATION) for n in COPIES}
-        for tree in trees.values():
-            dry_run(tree, configs[max(COPIES)])   # warm-up: hashes every input once (cached by path)
+        cache = root / "work" / ".plancache"
+        for tree, env, _ in variants.values():
+            dry_run(tree, configs[max(COPIES)], env)   # warm-up: hashes every input once (cached by path)
         per_copy = dry_run(REPO, configs[1])[2]
-        times = {(t, n): [] for t in trees for n in COPIES}
-        mem = {(t, n): [] for t in trees for n in COPIES}
+        times = {(v, n): [] for v in variants for n in COPIES}
+        mem = {(v, n): [] for v in variants for n in COPIES}
+        planning: dict[tuple[str, int], list[float]] = {}
         for _ in range(REPEATS):
             for n in COPIES:
-                for t, tree in trees.items():
-                    wall, mb, _ = dry_run(tree, configs[n])
-                    times[(t, n)].append(wall)
-                    mem[(t, n)].append(mb)
+                for v, (tree, env, cold) in variants.items():
+                    if cold:
+                        shutil.rmtree(cache, ignore_errors=True)
+                    elif v == "warm":
+                        dry_run(tree, configs[n], env)        # this config's pieces cached
+                    wall, mb, _ = dry_run(tree, configs[n], env)
+                    times[(v, n)].append(wall)
+                    mem[(v, n)].append(mb)
+                    if n in (1, max(COPIES)) and v != "cold":
+                        planning.setdefault((v, n), []).append(plan_only(tree, configs[n], env))
+    med = {k: statistics.median(v) for k, v in times.items()}
+    mmed = {k: statistics.median(v) for k, v in mem.items()}
+    base = "baseline tree" if baseline else "off"
     rows = []
     for n in COPIES:
         items = n * per_copy
-        med = {t: (statistics.median(times[(t, n)]), statistics.median(mem[(t, n)])) for t in trees}
-        base = med.get("baseline")
-        rows.append(Row("plan", f"run --dry-run, {n} copies of the default drive ({items} items)", med["now"][0],
-                        "s", "baseline tree" if base else None, base[0] if base else None))
-        rows.append(Row("plan", f"client peak RSS, {n} copies ({items} items)", med["now"][1], "MB",
-                        "baseline tree" if base else None, base[1] if base else None))
-    for t in trees:     # the slope: what each further item costs (fixed start-up cost left out)
-        lo, hi = (statistics.median(times[(t, n)]) for n in (1, max(COPIES)))
-        mlo, mhi = (statistics.median(mem[(t, n)]) for n in (1, max(COPIES)))
-        extra = (max(COPIES) - 1) * per_copy
-        rows.append(Row("plan", f"per further item, 1 -> {max(COPIES)} copies ({t} tree)",
-                        (hi - lo) / extra * 1e3, "ms/item"))
-        rows.append(Row("plan", f"client memory per further item, 1 -> {max(COPIES)} copies ({t} tree)",
-                        (mhi - mlo) / extra * 1024, "KB/item"))
+        for v in ("warm", "cold"):
+            rows.append(Row("plan", f"run --dry-run, {n} copies ({items} items), plan cache {v}", med[(v, n)], "s",
+                            f"plan cache off{' (baseline tree)' if baseline else ''}", med[(base, n)]))
+        rows.append(Row("plan", f"client peak RSS, {n} copies ({items} items), plan cache warm", mmed[("warm", n)],
+                        "MB", "plan cache off", mmed[(base, n)]))
+    pmed = {k: statistics.median(v) for k, v in planning.items()}
+    extra = (max(COPIES) - 1) * per_copy
+    for n in (1, max(COPIES)):
+        rows.append(Row("plan", f"planning alone, {n} copies ({n * per_copy} items), plan cache warm",
+                        pmed[("warm", n)], "s", "plan cache off", pmed[(base, n)]))
+    rows.append(Row("plan", f"planning alone per further item, 1 -> {max(COPIES)} copies, plan cache warm",
+                    (pmed[("warm", max(COPIES))] - pmed[("warm", 1)]) / extra * 1e3, "ms/item", "plan cache off",
+                    (pmed[(base, max(COPIES))] - pmed[(base, 1)]) / extra * 1e3))
+    for v in variants:     # the slope: what each further item costs (fixed start-up cost left out)
+        label = v if v == "baseline tree" else f"plan cache {v}"
+        rows.append(Row("plan", f"per further item, 1 -> {max(COPIES)} copies ({label})",
+                        (med[(v, max(COPIES))] - med[(v, 1)]) / extra * 1e3, "ms/item"))
+        rows.append(Row("plan", f"client memory per further item, 1 -> {max(COPIES)} copies ({label})",
+                        (mmed[(v, max(COPIES))] - mmed[(v, 1)]) / extra * 1024, "KB/item"))
     return rows
 
 
