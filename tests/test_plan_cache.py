@@ -128,6 +128,16 @@ def test_code_change_misses_that_stage_and_downstream(project, monkeypatch):
     assert [r[:3] for r in got["window"]] == [r[:3] for r in planned(project, cache=False)["window"]]
 
 
+def test_an_engine_change_misses_every_stage(project, monkeypatch):
+    """Fingerprints made by another engine recipe are not served (FINGERPRINT_VERSION bumped or not)."""
+    from pipeline.engine import plan as plan_module
+    planned(project)
+    monkeypatch.setattr(plan_module, "engine_code", lambda: "another engine")
+    calls = counting(monkeypatch)
+    got = planned(project)
+    assert len(calls) == 6 and got == planned(project, cache=False)
+
+
 def test_drive_changes_miss_that_drive_only(project, monkeypatch):
     first = planned(project)
     calls = counting(monkeypatch)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -137,7 +138,8 @@ class Planner:
             self._cache_base = {"params": canonical_json(params), "portable_params": canonical_json(self.portable(params)),
                                 "param_files": [self._stage_params(s)[1] for s in self.stages],
                                 "poses": str(self.config.dataset.poses), "seed": self.config.seed,
-                                "engine": FINGERPRINT_VERSION, "config_dir": str(Path(self.config.path).resolve().parent)}
+                                "engine": FINGERPRINT_VERSION, "engine_code": engine_code(),
+                                "config_dir": str(Path(self.config.path).resolve().parent)}
         if seq not in self._drive_parts:     # the drive's files: listed once per planner
             self._drive_parts[seq] = piece_parts(seq, self.config.calibration().get(seq.name), self.portable)
         parts = {"stage": stage, "code": self.code[stage], **self._drive_parts[seq]}
@@ -259,6 +261,20 @@ def build_plan(config: Config, *, hash_progress: bool = False, item_filter: Item
     plan = planner.plan(config.sequences, planner.stages, item_filter=item_filter)
     planner.save()
     return plan
+
+
+ENGINE_MODULES = ("pipeline.engine.plan", "pipeline.engine.plan_cache", "pipeline.engine.items",
+                  "pipeline.engine.fingerprint", "pipeline.engine.calibration")
+
+
+def engine_code() -> str:
+    """Hash of the source of the engine modules that make items' fingerprints and states: a
+    changed recipe is not served the fingerprints of the old one from the plan cache, whether
+    or not FINGERPRINT_VERSION was bumped."""
+    h = hashlib.blake2b(digest_size=16)
+    for name in ENGINE_MODULES:
+        h.update(Path(sys.modules[name].__file__).read_bytes() + b"\0")
+    return h.hexdigest()
 
 
 def split_stages(planner: Planner) -> tuple[list[str], list[str], set[str]]:
