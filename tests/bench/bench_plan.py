@@ -88,7 +88,10 @@ from pipeline.engine.plan import Planner, check_pose_files, plan_pieces
 cfg = load_config(sys.argv[1])
 t0 = time.perf_counter()
 planner = Planner(cfg)
-check_pose_files(cfg, planner)
+try:
+    check_pose_files(cfg, planner)
+except TypeError:                     # a baseline tree from before the plan cache
+    check_pose_files(cfg)
 n = sum(len(v) for p, *_ in plan_pieces(planner) for v in p.items.values())
 print(time.perf_counter() - t0, n)
 """
@@ -139,21 +142,22 @@ def run() -> list[Row]:
     med = {k: statistics.median(v) for k, v in times.items()}
     mmed = {k: statistics.median(v) for k, v in mem.items()}
     base = "baseline tree" if baseline else "off"
+    off_label = f"plan cache off{' (baseline tree)' if baseline else ''}"
     rows = []
     for n in COPIES:
         items = n * per_copy
         for v in ("warm", "cold"):
             rows.append(Row("plan", f"run --dry-run, {n} copies ({items} items), plan cache {v}", med[(v, n)], "s",
-                            f"plan cache off{' (baseline tree)' if baseline else ''}", med[(base, n)]))
+                            off_label, med[(base, n)]))
         rows.append(Row("plan", f"client peak RSS, {n} copies ({items} items), plan cache warm", mmed[("warm", n)],
-                        "MB", "plan cache off", mmed[(base, n)]))
+                        "MB", off_label, mmed[(base, n)]))
     pmed = {k: statistics.median(v) for k, v in planning.items()}
     extra = (max(COPIES) - 1) * per_copy
     for n in (1, max(COPIES)):
         rows.append(Row("plan", f"planning alone, {n} copies ({n * per_copy} items), plan cache warm",
-                        pmed[("warm", n)], "s", "plan cache off", pmed[(base, n)]))
+                        pmed[("warm", n)], "s", off_label, pmed[(base, n)]))
     rows.append(Row("plan", f"planning alone per further item, 1 -> {max(COPIES)} copies, plan cache warm",
-                    (pmed[("warm", max(COPIES))] - pmed[("warm", 1)]) / extra * 1e3, "ms/item", "plan cache off",
+                    (pmed[("warm", max(COPIES))] - pmed[("warm", 1)]) / extra * 1e3, "ms/item", off_label,
                     (pmed[(base, max(COPIES))] - pmed[(base, 1)]) / extra * 1e3))
     for v in variants:     # the slope: what each further item costs (fixed start-up cost left out)
         label = v if v == "baseline tree" else f"plan cache {v}"
