@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 
 import numba
+from numba import types
+from numba.extending import intrinsic
 
 KERNELS = os.environ.get("RSS_NUMBA", "1") != "0"     # numba kernels (else the numpy reference)
 jit = numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -20,3 +22,14 @@ jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="alw
 def use_kernels(kernel: bool | None) -> bool:
     """Whether to run the numba kernels: the argument if given, else RSS_NUMBA (default on)."""
     return KERNELS if kernel is None else bool(kernel)
+
+
+@intrinsic
+def fma(typingctx, a, b, c):
+    """a * b + c (float64) rounded once, for kernels that must round as a BLAS with FMA does
+    (LLVM's fma: the instruction where the CPU has it)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+    return sig, codegen

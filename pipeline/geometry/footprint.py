@@ -25,10 +25,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from numba import types
-from numba.extending import intrinsic
 
 from pipeline.classes import EMPTY, IGNORE
+from pipeline.numba_kernels import fma as _fma
 from pipeline.numba_kernels import jit, jit_inline, use_kernels
 
 _ROWS_PER_BLOCK = 16          # azimuth rows per BLAS product: the float64 buffers stay in cache
@@ -162,16 +161,6 @@ def _block_pixels(rows: np.ndarray, cols: np.ndarray, basis: np.ndarray, W: int,
     np.copyto(ints, f, casting="unsafe")
     np.multiply(ints[:n], W + 2, out=out)
     out += ints[n:]
-
-
-@intrinsic
-def _fma(typingctx, a, b, c):
-    """a * b + c rounded once (LLVM's fma: the instruction where the CPU has it)."""
-    sig = types.float64(types.float64, types.float64, types.float64)
-
-    def codegen(context, builder, signature, args):
-        return builder.fma(*args)
-    return sig, codegen
 
 
 @jit

@@ -14,22 +14,11 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-from numba import types
-from numba.extending import intrinsic
 
+from pipeline.numba_kernels import fma as _fma
 from pipeline.numba_kernels import jit, jit_inline, use_kernels
 
 from .se3 import transform_points
-
-
-@intrinsic
-def _fma(typingctx, a, b, c):
-    """a * b + c rounded once (LLVM's fma: the instruction where the CPU has it)."""
-    sig = types.float64(types.float64, types.float64, types.float64)
-
-    def codegen(context, builder, signature, args):
-        return builder.fma(*args)
-    return sig, codegen
 
 
 @jit_inline
