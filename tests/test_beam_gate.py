@@ -8,7 +8,7 @@ import pytest
 
 from pipeline.classes import IGNORE, VEHICLE
 from pipeline.stages.label_grid import accumulate_points
-from pipeline.stages.point_gates import in_beam
+from pipeline.stages.point_gates import in_beam, points_in_band
 
 BAND = (-1.0, 1.0)
 
@@ -51,14 +51,16 @@ def test_gate_is_symmetric_and_matches_the_angle():
     assert np.allclose(np.sort(q[0]), np.sort(p[elev <= 3.0, 0].astype(np.float32)))
 
 
-def test_in_beam_kernel_equals_the_reference():
+def test_band_kernels_beam_test_equals_the_reference():
+    """The beam gate inside the band kernel's pass (``points_in_band(fast=True, beam_deg=...)``)
+    keeps exactly the points, in order, that the band test then ``in_beam`` keep."""
     rng = np.random.default_rng(7)
     q = np.asarray(rng.uniform(-80, 80, (3, 50_000)), np.float32)
     q[2] *= 0.05
     q = q[:, ::2]                                           # a strided view, as the band cut gives
     cls = rng.integers(0, 7, q.shape[1]).astype(np.uint8)
     for deg in (1.0, 4.6, 20.0):
-        got, got_cls = in_beam(q, cls, deg, kernel=True)
-        want, want_cls = in_beam(q, cls, deg, kernel=False)
+        got, got_cls = points_in_band([(q, cls)], np.eye(4), -100.0, 100.0, fast=True, beam_deg=deg)
+        want, want_cls = points_in_band([(q, cls)], np.eye(4), -100.0, 100.0, fast=False, beam_deg=deg)
         assert np.array_equal(got, want) and np.array_equal(got_cls, want_cls)
         assert 0 < got.shape[1] < q.shape[1]

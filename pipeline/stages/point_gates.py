@@ -10,7 +10,6 @@ import numpy as np
 from pipeline.classes import IGNORE, RADAR_CLASSES
 from pipeline.geometry.polar import N_BINS, RADAR_RESOLUTION_M
 
-from pipeline.numba_kernels import jit, use_kernels
 
 from .binning import band_keep_kernel
 from .point_groups import PointGroup, band_slices
@@ -60,7 +59,7 @@ def points_in_band(parts, T: np.ndarray, lo: float, hi: float, fast: bool = Fals
         q, cls = np.zeros((3, 0), np.float32), np.zeros(0, np.uint8)
     else:
         q, cls = np.concatenate(qs, axis=1), np.concatenate(cs)
-    return (q, cls) if beam_deg is None else in_beam(q, cls, beam_deg, False)
+    return (q, cls) if beam_deg is None else in_beam(q, cls, beam_deg)
 
 
 def _points_in_band_fast(pieces, R: np.ndarray, t: np.ndarray, lo: float, hi: float,
@@ -79,37 +78,18 @@ def _points_in_band_fast(pieces, R: np.ndarray, t: np.ndarray, lo: float, hi: fl
     return out[:, :k], out_cls[:k]
 
 
-def in_beam(q: np.ndarray, cls: np.ndarray, max_deg: float, kernel: bool | None = None
-            ) -> tuple[np.ndarray, np.ndarray]:
+def in_beam(q: np.ndarray, cls: np.ndarray, max_deg: float) -> tuple[np.ndarray, np.ndarray]:
     """The points (3, n) float32 of a radar frame within ``max_deg`` of its beam centre (the
-    x-y plane), with their classes: z^2 <= (x^2 + y^2) tan^2, in float64 (kernel and reference
-    alike)."""
-    t2 = _tan2(max_deg)
-    if use_kernels(kernel):
-        out, out_cls = np.empty_like(q), np.empty_like(cls)
-        k = _in_beam_kernel(q, cls, t2, out, out_cls)
-        return out[:, :k], out_cls[:k]
+    x-y plane), with their classes: z^2 <= (x^2 + y^2) tan^2, in float64 (the reference;
+    ``points_in_band``'s kernel path tests the same in its one pass)."""
     x, y, z = (np.asarray(c, np.float64) for c in q)
-    keep = z * z <= (x * x + y * y) * t2
+    keep = z * z <= (x * x + y * y) * _tan2(max_deg)
     return np.ascontiguousarray(q[:, keep]), cls[keep]
 
 
 def _tan2(max_deg: float) -> float:
     """tan(max_deg)^2 as a Python float: the beam test's factor (kernel and reference alike)."""
     return float(np.tan(np.radians(float(max_deg)))) ** 2
-
-
-@jit
-def _in_beam_kernel(q, cls, t2, out, out_cls) -> int:
-    """``in_beam``'s test and compress in one pass; returns the number kept."""
-    k = 0
-    for i in range(q.shape[1]):
-        x, y, z = np.float64(q[0, i]), np.float64(q[1, i]), np.float64(q[2, i])
-        if z * z <= (x * x + y * y) * t2:
-            out[0, k], out[1, k], out[2, k] = q[0, i], q[1, i], q[2, i]
-            out_cls[k] = cls[i]
-            k += 1
-    return k
 
 
 def centre_hits(x: np.ndarray, y: np.ndarray, cell: np.ndarray, cls: np.ndarray, azimuths: np.ndarray,
