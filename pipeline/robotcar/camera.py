@@ -102,8 +102,12 @@ def identity_lut(width: int, height: int) -> np.ndarray:
     w, h = int(width), int(height)
     if w < 1 or h < 1:
         raise ValueError(f"LUT size must be positive, got {w}x{h}")
-    yy, xx = np.mgrid[0:h, 0:w]
-    return np.stack([xx.ravel(), yy.ravel()], axis=1).astype(np.float64)
+    # built as the transpose of the (2, H*W) table the file holds, as _parse_lut keeps a read
+    # one: the writer then needs no transposing copy, and no mgrid stack is built
+    table = np.empty((2, h, w))
+    table[0] = np.arange(w, dtype=np.float64)[None, :]
+    table[1] = np.arange(h, dtype=np.float64)[:, None]
+    return table.reshape(2, h * w).T
 
 
 def _lut_is_identity(lut: np.ndarray, width: int, height: int) -> bool:
@@ -272,14 +276,8 @@ def _parse_lut(path: str, w: int, h: int, version) -> tuple[np.ndarray, bool]:
     # the SDK: np.fromfile(path, np.double).reshape([2, H*W]).transpose(); kept as that
     # transposed view of the file's bytes (read-only): a copy to row-major cost ~0.1 s a camera
     # per process (16 MB of fresh pages), and every use reads a column (contiguous in the view)
-    raw = np.frombuffer(data, dtype="<f8").reshape(2, w * h)
-    return raw.T, _identity_rows(raw, w, h)
-
-
-def _identity_rows(raw: np.ndarray, w: int, h: int) -> bool:
-    """``_lut_is_identity`` of the table whose file layout (2, H*W) is ``raw``, on its rows."""
-    return bool((raw[0].reshape(h, w) == np.arange(w, dtype=np.float64)[None, :]).all()
-                and (raw[1].reshape(h, w) == np.arange(h, dtype=np.float64)[:, None]).all())
+    lut = np.frombuffer(data, dtype="<f8").reshape(2, w * h).T
+    return lut, _lut_is_identity(lut, w, h)       # its columns are the file's rows: no copy
 
 
 def save_distortion_lut(models_dir: str | os.PathLike, name: str, lut: np.ndarray) -> Path:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.geometry import se3_from_xyzrpy, se3_inverse
+from pipeline.robotcar.camera import identity_lut
 
 # extrinsics/<sensor>.txt exactly as the SDK ships them (x y z roll pitch yaw). For the
 # cameras the file is T_camera_vehicle, for every other sensor T_vehicle_sensor.
@@ -72,17 +73,4 @@ def distortion_lut(model: str, width: int, height: int) -> np.ndarray:
     wide-angle mono model would return its real mapping here (and render through its inverse)."""
     if model not in INTRINSICS:
         raise KeyError(f"no camera model {model!r} (one of {', '.join(INTRINSICS)})")
-    return _identity_table(width, height)
-
-
-def _identity_table(width: int, height: int) -> np.ndarray:
-    """identity_lut(width, height)'s values (H*W, 2) float64, as the transpose of the (2, H*W)
-    table the file holds: the writer's transposing copy is then none, and no mgrid stack is
-    built (~0.1 s of a drive's ~0.5 s of calibration for its four 20 MB tables)."""
-    w, h = int(width), int(height)
-    if w < 1 or h < 1:
-        raise ValueError(f"LUT size must be positive, got {w}x{h}")
-    table = np.empty((2, h, w))
-    table[0] = np.arange(w, dtype=np.float64)[None, :]
-    table[1] = np.arange(h, dtype=np.float64)[:, None]
-    return table.reshape(2, h * w).T
+    return identity_lut(width, height)
