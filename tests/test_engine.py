@@ -179,6 +179,68 @@ def test_real_stage_code_hash_covers_imported_pipeline_modules():
     assert not any(m.startswith("pipeline.engine") for m in closure)
 
 
+def _walk_imports(source: str) -> list[str]:
+    """The reference: every Import / ImportFrom node ``ast.walk`` visits, as text."""
+    import ast
+    return sorted(ast.dump(n) for n in ast.walk(ast.parse(source)) if isinstance(n, (ast.Import, ast.ImportFrom)))
+
+
+NESTED_IMPORTS = textwrap.dedent("""
+    import a.b as c, d
+    from . import e
+    from ..f import g, h as i
+    def fn(x):
+        import j
+        if x:
+            from k import l
+        elif x > 1:
+            import m
+        else:
+            for _ in x:
+                import n
+            else:
+                import o
+        while x:
+            import p
+        return x
+    class K:
+        import q
+        async def meth(self):
+            async with self as s:
+                import r
+            async for _ in s:
+                from s import t
+    try:
+        import u
+    except ImportError:
+        import v
+    else:
+        import w
+    finally:
+        import x
+    with open(__file__) as fh:
+        import y
+    match fh:
+        case 1:
+            import z
+        case _:
+            from zz import *
+    lam = lambda: __import__("not_a_statement")
+""")
+
+
+def test_import_statements_finds_what_ast_walk_finds():
+    """The statement-only search (no expression visited) against ast.walk: a source with an
+    import in every kind of block, and every module of the repository."""
+    import ast
+    found = lambda src: sorted(ast.dump(n) for n in fpmod._import_statements(ast.parse(src).body))
+    assert found(NESTED_IMPORTS) == _walk_imports(NESTED_IMPORTS) and len(_walk_imports(NESTED_IMPORTS)) == 19
+    repo = Path(__file__).resolve().parents[1]
+    for path in sorted([*repo.glob("pipeline/**/*.py"), *repo.glob("model/**/*.py"), *repo.glob("tests/**/*.py")]):
+        src = path.read_text(encoding="utf-8")
+        assert found(src) == _walk_imports(src), path
+
+
 def test_failure_is_recorded_run_continues_and_retry_runs_only_failed(project):
     bad = project / "raw/drive-a/toy/1020.txt"
     bad.write_text("garbage\n")
