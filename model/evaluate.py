@@ -44,8 +44,8 @@ from model.config import TrainConfig
 from model.data import ShardDataset, check_files, make_loader
 from model.metrics import confusion_matrix, iou_per_class, json_float, mean_iou, row_normalised
 from model.rssnet import N_CLASSES, RSSNet
-from model.train import (BEST, LAST, autocast_for, in_channels, load_checkpoint, load_train_config, pick_device,
-                         save_json, select_scans)
+from model.train import (BEST, LAST, autocast_for, in_channels, load_checkpoint, load_train_config, memory_format_for,
+                         pick_device, save_json, select_scans)
 from pipeline.classes import EMPTY, IGNORE, RADAR_CLASSES
 from pipeline.errors import PipelineError
 from pipeline.shards.format import open_dataset
@@ -316,7 +316,8 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
     autocast, _ = autocast_for(device, cfg.amp)
     ckpt = load_checkpoint(ckpt_path, device)
     input_scans = ckpt["config"].get("input_scans")
-    model = RSSNet(width=float(ckpt["config"]["width"]), in_ch=in_channels(ckpt["config"])).to(device)
+    model = RSSNet(width=float(ckpt["config"]["width"]), in_ch=in_channels(ckpt["config"]))
+    model = model.to(device, memory_format=memory_format_for(device))
     try:
         model.load_state_dict(ckpt["model"])
     except (RuntimeError, KeyError, TypeError, ValueError) as e:
@@ -343,7 +344,7 @@ def evaluate(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *,
         if tally is None:
             tally = Tally(radius_mask(x.shape[-1], resolution, radius))
         with autocast():
-            pred = model(select_scans(x, input_scans).to(device)).argmax(1).cpu()
+            pred = model(select_scans(x, input_scans).to(device, memory_format=memory_format_for(device))).argmax(1).cpu()
         tally.add(x, y, pred, truth)
         for i in range(min(len(x), cfg.eval_figures - len(samples))):
             samples.append((np.round(x[i, 0].numpy() * 255).astype(np.uint8), y[i].numpy(), pred[i].numpy(),

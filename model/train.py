@@ -67,6 +67,14 @@ def autocast_for(device: torch.device, enabled: bool) -> tuple[Any, torch.dtype 
     return (lambda: torch.autocast(device_type="cuda", dtype=dtype)), dtype
 
 
+def memory_format_for(device: torch.device) -> torch.memory_format:
+    """The layout of the model and its inputs: channels-last (NHWC) on CPU, where oneDNN's
+    convolutions (most of a step) make a training step 1.08-1.27x faster at width 0.25 than
+    the default layout (``make bench``'s model rows, quiet and loaded machine); CUDA keeps the
+    default layout its amp path was measured with."""
+    return torch.channels_last if device.type == "cpu" else torch.contiguous_format
+
+
 def lr_at(step: int, total: int, base: float) -> float:
     """Linear warm-up over the first 5% of steps, then cosine decay to 5% of ``base``."""
     warmup = max(1, int(WARMUP_FRACTION * total))
@@ -164,7 +172,8 @@ def validation_loss(model: torch.nn.Module, loader, loss_fn, device: torch.devic
     loss_sum, n = 0.0, 0
     for batch in loader:
         x, y = batch_xy(batch, cfg) if cfg is not None else batch
-        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+        x = x.to(device, non_blocking=True, memory_format=memory_format_for(device))
+        y = y.to(device, non_blocking=True)
         with autocast():
             logits = model(x)
         loss_sum += float(loss_fn(logits.float(), y)) * len(x)
@@ -235,7 +244,8 @@ def train_epoch(cfg: TrainConfig, model, optimizer, scaler, loss_fn, autocast, d
         lr = lr_at(epoch * steps_per_epoch + i, total_steps, cfg.lr)
         for group in optimizer.param_groups:
             group["lr"] = lr
-        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+        x = x.to(device, non_blocking=True, memory_format=memory_format_for(device))
+        y = y.to(device, non_blocking=True)
         with autocast():
             loss = loss_fn(model(x).float(), y)
         optimizer.zero_grad(set_to_none=True)
@@ -288,7 +298,7 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
     torch.manual_seed(cfg.seed)
     data = open_data(cfg, dataset_dir)
     loss_fn = weighted_cross_entropy(data.weights, device, unlabelled_weight=cfg.unlabelled_weight)
-    model = RSSNet(width=cfg.width, in_ch=in_channels(cfg)).to(device)
+    model = RSSNet(width=cfg.width, in_ch=in_channels(cfg)).to(device, memory_format=memory_format_for(device))
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
     budget = step_budget(cfg, len(data.train))

@@ -2,6 +2,7 @@
 (stages.yaml ``stack.width_px``, ``train.width`` / ``train.batch_size``).
 
 Rows:
+- the training step in the trainer's CPU layout (channels-last) beside the default contiguous one;
 - loader samples/s with 0, 1, 2 DataLoader workers; baseline = the model's training samples/s
   (forward + backward + AdamW step) - the ratio must stay well above 1: the loader is never
   the bottleneck;
@@ -55,20 +56,28 @@ def loader_rate(ds: ShardDataset, workers: int, batch_size: int, repeat: int = 3
     return statistics.median(rates)
 
 
-def train_rate(size: int, width: float, batch_size: int, steps: int = 5) -> float:
-    torch.manual_seed(0)
-    model = RSSNet(width=width)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    loss_fn = weighted_cross_entropy(np.ones(7))
-    x = torch.rand(batch_size, 3, size, size)
+def train_rates(size: int, width: float, batch_size: int, steps: int = 7) -> dict[str, float]:
+    """Training samples/s (forward + backward + AdamW) with the model and input in the layout
+    the trainer uses on CPU (channels-last, ``model.train.memory_format_for``) and in the
+    default contiguous one, steps alternated so both see the same machine load."""
+    x0 = torch.rand(batch_size, 3, size, size)
     y = torch.randint(0, 7, (batch_size, size, size))
-
-    def step():
-        opt.zero_grad(set_to_none=True)
-        loss_fn(model(x), y).backward()
-        opt.step()
-
-    return batch_size / median_time(step, repeat=steps, warmup=1)
+    loss_fn = weighted_cross_entropy(np.ones(7))
+    runs = {}
+    for name, fmt in (("channels-last", torch.channels_last), ("contiguous", torch.contiguous_format)):
+        torch.manual_seed(0)
+        model = RSSNet(width=width).to(memory_format=fmt)
+        runs[name] = (model, torch.optim.AdamW(model.parameters(), lr=1e-3), x0.to(memory_format=fmt))
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for i in range(steps + 1):                      # the first step of each is a warm-up
+        for name, (model, opt, x) in runs.items():
+            t0 = time.perf_counter()
+            opt.zero_grad(set_to_none=True)
+            loss_fn(model(x), y).backward()
+            opt.step()
+            if i:
+                times[name].append(time.perf_counter() - t0)
+    return {name: batch_size / statistics.median(ts) for name, ts in times.items()}
 
 
 def run() -> list[Row]:
@@ -78,7 +87,10 @@ def run() -> list[Row]:
         root = make_dataset(Path(tmp), {"train": SAMPLES}, size=size, per_shard=16, blobby=True, name="bench")
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
-        model_rate = train_rate(size, cfg.width, cfg.batch_size)
+        rates = train_rates(size, cfg.width, cfg.batch_size)
+        model_rate = rates["channels-last"]
+        rows.append(Row("model", f"train step w={cfg.width} b={cfg.batch_size} t={cfg.threads}, channels-last (the trainer's CPU layout)",
+                        model_rate, "samples/s", "contiguous", rates["contiguous"], "ratio > 1"))
         target = "ratio >> 1 (never the bottleneck)"
         for workers in (0, 1, 2):
             ds = ShardDataset(root, "train", seed=0)
