@@ -153,21 +153,24 @@ def band_keep_kernel(q, t, cls, zmax, zmin, beam, t2, out, out_cls, k) -> int:
     zmin <= z <= zmax (float32) and, if ``beam``, z^2 <= (x^2 + y^2) t2 in float64 (``in_beam``'s
     test on the same float32 values), appended to ``out`` (3, N) / ``out_cls`` from column k;
     returns the next free column (``point_gates.points_in_band``'s add, test and compress, then
-    ``in_beam``'s, in one pass: half the band's points leave by the beam test, never written)."""
+    ``in_beam``'s, in one pass: half the band's points leave by the beam test, never written).
+    Branch-free: every point is written at column k, which only a kept point advances (a third
+    of the points are kept, in no predictable order: the branch's mispredictions made it 1.5x
+    slower). ``out`` must hold a column past the last kept point, which it does: it has one
+    per point given."""
     for i in range(q.shape[1]):
         z = q[2, i] + t[2]
-        if z <= zmax and z >= zmin:
-            x = q[0, i] + t[0]
-            y = q[1, i] + t[1]
-            if beam:
-                xd, yd, zd = np.float64(x), np.float64(y), np.float64(z)
-                if not zd * zd <= (xd * xd + yd * yd) * t2:
-                    continue
-            out[0, k] = x
-            out[1, k] = y
-            out[2, k] = z
-            out_cls[k] = cls[i]
-            k += 1
+        x = q[0, i] + t[0]
+        y = q[1, i] + t[1]
+        keep = (z <= zmax) & (z >= zmin)
+        if beam:
+            xd, yd, zd = np.float64(x), np.float64(y), np.float64(z)
+            keep = keep & (zd * zd <= (xd * xd + yd * yd) * t2)
+        out[0, k] = x
+        out[1, k] = y
+        out[2, k] = z
+        out_cls[k] = cls[i]
+        k += keep
     return k
 
 
@@ -203,12 +206,14 @@ def range_bin_kernel(x, y, inv_res, n_bins, keep, r_out) -> None:
 
 @jit
 def keep_kernel(keep, x, y, cls, r) -> int:
-    """The points with ``keep`` compacted in place (x, y, cls, r); returns their count."""
+    """The points with ``keep`` compacted in place (x, y, cls, r); returns their count.
+    Branch-free as ``band_keep_kernel``: point i is copied to k <= i whether kept or not (k's
+    old point was already read), and only a kept one advances k; past the count the arrays
+    hold leftovers."""
     k = 0
     for i in range(keep.size):
-        if keep[i]:
-            x[k], y[k], cls[k], r[k] = x[i], y[i], cls[i], r[i]
-            k += 1
+        x[k], y[k], cls[k], r[k] = x[i], y[i], cls[i], r[i]
+        k += keep[i]
     return k
 
 
