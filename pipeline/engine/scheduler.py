@@ -40,6 +40,23 @@ class Side(Protocol):
 MALLOC_ENV = {"MALLOC_TRIM_THRESHOLD_": str(1 << 30), "MALLOC_MMAP_THRESHOLD_": str(32 << 20)}
 
 
+# Local worker processes are forked from one fork server that imported these once (1.1 s of
+# imports, distributed's 0.5 s of it), instead of each spawned worker importing them anew: on
+# the default drive two workers were ready with their imports after 1.6-1.8 s, now 1.2 s, and
+# one import's CPU is saved. Only libraries start no thread on import (pyarrow's allocator
+# does) and read no setting of ours; the project's own modules are imported after the fork,
+# under this process's environment (``open_executor``).
+FORK_SERVER_PRELOAD = ("distributed", "numpy", "numba", "cv2", "h5py")
+
+
+def _preload_fork_server() -> None:
+    """Name ``FORK_SERVER_PRELOAD`` for the fork server distributed's context will start (it
+    sets its own list once; where a server already runs, its imports stay as they are)."""
+    import distributed.utils
+
+    distributed.utils.get_mp_context().set_forkserver_preload(list(FORK_SERVER_PRELOAD))
+
+
 class SyncExecutor:
     """Runs the graph in this process with dask's synchronous scheduler (debugging, tests)."""
 
@@ -266,10 +283,16 @@ def open_executor(scheduler: str = "local", workers: int | None = None,
 
         spawn_env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
         spawn_env.update(MALLOC_ENV)
-        with dask.config.set({"distributed.nanny.pre-spawn-environ": spawn_env}):
+        spawn_env.update(THREAD_ENV)           # before the fork server imports numpy's BLAS
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": spawn_env,
+                              "distributed.worker.multiprocessing-method": "forkserver"}):
+            _preload_fork_server()
+            # a forked worker has the fork server's environment, fixed when it started: this
+            # process's own (what a spawned worker would inherit) is set again in each worker
+            # before it imports anything of ours (RSS_NUMBA, RSS_* switches...)
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                    dashboard_address=":0", silence_logs=logging.WARNING,
-                                   env=dict(THREAD_ENV))
+                                   env={**os.environ, **THREAD_ENV})
         client = Client(cluster)
     else:
         try:
