@@ -41,12 +41,13 @@ MALLOC_ENV = {"MALLOC_TRIM_THRESHOLD_": str(1 << 30), "MALLOC_MMAP_THRESHOLD_": 
 
 
 # Local worker processes are forked from one fork server that imported these once (1.1 s of
-# imports, distributed's 0.5 s of it), instead of each spawned worker importing them anew: on
-# the default drive two workers were ready with their imports after 1.6-1.8 s, now 1.2 s, and
-# one import's CPU is saved. Only libraries start no thread on import (pyarrow's allocator
-# does) and read no setting of ours; the project's own modules are imported after the fork,
-# under this process's environment (``open_executor``).
-FORK_SERVER_PRELOAD = ("distributed", "numpy", "numba", "cv2", "h5py")
+# imports, distributed's 0.5 s of it) and loaded numba's registries (``numba_warm``, 0.56 s),
+# instead of each spawned worker doing both anew: on the default drive two workers were ready
+# with their imports after 1.6-1.8 s, now 1.2 s, and one worker's share of that CPU is saved.
+# Only what starts no thread on import (pyarrow's allocator does) and reads no setting of ours:
+# the project's own modules are imported after the fork, under this process's environment
+# (``open_executor``).
+FORK_SERVER_PRELOAD = ("distributed", "numpy", "numba", "cv2", "h5py", "pipeline.engine.numba_warm")
 
 
 def _preload_fork_server() -> None:
