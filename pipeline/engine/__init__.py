@@ -10,7 +10,8 @@ clear failures.
 - ``manifest``:    the per-stage JSON-lines manifests
 - ``item_filter``: run only some items (and what they need)
 - ``tasks``:       what runs on a worker (tmp output, checksum, rename)
-- ``scheduler``:   synchronous / LocalCluster / tcp:// executors
+- ``scheduler``:   synchronous / LocalCluster / tcp:// executors (local workers forked from a
+                   fork server that imported the libraries once; ``numba_warm`` is its numba)
 - ``runner``:      ``run_pipeline``: one run, from the plan to the verified dataset
 - ``preflight``:   checks before a run (work dir lock, writable outputs, free space)
 - ``cluster``:     the executor, opened and closed in the background
