@@ -42,6 +42,25 @@ def test_bayer_from_code_equals_mosaic_of_the_colour_image(pattern: str, shape: 
         np.testing.assert_array_equal(bayer_from_code(frame, pattern, noise, kernel=False), ref)
 
 
+@pytest.mark.parametrize("pattern", ["gbrg", "rggb"])
+@pytest.mark.parametrize("shape", [(960, 1280), (7, 5), (1, 1), (2, 3)])
+def test_bayer_label_rows_are_the_png_rows_of_mosaic_and_label(pattern: str, shape: tuple[int, int]):
+    """The one-pass kernel (Bayer look-up + noise + label) and its reference give the filter-None
+    PNG rows of bayer_from_code and label_from_code, with and without noise."""
+    rng = np.random.default_rng(sum(map(ord, pattern)) + shape[0] * 31 + shape[1])
+    frame = _random_frame(rng, shape)
+    tile = np.clip(np.round(rng.normal(0, 6, (int(rng.integers(1, 4)), int(rng.integers(1, 70))))), -8, 8).astype(np.int8)
+    for noise in (sim_frame.NO_NOISE, sim_frame.Noise(tile, int(rng.integers(0, tile.shape[0])), int(rng.integers(0, tile.shape[1])))):
+        bayer = bayer_from_code(frame, pattern, noise, kernel=False)
+        label = frame.label[frame.code]
+        for kernel in (True, False):
+            b, lab = sim_frame.bayer_label_rows(frame, pattern, noise, kernel=kernel)
+            assert b.shape == lab.shape == (shape[0], shape[1] + 1) and b.dtype == lab.dtype == np.uint8
+            assert not b[:, 0].any() and not lab[:, 0].any()
+            np.testing.assert_array_equal(b[:, 1:], bayer)
+            np.testing.assert_array_equal(lab[:, 1:], label)
+
+
 @pytest.mark.parametrize("shape", [(960, 1280), (7, 5), (1, 1)])
 def test_label_from_code_is_the_table(shape: tuple[int, int]):
     frame = _random_frame(np.random.default_rng(shape[0]), shape)

@@ -164,3 +164,18 @@ def test_drive_styles_match_the_reference(tmp_path, style):
         ref = cv2.imread(str(tmp_path / "ref.png"), cv2.IMREAD_UNCHANGED)
         assert new.dtype == ref.dtype and np.array_equal(new, ref) and np.array_equal(new, im)
         assert np.array_equal(_py_decode((tmp_path / "new.png").read_bytes()), im)
+
+
+def test_encode_rows_is_encode_png_of_the_unfiltered_rows(tmp_path):
+    """encode_rows of filter_rows' (H, W + 1) layout writes encode_png's file; drive._write_png
+    with rows=True decodes to the image, on the isal and the cv2 paths; bad layouts refused."""
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (37, 53), dtype=np.uint8)
+    raw = png.filter_rows(img, png.FILTER_NONE)
+    assert png.encode_rows(raw, 8, 1) == png.encode_png(img, png.FILTER_NONE, 1)
+    for reference in (False, True):
+        drive._write_png(tmp_path / "r.png", raw, drive.PNG_BAYER, reference=reference, rows=True)
+        assert np.array_equal(cv2.imread(str(tmp_path / "r.png"), cv2.IMREAD_UNCHANGED), img)
+    for bad in (raw[:, ::2], raw.astype(np.uint16), raw[:0], raw[:, :1]):
+        with pytest.raises(ValueError):
+            png.encode_rows(bad, 8, 1)

@@ -19,14 +19,15 @@ import numpy as np
 
 from pipeline.classes import TRAIN_ID
 from pipeline.sim import decals, look
-from pipeline.sim.frame import NO_NOISE, Frame, Noise, bayer_from_code, label_from_code, rgb_from_code
+from pipeline.sim.frame import (NO_NOISE, Frame, Noise, bayer_from_code, bayer_label_rows, label_from_code,
+                                rgb_from_code)
 from pipeline.sim.raster import faces_kernel, ground_kernel, windows_kernel
 from pipeline.sim.prisms import visible_faces
 from pipeline.sim.screen import NEAR_M, screen_polys
 from pipeline.sim.world import FRONT, P, ROAD_HALF_M, World
 
-__all__ = ["Frame", "Noise", "Pinhole", "bayer_from_code", "label_from_code", "render", "render_code",
-           "rgb_from_code"]
+__all__ = ["Frame", "Noise", "Pinhole", "bayer_from_code", "bayer_label_rows", "label_from_code", "render",
+           "render_code", "rgb_from_code"]
 
 FAR_M = 200.0
 SKY = TRAIN_ID["sky"]

@@ -122,10 +122,16 @@ PNG_RADAR_TRUTH = PngStyle(png.FILTER_NONE, 1, tuple(_PNG_RADAR_TRUTH))
 PNG_RADAR_POWER = PngStyle(png.FILTER_SUB, 1, tuple(_PNG_RADAR_POWER))
 
 
-def _write_png(path: Path, img: np.ndarray, style: PngStyle = PNG_LABEL, reference: bool | None = None) -> None:
+def _write_png(path: Path, img: np.ndarray, style: PngStyle = PNG_LABEL, reference: bool | None = None,
+               rows: bool = False) -> None:
     """img as a PNG at path (through a temporary name): pipeline.sim.png with the style's
-    settings, or cv2.imencode with its cv2 settings (``reference``; None: RSS_ISAL=0)."""
-    data = png.png_bytes(img, style.filt, style.level, list(style.cv2_params), reference=reference)
+    settings, or cv2.imencode with its cv2 settings (``reference``; None: RSS_ISAL=0). rows:
+    img is already in png.encode_rows' layout (a style of filter None)."""
+    if rows and not (png.REFERENCE if reference is None else reference) and style.filt == png.FILTER_NONE:
+        data = png.encode_rows(img, 8, style.level)
+    else:
+        data = png.png_bytes(img[:, 1:] if rows else img, style.filt, style.level, list(style.cv2_params),
+                             reference=reference)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)
     tmp.replace(path)
@@ -175,8 +181,9 @@ def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
             T_wc = route.poses(np.array([t]))[0] @ calib.T_vehicle_sensor(stem)
             frame = camera.render_code(world, T_wc, t, camera.Pinhole(fx, fy, cx, cy, w, h), obj_seed=seed)
             noise = look.sensor_noise(seed, sensor, t)
-            _write_png(out / sensor / f"{t}.png", camera.bayer_from_code(frame, pattern, noise), PNG_BAYER)
-            _write_png(out / "sim" / sensor / f"{t}.png", camera.label_from_code(frame), PNG_LABEL)
+            bayer, label = camera.bayer_label_rows(frame, pattern, noise)
+            _write_png(out / sensor / f"{t}.png", bayer, PNG_BAYER, rows=True)
+            _write_png(out / "sim" / sensor / f"{t}.png", label, PNG_LABEL, rows=True)
             names.append(int(t))
     return sensor, names
 

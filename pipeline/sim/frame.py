@@ -15,6 +15,7 @@ import numpy as np
 
 from pipeline.numba_kernels import jit, use_kernels
 from pipeline.robotcar import mosaic
+from pipeline.sim.png import FILTER_NONE, filter_rows
 
 
 @dataclass(frozen=True)
@@ -162,3 +163,57 @@ def bayer_from_code(frame: Frame, pattern: str, noise: Noise = NO_NOISE, kernel:
     if not use_kernels(kernel):
         return mosaic(_rgb_reference(frame, noise), pattern)
     return _looked_up(frame, np.array(["rgb".index(c) for c in pattern], np.int64), noise)
+
+
+@jit
+def _rows_kernel(code, tab, chans, ground, base, fade, horizon, sky_slot, sky, pos, neg, dy, dx,
+                 bayer_rows, label_rows):
+    """_mosaic_kernel's look-up and label[code] as one gather (tab: uint16 entries, the
+    label in the high byte), then OpenCV's saturating add of pos and subtract of neg (the noise
+    planes at the frame's offset), each image written after a 0 (PNG filter None) per row:
+    png.encode_rows' layout."""
+    H, W = code.shape
+    last = np.full(2, -1, np.int64)
+    buf = np.empty(W, np.uint16)
+    for y in range(H):
+        p = 2 * (y & 1)
+        f = fade[y]
+        for q in range(p, p + 2):
+            ch = chans[q]
+            if f != last[y & 1]:
+                for s in range(ground):
+                    v = (np.int64(base[s, ch]) * (256 - f) + np.int64(horizon[ch]) * f + 128) >> 8
+                    tab[4 * s + q] = (tab[4 * s + q] & 0xFF00) | v
+            tab[4 * sky_slot + q] = (tab[4 * sky_slot + q] & 0xFF00) | sky[y, ch]
+        last[y & 1] = f
+        cr, pr, nr = code[y], pos[dy + y, dx:dx + W], neg[dy + y, dx:dx + W]
+        brow, lrow = bayer_rows[y, 1:], label_rows[y, 1:]
+        bayer_rows[y, 0] = 0
+        label_rows[y, 0] = 0
+        for x in range(W):                        # plain loops over the row: each vectorises
+            buf[x] = tab[4 * np.intp(cr[x]) + p + (x & 1)]
+        for x in range(W):
+            v = min(np.int16(buf[x] & 0xFF) + np.int16(pr[x]), np.int16(255))
+            brow[x] = max(v - np.int16(nr[x]), np.int16(0))
+            lrow[x] = buf[x] >> 8
+
+
+def bayer_label_rows(frame: Frame, pattern: str, noise: Noise = NO_NOISE,
+                     kernel: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """bayer_from_code and label_from_code of a frame as the rows png.encode_rows writes:
+    (H, W + 1) uint8 each, a 0 (filter None) before every row (kernel None = RSS_NUMBA: one
+    pass over the code image instead of two, and no copy into PNG rows)."""
+    pattern = pattern.lower()
+    if not use_kernels(kernel):
+        return (filter_rows(bayer_from_code(frame, pattern, noise, kernel=False), FILTER_NONE),
+                filter_rows(label_from_code(frame, kernel=False), FILTER_NONE))
+    H, W = frame.code.shape
+    chans = np.array(["rgb".index(c) for c in pattern], np.int64)
+    th, tw = noise.tile.shape
+    pos, neg = _signed_planes(noise.tile.tobytes(), (th, tw), H, W)
+    tab = frame.colour[:, chans].astype(np.uint16) | (frame.label.astype(np.uint16)[:, None] << 8)
+    bayer, label = np.empty((H, W + 1), np.uint8), np.empty((H, W + 1), np.uint8)
+    _rows_kernel(np.ascontiguousarray(frame.code), tab.reshape(-1), chans, int(frame.ground), frame.colour,
+                 frame.fade, frame.horizon, int(frame.sky_slot), np.ascontiguousarray(frame.sky),
+                 pos, neg, int(noise.dy), int(noise.dx), bayer, label)
+    return bayer, label

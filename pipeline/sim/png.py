@@ -68,10 +68,20 @@ def encode_png(img: np.ndarray, filt: int = FILTER_NONE, level: int = 1) -> byte
     one IDAT of isal_zlib.compress at `level` (0-3)."""
     if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16) or img.size == 0:
         raise ValueError(f"encode_png takes non-empty (H, W) uint8 or uint16 images, got {img.dtype} {img.shape}")
+    return encode_rows(filter_rows(np.ascontiguousarray(img), filt), 8 * img.dtype.itemsize, level)
+
+
+def encode_rows(raw: np.ndarray, bit_depth: int = 8, level: int = 1) -> bytes:
+    """Greyscale PNG of rows already filtered (filter_rows' layout, (H, W * bytes per pixel + 1)
+    uint8, C-contiguous): for images made in that layout (frame.bayer_label_rows), no copy."""
+    if raw.ndim != 2 or raw.dtype != np.uint8 or bit_depth not in (8, 16) or not raw.flags.c_contiguous:
+        raise ValueError(f"encode_rows takes C-contiguous (H, W * bytes + 1) uint8 rows, got {raw.dtype} {raw.shape}")
+    H, W = raw.shape[0], (raw.shape[1] - 1) // (bit_depth // 8)
+    if H == 0 or W == 0:
+        raise ValueError(f"encode_rows: an empty image ({raw.shape} rows)")
     z = isal_zlib()
-    H, W = img.shape
-    idat = z.compress(filter_rows(np.ascontiguousarray(img), filt), level)
-    ihdr = struct.pack(">IIBBBBB", W, H, 8 * img.dtype.itemsize, 0, 0, 0, 0)
+    idat = z.compress(raw, level)
+    ihdr = struct.pack(">IIBBBBB", W, H, bit_depth, 0, 0, 0, 0)
     return (SIGNATURE + _chunk(b"IHDR", ihdr, z.crc32) + _chunk(b"IDAT", idat, z.crc32)
             + _chunk(b"IEND", b"", z.crc32))
 
