@@ -150,11 +150,10 @@ def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
     out: Path = _CTX["out"]
     seed = _CTX["seed"]
     names = []
-    for t in starts:
-        rng = rng_for(seed, "sim", sensor, str(t))
+    for t in starts:                  # radar and LiDAR draw from rng_for(seed, "sim", sensor, t); cameras from look's
         if sensor == "radar":
             ts, enc, power, truth, visible, visible_beam = radar.simulate_scan(
-                world, route, calib.T_vehicle_sensor("radar"), t, rng)
+                world, route, calib.T_vehicle_sensor("radar"), t, rng_for(seed, "sim", sensor, str(t)))
             scan = RadarScan(timestamps=ts, encoder=enc, valid=np.ones(len(ts), bool), power=power)
             _write_png(out / "radar" / f"{t}.png", encode_radar(scan), PNG_RADAR_POWER)
             _write_png(out / "sim" / "radar" / f"{t}.png", truth, PNG_RADAR_TRUTH)
@@ -162,7 +161,8 @@ def _run(task: tuple[str, list[int]]) -> tuple[str, list[int]]:
             _write_png(out / "sim" / "radar_visible_beam" / f"{t}.png", visible_beam, PNG_RADAR_TRUTH)
             names.append(int(ts[0]))
         elif sensor.startswith("velodyne"):
-            scan = lidar.simulate_scan(world, route, calib.T_vehicle_sensor(sensor), t, VELODYNE_AZ0, rng)
+            scan = lidar.simulate_scan(world, route, calib.T_vehicle_sensor(sensor), t, VELODYNE_AZ0,
+                                       rng_for(seed, "sim", sensor, str(t)))
             name = scan.name_ts
             pts, inten, lab = lidar.points_from_raw(scan.ranges, scan.azimuth, scan.intensity, scan.label)
             save_velodyne_bin(out / sensor / f"{name}.bin", pts, inten)

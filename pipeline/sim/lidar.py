@@ -17,6 +17,7 @@ import numpy as np
 
 from pipeline.classes import TRAIN_ID
 from pipeline.sim.calib import HDL32E_ELEVATIONS, VELODYNE_Z_OFFSET
+from pipeline.sim.lidar_dirs import laser_dirs
 from pipeline.numba_kernels import KERNELS, jit
 from pipeline.sim.raycast import candidates, cast, clip_one, clip_reference
 from pipeline.sim.route import BLOCK_PITCH_M, Route
@@ -203,13 +204,7 @@ def simulate_scan(world: World, route: Route, T_vs: np.ndarray, t_start_us: int,
             _EGO_CACHE.clear()
         _EGO_CACHE[key] = (dirs_s, col_s, _ego_body_mask(T_vs, dirs_s))
     dirs_s, col_s, ego = _EGO_CACHE[key]
-    dirs_w = np.matmul(dirs_s, R.transpose(0, 2, 1))              # (N, L, 3)
-    if KERNELS:
-        hor, slope, slope32 = _slopes_kernel(dirs_w)
-    else:
-        hor = np.linalg.norm(dirs_w[..., :2], axis=-1)           # (N, L) horizontal part per unit range
-        slope = dirs_w[..., 2] / hor                             # dz per horizontal metre
-        slope32 = slope.astype(np.float32)
+    dirs_w, hor, slope, slope32 = laser_dirs(dirs_s, R)            # (N, L, 3), (N, L) x 3
     col = np.einsum("nij,nj->ni", R, col_s)[:, :2]
     col /= np.linalg.norm(col, axis=1, keepdims=True)
     mid = N // 2
@@ -323,23 +318,6 @@ def _object_hits_kernel(ray, obj, s_in64, s_out64, o, slope32, slope, dirs_w, ho
             else:                       # grazing an edge that only the column ray met
                 best_obj[i, j] = -1
     return best, best_obj
-
-
-@jit
-def _slopes_kernel(dirs_w):
-    """hor = |dirs_w[..., :2]| (as np.linalg.norm: sqrt(x x + y y)), slope = dz / hor, float32 slope."""
-    N, L = dirs_w.shape[0], dirs_w.shape[1]
-    hor = np.empty((N, L))
-    slope = np.empty((N, L))
-    slope32 = np.empty((N, L), np.float32)
-    for i in range(N):
-        for j in range(L):
-            x, y = dirs_w[i, j, 0], dirs_w[i, j, 1]
-            h = np.sqrt(x * x + y * y)
-            hor[i, j] = h
-            slope[i, j] = dirs_w[i, j, 2] / h
-            slope32[i, j] = np.float32(slope[i, j])
-    return hor, slope, slope32
 
 
 @jit
