@@ -13,7 +13,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from pipeline.numba_kernels import jit, use_kernels
+from pipeline.numba_kernels import jit, jit_inline, use_kernels
 from pipeline.robotcar import mosaic
 from pipeline.sim.png import FILTER_NONE, filter_rows
 
@@ -88,6 +88,23 @@ def _label_kernel(code, table, out):
             orow[x] = table[cr[x]]
 
 
+@jit_inline
+def _row_colours(tab, y, chans, ground, base, fade, horizon, sky_slot, sky, last, keep) -> None:
+    """Row y's two Bayer positions of the table: the ground slots blended towards the horizon
+    colour by the row's fade (only where it changed since the last row of that parity: ``last``)
+    and the sky slot set to the row's sky colour; ``keep``: the bits of an entry left as they
+    are (0, or _rows_kernel's label byte 0xFF00)."""
+    p, f = 2 * (y & 1), fade[y]
+    for q in range(p, p + 2):
+        ch = chans[q]
+        if f != last[y & 1]:
+            for s in range(ground):
+                v = (np.int64(base[s, ch]) * (256 - f) + np.int64(horizon[ch]) * f + 128) >> 8
+                tab[4 * s + q] = (tab[4 * s + q] & keep) | v
+        tab[4 * sky_slot + q] = (tab[4 * sky_slot + q] & keep) | sky[y, ch]
+    last[y & 1] = f
+
+
 @jit
 def _mosaic_kernel(code, tab, chans, ground, base, fade, horizon, sky_slot, sky, out):
     """out[y, x] = tab[4 code[y, x] + 2 (y & 1) + (x & 1)] (slot-major, one entry per Bayer
@@ -98,14 +115,7 @@ def _mosaic_kernel(code, tab, chans, ground, base, fade, horizon, sky_slot, sky,
     last = np.full(2, -1, np.int64)
     for y in range(H):
         p = 2 * (y & 1)
-        f = fade[y]
-        for q in range(p, p + 2):
-            ch = chans[q]
-            if f != last[y & 1]:
-                for s in range(ground):
-                    tab[4 * s + q] = (np.int64(base[s, ch]) * (256 - f) + np.int64(horizon[ch]) * f + 128) >> 8
-            tab[4 * sky_slot + q] = sky[y, ch]
-        last[y & 1] = f
+        _row_colours(tab, y, chans, ground, base, fade, horizon, sky_slot, sky, last, 0)
         cr, orow = code[y], out[y]
         for x in range(W):
             orow[x] = tab[4 * np.intp(cr[x]) + p + (x & 1)]
@@ -177,15 +187,7 @@ def _rows_kernel(code, tab, chans, ground, base, fade, horizon, sky_slot, sky, p
     buf = np.empty(W, np.uint16)
     for y in range(H):
         p = 2 * (y & 1)
-        f = fade[y]
-        for q in range(p, p + 2):
-            ch = chans[q]
-            if f != last[y & 1]:
-                for s in range(ground):
-                    v = (np.int64(base[s, ch]) * (256 - f) + np.int64(horizon[ch]) * f + 128) >> 8
-                    tab[4 * s + q] = (tab[4 * s + q] & 0xFF00) | v
-            tab[4 * sky_slot + q] = (tab[4 * sky_slot + q] & 0xFF00) | sky[y, ch]
-        last[y & 1] = f
+        _row_colours(tab, y, chans, ground, base, fade, horizon, sky_slot, sky, last, 0xFF00)
         cr, pr, nr = code[y], pos[dy + y, dx:dx + W], neg[dy + y, dx:dx + W]
         brow, lrow = bayer_rows[y, 1:], label_rows[y, 1:]
         bayer_rows[y, 0] = 0
