@@ -108,7 +108,7 @@ remote:
 train:
   run_name: default
   width: 0.25                        # width multiplier: 1.0 = the paper's ~8M parameters (8,365,936)
-  epochs: 36                         # ~10 min on this 2-core CPU (measured: 607 s)
+  epochs: 36                         # ~9 min on this 2-core CPU (measured: 536 s wall, channels-last; 607 s before)
   batch_size: 4
   lr: 0.004                          # AdamW peak; 5% warm-up, cosine decay to 5%
   weight_decay: 0.0001
