@@ -50,7 +50,7 @@ stages:                              # run in this order; each item writes one f
     height_band_m: [-2.0, 2.0]       # keep points from this far below to this far above the radar plane (with the beam gate: [-1, 1] labels 34 % fewer object cells at 40-80 m)
     beam_elevation_deg: 4.6          # ...and within this angle of the beam centre (the radar's x-y plane; 4.6 deg: the simulated beam's gain 0.01): nearer, a roof or canopy in the band is out of the beam (null = no gate)
     motion_compensation: true        # move points into the radar frame at their azimuth's own time
-    resolve: random                  # several labels in one cell: random (the paper) | vote
+    resolve: vote                    # several labels in one cell: vote (most points) | random (the paper; vs the visible truth: Pole-like precision~ .736 vs .765, Bike-like .756 vs .791, mF1 .814 vs .820)
     unlabelled: free_space           # cells with no labelled point: free_space (Empty where a LiDAR ray crossed the band, else ignore) | empty | ignore
     free_window_s: 0.5               # rays from LiDAR scans this close in time carve (cost grows with speed x window)
     free_margin_m: 0.2               # a ray stops carving this far (in the plane) short of its return
@@ -94,7 +94,7 @@ stages:                              # run in this order; each item writes one f
     split_fractions: {train: 0.7, val: 0.15, test: 0.15}   # squares assigned jointly to meet these
     split_padding_m: 10.0            # samples this close to a square of another split are dropped
     label_sampling: footprint        # footprint: every polar cell centre inside a pixel counts (object > Empty > ignore) | nearest (ablation: the cell under the pixel centre)
-    label_resolve: random            # several object classes in a pixel: random (in proportion to their cells, seeded) | vote (most cells)
+    label_resolve: vote              # several object classes in a pixel: vote (most cells) | random (in proportion to their cells, seeded; stacked labels vs truth 0.359 vs 0.361)
 
 shards:
   samples_per_shard: 16

@@ -243,8 +243,8 @@ def test_paper_preset_runs_at_full_size():
 def test_stack_validate_rejects_bad_label_options():
     from pipeline.stages import stack
     stack.validate(stack.Params())
-    assert stack.Params().label_sampling == "footprint" and stack.Params().label_resolve == "random"
-    stack.validate(stack.Params(label_sampling="nearest", label_resolve="vote"))
+    assert stack.Params().label_sampling == "footprint" and stack.Params().label_resolve == "vote"
+    stack.validate(stack.Params(label_sampling="nearest", label_resolve="random"))
     with pytest.raises(ValueError, match="label_sampling"):
         stack.validate(stack.Params(label_sampling="bilinear"))
     with pytest.raises(ValueError, match="label_resolve"):

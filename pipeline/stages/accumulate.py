@@ -5,8 +5,9 @@ within ``window_m`` of path distance), every ``lidar_stride``-th scan, are moved
 radar frame **at the time of the azimuth they fall in**: a first pass with the scan's
 mid-time pose finds each point's azimuth, a second applies that azimuth's own pose (one 4x4
 per azimuth, indexed per point) and recomputes azimuth and range. Points within the height
-band around the radar plane are binned; a cell's label is drawn from its points (random:
-equal probability per point, the paper; or vote), trainIds mapped to the 7 radar classes by
+band around the radar plane are binned; a cell's label is its points' most frequent class
+(vote, the default: closer to the visible truth) or drawn from them (random: equal probability
+per point, the paper), trainIds mapped to the 7 radar classes by
 ``class_map``. Moving classes can be limited to scans within ``moving_window_s``. Beam-centre
 support (``centre_support_deg``): an object cell is kept only where a labelled point lies within
 that angle of its azimuth's beam centre, in the cell or at most ``centre_depth_m`` in front of it
@@ -75,7 +76,7 @@ class Params:
     moving_window_s: float | None = 0.5
     height_band_m: tuple[float, float] = (-2.0, 2.0)
     motion_compensation: bool = True
-    resolve: Literal["random", "vote"] = "random"
+    resolve: Literal["random", "vote"] = "vote"
     unlabelled: Literal["free_space", "empty", "ignore"] = "free_space"
     free_window_s: float = 0.5     # free space from the LiDAR scans this close in time
     free_margin_m: float = 0.2     # a ray stops carving this far (in the plane) short of its return

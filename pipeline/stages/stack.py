@@ -6,8 +6,8 @@ stationary objects line up across channels; ``motion_compensation: false`` uses 
 scan, at its mid time), converted to Cartesian (channel 0 newest), and the newest scan's polar
 label grid is sampled with the same poses: ``label_sampling: footprint`` (default) gives each
 pixel the label of every polar cell whose moved centre lies in it (any object cell wins, then
-Empty, then ignore; several object classes: ``label_resolve`` random in proportion to their
-cells, seeded per item, or vote; pixels with no cell centre, beyond ~30 m, take the nearest
+Empty, then ignore; several object classes: ``label_resolve`` vote (the most cells) or random
+in proportion to their cells, seeded per item; pixels with no cell centre, beyond ~30 m, take the nearest
 cell: ``geometry.footprint``), ``nearest`` the one cell each pixel centre falls in (an
 ablation: it loses half or more of the pixels that hold an object cell). Where the simulator
 wrote the newest scan's visible truth (``<sequence>/sim/radar_visible/<ts>.png``, found at plan
@@ -76,7 +76,7 @@ class Params:
     split_padding_m: float = 10.0
     split_offset_m: float = 25.0   # square edges at 25 + k*50 m: off a street grid on round numbers
     label_sampling: Literal["footprint", "nearest"] = "footprint"
-    label_resolve: Literal["random", "vote"] = "random"
+    label_resolve: Literal["random", "vote"] = "vote"
 
 
 def validate(params: Params) -> None:
