@@ -41,11 +41,11 @@ from model.data import ShardDataset, make_loader
 from model.losses import weighted_cross_entropy
 from model.metrics import confusion_matrix, iou_per_class, json_float, mean_iou
 from model.rssnet import N_CLASSES, RSSNet, count_parameters
+from model.run_dir import BEST, LAST, METRICS, set_aside_other_dataset
 from model.train_data import Data, open_data
 from pipeline.classes import RADAR_CLASSES
 from pipeline.errors import PipelineError
 
-LAST, BEST, METRICS = "last.pt", "best.pt", "metrics.json"
 WARMUP_FRACTION, FINAL_LR_FRACTION = 0.05, 0.05
 
 
@@ -223,9 +223,6 @@ def resume(cfg: TrainConfig, run_dir: Path, device: torch.device, model, optimiz
         old = json.loads((run_dir / METRICS).read_text(encoding="utf-8"))
         metrics["epochs"] = [e for e in old.get("epochs", []) if e["epoch"] < start_epoch]
         metrics["best"] = old.get("best")
-    fingerprint = data.train.manifest.fingerprint
-    if ckpt.get("dataset_fingerprint") != str(fingerprint):
-        print(f"warning: {last_path} was trained on dataset {ckpt.get('dataset_fingerprint')}, now {fingerprint}")
     print(f"resuming {last_path} after epoch {start_epoch} (--fresh to start over)")
     return start_epoch, best
 
@@ -319,6 +316,10 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
     start_epoch, best = 0, -math.inf
     if fresh and (run_dir / BEST).exists():
         (run_dir / BEST).unlink()                       # a stale best.pt would outlive the new run
+    if (run_dir / LAST).exists() and not fresh:           # labels changed since: a new run
+        with contextlib.suppress(PipelineError):               # (an unreadable one: resume says so)
+            set_aside_other_dataset(run_dir, load_checkpoint(run_dir / LAST).get("dataset_fingerprint"),
+                                    str(data.train.manifest.fingerprint))
     if (run_dir / LAST).exists() and not fresh:
         start_epoch, best = resume(cfg, run_dir, device, model, optimizer, scaler, metrics, data)
     print(f"RSS-Net width {cfg.width}: {metrics['parameters']:,} parameters; {len(data.train)} train / "

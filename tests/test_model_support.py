@@ -69,7 +69,8 @@ def make_radar(rng: np.random.Generator, sample_id: int, size: int, blobby: bool
 def make_dataset(root: Path, splits: dict[str, int], *, size: int = 32, per_shard: int = 4, seed: int = 0,
                  label_fn: Callable[[np.ndarray], np.ndarray] = label_mod7, resolution_m: float = 0.5,
                  compression: str = "gzip", blobby: bool = False, block_px: int = 1,
-                 name: str = "tiny", truth_fn: Callable[[np.ndarray], np.ndarray] | None = None) -> Path:
+                 name: str = "tiny", truth_fn: Callable[[np.ndarray], np.ndarray] | None = None,
+                 fingerprint: str = "f" * 16) -> Path:
     """Write ``root/name`` with ``<split>-<i>-of-<n>.h5`` shards and manifest.json; returns it."""
     out = Path(root) / name
     out.mkdir(parents=True, exist_ok=True)
@@ -100,7 +101,7 @@ def make_dataset(root: Path, splits: dict[str, int], *, size: int = 32, per_shar
                 f.create_dataset("pose", data=np.tile(np.eye(4), (k, 1, 1)), chunks=(1, 4, 4))
                 f.create_dataset("sequence", data=np.array(["tiny-seq"] * k, dtype=object),
                                  dtype=h5py.string_dtype("utf-8"), chunks=(1,))
-                f.attrs.update(schema_version=2, fingerprint="f" * 16, class_names=CLASS_NAMES,
+                f.attrs.update(schema_version=2, fingerprint=fingerprint, class_names=CLASS_NAMES,
                                resolution_m=resolution_m, width_px=size, split=split)
                 f.attrs["has_truth"] = np.bool_(truth_fn is not None)
             shards.append({"file": fname, "split": split, "samples": k,
@@ -114,7 +115,7 @@ def make_dataset(root: Path, splits: dict[str, int], *, size: int = 32, per_shar
                 poses=np.tile(np.eye(4), (k, 1, 1)), near=near, far=far, has_truth=truth_fn is not None))
     index = out / sample_index.INDEX_FILE
     rows = sample_index.write_index(index, index_rows)
-    manifest = {"schema_version": 2, "name": name, "fingerprint": "f" * 16, "created": "2026-01-01T00:00:00Z",
+    manifest = {"schema_version": 2, "name": name, "fingerprint": fingerprint, "created": "2026-01-01T00:00:00Z",
                 "config": {}, "class_names": CLASS_NAMES, "resolution_m": resolution_m, "width_px": size,
                 "has_truth": truth_fn is not None,
                 "splits": {s: int(v) for s, v in splits.items()},

@@ -62,6 +62,28 @@ def test_resume_continues_from_the_saved_epoch(tiny, tmp_path, capsys):
     assert len(json.loads((run / "metrics.json").read_text())["epochs"]) == 1
 
 
+def test_a_run_of_another_dataset_is_moved_aside_and_training_starts_over(tiny, tmp_path, capsys):
+    """make labels changed the labels: make train must not call the old run finished."""
+    run = tmp_path / "run"
+    train_mod.train(cfg(epochs=1), tiny, run, progress=False)
+    old = torch.load(run / "last.pt", weights_only=True)
+    other = make_dataset(tmp_path / "other", {"train": 16, "val": 4, "test": 4}, size=32, per_shard=4,
+                         label_fn=label_bands, seed=2, block_px=8, fingerprint="e" * 16)
+    capsys.readouterr()
+    metrics = train_mod.train(cfg(epochs=1), other, run, progress=False)
+    out = capsys.readouterr().out
+    aside = run / f"previous-{str(old['dataset_fingerprint'])[:12]}"
+    assert "training from scratch" in out and "nothing to do" not in out and "resuming" not in out
+    assert len(metrics["epochs"]) == 1
+    new = torch.load(run / "last.pt", weights_only=True)
+    assert new["dataset_fingerprint"] != old["dataset_fingerprint"]
+    kept = torch.load(aside / "last.pt", weights_only=True)                  # nothing deleted
+    assert kept["dataset_fingerprint"] == old["dataset_fingerprint"] and (aside / "metrics.json").exists()
+    capsys.readouterr()
+    train_mod.train(cfg(epochs=1), other, run, progress=False)              # same dataset: finished
+    assert "nothing to do" in capsys.readouterr().out
+
+
 def test_resume_after_a_crash_matches_an_uninterrupted_run(tiny, tmp_path, monkeypatch):
     straight = tmp_path / "straight"
     train_mod.train(cfg(epochs=2), tiny, straight, progress=False)
