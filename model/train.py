@@ -192,8 +192,8 @@ def step_budget(cfg: TrainConfig, n_train: int) -> tuple[int, int, int]:
     return steps_per_epoch, cfg.epochs * steps_per_epoch, cfg.epochs
 
 
-def resume(cfg: TrainConfig, run_dir: Path, device: torch.device, model, optimizer, scaler, metrics: dict,
-           data: Data) -> tuple[int, float]:
+def resume(cfg: TrainConfig, run_dir: Path, device: torch.device, model, optimizer, scaler,
+           metrics: dict) -> tuple[int, float]:
     """Load ``last.pt`` into the model, optimiser and scaler (and the metrics of the epochs it
     holds); (epochs done, best val mIoU). A checkpoint of another width/input/target/drives or
     one that does not fit is an error suggesting ``--fresh``."""
@@ -321,7 +321,7 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
             set_aside_other_dataset(run_dir, load_checkpoint(run_dir / LAST).get("dataset_fingerprint"),
                                     str(data.train.manifest.fingerprint))
     if (run_dir / LAST).exists() and not fresh:
-        start_epoch, best = resume(cfg, run_dir, device, model, optimizer, scaler, metrics, data)
+        start_epoch, best = resume(cfg, run_dir, device, model, optimizer, scaler, metrics)
     print(f"RSS-Net width {cfg.width}: {metrics['parameters']:,} parameters; {len(data.train)} train / "
           f"{len(data.val)} val samples of {data.size}x{data.size} px; device {device}"
           + (f" ({metrics['amp']} autocast)" if amp_dtype else ""))
