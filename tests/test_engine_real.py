@@ -51,7 +51,7 @@ def test_real_stages_through_the_engine(small_drive, tmp_path):
 
     # A param that only accumulate reads (lidar_stride also decides which scans segment and
     # fuse plan, so it would add upstream items).
-    doc["stages"]["accumulate"]["resolve"] = "vote"
+    doc["stages"]["accumulate"]["resolve"] = {"vote": "random", "random": "vote"}[doc["stages"]["accumulate"]["resolve"]]
     cfg_path.write_text(yaml.safe_dump(doc, sort_keys=False))
     plan = build_plan(load_config(cfg_path))
     changed = {s: sum(pi.state != "done" for pi in plan.items[s]) for s in plan.stages}
