@@ -33,3 +33,11 @@ def fma(typingctx, a, b, c):
     def codegen(context, builder, signature, args):
         return builder.fma(*args)
     return sig, codegen
+
+
+@jit_inline
+def fma_dot3(a0, a1, a2, b0, b1, b2):
+    """a . b over three terms rounded as x86-64 OpenBLAS/MKL dgemm kernels round a product
+    entry: one FMA chain over k ascending, fma(a2, b2, fma(a1, b1, a0 b0)) (the kernels that
+    must give numpy's matmul bits: geometry.transform_fast, sim.lidar_dirs)."""
+    return fma(a2, b2, fma(a1, b1, a0 * b0))

@@ -15,16 +15,15 @@ from functools import lru_cache
 
 import numpy as np
 
-from pipeline.numba_kernels import fma as _fma
-from pipeline.numba_kernels import jit, jit_inline, use_kernels
+from pipeline.numba_kernels import fma_dot3, jit, jit_inline, use_kernels
 
 from .se3 import transform_points
 
 
 @jit_inline
 def _row(p, i, R, j):
-    """(p @ R.T)[i, j] as the BLAS computes it: fma(p2, r2, fma(p1, r1, p0 r0))."""
-    return _fma(p[i, 2], R[j, 2], _fma(p[i, 1], R[j, 1], p[i, 0] * R[j, 0]))
+    """(p @ R.T)[i, j] as the BLAS computes it (``fma_dot3``)."""
+    return fma_dot3(p[i, 0], p[i, 1], p[i, 2], R[j, 0], R[j, 1], R[j, 2])
 
 
 @jit

@@ -12,12 +12,12 @@ from functools import lru_cache
 
 import numpy as np
 
-from pipeline.numba_kernels import fma, jit, use_kernels
+from pipeline.numba_kernels import fma_dot3, jit, use_kernels
 
 
 @jit
 def _dirs_kernel(dirs_s, R, fused):
-    """(dirs_w (N, L, 3) = dirs_s @ R.T per firing, entries fma(d2, r2, fma(d1, r1, d0 r0)), or
+    """(dirs_w (N, L, 3) = dirs_s @ R.T per firing, entries as numba_kernels.fma_dot3, or
     dirs_s's own values when not fused (the caller passes numpy's product), hor = sqrt(x x + y y)
     as np.linalg.norm, slope = dz / hor, slope as float32)."""
     N, L = dirs_s.shape[0], dirs_s.shape[1]
@@ -28,8 +28,8 @@ def _dirs_kernel(dirs_s, R, fused):
         for j in range(L):
             for c in range(3):
                 if fused:
-                    dirs_w[i, j, c] = fma(dirs_s[i, j, 2], R[i, c, 2],
-                                          fma(dirs_s[i, j, 1], R[i, c, 1], dirs_s[i, j, 0] * R[i, c, 0]))
+                    dirs_w[i, j, c] = fma_dot3(dirs_s[i, j, 0], dirs_s[i, j, 1], dirs_s[i, j, 2],
+                                               R[i, c, 0], R[i, c, 1], R[i, c, 2])
                 else:
                     dirs_w[i, j, c] = dirs_s[i, j, c]
             x, y = dirs_w[i, j, 0], dirs_w[i, j, 1]
