@@ -46,6 +46,8 @@ class TrainConfig:
                                              # names, from index.parquet); test is always whole
     max_steps: Optional[int] = None          # a fixed number of updates (overrides epochs; the last
                                              # epoch is cut short; the LR schedule spans max_steps)
+    crop_px: Optional[int] = None            # train on random crop_px x crop_px crops of each sample
+                                             # (None = whole samples); val and test see whole samples
 
     def validate(self) -> None:
         """ValueError ``"<field>: <what is wrong>"`` for an impossible value."""
@@ -62,6 +64,8 @@ class TrainConfig:
             (self.input_scans is None or self.input_scans >= 1, "input_scans: must be >= 1 (or null = all)"),
             (self.drives is None or self.drives >= 1, "drives: must be >= 1 (or null = all)"),
             (self.max_steps is None or self.max_steps >= 1, "max_steps: must be >= 1 (or null = epochs)"),
+            (self.crop_px is None or (self.crop_px >= 16 and self.crop_px % 16 == 0),
+             "crop_px: must be a multiple of 16 (RSS-Net's output stride), or null = whole samples"),
             (bool(self.run_name) and "/" not in self.run_name and self.run_name not in (".", ".."),
              "run_name: must be a plain folder name"),
         ]

@@ -105,11 +105,13 @@ class ShardDataset(IterableDataset):
     block_samples: samples read at once per shard (None = the whole shard).
     with_truth:    also yield the truth (``(radar, label, truth)``); the dataset must have it.
     rows:          only these samples: ``{shard file: rows}`` (None = all; see ``drive_rows``).
+    crop:          yield a random ``crop`` x ``crop`` window of each sample (None = whole samples);
+                   the windows, like the flips, are a function of ``(seed, epoch, shard)``.
     """
 
     def __init__(self, dataset_dir: str | Path, split: str, *, seed: int = 0, shuffle: bool = True,
                  flips: bool = True, block_samples: int | None = None, with_truth: bool = False,
-                 rows: Mapping[str, Sequence[int]] | None = None):
+                 rows: Mapping[str, Sequence[int]] | None = None, crop: int | None = None):
         super().__init__()
         self.dir = Path(dataset_dir)
         self.split = split
@@ -133,6 +135,7 @@ class ShardDataset(IterableDataset):
             self.shards = [s for s in self.shards if s.file in self.rows]
         self.num_samples = sum(s.samples if self.rows is None else len(self.rows[s.file]) for s in self.shards)
         self.with_truth = with_truth
+        self.crop = crop
         if with_truth and not self.manifest.has_truth:
             raise FormatError(self.dir / MANIFEST, "the dataset has no truth (has_truth is not true: a real "
                                                    "drive, a mix, or written before schema 2); it can only be "
@@ -200,6 +203,14 @@ class ShardDataset(IterableDataset):
             n = shard.samples
             flips = (rng_for(self.seed, "flips", *keys).random((n, 2)) < 0.5) if self.flips \
                 else np.zeros((n, 2), bool)
+            corners = None
+            if self.crop:
+                height, width = datasets[0].shape[-2:]
+                if self.crop > min(height, width):
+                    raise FormatError(path, f"samples are {height} x {width} px, smaller than train.crop_px = "
+                                            f"{self.crop}: lower crop_px or set it to null (whole samples)")
+                corners = rng_for(self.seed, "crops", *keys).integers(
+                    0, (height - self.crop + 1, width - self.crop + 1), size=(n, 2))
             block = n if not self.block_samples else max(1, int(self.block_samples))
             starts = np.arange(0, n, block)
             if self.shuffle:
@@ -222,6 +233,9 @@ class ShardDataset(IterableDataset):
                 for j in order:
                     i = int(start) + int(j)
                     flipped = flip_all(tuple(b[j] for b in blocks), bool(flips[i, 0]), bool(flips[i, 1]))
+                    if corners is not None:
+                        (r, c), k = corners[i], self.crop
+                        flipped = tuple(a[..., r:r + k, c:c + k] for a in flipped)
                     yield tuple(np.ascontiguousarray(a) for a in flipped)
 
 

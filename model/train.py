@@ -195,7 +195,7 @@ def step_budget(cfg: TrainConfig, n_train: int) -> tuple[int, int, int]:
 def resume(cfg: TrainConfig, run_dir: Path, device: torch.device, model, optimizer, scaler,
            metrics: dict) -> tuple[int, float]:
     """Load ``last.pt`` into the model, optimiser and scaler (and the metrics of the epochs it
-    holds); (epochs done, best val mIoU). A checkpoint of another width/input/target/drives or
+    holds); (epochs done, best val mIoU). A checkpoint of another width/input/target/drives/crop or
     one that does not fit is an error suggesting ``--fresh``."""
     last_path = run_dir / LAST
     try:
@@ -205,7 +205,7 @@ def resume(cfg: TrainConfig, run_dir: Path, device: torch.device, model, optimiz
     if ckpt["config"]["width"] != cfg.width:
         raise PipelineError(f"{last_path}: was trained with width {ckpt['config']['width']}, "
                             f"config says {cfg.width}; use --fresh to start over")
-    for key in ("input_scans", "target", "drives"):
+    for key in ("input_scans", "target", "drives", "crop_px"):
         if ckpt["config"].get(key, TrainConfig.__dataclass_fields__[key].default) != getattr(cfg, key):
             raise PipelineError(f"{last_path}: was trained with {key} {ckpt['config'].get(key)!r}, config says "
                                 f"{getattr(cfg, key)!r}; use --fresh to start over")
@@ -326,7 +326,9 @@ def train(cfg: TrainConfig, dataset_dir: str | Path, run_dir: str | Path, *, fre
           f"{len(data.val)} val samples of {data.size}x{data.size} px; device {device}"
           + (f" ({metrics['amp']} autocast)" if amp_dtype else ""))
     if "total_steps" in metrics:
-        print(f"target {cfg.target}, {in_channels(cfg)} input channel(s), {total_steps} steps over {n_epochs} epoch(s)"
+        print(f"target {cfg.target}, {in_channels(cfg)} input channel(s), "
+              + (f"random {cfg.crop_px}x{cfg.crop_px} crops, " if cfg.crop_px else "")
+              + f"{total_steps} steps over {n_epochs} epoch(s)"
               + (f"; drives: {', '.join(data.selection.sequences)}" if data.selection is not None else ""))
     if start_epoch >= n_epochs:
         budget_txt = f"train.max_steps = {cfg.max_steps}" if cfg.max_steps is not None else f"train.epochs = {cfg.epochs}"

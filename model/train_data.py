@@ -71,7 +71,7 @@ def open_data(cfg: TrainConfig, dataset_dir: Path) -> Data:
     selection = drive_rows(dataset_dir, cfg.drives) if cfg.drives is not None else None
     truth = cfg.target == "truth"
     train_ds = ShardDataset(dataset_dir, "train", seed=cfg.seed, shuffle=True, flips=cfg.flips, with_truth=truth,
-                            rows=None if selection is None else selection.rows.get("train", {}))
+                            rows=None if selection is None else selection.rows.get("train", {}), crop=cfg.crop_px)
     val_ds = ShardDataset(dataset_dir, "val", seed=cfg.seed, shuffle=False, flips=False, with_truth=truth,
                           rows=None if selection is None else selection.rows.get("val", {}))
     if len(train_ds) == 0:
@@ -79,5 +79,8 @@ def open_data(cfg: TrainConfig, dataset_dir: Path) -> Data:
                             + (f" of the first {cfg.drives} drive(s) ({', '.join(selection.sequences)})"
                                if selection is not None else ""))
     size = input_size(train_ds)
+    if cfg.crop_px is not None and size and cfg.crop_px > size:
+        raise PipelineError(f"{dataset_dir}: train.crop_px = {cfg.crop_px} but the samples are {size}x{size} px; "
+                            f"lower crop_px or set it to null (whole samples)")
     pixels = loss_pixels(cfg, train_ds.manifest, selection)
     return Data(train_ds, val_ds, selection, size, pixels, class_weights(pixels, empty_weight=cfg.empty_weight))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from model.data import ShardDataset, make_loader
+from model.data import ShardDataset, flip_all, make_loader
 from pipeline.errors import FormatError
 from test_model_support import label_mod7, make_dataset, truth_shifted
 
@@ -142,3 +142,49 @@ def test_with_truth_needs_a_dataset_with_truth(tmp_path):
         del f["truth"]
     with pytest.raises(FormatError, match="test-00000-of-00001.h5: no 'truth' dataset"):
         list(ShardDataset(root, "test", with_truth=True))
+
+
+def find_window(whole: np.ndarray, window: np.ndarray) -> list[tuple[bool, bool, int, int]]:
+    """Every (hflip, vflip, row, col) at which ``window`` (C, k, k) is a crop of ``whole`` flipped."""
+    k = window.shape[-1]
+    hits = []
+    for h in (False, True):
+        for v in (False, True):
+            flipped = flip_all((whole,), h, v)[0]
+            for r in range(whole.shape[-2] - k + 1):
+                for c in range(whole.shape[-1] - k + 1):
+                    if np.array_equal(flipped[..., r:r + k, c:c + k], window):
+                        hits.append((h, v, r, c))
+    return hits
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_crops_are_windows_of_the_flipped_sample_with_their_own_label_and_truth(tmp_path, workers):
+    root = make_dataset(tmp_path, {"train": 10}, size=32, per_shard=4, truth_fn=truth_shifted)
+    plain = ShardDataset(root, "train", shuffle=False, flips=False)     # every sample as stored
+    whole = {int(r[2, 0, 0]): r for shard in plain.shards for r, _ in plain.iter_shard(shard)}
+    ds = ShardDataset(root, "train", seed=4, with_truth=True, crop=16)
+    corners, seen = set(), []
+    for x, y, t in make_loader(ds, 3, workers):
+        assert x.shape[1:] == (3, 16, 16) and y.shape[1:] == (16, 16) and t.shape == y.shape
+        for radar, lab, truth in zip(torch.round(x * 255).to(torch.uint8).numpy(), y.numpy(), t.numpy()):
+            sid = int(radar[2, 0, 0])
+            seen.append(sid)
+            hits = find_window(whole[sid], radar)
+            assert hits, f"sample {sid}: the crop is no window of the sample"
+            corners.update((r, c) for _, _, r, c in hits)
+            assert np.array_equal(lab, label_mod7(radar[0])) and np.array_equal(truth, truth_shifted(radar[0]))
+    assert sorted(seen) == list(range(10))
+    assert len(corners) > 3, "crops do not move"
+    # The same windows whatever the worker count, another set next epoch.
+    def windows(epoch: int, n_workers: int) -> dict[int, bytes]:
+        ds.set_epoch(epoch)
+        return {int(r[2, 0, 0]): r.tobytes() for x, *_ in make_loader(ds, 3, n_workers)
+                for r in torch.round(x * 255).to(torch.uint8).numpy()}
+    assert windows(1, 0) == windows(1, 2) != windows(2, 0)
+
+
+def test_a_crop_larger_than_the_samples_is_a_clear_error(tmp_path):
+    root = make_dataset(tmp_path, {"train": 4}, size=32, per_shard=4)
+    with pytest.raises(FormatError, match=r"train-00000-of-00001.h5.*32 x 32 px, smaller than train.crop_px = 48"):
+        list(ShardDataset(root, "train", crop=48))

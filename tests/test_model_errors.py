@@ -85,7 +85,7 @@ def test_command_line_names_the_corrupt_shard_in_one_line(tiny, tmp_path, capsys
     doc["paths"] = {**doc["paths"], "shards": str(tmp_path / "shards"), "runs": str(tmp_path / "runs")}
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
     argv = ["--config", str(tmp_path / "s.yaml"), "--width", "0.125", "--epochs", "1", "--device", "cpu",
-            "--num-workers", "1", "--no-progress"]
+            "--num-workers", "1", "--no-progress", "--crop-px", "16"]
     assert run_verb(train_mod.main, argv) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {bad / SHARD}: cannot read samples"), err
@@ -114,3 +114,15 @@ def test_a_broken_checkpoint_is_named_without_weights_only_advice(tiny, tmp_path
         train_mod.train(cfg(epochs=2), tiny, run, progress=False)
     train_mod.train(cfg(), tiny, run, fresh=True, progress=False)
     assert train_mod.load_checkpoint(last)["epoch"] == 1
+
+
+def test_crops_train_and_a_changed_crop_is_not_resumed(tiny, tmp_path):
+    run = tmp_path / "run"
+    metrics = train_mod.train(cfg(crop_px=16), tiny, run, progress=False)
+    assert len(metrics["epochs"]) == 1 and (run / "last.pt").exists()
+    with pytest.raises(PipelineError, match=r"last\.pt: was trained with crop_px 16, config says None; use --fresh"):
+        train_mod.train(cfg(epochs=2), tiny, run, progress=False)
+    with pytest.raises(PipelineError, match=r"train\.crop_px = 48 but the samples are 32x32 px"):
+        train_mod.train(cfg(crop_px=48), tiny, tmp_path / "other", progress=False)
+    with pytest.raises(ValueError, match="crop_px: must be a multiple of 16"):
+        cfg(crop_px=24).validate()

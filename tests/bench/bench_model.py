@@ -3,6 +3,7 @@
 
 Rows:
 - the training step in the trainer's CPU layout (channels-last) beside the default contiguous one;
+- training updates per second on ``train.crop_px`` crops beside whole samples (the crops' gain);
 - loader samples/s with 0, 1, 2 DataLoader workers; baseline = the model's training samples/s
   (forward + backward + AdamW step) - the ratio must stay well above 1: the loader is never
   the bottleneck;
@@ -56,28 +57,28 @@ def loader_rate(ds: ShardDataset, workers: int, batch_size: int, repeat: int = 3
     return statistics.median(rates)
 
 
-def train_rates(size: int, width: float, batch_size: int, steps: int = 7) -> dict[str, float]:
-    """Training samples/s (forward + backward + AdamW) with the model and input in the layout
-    the trainer uses on CPU (channels-last, ``model.train.memory_format_for``) and in the
-    default contiguous one, steps alternated so both see the same machine load."""
-    x0 = torch.rand(batch_size, 3, size, size)
-    y = torch.randint(0, 7, (batch_size, size, size))
+def train_rates(variants: dict[str, tuple[int, torch.memory_format]], width: float, batch_size: int,
+                steps: int = 7) -> dict[str, float]:
+    """Training steps/s (forward + backward + AdamW) of each variant ``name -> (input side px,
+    memory format)``; steps alternated between the variants so all see the same machine load."""
     loss_fn = weighted_cross_entropy(np.ones(7))
     runs = {}
-    for name, fmt in (("channels-last", torch.channels_last), ("contiguous", torch.contiguous_format)):
+    for name, (side, fmt) in variants.items():
         torch.manual_seed(0)
         model = RSSNet(width=width).to(memory_format=fmt)
-        runs[name] = (model, torch.optim.AdamW(model.parameters(), lr=1e-3), x0.to(memory_format=fmt))
+        x = torch.rand(batch_size, 3, side, side).to(memory_format=fmt)
+        runs[name] = (model, torch.optim.AdamW(model.parameters(), lr=1e-3), x,
+                      torch.randint(0, 7, (batch_size, side, side)))
     times: dict[str, list[float]] = {name: [] for name in runs}
     for i in range(steps + 1):                      # the first step of each is a warm-up
-        for name, (model, opt, x) in runs.items():
+        for name, (model, opt, x, y) in runs.items():
             t0 = time.perf_counter()
             opt.zero_grad(set_to_none=True)
             loss_fn(model(x), y).backward()
             opt.step()
             if i:
                 times[name].append(time.perf_counter() - t0)
-    return {name: batch_size / statistics.median(ts) for name, ts in times.items()}
+    return {name: 1.0 / statistics.median(ts) for name, ts in times.items()}
 
 
 def run() -> list[Row]:
@@ -87,10 +88,15 @@ def run() -> list[Row]:
         root = make_dataset(Path(tmp), {"train": SAMPLES}, size=size, per_shard=16, blobby=True, name="bench")
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
-        rates = train_rates(size, cfg.width, cfg.batch_size)
+        crop = cfg.crop_px or size
+        steps = train_rates({"channels-last": (size, torch.channels_last), "contiguous": (size, torch.contiguous_format),
+                             "crop": (crop, torch.channels_last)}, cfg.width, cfg.batch_size)
+        rates = {name: rate * cfg.batch_size for name, rate in steps.items()}      # samples/s
         model_rate = rates["channels-last"]
         rows.append(Row("model", f"train step w={cfg.width} b={cfg.batch_size} t={cfg.threads}, channels-last (the trainer's CPU layout)",
                         model_rate, "samples/s", "contiguous", rates["contiguous"], "ratio > 1"))
+        rows.append(Row("model", f"train updates on {crop}px crops (train.crop_px), channels-last", steps["crop"],
+                        "steps/s", f"whole {size}px samples", steps["channels-last"], "ratio > 1: more updates per CPU-s"))
         target = "ratio >> 1 (never the bottleneck)"
         for workers in (0, 1, 2):
             ds = ShardDataset(root, "train", seed=0)
