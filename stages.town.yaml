@@ -15,5 +15,6 @@ dataset:
 
 train:
   run_name: town
-  max_steps: 1500                    # a fixed budget (~0.73 s per step of 4 samples at 1 thread): ~20 min on this CPU;
-                                     # model.learning_curve gives every variant this budget too
+  max_steps: 5000                    # a fixed budget (~0.2 s per step of 4 crops of 160 px at 1 thread): ~20 min on this
+                                     # CPU; model.learning_curve gives every variant this budget too (1500 steps of whole
+                                     # samples before crops and lr 0.016, the same CPU: test vs truth 0.166 -> 0.243, README)

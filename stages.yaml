@@ -108,9 +108,11 @@ remote:
 train:
   run_name: default
   width: 0.25                        # width multiplier: 1.0 = the paper's ~8M parameters (8,365,936)
-  epochs: 36                         # ~9 min on this 2-core CPU (measured: 536 s wall, channels-last; 607 s before)
+  epochs: 100                        # of 160 px crops: ~8 min on this 2-core CPU (36 epochs of whole samples took 536 s)
   batch_size: 4
-  lr: 0.004                          # AdamW peak; 5% warm-up, cosine decay to 5%
+  lr: 0.016                          # AdamW peak; 5% warm-up, cosine decay to 5% (0.004 before the crops: README)
+  crop_px: 160                       # train on random 160 x 160 px crops (null = whole samples): 3.4x the updates for
+                                     # the same CPU; val/test see whole samples. Town test vs truth 0.166 -> 0.191 (0.243 with lr 0.016)
   weight_decay: 0.0001
   num_workers: 1
   device: auto                       # auto | cpu | cuda

@@ -227,4 +227,4 @@ def test_a_broken_model_config_is_an_error_not_a_plain_mapping(tmp_path, monkeyp
 def test_train_section_is_a_checked_train_config(tmp_path):
     from model.config import TrainConfig
     train = load_config(write_default(tmp_path)).train
-    assert isinstance(train, TrainConfig) and train.epochs == 36 and train.unlabelled_weight == 0.05
+    assert isinstance(train, TrainConfig) and train.epochs == 100 and train.crop_px == 160 and train.unlabelled_weight == 0.05

@@ -152,7 +152,7 @@ def test_learning_curve_writes_its_table_and_resumes(town, tmp_path, capsys):
     config = write_config(tmp_path, data)
     argv = ["--config", str(config), "--drives", "1,2", "--steps", "2", "--upper-bound", "--one-scan",
             "--no-progress", "--no-figures", "--width", "0.125", "--device", "cpu", "--num-workers", "0", "--eval-figures", "0",
-            "--foreshortened-radius-m", "5"]
+            "--foreshortened-radius-m", "5", "--crop-px", "16"]       # the shipped crop is wider than these samples
     assert lc.main(argv) == 0
     out = tmp_path / "runs" / "learning_curve"
     table = (out / "learning_curve.md").read_text()
