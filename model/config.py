@@ -20,9 +20,10 @@ class TrainConfig:
 
     run_name: str = "default"                # checkpoints/metrics under <paths.runs>/<run_name>/
     width: float = 0.25                      # channel multiplier; 1.0 = the paper's ~8M parameters
-    epochs: int = 36                         # ~10 min on a 2-core CPU
+    epochs: int = 36                         # of whole samples (stages.yaml: 100 epochs of crops, ~8 min)
     batch_size: int = 4
-    lr: float = 0.004                        # AdamW peak learning rate (cosine decay to 5% of it)
+    lr: float = 0.004                        # AdamW peak learning rate (cosine decay to 5% of it);
+                                             # stages.yaml: 0.016, with its crops
     weight_decay: float = 0.0001
     num_workers: int = 1                     # DataLoader workers (each reads whole shards)
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -47,7 +48,8 @@ class TrainConfig:
     max_steps: Optional[int] = None          # a fixed number of updates (overrides epochs; the last
                                              # epoch is cut short; the LR schedule spans max_steps)
     crop_px: Optional[int] = None            # train on random crop_px x crop_px crops of each sample
-                                             # (None = whole samples); val and test see whole samples
+                                             # (None = whole samples; stages.yaml: 160); val and test
+                                             # see whole samples
 
     def validate(self) -> None:
         """ValueError ``"<field>: <what is wrong>"`` for an impossible value."""
